@@ -1,0 +1,1 @@
+"""PyBullet simulation of the human-robot handover task and its failures."""

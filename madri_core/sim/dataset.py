@@ -1,0 +1,211 @@
+"""Generate a simulated dataset in the layout of real recordings (see the README's data contract).
+
+    <root>/manifest.csv                      one row per episode
+    <root>/dataset.json                      profile, seed, options, generator version
+    <root>/episodes/<episode>/video.mp4      RGB, H.264, 15 FPS
+    <root>/episodes/<episode>/robot_bag/     ROS 2 bag (robot.bag with --bag-format ros1)
+    <root>/episodes/<episode>/labels.csv     frame, t_s, action, anomaly, anomaly_type
+    <root>/episodes/<episode>/scene_graph.json        noisy triplets per frame
+    <root>/episodes/<episode>/scene_graph_clean.json  the simulator's true triplets
+    <root>/episodes/<episode>/sim_state.csv  ground-truth poses (simulator only)
+    <root>/episodes/<episode>/info.json      what happened (simulator only)
+
+The dataset is built in `<root>.partial/` and renamed when complete; an interrupted run resumes there.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from .. import __version__
+from ..io.bags import BAG_FORMATS, bag_path, write_joint_states
+from ..io.video import VideoWriter
+from .episode import EpisodeSpec, simulate
+from .participants import PROFILES, plan_episodes
+from .scene_graph import add_noise
+
+MANIFEST_COLUMNS = ("episode", "participant", "trial", "video", "video_start_s", "bag", "scene_graph", "labels",
+                    "anomaly_type", "anomaly_onset_s", "duration_s", "scene_graph_clean")
+CLOCK_ORIGIN_S = 1_767_225_600  # 2026-01-01T00:00:00Z: episodes are recorded an hour apart from here
+
+
+@dataclass(frozen=True)
+class Options:
+    profile: str = "default"
+    seed: int = 0
+    bag_format: str = "ros2"
+    width: int | None = None
+    height: int | None = None
+    sg_miss_rate: float = 0.15
+    sg_false_rate: float = 0.5
+    sg_score_jitter: float = 0.1
+    workers: int | None = None
+
+    def validate(self) -> None:
+        if self.profile not in PROFILES:
+            raise ValueError(f"unknown profile {self.profile!r}; choose one of {sorted(PROFILES)}")
+        if self.bag_format not in BAG_FORMATS:
+            raise ValueError(f"unknown bag format {self.bag_format!r}; choose one of {list(BAG_FORMATS)}")
+        for name in ("width", "height"):
+            v = getattr(self, name)
+            if v is not None and (v < 32 or v % 2):
+                raise ValueError(f"--{name} must be an even number of pixels >= 32, got {v}")
+        for name in ("sg_miss_rate",):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"--{name.replace('_', '-')} must lie in [0, 1], got {getattr(self, name)}")
+        for name in ("sg_false_rate", "sg_score_jitter"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
+        if self.workers is not None and self.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {self.workers}")
+
+    def identity(self) -> dict:
+        """What decides the dataset's content (workers do not)."""
+        d = asdict(self)
+        d.pop("workers")
+        return d
+
+
+def _write_csv(path: Path, header, rows) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(rows)
+
+
+def _write_graph(path: Path, spec: EpisodeSpec, frame_t, video_start, graphs) -> None:
+    frames = [{"frame": i, "t_s": round(t - video_start, 6), "triplets": [list(x) for x in g]}
+              for i, (t, g) in enumerate(zip(frame_t, graphs))]
+    with open(path, "w") as f:
+        json.dump({"format": "madri-scene-graph/1", "fps": spec.fps, "frames": frames}, f, separators=(",", ":"))
+
+
+def generate_episode(spec: EpisodeSpec, folder: Path, opts: Options, clock_s: int) -> dict:
+    """Simulate one episode into `folder` (which must not exist) and return its manifest row."""
+    t0 = time.perf_counter()
+    tmp = folder.with_name(f".{folder.name}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    writer = VideoWriter(tmp / "video.mp4", spec.fps, spec.width, spec.height)
+    rec = simulate(spec, writer.write)
+    writer.close()
+    clock_ns = clock_s * 1_000_000_000
+    stamps = [clock_ns + int(round(t * 1e9)) for t in rec.sensor_t]
+    write_joint_states(bag_path(tmp, opts.bag_format), opts.bag_format, stamps,
+                       {"position": rec.q, "velocity": rec.dq, "effort": rec.tau},
+                       {"position": rec.finger_q, "velocity": rec.finger_dq, "effort": rec.finger_tau})
+    video_start = rec.frame_t[0]
+    kind = spec.anomaly or ""
+    _write_csv(tmp / "labels.csv", ("frame", "t_s", "action", "anomaly", "anomaly_type"),
+               [(i, f"{t - video_start:.6f}", a, int(an), kind if an else "")
+                for i, (t, a, an) in enumerate(zip(rec.frame_t, rec.actions, rec.anomalous))])
+    noise_rng = np.random.default_rng([spec.seed, 1])
+    noisy = [add_noise(g, noise_rng, opts.sg_miss_rate, opts.sg_false_rate, opts.sg_score_jitter) for g in rec.graphs]
+    _write_graph(tmp / "scene_graph.json", spec, rec.frame_t, video_start, noisy)
+    _write_graph(tmp / "scene_graph_clean.json", spec, rec.frame_t, video_start, rec.graphs)
+    _write_csv(tmp / "sim_state.csv", ("frame", "t_s", "cup_x", "cup_y", "cup_z", "grasp_x", "grasp_y", "grasp_z",
+                                       "person_x", "person_y", "person_z"),
+               [(i, f"{t - video_start:.6f}", *(f"{v:.5f}" for v in p)) for i, (t, p) in enumerate(zip(rec.frame_t, rec.poses))])
+    onset = "" if rec.anomaly_onset_t is None else f"{max(rec.anomaly_onset_t - video_start, 0.0):.6f}"
+    duration = len(rec.frame_t) / spec.fps
+    info = {"episode": spec.episode, "participant": spec.participant.pid, "trial": spec.trial, "seed": spec.seed,
+            "anomaly_type": kind or None, "anomaly_onset_s": float(onset) if onset else None,
+            "truncated": rec.truncated, "frames": len(rec.frame_t), "sensor_samples": len(rec.sensor_t),
+            "sensor_hz": spec.sensor_hz, "fps": spec.fps, "video_start_s": clock_s + video_start,
+            "bag_start_s": clock_s + rec.sensor_t[0], "bag_end_s": clock_s + rec.sensor_t[-1],
+            "participant_profile": asdict(spec.participant),
+            **{k: v for k, v in rec.info.items()}, "generation_s": round(time.perf_counter() - t0, 3)}
+    with open(tmp / "info.json", "w") as f:
+        json.dump(info, f, indent=1, default=float)
+    os.replace(tmp, folder)
+    rel = Path("episodes") / spec.episode
+    return {"episode": spec.episode, "participant": spec.participant.pid, "trial": spec.trial,
+            "video": str(rel / "video.mp4"), "video_start_s": f"{clock_s + video_start:.6f}",
+            "bag": str(bag_path(rel, opts.bag_format)), "scene_graph": str(rel / "scene_graph.json"),
+            "labels": str(rel / "labels.csv"), "anomaly_type": kind, "anomaly_onset_s": onset,
+            "duration_s": f"{duration:.6f}", "scene_graph_clean": str(rel / "scene_graph_clean.json")}
+
+
+def _row_from_info(folder: Path, opts: Options) -> dict:
+    """The manifest row of an episode finished by an earlier, interrupted run."""
+    info = json.loads((folder / "info.json").read_text())
+    rel = Path("episodes") / folder.name
+    onset = info["anomaly_onset_s"]
+    return {"episode": folder.name, "participant": info["participant"], "trial": info["trial"],
+            "video": str(rel / "video.mp4"), "video_start_s": f"{info['video_start_s']:.6f}",
+            "bag": str(bag_path(rel, opts.bag_format)), "scene_graph": str(rel / "scene_graph.json"),
+            "labels": str(rel / "labels.csv"), "anomaly_type": info["anomaly_type"] or "",
+            "anomaly_onset_s": "" if onset is None else f"{onset:.6f}",
+            "duration_s": f"{info['frames'] / info['fps']:.6f}", "scene_graph_clean": str(rel / "scene_graph_clean.json")}
+
+
+def _work(args):
+    spec, folder, opts, clock_s = args
+    t0 = time.perf_counter()
+    row = generate_episode(spec, folder, opts, clock_s)
+    return row, time.perf_counter() - t0
+
+
+def generate_dataset(out: Path, opts: Options, force: bool = False, progress: bool = True) -> dict:
+    """Generate every episode of `opts.profile` into `out`. Returns timings."""
+    opts.validate()
+    out = Path(out).resolve()
+    if out.exists() and not force:
+        raise FileExistsError(f"{out} exists; pass --force to replace it")
+    partial = out.with_name(out.name + ".partial")
+    ident = {"generator": __version__, **opts.identity()}
+    cfg_file = partial / "dataset.json"
+    if partial.exists():
+        try:
+            same = json.loads(cfg_file.read_text()) == ident
+        except (OSError, ValueError):
+            same = False
+        if not same:
+            shutil.rmtree(partial)
+    (partial / "episodes").mkdir(parents=True, exist_ok=True)
+    cfg_file.write_text(json.dumps(ident, indent=1))
+    specs = plan_episodes(opts.profile, opts.seed, opts.width, opts.height)
+    rows, todo, times = {}, [], {}
+    for i, spec in enumerate(specs):
+        folder = partial / "episodes" / spec.episode
+        if (folder / "info.json").exists():
+            rows[spec.episode] = _row_from_info(folder, opts)  # done before an interruption
+        else:
+            shutil.rmtree(folder, ignore_errors=True)
+            todo.append((spec, folder, opts, CLOCK_ORIGIN_S + 3600 * i))
+    workers = opts.workers or min(len(todo) or 1, os.cpu_count() or 1)
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(specs), initial=len(rows), desc=f"simulate {opts.profile}", unit="episode", disable=not progress)
+    if workers == 1:
+        for args in todo:
+            row, dt = _work(args)
+            rows[row["episode"]], times[row["episode"]] = row, dt
+            bar.update()
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            for fut in as_completed([pool.submit(_work, a) for a in todo]):
+                row, dt = fut.result()
+                rows[row["episode"]], times[row["episode"]] = row, dt
+                bar.update()
+    bar.close()
+    _write_csv(partial / "manifest.csv", MANIFEST_COLUMNS,
+               [[rows[s.episode][c] for c in MANIFEST_COLUMNS] for s in specs])
+    if out.exists():
+        old = out.with_name(out.name + ".old")
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(out, old)
+        os.replace(partial, out)
+        shutil.rmtree(old)
+    else:
+        os.replace(partial, out)
+    return {"episodes": len(specs), "generated": len(todo), "workers": workers,
+            "total_s": time.perf_counter() - t0, "episode_s": times}

@@ -1,0 +1,538 @@
+"""One handover episode: the robot's and the person's scripts, the failure injected into them, and
+the recorder that samples video frames (15 FPS), joint states (30 Hz) and scene-graph state.
+
+The person hands the cup to the robot; the robot places it on the box, picks it up again and hands it
+back. Every quantity that ends in a file comes from the physics: torques are the motor torques
+PyBullet applies, finger positions are joint positions, contacts decide whether a grasp holds.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pybullet as pb
+
+from ..vocab import AnomalyKind
+from .scene_graph import relations
+from .world import (ARM_JOINTS, CUP_HEIGHT, FINGER_FORCE, FINGER_JOINTS, GRASP_LINK, GRASP_YAW, HOME,
+                    JOINT_LOWER, JOINT_UPPER, MAX_TORQUE, TABLE_TOP, Camera, Person, World)
+
+PHYSICS_HZ = 240
+IK_EVERY = 4  # steps between IK solutions (60 Hz)
+OPEN, CLOSED = 0.04, 0.0
+GRASP_DEPTH = 0.6 * CUP_HEIGHT  # grasp point above the cup's base
+HAND_TO_CUP = np.array([0.0, 0.0, 0.045])  # the cup stands on the person's palm
+
+KP = 0.03  # position gain of the joint motors: soft enough for Panda-like torques
+KV = 1.0
+HAND_FORCE = 5.0  # N: a person holds the cup compliantly
+REFLEX_ERROR = 0.03  # rad of tracking error on a joint that triggers the robot's safety stop
+BRAKE_TAIL_S = 1.2  # the recording goes on this long after the safety stop, then ends
+
+
+@dataclass(frozen=True)
+class Participant:
+    """Persistent behaviour of one simulated person."""
+
+    pid: str
+    stand: tuple  # (x, y) where they stand, m
+    height: float  # body height, m
+    handover: tuple  # (dx, dy, dz) offset of their handover point from the nominal one, m
+    approach_speed: float  # m/s while walking in
+    reaction_s: float  # delay between arriving and extending the arm
+    extend_s: float  # time to extend the arm
+    tremor_mm: float  # hand tremor amplitude
+    tremor_hz: float
+    shirt: tuple
+    skin: tuple
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    episode: str
+    participant: Participant
+    trial: int
+    seed: int
+    anomaly: str | None = None
+    width: int = 192
+    height: int = 144
+    fps: int = 15
+    sensor_hz: int = 30
+    video_offset_s: float = 0.2  # the bag starts this long before the first video frame
+
+
+@dataclass
+class Move:
+    label: str
+    duration: float
+    target: object  # np.ndarray, or a name resolved when the move starts ("cup")
+    grip: float
+    event: str | None = None  # what happens at the end: "grasp", "release"
+
+
+@dataclass
+class Recording:
+    """Everything the writers need; times in seconds from the start of the bag."""
+
+    sensor_t: list = field(default_factory=list)
+    q: list = field(default_factory=list)
+    dq: list = field(default_factory=list)
+    tau: list = field(default_factory=list)
+    finger_q: list = field(default_factory=list)
+    finger_dq: list = field(default_factory=list)
+    finger_tau: list = field(default_factory=list)
+    frame_t: list = field(default_factory=list)
+    actions: list = field(default_factory=list)
+    anomalous: list = field(default_factory=list)
+    graphs: list = field(default_factory=list)
+    poses: list = field(default_factory=list)  # per frame: cup xyz, grasp point xyz, person xyz
+    anomaly_onset_t: float | None = None
+    truncated: bool = False
+    info: dict = field(default_factory=dict)
+
+
+def _minjerk(u: float) -> float:
+    u = min(max(u, 0.0), 1.0)
+    return u**3 * (10 - 15 * u + 6 * u * u)
+
+
+class Episode:
+    def __init__(self, spec: EpisodeSpec):
+        self.spec = spec
+        self.rng = np.random.default_rng(spec.seed)
+        rng, P = self.rng, spec.participant
+        self.dt = 1.0 / PHYSICS_HZ
+        box = np.array([0.52, 0.24]) + rng.uniform(-0.03, 0.03, 2)
+        clutter = np.array([rng.uniform(0.78, 0.95), rng.uniform(0.05, 0.4)])
+        self.world = World(box, clutter, self.dt)
+        self.c = self.world.c
+        # the person and where the cup changes hands
+        self.stand = np.array([P.stand[0], P.stand[1], 0.0]) + np.r_[rng.normal(0, 0.03, 2), 0]
+        self.entry = self.stand + np.array([rng.uniform(0.4, 0.7), -1.1, 0.0])
+        nominal = np.array([0.5, -0.42, TABLE_TOP + 0.3])
+        self.hp = nominal + np.array(P.handover) + rng.normal(0, 0.015, 3)
+        self.hp2 = self.hp + rng.normal(0, 0.02, 3)
+        self.person = Person(self.c, P.shirt, P.skin, P.height)
+        self.person_yaw = math.pi / 2  # facing +y, towards the robot's side of the table
+        self.extra = None
+        self.tremor_phase = rng.uniform(0, 2 * math.pi, 3)
+        # the camera: fixed per episode, jittered per trial, a little shake per frame
+        self.camera = Camera(
+            eye=np.array([1.9, 0.7, 1.6]) + rng.normal(0, 0.03, 3),
+            target=np.array([0.35, -0.35, 0.9]) + rng.normal(0, 0.02, 3),
+            fov=58 + rng.uniform(-2, 2), width=spec.width, height=spec.height,
+            light_direction=(rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(1.5, 2.5)),
+            light_color=tuple(np.clip(1 - rng.uniform(0, 0.15, 3), 0, 1)),
+            ambient=rng.uniform(0.5, 0.7), diffuse=rng.uniform(0.4, 0.6))
+        self.pace = rng.uniform(0.92, 1.08)  # the robot's speed scaling this trial
+        self.cup_hand = None  # constraint that keeps the cup on the person's palm
+        self.cup_robot = None  # weld between the gripper and the cup after a successful grasp
+        self.rec = Recording()
+        self._build_plan()
+        self._inject()
+
+    # --- plans ------------------------------------------------------------------------------
+    def _build_plan(self):
+        rng, P, w = self.rng, self.spec.participant, self.world
+        pace = self.pace
+        walk = np.linalg.norm(self.stand[:2] - self.entry[:2]) / P.approach_speed
+        self.t_arrive = walk
+        t_start = walk + P.reaction_s + rng.uniform(-0.2, 0.2)
+        self.t_extend = (t_start, t_start + P.extend_s * rng.uniform(0.9, 1.1))
+        box_top = w.pose(w.box)[0] + np.array([0, 0, w.box_half[2]])
+        self.home = self._fk_grasp_point(HOME)
+        up = np.array([0, 0, 0.1])
+        above_box = box_top + np.array([0, 0, 0.15 + GRASP_DEPTH])
+        on_box = box_top + np.array([0, 0, GRASP_DEPTH + 0.004])
+        d = lambda s: s * pace * rng.uniform(0.95, 1.05)  # noqa: E731
+        self.moves = [
+            Move("Idle", t_start, self.home, OPEN),
+            Move("Move No Cup", d(1.8), self.hp + up + np.array([0, 0, GRASP_DEPTH]), OPEN),
+            Move("Human Handover", d(0.9), "cup", OPEN),
+            Move("Human Handover", d(0.5), "hold", CLOSED, "grasp"),
+            Move("Human Handover", d(0.6), self.hp + up + np.array([0, 0, GRASP_DEPTH]), CLOSED),
+            Move("Move with Cup", d(2.0), above_box, CLOSED),
+            Move("Place", d(0.8), on_box, CLOSED),
+            Move("Place", d(0.4), "hold", OPEN, "release"),
+            Move("Place", d(0.6), above_box, OPEN),
+            Move("Idle", d(rng.uniform(0.6, 1.4)), "hold", OPEN),
+            Move("Robot Picking Object", d(0.8), on_box, OPEN),  # where it put the cup, not where it is
+            Move("Robot Picking Object", d(0.5), "hold", CLOSED, "grasp"),
+            Move("Robot Picking Object", d(0.7), above_box, CLOSED),
+            Move("Move with Cup", d(2.0), self.hp2 + np.array([0, 0, GRASP_DEPTH]), CLOSED),
+            Move("Robot Handover", d(0.9), "hold", CLOSED, "handover"),
+            Move("Robot Handover", d(0.4), "hold", OPEN, "release"),
+            Move("Robot Handover", d(0.6), self.hp2 + up + np.array([0, 0, GRASP_DEPTH]), OPEN),
+            Move("Move No Cup", d(1.8), self.home, OPEN),
+            Move("Idle", d(1.0), "hold", OPEN),
+        ]
+        self._time_moves()
+
+    def _time_moves(self):
+        t, self.move_t = 0.0, []
+        for m in self.moves:
+            self.move_t.append((t, t + m.duration))
+            t += m.duration
+        self.t_end = t
+
+    def _move_start(self, index: int) -> float:
+        return self.move_t[index][0]
+
+    def _inject(self):
+        """Plan the failure, if any. Onsets come from the plan or, for contacts, from the physics."""
+        kind, rng = self.spec.anomaly, self.rng
+        self.fault = None
+        self.drift = None
+        self.leave_t = None
+        if kind is None:
+            return
+        kind = AnomalyKind(kind)
+        if kind == AnomalyKind.DROP_CUP:
+            a, b = self.move_t[5]
+            self.drop_t = a + rng.uniform(0.25, 0.75) * (b - a)
+        elif kind == AnomalyKind.COLLISION:
+            self._place_obstacle()
+        elif kind == AnomalyKind.EXTRA_PERSON:
+            P = self.spec.participant
+            self.extra = Person(self.c, (0.75, 0.2, 0.2) if P.shirt[0] < 0.5 else (0.2, 0.6, 0.3),
+                                (0.8, 0.62, 0.5), rng.uniform(1.6, 1.85))
+            self.extra_t = rng.uniform(0.2, 0.65) * self.t_end
+            # walks in behind the robot, from outside the camera's view
+            self.extra_to = np.array([rng.uniform(-0.45, -0.2), rng.uniform(-0.55, -0.15), 0.0])
+            side = np.cross(self.camera.target - self.camera.eye, [0, 0, 1.0])
+            side = np.r_[side[:2] / np.linalg.norm(side[:2]), 0.0]
+            self.extra_from = self.extra_to + side * 0.5
+            while self.camera.in_view(self.extra_from + np.array([0, 0, 1.0]), margin=-0.3):
+                self.extra_from = self.extra_from + side * 0.25
+        elif kind == AnomalyKind.JOINT_FAULT:
+            self.fault = {"joint": int(rng.choice([1, 3, 5])), "t": rng.uniform(0.25, 0.8) * self.t_end,
+                          "keep": 0.05, "reflex_t": None}
+            self._set_onset(self.fault["t"])
+        elif kind == AnomalyKind.FAILED_GRASP:
+            a, b = self.move_t[2]
+            self.drift = (a, a + 0.7 * (b - a), np.array([0.0, -0.03, -0.09]) + rng.normal(0, 0.01, 3))
+            self._set_onset(a)
+        elif kind == AnomalyKind.PERSON_DISAPPEARS:
+            a, _ = self.move_t[5]
+            _, b = self.move_t[9]
+            self.leave_t = rng.uniform(a + 1.0, b)
+            self._set_onset(self.leave_t)
+
+    def _place_obstacle(self):
+        """Stand the lamp on the path of the cup from the handover point to the box, mid-way, where the
+        cup's bottom passes below the lamp's top."""
+        w = self.world
+        a = self.moves[4].target
+        b = self.moves[5].target
+        top = TABLE_TOP + 2 * w.clutter_half[2]
+        us = np.linspace(0.35, 0.7, 36)
+        pts = [a + _minjerk(u) * (b - a) for u in us]
+        low = [p for p in pts if p[2] - GRASP_DEPTH < top - 0.07]
+        p = low[int(self.rng.integers(0, max(1, min(len(low), 8))))] if low else pts[-1]
+        pb.resetBasePositionAndOrientation(w.clutter, [p[0], p[1], TABLE_TOP + w.clutter_half[2]],
+                                           pb.getQuaternionFromEuler([0, 0, self.rng.uniform(-0.3, 0.3)]),
+                                           physicsClientId=self.c)
+
+    def _set_onset(self, t: float):
+        if self.rec.anomaly_onset_t is None:
+            self.rec.anomaly_onset_t = float(t)
+
+    # --- kinematics ---------------------------------------------------------------------------
+    def _fk_grasp_point(self, q):
+        r = self.world.robot
+        saved = [pb.getJointState(r, j, physicsClientId=self.c)[0] for j in ARM_JOINTS]
+        for j, v in enumerate(q):
+            pb.resetJointState(r, j, v, physicsClientId=self.c)
+        pos = self.world.pose(r, GRASP_LINK)[0]
+        for j, v in enumerate(saved):
+            pb.resetJointState(r, j, v, physicsClientId=self.c)
+        return pos
+
+    def _ik(self, pos):
+        orn = pb.getQuaternionFromEuler([math.pi, 0, GRASP_YAW])
+        ranges = [u - l for u, l in zip(JOINT_UPPER, JOINT_LOWER)]
+        q = pb.calculateInverseKinematics(self.world.robot, GRASP_LINK, list(pos), orn, list(JOINT_LOWER),
+                                          list(JOINT_UPPER), ranges, list(HOME), maxNumIterations=60, residualThreshold=1e-5,
+                                          physicsClientId=self.c)
+        return np.array(q[:7])
+
+    # --- the person ---------------------------------------------------------------------------
+    def _person_pose(self, t):
+        """Base position, yaw and hand position of the person at time t (before tremor)."""
+        P = self.spec.participant
+        base = self.entry + min(t / self.t_arrive, 1.0) * (self.stand - self.entry)
+        yaw = self.person_yaw
+        if self.leave_t is not None and t > self.leave_t:
+            u = (t - self.leave_t) * P.approach_speed / 3.0
+            base = self.stand + min(u, 1.0) * np.array([0.9, -3.0, 0.0])
+            yaw = -math.pi / 2 if u > 0.05 else yaw
+        self.person.base, self.person.yaw = base, yaw
+        rest = self.person.rest_hand()
+        (e0, e1) = self.t_extend
+        hand_hp = self.hp - HAND_TO_CUP
+        hand = rest
+        if t >= e0:
+            hand = rest + _minjerk((t - e0) / (e1 - e0)) * (hand_hp - rest)
+        g = self.grasp_done_t if self.grasp_done_t is not None else self.failed_grasp_t
+        if g is not None:  # after letting go of the cup: back to rest over 1 s
+            hand = hand_hp + _minjerk((t - g - 0.15) / 1.0) * (rest - hand_hp)
+        if self.drift is not None and t >= self.drift[0] and g is None:
+            a, b, off = self.drift
+            hand = hand + _minjerk((t - a) / (b - a)) * off
+        # reaching out again to take the cup back
+        r0 = self._move_start(13) + 0.6 if len(self.moves) > 14 else math.inf
+        r1 = self._move_start(14) + 0.5 if len(self.moves) > 14 else math.inf
+        hand_hp2 = self.hp2 - HAND_TO_CUP
+        if t >= r0 and self.grasp_done_t is not None and self.leave_t is None:
+            hand = rest + _minjerk((t - r0) / (r1 - r0)) * (hand_hp2 - rest)
+            if self.taken_back_t is not None:
+                hand = hand_hp2 + _minjerk((t - self.taken_back_t - 0.5) / 1.2) * (rest - hand_hp2)
+        if self.leave_t is not None and t > self.leave_t:
+            hand = self.person.rest_hand()
+        P = self.spec.participant
+        amp = P.tremor_mm / 1000.0
+        w = 2 * math.pi * P.tremor_hz * t
+        hand = hand + amp * np.array([math.sin(w + self.tremor_phase[0]), math.sin(w + self.tremor_phase[1]),
+                                      0.6 * math.sin(w + self.tremor_phase[2])])
+        return base, yaw, hand
+
+    def _attach_cup_to_hand(self, hand):
+        w = self.world
+        cup_pos, cup_orn = w.pose(w.cup)
+        self.hand_offset = cup_pos - hand
+        self.cup_hand = pb.createConstraint(w.cup, -1, -1, -1, pb.JOINT_FIXED, [0, 0, 0], [0, 0, 0],
+                                            list(cup_pos), childFrameOrientation=list(cup_orn),
+                                            physicsClientId=self.c)
+        self.cup_hand_orn = cup_orn
+
+    def _release_from_hand(self):
+        if self.cup_hand is not None:
+            pb.removeConstraint(self.cup_hand, physicsClientId=self.c)
+            self.cup_hand = None
+
+    # --- the robot ----------------------------------------------------------------------------
+    def _grasp(self) -> bool:
+        w = self.world
+        ok = all(w.contacts(w.robot, w.cup, link_a=j) for j in FINGER_JOINTS)
+        if ok:
+            gp, go = w.pose(w.robot, GRASP_LINK)
+            cp, co = w.pose(w.cup)
+            inv_p, inv_o = pb.invertTransform(gp, go)
+            rel_p, rel_o = pb.multiplyTransforms(inv_p, inv_o, cp, co)
+            self.cup_robot = pb.createConstraint(w.robot, GRASP_LINK, w.cup, -1, pb.JOINT_FIXED, [0, 0, 0],
+                                                 rel_p, [0, 0, 0], rel_o, physicsClientId=self.c)
+            pb.changeConstraint(self.cup_robot, maxForce=60, physicsClientId=self.c)
+        return ok
+
+    def _release_from_robot(self):
+        if self.cup_robot is not None:
+            pb.removeConstraint(self.cup_robot, physicsClientId=self.c)
+            self.cup_robot = None
+
+    def _abort_after_failed_grasp(self, index):
+        """The robot sees its fingers closed on nothing: it lifts, goes home and waits."""
+        m = self.moves
+        keep = m[: index + 1]
+        lift = self.hp + np.array([0, 0, 0.1 + GRASP_DEPTH])
+        self.moves = keep + [Move("Human Handover", 0.6, lift, OPEN), Move("Move No Cup", 1.8, self.home, OPEN),
+                             Move("Idle", 2.0, "hold", OPEN)]
+        self._time_moves()
+
+    # --- the loop -----------------------------------------------------------------------------
+    def run(self, frame_sink) -> Recording:
+        spec, w, c, rec = self.spec, self.world, self.c, self.rec
+        self.grasp_done_t = None
+        self.failed_grasp_t = None
+        self.taken_back_t = None
+        self._release_later = None
+        sensor_every = PHYSICS_HZ // spec.sensor_hz
+        frame_every = PHYSICS_HZ // spec.fps
+        offset = int(round(spec.video_offset_s * PHYSICS_HZ))
+        base, yaw, hand = self._person_pose(0.0)
+        self.person.place(base, yaw, hand)
+        pb.resetBasePositionAndOrientation(w.cup, list(hand + HAND_TO_CUP), [0, 0, 0, 1], physicsClientId=c)
+        self._attach_cup_to_hand(hand)
+        idx, move_start_pos, resolved = 0, self.home.copy(), None
+        q_target = self._settle()
+        braked = False
+        self.brake_end = None
+        k = 0
+        while True:
+            t = k * self.dt
+            if t >= (self.brake_end if self.brake_end is not None else self.t_end):
+                break
+            # which move, and its target
+            while idx < len(self.moves) and t >= self.move_t[idx][1]:
+                self._end_move(idx, t)
+                idx += 1
+                resolved = None
+            if idx >= len(self.moves):
+                break
+            m = self.moves[idx]
+            a, b = self.move_t[idx]
+            if resolved is None:
+                move_start_pos = w.pose(w.robot, GRASP_LINK)[0] if t > 0 else self.home.copy()
+                if isinstance(m.target, str):
+                    if m.target == "cup":
+                        resolved = w.pose(w.cup)[0] + np.array([0, 0, GRASP_DEPTH])
+                    else:
+                        resolved = self.prev_target
+                else:
+                    resolved = np.asarray(m.target, float)
+                self.prev_target = resolved
+            if not braked and k % IK_EVERY == 0:
+                goal = move_start_pos + _minjerk((t - a) / max(b - a, 1e-6)) * (resolved - move_start_pos)
+                q_new = self._ik(goal)
+                dq_target = (q_new - q_target) / (IK_EVERY * self.dt) if k > 0 else np.zeros(7)
+                q_target = q_new
+                forces = list(MAX_TORQUE)
+                if self.fault is not None and t >= self.fault["t"]:
+                    forces[self.fault["joint"]] *= self.fault["keep"]
+                pb.setJointMotorControlArray(w.robot, list(ARM_JOINTS), pb.POSITION_CONTROL,
+                                             targetPositions=list(q_target), targetVelocities=list(dq_target),
+                                             positionGains=[KP] * 7, velocityGains=[KV] * 7, forces=forces,
+                                             physicsClientId=c)
+                pb.setJointMotorControlArray(w.robot, list(FINGER_JOINTS), pb.POSITION_CONTROL,
+                                             targetPositions=[m.grip] * 2, forces=[FINGER_FORCE] * 2,
+                                             physicsClientId=c)
+            # the person and the cup in their hand
+            base, yaw, hand = self._person_pose(t)
+            self.person.hand_pos = hand
+            if self.cup_hand is not None:
+                pb.changeConstraint(self.cup_hand, list(hand + self.hand_offset), self.cup_hand_orn, maxForce=HAND_FORCE,
+                                    physicsClientId=c)
+            self._events(t)
+            pb.stepSimulation(physicsClientId=c)
+            k += 1
+            t = k * self.dt
+            if self.fault is not None and not braked:
+                braked = self._check_reflex(t, q_target)
+                if braked:
+                    self.brake_end = t + BRAKE_TAIL_S
+                    rec.truncated = True
+            if rec.anomaly_onset_t is None and self.spec.anomaly == AnomalyKind.COLLISION.value:
+                if w.contacts(w.robot, w.clutter) or w.contacts(w.cup, w.clutter):
+                    self._set_onset(t)
+            if k % sensor_every == 0:
+                self._sample_sensors(t)
+            if k >= offset and (k - offset) % frame_every == 0:
+                self._sample_frame(t, frame_sink, self._label(idx))
+        rec.info.update(self._final_state())
+        w.close()
+        return rec
+
+    def _settle(self, steps: int = 120):
+        """Bring the arm to rest at the IK solution of its home pose before the recording starts,
+        so the recording does not begin with the motors catching the arm."""
+        w = self.world
+        q0 = self._ik(self.home)
+        for j, v in enumerate(q0):
+            pb.resetJointState(w.robot, j, v, physicsClientId=self.c)
+        pb.setJointMotorControlArray(w.robot, list(ARM_JOINTS), pb.POSITION_CONTROL, targetPositions=list(q0),
+                                     positionGains=[KP] * 7, velocityGains=[KV] * 7, forces=list(MAX_TORQUE),
+                                     physicsClientId=self.c)
+        for _ in range(steps):
+            pb.stepSimulation(physicsClientId=self.c)
+        return q0
+
+    def _label(self, idx):
+        m = self.moves[min(idx, len(self.moves) - 1)]
+        if m.label in ("Move No Cup", "Move with Cup"):  # what the robot carries, not what it planned
+            return "Move with Cup" if self.cup_robot is not None else "Move No Cup"
+        return m.label
+
+    def _end_move(self, idx, t):
+        m = self.moves[idx]
+        if m.event == "grasp":
+            ok = self._grasp()
+            if ok and self.grasp_done_t is None:
+                self.grasp_done_t = t
+                self._release_from_hand()
+            if not ok and idx <= 3:
+                self.grasp_done_t = None
+                self.failed_grasp_t = t
+                self._abort_after_failed_grasp(idx)
+                self._release_later = t + 0.25
+            self.rec.info.setdefault("grasps", []).append({"t": round(t, 4), "ok": bool(ok)})
+        elif m.event == "release":
+            if self.cup_robot is not None and (idx < 14 or self.cup_hand is not None):
+                self._release_from_robot()
+        elif m.event == "handover":
+            pass
+
+    def _events(self, t):
+        w = self.world
+        if self.spec.anomaly == AnomalyKind.DROP_CUP.value and self.cup_robot is not None and t >= self.drop_t \
+                and "dropped_t" not in self.rec.info:
+            self._release_from_robot()
+            self.rec.info["dropped_t"] = t
+            self._set_onset(t)
+        if self._release_later is not None and t >= self._release_later:
+            self._release_from_hand()
+            self._release_later = None
+        # the person takes the cup back when their hand reaches it
+        if self.grasp_done_t is not None and self.cup_hand is None and self.taken_back_t is None \
+                and self.leave_t is None and t >= self._move_start(14) + 0.5 and self.cup_robot is not None:
+            hand = self.person.hand_pos
+            if np.linalg.norm(w.pose(w.cup)[0] - hand) < 0.12:
+                self._attach_cup_to_hand(hand)
+                self.taken_back_t = t
+
+    def _check_reflex(self, t, q_target) -> bool:
+        f = self.fault
+        if t < f["t"]:
+            return False
+        q = self.world.arm_state()[0]
+        if abs(q[f["joint"]] - q_target[f["joint"]]) > REFLEX_ERROR:
+            f["reflex_t"] = t
+            # brakes: every joint holds where it is
+            pb.setJointMotorControlArray(self.world.robot, list(ARM_JOINTS), pb.VELOCITY_CONTROL,
+                                         targetVelocities=[0.0] * 7, forces=[200.0] * 7, physicsClientId=self.c)
+            self.rec.info["reflex_t"] = t
+            self.rec.info["fault_joint"] = f["joint"] + 1
+            return True
+        return False
+
+    def _sample_sensors(self, t):
+        q, dq, tau, fq, fdq, ftau = self.world.arm_state()
+        r = self.rec
+        r.sensor_t.append(t)
+        r.q.append(q)
+        r.dq.append(dq)
+        r.tau.append(tau)
+        r.finger_q.append(fq)
+        r.finger_dq.append(fdq)
+        r.finger_tau.append(ftau)
+
+    def _sample_frame(self, t, sink, action):
+        w, r = self.world, self.rec
+        base, yaw, hand = self._person_pose(t)
+        self.person.place(base, yaw, hand)
+        self.person.hand_pos = hand
+        if self.extra is not None:
+            u = min(max((t - self.extra_t) / 3.0, 0.0), 1.0)
+            eb = self.extra_from + u * (self.extra_to - self.extra_from)
+            self.extra.place_at_rest(eb, 0.0 if u >= 1 else math.atan2(*(self.extra_to - self.extra_from)[1::-1]))
+            if r.anomaly_onset_t is None and self.camera.in_view(self.extra.base + np.array([0, 0, 1.2]), margin=-0.08):
+                self._set_onset(t)
+        shake = self.rng.normal(0, 0.003, 3)
+        sink(self.camera.render(self.c, shake))
+        r.frame_t.append(t)
+        r.actions.append(action)
+        r.anomalous.append(r.anomaly_onset_t is not None and t >= r.anomaly_onset_t)
+        r.graphs.append(relations(self, t))
+        r.poses.append(np.r_[w.pose(w.cup)[0], w.pose(w.robot, GRASP_LINK)[0], base])
+
+    def _final_state(self):
+        w = self.world
+        q, dq, tau, fq, *_ = w.arm_state()
+        return {"cup_final": w.pose(w.cup)[0].round(4).tolist(),
+                "grasp_point_final": w.pose(w.robot, GRASP_LINK)[0].round(4).tolist(),
+                "fingers_final": fq.round(5).tolist(),
+                "planned_end_s": round(self.t_end, 4)}
+
+
+def simulate(spec: EpisodeSpec, frame_sink) -> Recording:
+    """Run one episode; `frame_sink(rgb)` receives each video frame as it is rendered."""
+    return Episode(spec).run(frame_sink)

@@ -1,0 +1,67 @@
+"""The six simulated participants, and which trials fail how, per profile."""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from ..vocab import AnomalyKind
+from .episode import EpisodeSpec, Participant
+
+# Persistent behaviour: where each person stands, how high and far they hand over, how fast they
+# walk and react, how much their hand shakes. Differences are of the size seen between people.
+PARTICIPANTS = (
+    Participant("P1", (0.48, -0.92), 1.78, (0.00, 0.00, 0.02), 0.9, 0.6, 1.1, 1.5, 8.0, (0.2, 0.3, 0.7), (0.85, 0.65, 0.5)),
+    Participant("P2", (0.60, -0.88), 1.62, (0.07, 0.03, -0.05), 0.6, 1.1, 1.6, 3.5, 9.5, (0.7, 0.2, 0.2), (0.6, 0.42, 0.3)),
+    Participant("P3", (0.38, -0.95), 1.85, (-0.06, -0.02, 0.07), 1.1, 0.4, 0.9, 1.0, 7.0, (0.2, 0.6, 0.3), (0.9, 0.75, 0.6)),
+    Participant("P4", (0.52, -0.85), 1.70, (0.03, 0.05, 0.00), 0.8, 0.8, 1.3, 5.0, 10.0, (0.8, 0.7, 0.2), (0.45, 0.3, 0.2)),
+    Participant("P5", (0.66, -0.93), 1.66, (0.10, -0.03, -0.02), 0.7, 1.4, 1.4, 2.5, 8.5, (0.5, 0.5, 0.5), (0.8, 0.6, 0.45)),
+    Participant("P6", (0.42, -0.87), 1.92, (-0.04, 0.04, 0.09), 1.0, 0.5, 1.0, 2.0, 6.5, (0.15, 0.15, 0.15), (0.7, 0.5, 0.38)),
+)
+
+KINDS = [k.value for k in AnomalyKind]
+
+PROFILES = {
+    # 6 participants x 12 trials = 72 episodes, 17 with one failure (3 of five kinds, 2 of one)
+    "default": {"participants": 6, "trials": 12, "failures": 17, "width": 192, "height": 144},
+    # a handful of short episodes for tests: 2 normal and one of each failure kind, small frames
+    "smoke": {"participants": 2, "trials": 4, "failures": 6, "width": 96, "height": 72},
+}
+
+
+def plan_episodes(profile: str, seed: int, width: int | None = None, height: int | None = None) -> list[EpisodeSpec]:
+    """Every episode of a profile. Failures are spread over participants and kinds, the same for the
+    same seed; each episode gets its own seed derived from the dataset seed."""
+    if profile not in PROFILES:
+        raise ValueError(f"unknown profile {profile!r}; choose one of {sorted(PROFILES)}")
+    cfg = PROFILES[profile]
+    rng = np.random.default_rng(seed)
+    n_p, n_t = cfg["participants"], cfg["trials"]
+    slots = [(p, t) for p in range(n_p) for t in range(1, n_t)]  # trial 0 of each participant stays normal
+    # round-robin over participants so that every held-out participant has failures
+    order = sorted(slots, key=lambda s: (rng.random(), s))
+    chosen, used = [], {p: 0 for p in range(n_p)}
+    while len(chosen) < cfg["failures"]:
+        p_min = min(used.values())
+        for s in order:
+            if s not in chosen and used[s[0]] == p_min:
+                chosen.append(s)
+                used[s[0]] += 1
+                break
+    kinds = [KINDS[i % len(KINDS)] for i in range(cfg["failures"])]
+    rng.shuffle(kinds)
+    failure = dict(zip(chosen, kinds))
+    seeds = np.random.SeedSequence(seed).spawn(n_p * n_t)
+    specs = []
+    for p in range(n_p):
+        for t in range(n_t):
+            part = PARTICIPANTS[p]
+            specs.append(EpisodeSpec(
+                episode=f"{part.pid.lower()}_t{t + 1:02d}", participant=part, trial=t + 1,
+                seed=int(seeds[p * n_t + t].generate_state(1)[0]), anomaly=failure.get((p, t)),
+                width=width or cfg["width"], height=height or cfg["height"]))
+    return specs
+
+
+def with_anomaly(spec: EpisodeSpec, kind: str | None) -> EpisodeSpec:
+    return replace(spec, anomaly=kind)
