@@ -59,7 +59,7 @@ class EpisodeSpec:
     height: int = 144
     fps: int = 15
     sensor_hz: int = 30
-    video_offset_s: float = 0.2  # the bag starts this long before the first video frame
+    video_offset_s: float = 1 / 15  # sim time of the first frame; the bag starts with it
 
 
 @dataclass
@@ -414,7 +414,7 @@ class Episode:
             if rec.anomaly_onset_t is None and self.spec.anomaly == AnomalyKind.COLLISION.value:
                 if w.contacts(w.robot, w.clutter) or w.contacts(w.cup, w.clutter):
                     self._set_onset(t)
-            if k % sensor_every == 0:
+            if k >= offset and k % sensor_every == 0:
                 self._sample_sensors(t)
             if k >= offset and (k - offset) % frame_every == 0:
                 self._sample_frame(t, frame_sink, self._label(idx))

@@ -1,0 +1,30 @@
+"""One smoke dataset for the whole session: the real generator, shrunk (8 short episodes, 96x72)."""
+import json
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from madri_core.sim.dataset import Options, generate_dataset
+
+
+@pytest.fixture(scope="session")
+def smoke(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("data") / "smoke"
+    generate_dataset(root, Options(profile="smoke", seed=0), progress=False)
+    return root
+
+
+@pytest.fixture(scope="session")
+def manifest(smoke) -> pd.DataFrame:
+    return pd.read_csv(smoke / "manifest.csv", keep_default_na=False, dtype={"anomaly_type": str})
+
+
+def episode_info(root: Path, row) -> dict:
+    return json.loads((root / Path(row["video"]).parent / "info.json").read_text())
+
+
+def row_of(manifest: pd.DataFrame, kind: str):
+    rows = manifest[manifest["anomaly_type"] == kind]
+    assert len(rows), f"the smoke profile has no {kind} episode"
+    return rows.iloc[0]
