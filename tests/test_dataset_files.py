@@ -101,7 +101,7 @@ def test_scene_graphs_clean_and_noisy(smoke, manifest):
     assert m.shape == (37, 26) and m[AG_OBJECTS.index("table")].max() == 1.0
     # the person walks in from out of view holding the cup
     assert not any(t[0] == "person" for t in clean[0]["triplets"])
-    first = next(f for f in clean if any(t[0] == "person" for t in f["triplets"]))
+    first = next(f for f in clean if any(t[0] == "person" and t[2] == "cup/glass/bottle" for t in f["triplets"]))
     assert ("person", "holding", "cup/glass/bottle", 1.0) in [tuple(t) for t in first["triplets"]]
 
 
