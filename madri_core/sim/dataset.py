@@ -89,6 +89,21 @@ def _write_graph(path: Path, spec: EpisodeSpec, frame_t, video_start, graphs) ->
         json.dump({"format": "madri-scene-graph/1", "fps": spec.fps, "frames": frames}, f, separators=(",", ":"))
 
 
+def _to_video_time(info: dict, video_start: float) -> dict:
+    """The simulator's event times (`*_t`, s of sim time) as `*_s`, seconds from the first frame."""
+    out = {}
+    for k, v in info.items():
+        if k.endswith("_t"):
+            out[k[:-2] + "_s"] = round(v - video_start, 6)
+        elif k == "grasps":
+            out[k] = [{"t_s": round(g["t"] - video_start, 6), "ok": g["ok"]} for g in v]
+        elif k == "planned_end_s":
+            out[k] = round(v - video_start, 6)
+        else:
+            out[k] = v
+    return out
+
+
 def generate_episode(spec: EpisodeSpec, folder: Path, opts: Options, clock_s: int) -> dict:
     """Simulate one episode into `folder` (which must not exist) and return its manifest row."""
     t0 = time.perf_counter()
@@ -123,7 +138,7 @@ def generate_episode(spec: EpisodeSpec, folder: Path, opts: Options, clock_s: in
             "sensor_hz": spec.sensor_hz, "fps": spec.fps, "video_start_s": clock_s + video_start,
             "bag_start_s": clock_s + rec.sensor_t[0], "bag_end_s": clock_s + rec.sensor_t[-1],
             "participant_profile": asdict(spec.participant),
-            **{k: v for k, v in rec.info.items()}, "generation_s": round(time.perf_counter() - t0, 3)}
+            **_to_video_time(rec.info, video_start), "generation_s": round(time.perf_counter() - t0, 3)}
     with open(tmp / "info.json", "w") as f:
         json.dump(info, f, indent=1, default=float)
     os.replace(tmp, folder)

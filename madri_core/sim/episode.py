@@ -15,7 +15,7 @@ import pybullet as pb
 
 from ..vocab import AnomalyKind
 from .scene_graph import relations
-from .world import (ARM_JOINTS, CUP_HEIGHT, FINGER_FORCE, FINGER_JOINTS, GRASP_LINK, GRASP_YAW, HOME,
+from .world import (ARM_JOINTS, CUP_HEIGHT, FINGER_FORCE, FINGER_SPEED, FINGER_JOINTS, GRASP_LINK, GRASP_YAW, HOME,
                     JOINT_LOWER, JOINT_UPPER, MAX_TORQUE, TABLE_TOP, Camera, Person, World)
 
 PHYSICS_HZ = 240
@@ -150,19 +150,19 @@ class Episode:
             Move("Idle", t_start, self.home, OPEN),
             Move("Move No Cup", d(1.8), self.hp + up + np.array([0, 0, GRASP_DEPTH]), OPEN),
             Move("Human Handover", d(0.9), "cup", OPEN),
-            Move("Human Handover", d(0.5), "hold", CLOSED, "grasp"),
+            Move("Human Handover", d(0.9), "hold", CLOSED, "grasp"),
             Move("Human Handover", d(0.6), self.hp + up + np.array([0, 0, GRASP_DEPTH]), CLOSED),
             Move("Move with Cup", d(2.0), above_box, CLOSED),
             Move("Place", d(0.8), on_box, CLOSED),
-            Move("Place", d(0.4), "hold", OPEN, "release"),
+            Move("Place", d(0.8), "hold", OPEN, "release"),
             Move("Place", d(0.6), above_box, OPEN),
             Move("Idle", d(rng.uniform(0.6, 1.4)), "hold", OPEN),
-            Move("Robot Picking Object", d(0.8), on_box, OPEN),  # where it put the cup, not where it is
-            Move("Robot Picking Object", d(0.5), "hold", CLOSED, "grasp"),
+            Move("Robot Picking Object", d(0.8), "cup_on_box", OPEN),
+            Move("Robot Picking Object", d(0.9), "hold", CLOSED, "grasp"),
             Move("Robot Picking Object", d(0.7), above_box, CLOSED),
             Move("Move with Cup", d(2.0), self.hp2 + np.array([0, 0, GRASP_DEPTH]), CLOSED),
             Move("Robot Handover", d(0.9), "hold", CLOSED, "handover"),
-            Move("Robot Handover", d(0.4), "hold", OPEN, "release"),
+            Move("Robot Handover", d(0.8), "hold", OPEN, "release"),
             Move("Robot Handover", d(0.6), self.hp2 + up + np.array([0, 0, GRASP_DEPTH]), OPEN),
             Move("Move No Cup", d(1.8), self.home, OPEN),
             Move("Idle", d(1.0), "hold", OPEN),
@@ -233,6 +233,16 @@ class Episode:
         pb.resetBasePositionAndOrientation(w.clutter, [p[0], p[1], TABLE_TOP + w.clutter_half[2]],
                                            pb.getQuaternionFromEuler([0, 0, self.rng.uniform(-0.3, 0.3)]),
                                            physicsClientId=self.c)
+
+    def _cup_on_box(self):
+        """Where the robot reaches to pick the cup up again: where it placed it, corrected by what it
+        sees within 5 cm of there (a cup that fell elsewhere is not looked for)."""
+        w = self.world
+        placed = self.moves[6].target
+        cup = w.pose(w.cup)[0] + np.array([0, 0, GRASP_DEPTH])
+        if np.linalg.norm(cup[:2] - placed[:2]) < 0.05:
+            return np.array([cup[0], cup[1], placed[2]])
+        return np.asarray(placed, float)
 
     def _set_onset(self, t: float):
         if self.rec.anomaly_onset_t is None:
@@ -346,6 +356,8 @@ class Episode:
         self.failed_grasp_t = None
         self.taken_back_t = None
         self._release_later = None
+        self.dropped_in_move = None
+        self.idx = 0
         sensor_every = PHYSICS_HZ // spec.sensor_hz
         frame_every = PHYSICS_HZ // spec.fps
         offset = int(round(spec.video_offset_s * PHYSICS_HZ))
@@ -376,6 +388,8 @@ class Episode:
                 if isinstance(m.target, str):
                     if m.target == "cup":
                         resolved = w.pose(w.cup)[0] + np.array([0, 0, GRASP_DEPTH])
+                    elif m.target == "cup_on_box":
+                        resolved = self._cup_on_box()
                     else:
                         resolved = self.prev_target
                 else:
@@ -393,15 +407,17 @@ class Episode:
                                              targetPositions=list(q_target), targetVelocities=list(dq_target),
                                              positionGains=[KP] * 7, velocityGains=[KV] * 7, forces=forces,
                                              physicsClientId=c)
-                pb.setJointMotorControlArray(w.robot, list(FINGER_JOINTS), pb.POSITION_CONTROL,
-                                             targetPositions=[m.grip] * 2, forces=[FINGER_FORCE] * 2,
-                                             physicsClientId=c)
+                grip = OPEN if self.dropped_in_move == idx else m.grip
+                for j in FINGER_JOINTS:  # the Franka Hand closes at up to 0.1 m/s
+                    pb.setJointMotorControl2(w.robot, j, pb.POSITION_CONTROL, targetPosition=grip,
+                                             force=FINGER_FORCE, maxVelocity=FINGER_SPEED, physicsClientId=c)
             # the person and the cup in their hand
             base, yaw, hand = self._person_pose(t)
             self.person.hand_pos = hand
             if self.cup_hand is not None:
                 pb.changeConstraint(self.cup_hand, list(hand + self.hand_offset), self.cup_hand_orn, maxForce=HAND_FORCE,
                                     physicsClientId=c)
+            self.idx = idx
             self._events(t)
             pb.stepSimulation(physicsClientId=c)
             k += 1
@@ -465,7 +481,8 @@ class Episode:
         w = self.world
         if self.spec.anomaly == AnomalyKind.DROP_CUP.value and self.cup_robot is not None and t >= self.drop_t \
                 and "dropped_t" not in self.rec.info:
-            self._release_from_robot()
+            self._release_from_robot()  # the fingers spring open: a gripper fault
+            self.dropped_in_move = self.idx
             self.rec.info["dropped_t"] = t
             self._set_onset(t)
         if self._release_later is not None and t >= self._release_later:

@@ -19,6 +19,7 @@ GRASP_LINK = 11  # panda_grasptarget: the point between the fingertips
 HAND_LINK = 8
 MAX_TORQUE = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # Panda's joint torque limits, Nm
 FINGER_FORCE = 20.0
+FINGER_SPEED = 0.05  # m/s per finger
 HOME = (0.0, -0.45, 0.0, -2.1, 0.0, 1.65, -0.785)
 JOINT_LOWER = (-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973)
 JOINT_UPPER = (2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973)
@@ -176,7 +177,7 @@ class World:
         pb.changeDynamics(self.cup, -1, mass=CUP_MASS, lateralFriction=1.0, physicsClientId=c)
         self.box_half = np.array([0.07, 0.07, 0.05])
         self.box = self._box(box_pos, self.box_half, (0.55, 0.35, 0.2), mass=0.0)
-        # a desk lamp standing on the table: clutter in normal runs, the obstacle in collision runs
+        # a lamp clamped to the table: clutter in normal runs, the obstacle in collision runs
         self.clutter_half = np.array([0.025, 0.025, 0.21])
         self.clutter = self._lamp(clutter_pos, self.clutter_half)
 
@@ -195,7 +196,7 @@ class World:
         vis = pb.createVisualShape(pb.GEOM_CYLINDER, radius=r, length=h, rgbaColor=_rgba((0.25, 0.25, 0.28)), physicsClientId=c)
         shade = pb.createVisualShape(pb.GEOM_CYLINDER, radius=0.07, length=0.08, rgbaColor=_rgba((0.95, 0.9, 0.6)),
                                      physicsClientId=c)
-        body = pb.createMultiBody(2.5, col, vis, [pos[0], pos[1], TABLE_TOP + half[2]], linkMasses=[0.05],
+        body = pb.createMultiBody(0.0, col, vis, [pos[0], pos[1], TABLE_TOP + half[2]], linkMasses=[0.0],
                                   linkCollisionShapeIndices=[-1], linkVisualShapeIndices=[shade],
                                   linkPositions=[[0, 0, h / 2]], linkOrientations=[[0, 0, 0, 1]],
                                   linkInertialFramePositions=[[0, 0, 0]], linkInertialFrameOrientations=[[0, 0, 0, 1]],
