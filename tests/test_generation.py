@@ -1,0 +1,115 @@
+"""Determinism, the CLI, atomic and resumable generation, the overview notebook."""
+import filecmp
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from madri_core import paths
+from madri_core.io.bags import ARM_TOPIC, GRIPPER_TOPIC, read_joint_states
+from madri_core.sim import dataset as ds
+from madri_core.sim.dataset import CLOCK_ORIGIN_S, Options, generate_dataset, generate_episode
+from madri_core.sim.participants import plan_episodes
+
+CLI = [sys.executable, "-m", "madri_core"]
+
+
+def test_plan_is_deterministic_and_spreads_failures():
+    a, b = plan_episodes("default", 7), plan_episodes("default", 7)
+    assert a == b and plan_episodes("default", 8) != a
+    assert len(a) == 72 and sum(s.anomaly is not None for s in a) == 17
+    per = {}
+    for s in a:
+        per.setdefault(s.participant.pid, 0)
+        per[s.participant.pid] += s.anomaly is not None
+    assert len(per) == 6 and min(per.values()) >= 2  # every held-out participant has failures
+    kinds = [s.anomaly for s in a if s.anomaly]
+    assert len(set(kinds)) == 6
+
+
+def test_same_seed_gives_identical_labels_bags_and_manifest_row(smoke, manifest, tmp_path):
+    i = 1  # the shortest smoke episode
+    spec = plan_episodes("smoke", 0)[i]
+    row = generate_episode(spec, tmp_path / spec.episode, Options(profile="smoke"), CLOCK_ORIGIN_S + 3600 * i)
+    assert {k: str(v) for k, v in row.items()} == {k: str(v) for k, v in manifest.iloc[i].to_dict().items()}
+    here, there = tmp_path / spec.episode, smoke / "episodes" / spec.episode
+    for name in ("labels.csv", "scene_graph.json", "scene_graph_clean.json", "sim_state.csv"):
+        assert filecmp.cmp(here / name, there / name, shallow=False), name
+    for topic in (ARM_TOPIC, GRIPPER_TOPIC):
+        for field in ("position", "velocity", "effort"):
+            ta, va = read_joint_states(here / "robot_bag", topic, field)
+            tb, vb = read_joint_states(there / "robot_bag", topic, field)
+            assert np.array_equal(ta, tb) and np.array_equal(va, vb)
+    ia, ib = (json.loads((d / "info.json").read_text()) for d in (here, there))
+    ia.pop("generation_s"), ib.pop("generation_s")
+    assert ia == ib
+
+
+def test_help_lists_the_subcommands():
+    out = subprocess.run(CLI + ["--help"], capture_output=True, text=True, check=True).stdout
+    assert "simulate" in out and "overview" in out
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--width", "33"], "--width must be an even number"),
+    (["--sg-miss-rate", "1.5"], "--sg-miss-rate must lie in [0, 1]"),
+    (["--workers", "0"], "--workers must be >= 1"),
+])
+def test_invalid_options_fail_before_any_work(tmp_path, args, message):
+    out = tmp_path / "d"
+    r = subprocess.run(CLI + ["simulate", "--profile", "smoke", "--out", str(out), *args], capture_output=True,
+                       text=True)
+    assert r.returncode == 2 and message in r.stderr
+    assert not out.exists() and not out.with_name("d.partial").exists()
+
+
+def test_refuses_to_overwrite_without_force(smoke):
+    r = subprocess.run(CLI + ["simulate", "--profile", "smoke", "--out", str(smoke)], capture_output=True, text=True)
+    assert r.returncode == 2 and "exists; pass --force" in r.stderr
+
+
+def test_interrupted_generation_resumes(tmp_path, monkeypatch):
+    """A run killed after one episode leaves only `<out>.partial`; the next run keeps that episode
+    and does the rest."""
+    out = tmp_path / "ds"
+    real = ds.generate_episode
+    calls = []
+
+    def dying(spec, folder, opts, clock_s):
+        if calls:
+            raise KeyboardInterrupt
+        calls.append(spec.episode)
+        return real(spec, folder, opts, clock_s)
+
+    monkeypatch.setattr(ds, "generate_episode", dying)
+    opts = Options(profile="smoke", workers=1, width=64, height=48)
+    with pytest.raises(KeyboardInterrupt):
+        generate_dataset(out, opts, progress=False)
+    assert not out.exists()
+    done = out.with_name("ds.partial") / "episodes" / calls[0]
+    stamp = (done / "info.json").stat().st_mtime_ns
+    monkeypatch.setattr(ds, "generate_episode", real)
+    stats = generate_dataset(out, opts, progress=False)
+    assert stats["generated"] == 7 and (out / "manifest.csv").exists()
+    assert (out / "episodes" / calls[0] / "info.json").stat().st_mtime_ns == stamp
+    assert len((out / "manifest.csv").read_text().splitlines()) == 9
+    assert not list(out.glob("episodes/.*.tmp"))
+
+
+def test_overview_notebook_runs_on_the_smoke_dataset(smoke, tmp_path, monkeypatch):
+    import nbformat
+    from madri_core.notebook import run_notebook
+
+    monkeypatch.setenv("MADRI_RESULTS", str(tmp_path))
+    out = run_notebook("00_simulated_dataset.ipynb", "smoke", {"data_dir": str(smoke)})
+    assert out == paths.run_dir("smoke") / "00_simulated_dataset.ipynb"
+    nb = nbformat.read(out, as_version=4)
+    images = sum("image/png" in o.get("data", {}) for c in nb.cells for o in c.get("outputs", []))
+    assert images >= 4  # actions, failures, torques, scene graph
+    last = nb.cells[-1].outputs[-1]["data"]["text/plain"]
+    recorded = eval(last)  # the notebook's recorded dict
+    assert recorded["episodes"] == 8 and recorded["failures"] == 6
+    assert recorded["graph_relations_clean"] > 0 and recorded["graph_relations_noisy"] > 0
