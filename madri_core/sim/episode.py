@@ -161,7 +161,7 @@ class Episode:
             Move("Robot Picking Object", d(0.9), "hold", CLOSED, "grasp"),
             Move("Robot Picking Object", d(0.7), above_box, CLOSED),
             Move("Move with Cup", d(2.0), self.hp2 + np.array([0, 0, GRASP_DEPTH]), CLOSED),
-            Move("Robot Handover", d(0.9), "hold", CLOSED, "handover"),
+            Move("Robot Handover", d(0.9), "hold", CLOSED),  # the person reaches the cup
             Move("Robot Handover", d(0.8), "hold", OPEN, "release"),
             Move("Robot Handover", d(0.6), self.hp2 + up + np.array([0, 0, GRASP_DEPTH]), OPEN),
             Move("Move No Cup", d(1.8), self.home, OPEN),
@@ -474,8 +474,6 @@ class Episode:
         elif m.event == "release":
             if self.cup_robot is not None and (idx < 14 or self.cup_hand is not None):
                 self._release_from_robot()
-        elif m.event == "handover":
-            pass
 
     def _events(self, t):
         w = self.world
