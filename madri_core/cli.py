@@ -16,7 +16,6 @@ def _simulate(args) -> int:
                    sg_score_jitter=args.sg_score_jitter, workers=args.workers)
     out = Path(args.out) if args.out else paths.sim_dataset(args.profile, args.seed)
     try:
-        opts.validate()
         stats = generate_dataset(out, opts, force=args.force, progress=not args.quiet)
     except (ValueError, FileExistsError) as e:
         print(f"madri simulate: error: {e}", file=sys.stderr)

@@ -59,9 +59,8 @@ class Options:
             v = getattr(self, name)
             if v is not None and (v < 32 or v % 2):
                 raise ValueError(f"--{name} must be an even number of pixels >= 32, got {v}")
-        for name in ("sg_miss_rate",):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"--{name.replace('_', '-')} must lie in [0, 1], got {getattr(self, name)}")
+        if not 0.0 <= self.sg_miss_rate <= 1.0:
+            raise ValueError(f"--sg-miss-rate must lie in [0, 1], got {self.sg_miss_rate}")
         for name in ("sg_false_rate", "sg_score_jitter"):
             if getattr(self, name) < 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
@@ -131,7 +130,6 @@ def generate_episode(spec: EpisodeSpec, folder: Path, opts: Options, clock_s: in
                                        "person_x", "person_y", "person_z"),
                [(i, f"{t - video_start:.6f}", *(f"{v:.5f}" for v in p)) for i, (t, p) in enumerate(zip(rec.frame_t, rec.poses))])
     onset = "" if rec.anomaly_onset_t is None else f"{max(rec.anomaly_onset_t - video_start, 0.0):.6f}"
-    duration = len(rec.frame_t) / spec.fps
     info = {"episode": spec.episode, "participant": spec.participant.pid, "trial": spec.trial, "seed": spec.seed,
             "anomaly_type": kind or None, "anomaly_onset_s": float(onset) if onset else None,
             "truncated": rec.truncated, "frames": len(rec.frame_t), "sensor_samples": len(rec.sensor_t),
@@ -142,16 +140,11 @@ def generate_episode(spec: EpisodeSpec, folder: Path, opts: Options, clock_s: in
     with open(tmp / "info.json", "w") as f:
         json.dump(info, f, indent=1, default=float)
     os.replace(tmp, folder)
-    rel = Path("episodes") / spec.episode
-    return {"episode": spec.episode, "participant": spec.participant.pid, "trial": spec.trial,
-            "video": str(rel / "video.mp4"), "video_start_s": f"{clock_s + video_start:.6f}",
-            "bag": str(bag_path(rel, opts.bag_format)), "scene_graph": str(rel / "scene_graph.json"),
-            "labels": str(rel / "labels.csv"), "anomaly_type": kind, "anomaly_onset_s": onset,
-            "duration_s": f"{duration:.6f}", "scene_graph_clean": str(rel / "scene_graph_clean.json")}
+    return manifest_row(folder, opts)
 
 
-def _row_from_info(folder: Path, opts: Options) -> dict:
-    """The manifest row of an episode finished by an earlier, interrupted run."""
+def manifest_row(folder: Path, opts: Options) -> dict:
+    """The manifest row of a finished episode folder, from its info.json."""
     info = json.loads((folder / "info.json").read_text())
     rel = Path("episodes") / folder.name
     onset = info["anomaly_onset_s"]
@@ -193,7 +186,7 @@ def generate_dataset(out: Path, opts: Options, force: bool = False, progress: bo
     for i, spec in enumerate(specs):
         folder = partial / "episodes" / spec.episode
         if (folder / "info.json").exists():
-            rows[spec.episode] = _row_from_info(folder, opts)  # done before an interruption
+            rows[spec.episode] = manifest_row(folder, opts)  # done before an interruption
         else:
             shutil.rmtree(folder, ignore_errors=True)
             todo.append((spec, folder, opts, CLOCK_ORIGIN_S + 3600 * i))

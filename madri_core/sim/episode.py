@@ -29,6 +29,8 @@ KV = 1.0
 HAND_FORCE = 5.0  # N: a person holds the cup compliantly
 REFLEX_ERROR = 0.03  # rad of tracking error on a joint that triggers the robot's safety stop
 BRAKE_TAIL_S = 1.2  # the recording goes on this long after the safety stop, then ends
+GRASP_ORN = pb.getQuaternionFromEuler([math.pi, 0, GRASP_YAW])  # fingers down, closing across the cup
+JOINT_RANGES = [u - l for u, l in zip(JOINT_UPPER, JOINT_LOWER)]
 
 
 @dataclass(frozen=True)
@@ -207,7 +209,7 @@ class Episode:
                 self.extra_from = self.extra_from + side * 0.25
         elif kind == AnomalyKind.JOINT_FAULT:
             self.fault = {"joint": int(rng.choice([1, 3, 5])), "t": rng.uniform(0.25, 0.8) * self.t_end,
-                          "keep": 0.05, "reflex_t": None}
+                          "keep": 0.05}
             self._set_onset(self.fault["t"])
         elif kind == AnomalyKind.FAILED_GRASP:
             a, b = self.move_t[2]
@@ -260,16 +262,14 @@ class Episode:
         return pos
 
     def _ik(self, pos):
-        orn = pb.getQuaternionFromEuler([math.pi, 0, GRASP_YAW])
-        ranges = [u - l for u, l in zip(JOINT_UPPER, JOINT_LOWER)]
-        q = pb.calculateInverseKinematics(self.world.robot, GRASP_LINK, list(pos), orn, list(JOINT_LOWER),
-                                          list(JOINT_UPPER), ranges, list(HOME), maxNumIterations=60, residualThreshold=1e-5,
-                                          physicsClientId=self.c)
+        q = pb.calculateInverseKinematics(self.world.robot, GRASP_LINK, list(pos), GRASP_ORN, list(JOINT_LOWER),
+                                          list(JOINT_UPPER), JOINT_RANGES, list(HOME), maxNumIterations=60,
+                                          residualThreshold=1e-5, physicsClientId=self.c)
         return np.array(q[:7])
 
     # --- the person ---------------------------------------------------------------------------
     def _person_pose(self, t):
-        """Base position, yaw and hand position of the person at time t (before tremor)."""
+        """Base position, yaw and hand position (tremor included) of the person at time t."""
         P = self.spec.participant
         base = self.entry + min(t / self.t_arrive, 1.0) * (self.stand - self.entry)
         yaw = self.person_yaw
@@ -300,7 +300,6 @@ class Episode:
                 hand = hand_hp2 + _minjerk((t - self.taken_back_t - 0.5) / 1.2) * (rest - hand_hp2)
         if self.leave_t is not None and t > self.leave_t:
             hand = self.person.rest_hand()
-        P = self.spec.participant
         amp = P.tremor_mm / 1000.0
         w = 2 * math.pi * P.tremor_hz * t
         hand = hand + amp * np.array([math.sin(w + self.tremor_phase[0]), math.sin(w + self.tremor_phase[1]),
@@ -466,7 +465,6 @@ class Episode:
                 self.grasp_done_t = t
                 self._release_from_hand()
             if not ok and idx <= 3:
-                self.grasp_done_t = None
                 self.failed_grasp_t = t
                 self._abort_after_failed_grasp(idx)
                 self._release_later = t + 0.25
@@ -500,7 +498,6 @@ class Episode:
             return False
         q = self.world.arm_state()[0]
         if abs(q[f["joint"]] - q_target[f["joint"]]) > REFLEX_ERROR:
-            f["reflex_t"] = t
             # brakes: every joint holds where it is
             pb.setJointMotorControlArray(self.world.robot, list(ARM_JOINTS), pb.VELOCITY_CONTROL,
                                          targetVelocities=[0.0] * 7, forces=[200.0] * 7, physicsClientId=self.c)

@@ -16,7 +16,6 @@ TABLE_TOP = 0.625  # table/table.urdf: top surface height
 ARM_JOINTS = tuple(range(7))
 FINGER_JOINTS = (9, 10)
 GRASP_LINK = 11  # panda_grasptarget: the point between the fingertips
-HAND_LINK = 8
 MAX_TORQUE = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # Panda's joint torque limits, Nm
 FINGER_FORCE = 20.0
 FINGER_SPEED = 0.05  # m/s per finger
