@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DATA ?= data/sim_default_seed0
 
-.PHONY: ablation test lab dataset bench clean-venv
+.PHONY: ablation test lab dataset bench mlflow-ui clean-venv
 
 $(STAMP): environment.txt pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -14,11 +14,12 @@ $(STAMP): environment.txt pyproject.toml
 	$(PY) -m ipykernel install --sys-prefix --name madri --display-name "MADRI (.venv)" >/dev/null
 	touch $(STAMP)
 
-# The ablation needs the detectors (issues 3-6); until they exist it runs what does: the default
-# simulated dataset (generated when absent) and its overview notebook into results/default/.
+# The whole ablation on the embedded default: the simulated dataset (generated when absent), its
+# overview notebook, then notebooks 01-05 over every model (params/default.yaml) into results/default/.
 ablation: $(STAMP)
 	test -f $(DATA)/manifest.csv || $(PY) -m madri_core simulate --profile default --out $(DATA)
 	$(PY) -m madri_core overview --data $(DATA) --name default
+	$(PY) -m madri_core ablate --params params/default.yaml --data $(DATA)
 
 dataset: $(STAMP)
 	$(PY) -m madri_core simulate --profile default --out $(DATA)
@@ -28,6 +29,13 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench/bench_simulate.py
+	$(PY) bench/bench_ingest.py
+	$(PY) bench/bench_extract.py
+	$(PY) bench/bench_pixel_vs_feature.py
+
+# The MLflow UI on the project's store (or on MLFLOW_TRACKING_URI when set).
+mlflow-ui: $(STAMP)
+	$(VENV)/bin/mlflow ui --backend-store-uri "$${MLFLOW_TRACKING_URI:-sqlite:///$(CURDIR)/results/mlflow.db}" --port 5000
 
 lab: $(STAMP)
 	$(VENV)/bin/jupyter lab --notebook-dir notebooks --ServerApp.root_dir=notebooks

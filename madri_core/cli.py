@@ -40,6 +40,86 @@ def _overview(args) -> int:
     return 0
 
 
+def _prepare(args) -> int:
+    from .ingest import table as tables
+    from .params import ParamsError, load
+    try:
+        p = load(args.params)
+    except ParamsError as e:
+        print(f"madri prepare: error: {e}", file=sys.stderr)
+        return 2
+    data = Path(args.data)
+    try:
+        t = tables.load(data, p, progress=not args.quiet, cache=not args.out_of_cache)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"madri prepare: error: {e}", file=sys.stderr)
+        return 2
+    print(tables.report(t))
+    if args.out:
+        t.to_parquet(Path(args.out))
+        print(f"clip table: {args.out} ({len(t)} clips)")
+    return 1 if len(t.errors()) else 0
+
+
+def _params_or_exit(args, cmd):
+    from .params import ParamsError, load, with_overrides
+    try:
+        p = load(args.params)
+        if getattr(args, "data", None):
+            p = with_overrides(p, {"data_dir": str(Path(args.data).resolve())})
+        return p
+    except ParamsError as e:
+        print(f"madri {cmd}: error: {e}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _distributed():
+    """torchrun sets WORLD_SIZE / RANK: join the process group (gloo on CPUs, nccl on GPUs)."""
+    import os
+    import torch
+    import torch.distributed as dist
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return (dist.get_rank(), dist.get_world_size()) if dist.is_initialized() else (0, 1)
+
+
+def _finetune(args) -> int:
+    from . import stages, tracking
+    p = _params_or_exit(args, "finetune")
+    rank, world = _distributed()
+    if rank == 0:
+        with tracking.run(name=f"finetune {p['name']}"):
+            tracking.log_params(p)
+            r = stages.finetune(p)
+        print(f"val macro-F1 {r['val_macro_f1']:.3f}, test macro-F1 {r['test_macro_f1']:.3f}")
+    else:
+        stages.finetune(p, progress=False)
+    return 0
+
+
+def _extract(args) -> int:
+    from . import stages, tracking
+    p = _params_or_exit(args, "extract")
+    rank, world = _distributed()
+    if rank == 0:
+        with tracking.run(name=f"extract {p['name']}"):
+            r = stages.extract(p, rank=rank, world=world)
+        print(f"{r['clips']} clips, {r['dim']}-d features ({r['mode']}): {r['cache']}")
+    else:
+        stages.extract(p, progress=False, rank=rank, world=world)
+    return 0
+
+
+def _ablate(args) -> int:
+    from .params import ParamsError
+    from .sweep import ablate
+    try:
+        return ablate(args.params, args.data)
+    except (ParamsError, FileNotFoundError) as e:
+        print(f"madri ablate: error: {e}", file=sys.stderr)
+        return 2
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m madri_core", description=__doc__.strip() + " MADRI experiment suite.")
     sub = p.add_subparsers(dest="command", required=True, metavar="SUBCOMMAND")
@@ -64,6 +144,27 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--data", help="dataset folder (default: the default simulated dataset)")
     o.add_argument("--name", default="default", help="run name: the notebook goes to results/<name>/")
     o.set_defaults(func=_overview)
+    r = sub.add_parser("prepare", help="build the clip table of a dataset and report what is ingestible",
+                       description="Build (or reuse) the clip table of a dataset in the manifest layout and print, per "
+                                   "recording, its clips, the modalities found and any exclusion. Exit 1 when an input "
+                                   "is broken, 2 on bad arguments.")
+    r.add_argument("--data", required=True, help="dataset folder holding manifest.csv")
+    r.add_argument("--params", default="base.yaml", help="parameter set (clip, sensor and scene-graph settings)")
+    r.add_argument("--out", help="write the clip table here as Parquet (one row per clip, blocks as lists)")
+    r.add_argument("--out-of-cache", action="store_true", help="rebuild without reading or writing the cache")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(func=_prepare)
+    for name, fn, what in (("finetune", _finetune, "fine-tune the backbone (notebook 01's work; torchrun-able)"),
+                           ("extract", _extract, "extract features (notebook 02's work; torchrun-able, sharded)")):
+        c = sub.add_parser(name, help=what, description=what)
+        c.add_argument("--params", default="default.yaml", help="parameter set")
+        c.add_argument("--data", help="dataset folder (overrides data_dir)")
+        c.set_defaults(func=fn)
+    a = sub.add_parser("ablate", help="the whole ablation: notebooks 01-05 over every model, logged to MLflow",
+                       description="Run notebooks 01-05 through papermill over every model of the parameter set.")
+    a.add_argument("--params", default="default.yaml", help="parameter set (params/<name>.yaml)")
+    a.add_argument("--data", help="dataset folder (overrides data_dir)")
+    a.set_defaults(func=_ablate)
     return p
 
 

@@ -8,13 +8,14 @@ from . import paths
 KERNEL = "madri"  # registered by `make` (python -m ipykernel install --sys-prefix --name madri)
 
 
-def run_notebook(notebook: str, name: str, parameters: dict) -> Path:
+def run_notebook(notebook: str, name: str, parameters: dict, out_name: str | None = None,
+                 progress: bool = False) -> Path:
     """Execute notebooks/<notebook> with `parameters`; the executed copy goes to results/<name>/.
     A failing notebook is kept there, showing the error, and the error is raised."""
     import papermill as pm
 
-    out = paths.executed_notebook(name, notebook)
+    out = paths.executed_notebook(name, out_name or notebook)
     out.parent.mkdir(parents=True, exist_ok=True)
     pm.execute_notebook(str(paths.NOTEBOOKS / notebook), str(out), parameters=parameters, kernel_name=KERNEL,
-                        cwd=str(paths.NOTEBOOKS), progress_bar=False)
+                        cwd=str(paths.NOTEBOOKS), progress_bar=progress)
     return out

@@ -34,3 +34,26 @@ def executed_notebook(name: str, notebook: str) -> Path:
 
 def bench_dir() -> Path:
     return results_dir() / "bench"
+
+
+def cache_dir(kind: str) -> Path:
+    """results/cache/<kind>/: derived data keyed by its inputs (clip tables, features)."""
+    return results_dir() / "cache" / kind
+
+
+def finetune_dir(name: str) -> Path:
+    """Checkpoints of the fine-tuned backbone: last.pt (resumable), best.pt (used for extraction)."""
+    return run_dir(name) / "finetune"
+
+
+def model_dir(name: str, model: str) -> Path:
+    """One detector's outputs: detector.joblib, scores.parquet, metrics.json."""
+    return run_dir(name) / "models" / model
+
+
+def mlflow_db() -> Path:
+    return results_dir() / "mlflow.db"
+
+
+def mlflow_artifacts() -> Path:
+    return results_dir() / "mlartifacts"

@@ -1,4 +1,4 @@
-"""One smoke dataset for the whole session: the real generator, shrunk (8 short episodes, 96x72)."""
+"""One smoke dataset for the whole session: the real generator, shrunk (9 short episodes, 96x72)."""
 import json
 from pathlib import Path
 

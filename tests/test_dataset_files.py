@@ -10,7 +10,7 @@ from madri_core.io.bags import ARM_TOPIC, GRIPPER_TOPIC, JOINT_STATE, bag_path, 
 from madri_core.io.scene_graphs import clip_matrix, read_sidecar
 from madri_core.io.video import probe
 from madri_core.sim.dataset import MANIFEST_COLUMNS, Options, generate_episode
-from madri_core.sim.participants import plan_episodes
+from madri_core.sim.participants import PROFILES, plan_episodes
 from madri_core.vocab import ACTIONS, AG_OBJECTS, AG_PREDICATES, ANOMALY_KINDS
 
 from .conftest import episode_info
@@ -18,7 +18,9 @@ from .conftest import episode_info
 
 def test_manifest_layout(smoke, manifest):
     assert tuple(manifest.columns) == MANIFEST_COLUMNS
-    assert len(manifest) == 8
+    cfg = PROFILES["smoke"]
+    assert len(manifest) == cfg["participants"] * cfg["trials"]
+    assert (manifest.anomaly_type != "").sum() == cfg["failures"]
     kinds = set(manifest["anomaly_type"]) - {""}
     assert kinds == set(ANOMALY_KINDS)  # the smoke profile covers every failure kind
     for _, row in manifest.iterrows():

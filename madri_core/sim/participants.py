@@ -24,8 +24,9 @@ KINDS = [k.value for k in AnomalyKind]
 PROFILES = {
     # 6 participants x 12 trials = 72 episodes, 17 with one failure (3 of five kinds, 2 of one)
     "default": {"participants": 6, "trials": 12, "failures": 17, "width": 192, "height": 144},
-    # a handful of short episodes for tests: 2 normal and one of each failure kind, small frames
-    "smoke": {"participants": 2, "trials": 4, "failures": 6, "width": 96, "height": 72},
+    # for tests: 3 participants (train / val / test of the smoke sweep) x 3 trials; one normal trial each
+    # and one episode of each failure kind; small frames
+    "smoke": {"participants": 3, "trials": 3, "failures": 6, "width": 96, "height": 72},
 }
 
 

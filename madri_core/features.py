@@ -1,0 +1,141 @@
+"""Feature extraction: the fine-tuned backbone with its head removed -> one vector per clip.
+
+Fast inference on the device at hand: `inference_mode`, batches, and whichever of fp32, bf16 autocast
+and torch.compile is fastest while matching fp32 (cosine >= 0.999). Shardable by recording under
+torchrun: each rank takes a disjoint set of recordings; merging the shards equals one process."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from . import paths
+from .ingest.clips import load_clip_frames
+from .ingest.preprocess import Preprocess
+from .ingest.table import ClipTable
+from .models.swin import features as swin_features
+
+MODES = ("fp32", "bf16", "compile", "bf16+compile")
+
+
+class FeatureNet(torch.nn.Module):
+    def __init__(self, backbone):
+        super().__init__()
+        self.backbone = backbone
+
+    def forward(self, x):  # B C T H W -> B D
+        return swin_features(self.backbone, x)
+
+
+def runner(model: torch.nn.Module, mode: str):
+    """A callable x -> float32 features for the given inference mode."""
+    net = FeatureNet(model).eval()
+    fn = torch.compile(net) if "compile" in mode else net
+    bf16 = mode.startswith("bf16")
+
+    @torch.inference_mode()
+    def run(x: torch.Tensor) -> torch.Tensor:
+        with torch.autocast("cpu" if x.device.type == "cpu" else x.device.type, dtype=torch.bfloat16, enabled=bf16):
+            return fn(x.to(dev)).float().cpu()
+    dev = next(model.parameters()).device
+    return run
+
+
+def choose_mode(model, sample: torch.Tensor, candidates=("fp32", "bf16"), repeats: int = 2) -> dict:
+    """Time each mode on `sample` (a batch); keep the fastest whose features match fp32 (min cosine >= 0.999)."""
+    ref, out = None, {}
+    for mode in candidates:
+        run = runner(model, mode)
+        y = run(sample)  # warm-up (and compilation)
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            y = run(sample)
+        dt = (time.perf_counter() - t0) / repeats / len(sample)
+        if ref is None:
+            ref = y
+        cos = torch.nn.functional.cosine_similarity(y, ref, dim=1).min().item()
+        out[mode] = {"s_per_clip": dt, "min_cosine": cos}
+    ok = {m: v for m, v in out.items() if v["min_cosine"] >= 0.999}
+    best = min(ok, key=lambda m: ok[m]["s_per_clip"])
+    return {"mode": best, "timings": out}
+
+
+def shard_of(table: ClipTable, rank: int, world: int) -> np.ndarray:
+    """Row indices of this rank's recordings (recordings sorted by name, dealt round-robin)."""
+    episodes = sorted(table.clips.episode.unique())
+    mine = set(episodes[rank::world])
+    return np.flatnonzero(table.clips.episode.isin(mine).to_numpy())
+
+
+def extract(model, table: ClipTable, pre: Preprocess, batch: int = 4, mode: str = "fp32",
+            rows: np.ndarray | None = None, progress: bool = True) -> tuple[np.ndarray, dict]:
+    """(features of `rows` (default: every clip), timing) — decoding streams one recording at a time."""
+    rows = np.arange(len(table)) if rows is None else np.asarray(rows)
+    run = runner(model, mode)
+    dim = model.num_features
+    feats = np.zeros((len(rows), dim), np.float32)
+    pos = {int(r): i for i, r in enumerate(rows)}
+    sub = table.clips.iloc[rows]
+    t_model, t0 = 0.0, time.perf_counter()
+    bar = tqdm(total=len(rows), desc=f"extract ({mode})", unit="clip", disable=not progress)
+    for video, idx in sub.groupby("video", sort=False).indices.items():
+        idx = rows[idx]
+        pending, where = [], []
+        frames = load_clip_frames(Path(video), [table.blocks["frames"][i] for i in idx])
+        for i, clip in zip(idx, frames):
+            pending.append(pre(clip))
+            where.append(pos[int(i)])
+            if len(pending) == batch:
+                t1 = time.perf_counter()
+                feats[where] = run(torch.stack(pending)).numpy()
+                t_model += time.perf_counter() - t1
+                bar.update(len(pending))
+                pending, where = [], []
+        if pending:
+            t1 = time.perf_counter()
+            feats[where] = run(torch.stack(pending)).numpy()
+            t_model += time.perf_counter() - t1
+            bar.update(len(pending))
+    bar.close()
+    total = time.perf_counter() - t0
+    n = max(len(rows), 1)
+    return feats, {"clips": len(rows), "s_per_clip_model": t_model / n, "s_per_clip_total": total / n,
+                   "clips_per_s": len(rows) / total if total else float("nan")}
+
+
+def file_sha(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def cache_path(ckpt: Path, pre: Preprocess, table: ClipTable) -> Path:
+    """Features are reused while the checkpoint's bytes, the preprocessing and the clip table are unchanged."""
+    key = hashlib.sha256(json.dumps({"ckpt": file_sha(ckpt), "pre": pre.describe(), "table": table.key},
+                                    sort_keys=True).encode()).hexdigest()[:16]
+    return paths.cache_dir("features") / f"{key}.npz"
+
+
+def save_features(path: Path, clip_ids, feats: np.ndarray, info: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}.npz")
+    np.savez(tmp, clip_id=np.asarray(clip_ids, dtype=str), features=feats, info=json.dumps(info))
+    os.replace(tmp, path)
+
+
+def load_features(path: Path, table: ClipTable) -> np.ndarray:
+    """Features aligned to the table's rows; an error if a clip is missing."""
+    z = np.load(path)
+    index = {c: i for i, c in enumerate(z["clip_id"])}
+    missing = [c for c in table.clips.clip_id if c not in index]
+    if missing:
+        raise ValueError(f"{path}: no features for {len(missing)} clips (e.g. {missing[0]}); re-run extraction")
+    return z["features"][[index[c] for c in table.clips.clip_id]]

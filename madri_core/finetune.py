@@ -1,0 +1,223 @@
+"""Fine-tuning the Swin3D backbone on the 7 HRI actions: data, steps, checkpoints, resume, DDP.
+
+Runs in one process or under `torchrun` (DDP over gloo on CPUs, nccl on GPUs): every rank takes a
+disjoint part of each epoch (DistributedSampler); rank 0 evaluates, logs and saves."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from sklearn.metrics import confusion_matrix, f1_score
+from torch import nn
+from torch.utils.data import DataLoader, DistributedSampler, RandomSampler, TensorDataset
+from tqdm.auto import tqdm
+
+from .ingest.clips import load_clip_frames
+from .ingest.preprocess import Preprocess
+from .ingest.table import ClipTable
+from .models.swin import build_backbone
+from .vocab import ACTIONS
+
+BACKBONE_KEYS = ("backbone", "embed_dim", "depths", "num_heads", "window_size", "patch_size", "stem")
+
+
+def clip_tensors(table: ClipTable, pre: Preprocess, progress: bool = True, desc: str = "decode clips") -> torch.Tensor:
+    """Every clip of the table, preprocessed: (clips, C, T, H, W) float16 (decoded once per video)."""
+    out = [None] * len(table)
+    frames = table.blocks["frames"]
+    bar = tqdm(total=len(table), desc=desc, unit="clip", disable=not progress)
+    for video, idx in table.clips.groupby("video", sort=False).indices.items():
+        for i, clip in zip(idx, load_clip_frames(Path(video), [frames[i] for i in idx])):
+            out[i] = pre(clip).half()
+            bar.update()
+    bar.close()
+    return torch.stack(out) if out else torch.zeros(0)
+
+
+def world() -> tuple[int, int]:
+    return (dist.get_rank(), dist.get_world_size()) if dist.is_available() and dist.is_initialized() else (0, 1)
+
+
+def class_weights(y: np.ndarray, n: int = len(ACTIONS)) -> torch.Tensor:
+    """Inverse class frequency, normalised to mean 1 over the classes present; absent classes get 0."""
+    counts = np.bincount(y, minlength=n).astype(float)
+    w = np.where(counts > 0, 1.0 / np.maximum(counts, 1), 0.0)
+    return torch.tensor(w / w[counts > 0].mean(), dtype=torch.float32)
+
+
+def loss_fn(logits: torch.Tensor, y: torch.Tensor, weights: torch.Tensor | None) -> torch.Tensor:
+    """Weighted cross-entropy averaged over the batch's rows (not over the weights), so that the mean
+    of DDP shards' losses equals the loss of the whole batch."""
+    loss = nn.functional.cross_entropy(logits, y, weight=weights, reduction="none")
+    return loss.mean()
+
+
+def device() -> torch.device:
+    """This rank's GPU under torchrun (LOCAL_RANK) when there is one, else the CPU."""
+    if torch.cuda.is_available():
+        return torch.device("cuda", int(os.environ.get("LOCAL_RANK", 0)))
+    return torch.device("cpu")
+
+
+def train_step(model: nn.Module, opt: torch.optim.Optimizer, x: torch.Tensor, y: torch.Tensor,
+               weights: torch.Tensor | None) -> float:
+    model.train()
+    dev = next(model.parameters()).device
+    loss = loss_fn(model(x.to(dev).float()), y.to(dev), None if weights is None else weights.to(dev))
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return loss.item()
+
+
+@torch.inference_mode()
+def predict(model: nn.Module, X: torch.Tensor, batch: int = 16) -> np.ndarray:
+    model.eval()
+    dev = next(model.parameters()).device
+    return torch.cat([model(X[i:i + batch].to(dev).float()).argmax(1).cpu() for i in range(0, len(X), batch)]).numpy() \
+        if len(X) else np.zeros(0, int)
+
+
+def scores(y_true, y_pred) -> dict:
+    labels = list(range(len(ACTIONS)))
+    present = sorted(set(y_true))
+    return {"accuracy": float(np.mean(np.asarray(y_true) == np.asarray(y_pred))) if len(y_true) else float("nan"),
+            "macro_f1": float(f1_score(y_true, y_pred, labels=present, average="macro", zero_division=0.0)),
+            "confusion": confusion_matrix(y_true, y_pred, labels=labels).tolist()}
+
+
+def config_id(params: dict) -> str:
+    keys = BACKBONE_KEYS + ("weights", "resize", "crop", "frames_kept", "ft_lr", "ft_batch_size", "ft_weight_decay",
+                            "ft_schedule", "ft_class_weights", "ft_train_stride", "ft_crop_jitter", "seed",
+                            "train_participants", "val_participants", "clip_frames", "fps")
+    return hashlib.sha256(json.dumps({k: params[k] for k in keys}, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def _save(obj: dict, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no checkpoint (run notebook 01 / `python -m madri_core finetune` first)")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:
+        raise ValueError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from e
+    if not isinstance(ck, dict) or "meta" not in ck or "model" not in ck:
+        raise ValueError(f"{path}: not a MADRI fine-tuning checkpoint (no meta / model)")
+    return ck
+
+
+def model_from_checkpoint(ck: dict) -> nn.Module:
+    cfg = dict(ck["meta"]["config"], weights="")
+    model, _ = build_backbone(cfg, len(ck["meta"]["classes"]))
+    model.load_state_dict(ck["model"])
+    return model.eval()
+
+
+def fit(params: dict, Xtr: torch.Tensor, ytr: np.ndarray, Xva: torch.Tensor, yva: np.ndarray, ckpt_dir: Path,
+        run_id: str = "", on_epoch: Callable[[int, dict], None] | None = None, progress: bool = True,
+        max_epochs: int | None = None) -> dict:
+    """Train with AdamW + a schedule + early stopping on validation macro-F1. Writes
+    `ckpt_dir/last.pt` (resumable, every epoch) and `ckpt_dir/best.pt` (the best weights + meta)."""
+    rank, size = world()
+    torch.manual_seed(params["seed"])
+    model, source = build_backbone(params, len(ACTIONS))
+    meta = {"classes": list(ACTIONS), "clip_frames": params["clip_frames"], "fps": params["fps"],
+            "preprocess": Preprocess.from_params(params).describe(), "config": {k: params[k] for k in BACKBONE_KEYS},
+            "weights_source": source, "mlflow_run_id": run_id, "config_id": config_id(params),
+            "feature_dim": model.num_features, "params_name": params["name"]}
+    opt = torch.optim.AdamW(model.parameters(), lr=params["ft_lr"], weight_decay=params["ft_weight_decay"])
+    epochs = params["ft_epochs"]
+    if params["ft_schedule"] == "cosine":
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs, 1))
+    else:
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="max", factor=0.5, patience=3)
+    state = {"epoch": 0, "best_f1": -1.0, "bad": 0, "history": []}
+    last = Path(ckpt_dir) / "last.pt"
+    if last.exists():
+        ck = load_checkpoint(last)
+        if ck["meta"]["config_id"] == meta["config_id"]:
+            model.load_state_dict(ck["model"])
+            opt.load_state_dict(ck["optimizer"])
+            sched.load_state_dict(ck["scheduler"])
+            state = ck["state"]
+            meta["mlflow_run_id"] = run_id or ck["meta"]["mlflow_run_id"]
+            if rank == 0 and progress:
+                print(f"resuming from {last} after epoch {state['epoch']}")
+    weights = class_weights(ytr) if params["ft_class_weights"] else None
+    dev = device()
+    model.to(dev)
+    net = model
+    if size > 1:
+        net = nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
+    ds = TensorDataset(Xtr, torch.tensor(np.asarray(ytr), dtype=torch.long))
+    bs = max(1, params["ft_batch_size"] // size)
+    g = torch.Generator().manual_seed(params["seed"])
+    sampler = DistributedSampler(ds, size, rank, shuffle=True, seed=params["seed"]) if size > 1 else RandomSampler(ds, generator=g)
+    jitter = params["ft_crop_jitter"]
+    stop_at = min(epochs, max_epochs or epochs)
+    while state["epoch"] < stop_at and state["bad"] < params["ft_patience"]:
+        ep = state["epoch"] + 1
+        if size > 1:
+            sampler.set_epoch(ep)
+        else:
+            g.manual_seed(params["seed"] * 1000 + ep)  # the same order after a resume
+        losses = []
+        loader = DataLoader(ds, batch_size=bs, sampler=sampler, drop_last=len(ds) > bs)
+        for xb, yb in tqdm(loader, desc=f"epoch {ep}/{epochs}", unit="batch", disable=not progress or rank, leave=False):
+            if jitter:
+                xb = random_crop(xb, jitter, g)
+            losses.append(train_step(net, opt, xb, yb, weights))
+        tr_loss = float(np.mean(losses)) if losses else float("nan")
+        metrics = {"train_loss": tr_loss, "lr": opt.param_groups[0]["lr"]}
+        if rank == 0:
+            Xv = center(Xva, jitter) if jitter else Xva
+            val = scores(yva, predict(model, Xv))
+            metrics.update({"val_accuracy": val["accuracy"], "val_macro_f1": val["macro_f1"]})
+            better = val["macro_f1"] > state["best_f1"] + 1e-9
+            if better:
+                state["best_f1"], state["bad"] = val["macro_f1"], 0
+                _save({"model": {k: v.cpu() for k, v in model.state_dict().items()}, "meta": {**meta, "epoch": ep, "val": val}}, Path(ckpt_dir) / "best.pt")
+            else:
+                state["bad"] += 1
+        flag = torch.tensor([state["bad"], state["best_f1"]], dtype=torch.float64)
+        if size > 1:
+            dist.broadcast(flag, 0)
+            state["bad"], state["best_f1"] = int(flag[0]), float(flag[1])
+        if params["ft_schedule"] == "cosine":
+            sched.step()
+        else:
+            sched.step(state["best_f1"] if rank == 0 else float(flag[1]))
+        state["epoch"] = ep
+        state["history"].append(metrics)
+        if rank == 0:
+            _save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                   "state": state, "meta": meta}, last)
+            if on_epoch:
+                on_epoch(ep, metrics)
+            if progress:
+                print(f"epoch {ep}: " + ", ".join(f"{k} {v:.4f}" for k, v in metrics.items()), flush=True)
+    return {"state": state, "meta": meta, "best": Path(ckpt_dir) / "best.pt", "last": last}
+
+
+def random_crop(x: torch.Tensor, jitter: int, g: torch.Generator) -> torch.Tensor:
+    """B C T H W prepared with `jitter` extra pixels on each side -> a random crop of the base size."""
+    h, w = x.shape[-2] - 2 * jitter, x.shape[-1] - 2 * jitter
+    i, j = (int(v) for v in torch.randint(0, 2 * jitter + 1, (2,), generator=g))
+    return x[..., i:i + h, j:j + w]
+
+
+def center(x: torch.Tensor, jitter: int) -> torch.Tensor:
+    return x[..., jitter:x.shape[-2] - jitter, jitter:x.shape[-1] - jitter]

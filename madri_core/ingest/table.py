@@ -1,0 +1,284 @@
+"""The clip table: every clip of a dataset with its labels and modality blocks, cached on disk.
+
+Rows are clips; `blocks` holds one (clips, width) array per modality (`sensor`, `scene_graph`,
+`scene_graph_clean`; `vision` joins after feature extraction) plus `frames`, the source frame index
+at each tick. Problems are recorded in `issues` (episode, file, kind, modality, reason):
+  error      a broken input (unreadable file, a bag from another recording): fix it;
+  exclusion  a recording or modality left out with a reason (no bag, too short a video).
+The cache key hashes the manifest, every input's size and mtime, the parameters that shape the table
+and the code version, so a changed input or parameter rebuilds it."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from tqdm.auto import tqdm
+
+from .. import paths
+from ..vocab import ACTIONS
+from .clips import ClipSpec, VideoError, clip_windows, frame_times, resample
+from .graphs import GraphError, frame_matrices, graph_block
+from .sensors import SensorError, read_streams, sensor_block, time_range
+
+VERSION = "clip-table/1"
+MANIFEST_REQUIRED = ("episode", "participant", "video", "video_start_s", "labels")
+TABLE_PARAMS = ("fps", "clip_frames", "clip_stride", "partial_clip", "anomaly_fraction", "sensor_channels",
+                "sensor_bins", "sensor_max_gap_s", "scene_graph_format")
+
+
+@dataclass
+class ClipTable:
+    clips: pd.DataFrame
+    blocks: dict[str, np.ndarray]
+    issues: pd.DataFrame = field(default_factory=lambda: pd.DataFrame(columns=["episode", "file", "kind", "modality", "reason"]))
+    root: Path | None = None
+    key: str = ""
+
+    def __len__(self) -> int:
+        return len(self.clips)
+
+    def subset(self, mask) -> "ClipTable":
+        mask = np.asarray(mask)
+        return ClipTable(self.clips[mask].reset_index(drop=True), {k: v[mask] for k, v in self.blocks.items()},
+                         self.issues, self.root, self.key)
+
+    def errors(self) -> pd.DataFrame:
+        return self.issues[self.issues.kind == "error"]
+
+    def to_parquet(self, path: Path) -> None:
+        """One row per clip; each block as a list column."""
+        df = self.clips.copy()
+        for k, v in self.blocks.items():
+            df[k] = list(v)
+        tmp = Path(path).with_name(Path(path).name + ".tmp")
+        df.to_parquet(tmp, index=False)
+        os.replace(tmp, path)
+
+
+def read_manifest(root: Path) -> pd.DataFrame:
+    root = Path(root)
+    path = root / "manifest.csv"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no manifest.csv in the dataset folder (see the README's data contract)")
+    m = pd.read_csv(path, keep_default_na=False, dtype=str)
+    missing = [c for c in MANIFEST_REQUIRED if c not in m.columns]
+    if missing:
+        raise ValueError(f"{path}: missing column(s) {missing} (required: {list(MANIFEST_REQUIRED)})")
+    if m.episode.duplicated().any():
+        raise ValueError(f"{path}: duplicated episode {m.episode[m.episode.duplicated()].iloc[0]!r}")
+    for c in ("bag", "scene_graph", "scene_graph_clean", "anomaly_type", "anomaly_onset_s", "trial"):
+        if c not in m.columns:
+            m[c] = ""
+    return m
+
+
+def _fingerprint(root: Path, m: pd.DataFrame) -> list:
+    out = []
+    for col in ("video", "bag", "labels", "scene_graph", "scene_graph_clean"):
+        for rel in m[col]:
+            if not rel:
+                continue
+            p = root / rel
+            files = sorted(x for x in p.rglob("*") if x.is_file()) if p.is_dir() else [p]
+            for f in files:
+                try:
+                    st = f.stat()
+                    out.append((str(f.relative_to(root)), st.st_size, st.st_mtime_ns))
+                except OSError:
+                    out.append((str(f), None, None))
+    return out
+
+
+def cache_key(root: Path, params: dict) -> str:
+    root = Path(root).resolve()
+    m = read_manifest(root)
+    h = hashlib.sha256()
+    h.update(json.dumps({"version": VERSION, "root": str(root), "manifest": (root / "manifest.csv").read_text(),
+                         "files": _fingerprint(root, m), "params": {k: params[k] for k in TABLE_PARAMS}},
+                        sort_keys=True, default=str).encode())
+    return h.hexdigest()[:16]
+
+
+def _labels(path: Path) -> pd.DataFrame:
+    try:
+        lab = pd.read_csv(path, keep_default_na=False)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: unreadable labels ({e})") from e
+    for c in ("frame", "action", "anomaly"):
+        if c not in lab.columns:
+            raise ValueError(f"{path}: labels need the columns frame, action, anomaly (missing {c!r})")
+    bad = sorted(set(lab.action) - set(ACTIONS))
+    if bad:
+        raise ValueError(f"{path}: unknown action {bad[0]!r} (known: {', '.join(ACTIONS)})")
+    return lab.set_index("frame")
+
+
+def _episode(root: Path, row, params: dict, spec: ClipSpec, issues: list) -> tuple[list[dict], dict] | None:
+    ep = row["episode"]
+
+    def note(kind, file, modality, reason):
+        issues.append({"episode": ep, "file": str(file), "kind": kind, "modality": modality, "reason": reason})
+
+    video = root / row["video"]
+    try:
+        times = frame_times(video)
+    except VideoError as e:
+        note("error", video, "video", str(e))
+        return None
+    ticks = resample(times, spec.fps)
+    windows = clip_windows(len(ticks), spec)
+    if not windows:
+        note("exclusion", video, "video", f"{video}: {len(ticks)} frames at {spec.fps:g} FPS, shorter than one "
+             f"clip of {spec.length} (partial_clip: drop)")
+        return None
+    try:
+        lab = _labels(root / row["labels"])
+    except ValueError as e:
+        note("error", root / row["labels"], "labels", str(e))
+        return None
+    t_first = times[0]
+    start_clock = float(row["video_start_s"])
+    onset = float(row["anomaly_onset_s"]) if row["anomaly_onset_s"] else np.nan
+    # sensors
+    streams = None
+    if not row["bag"]:
+        note("exclusion", row["video"], "sensor", "no bag in the manifest: excluded from runs that need sensors")
+    else:
+        bag = root / row["bag"]
+        try:
+            streams = read_streams(bag, params["sensor_channels"])
+            b0, b1 = time_range(streams)
+            v1 = start_clock + (times[-1] - t_first)
+            if b1 < start_clock or b0 > v1:
+                note("error", bag, "sensor", f"{bag}: its time range [{b0:.3f}, {b1:.3f}] s does not overlap the video "
+                     f"{video} [{start_clock:.3f}, {v1:.3f}] s (video_start_s): a bag of another recording?")
+                streams = None
+        except SensorError as e:
+            note("error", bag, "sensor", str(e))
+            streams = None
+    graphs = {}
+    for col in ("scene_graph", "scene_graph_clean"):
+        if row[col]:
+            try:
+                graphs[col] = frame_matrices(root / row[col], fmt=params["scene_graph_format"])
+            except GraphError as e:
+                note("error", root / row[col], col, str(e))
+        elif col == "scene_graph":
+            note("exclusion", row["video"], col, "no scene graph in the manifest")
+    n_sensor = None
+    rows, blocks = [], {"frames": [], "sensor": [], "scene_graph": [], "scene_graph_clean": []}
+    for i, w in enumerate(windows):
+        src = ticks[w]
+        real = len(np.unique(w))  # ticks that are not padding
+        start_s, end_s = w[0] / spec.fps, (w[0] + real) / spec.fps
+        labs = lab.reindex(src[:real])
+        if labs.action.isna().any():
+            note("error", root / row["labels"], "labels", f"{root / row['labels']}: no label for frame "
+                 f"{int(src[:real][labs.action.isna().to_numpy()][0])}")
+            return None
+        actions = labs.action.to_numpy()
+        vals, counts = np.unique(actions, return_counts=True)
+        frac = float(labs.anomaly.astype(int).mean())
+        r = {"clip_id": f"{ep}/{i:04d}", "episode": ep, "participant": row["participant"], "trial": row["trial"],
+             "anomaly_type": row["anomaly_type"], "onset_s": onset, "clip": i, "start_s": start_s, "end_s": end_s,
+             "t0_clock": start_clock + start_s, "t1_clock": start_clock + end_s, "real_frames": real,
+             "action": vals[np.argmax(counts)], "anomaly_frac": frac, "anomaly": frac > params["anomaly_fraction"],
+             "video": str(video)}
+        r["action_idx"] = ACTIONS.index(r["action"])
+        blocks["frames"].append(src)
+        if streams is not None:
+            v, ok = sensor_block(streams, r["t0_clock"], r["t1_clock"], params["sensor_bins"], params["sensor_max_gap_s"])
+            n_sensor = len(v)
+        else:
+            v, ok = None, False
+        blocks["sensor"].append(v)
+        r["sensor_ok"] = ok
+        for col in ("scene_graph", "scene_graph_clean"):
+            if col in graphs:
+                g, gok = graph_block(*graphs[col], start_s, end_s)
+            else:
+                g, gok = None, False
+            blocks[col].append(g)
+            r[f"{col}_ok"] = gok
+        rows.append(r)
+    if streams is not None and any(not r["sensor_ok"] for r in rows):
+        bad = sum(not r["sensor_ok"] for r in rows)
+        note("note", row["bag"], "sensor", f"{bad} of {len(rows)} clips have a sensor bin with no sample within "
+             f"{params['sensor_max_gap_s']} s (incomplete: left out of runs that need sensors)")
+    return rows, blocks
+
+
+def _stack(parts: list, width: int | None) -> np.ndarray:
+    if width is None:
+        return np.zeros((len(parts), 0), np.float32)
+    return np.stack([p if p is not None else np.full(width, np.nan, np.float32) for p in parts]).astype(np.float32)
+
+
+def build(root: Path, params: dict, progress: bool = True) -> ClipTable:
+    root = Path(root).resolve()
+    m = read_manifest(root)
+    spec = ClipSpec.from_params(params)
+    rows, parts, issues = [], {"frames": [], "sensor": [], "scene_graph": [], "scene_graph_clean": []}, []
+    for _, row in tqdm(list(m.iterrows()), desc="clip table", unit="recording", disable=not progress):
+        got = _episode(root, row, params, spec, issues)
+        if got is None:
+            continue
+        r, b = got
+        rows += r
+        for k in parts:
+            parts[k] += b[k]
+    clips = pd.DataFrame(rows)
+    blocks = {"frames": np.stack(parts["frames"]).astype(np.int32) if rows else np.zeros((0, spec.length), np.int32)}
+    for k in ("sensor", "scene_graph", "scene_graph_clean"):
+        width = next((len(p) for p in parts[k] if p is not None), None)
+        if width is not None:
+            blocks[k] = _stack(parts[k], width)
+    return ClipTable(clips, blocks, pd.DataFrame(issues, columns=["episode", "file", "kind", "modality", "reason"]), root)
+
+
+def load(root: Path, params: dict, progress: bool = True, cache: bool = True) -> ClipTable:
+    """The clip table of a dataset, from the cache when its inputs and parameters are unchanged."""
+    root = Path(root).resolve()
+    key = cache_key(root, params)
+    folder = paths.cache_dir("clip_table") / key
+    if cache and (folder / "done").exists():
+        arrays = np.load(folder / "blocks.npz")
+        return ClipTable(pd.read_parquet(folder / "clips.parquet"), {k: arrays[k] for k in arrays.files},
+                         pd.read_csv(folder / "issues.csv", keep_default_na=False), root, key)
+    table = build(root, params, progress)
+    table.key = key
+    if cache:
+        tmp = folder.with_name(f".{key}.tmp{os.getpid()}")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        table.clips.to_parquet(tmp / "clips.parquet", index=False)
+        np.savez(tmp / "blocks.npz", **table.blocks)
+        table.issues.to_csv(tmp / "issues.csv", index=False)
+        (tmp / "done").write_text(key)
+        shutil.rmtree(folder, ignore_errors=True)
+        os.replace(tmp, folder)
+    return table
+
+
+def report(t: ClipTable) -> str:
+    """Per recording: clips, modalities found, exclusions and errors with their reasons."""
+    lines = []
+    eps = list(dict.fromkeys(list(t.clips.episode.unique() if len(t.clips) else []) + list(t.issues.episode.unique())))
+    for ep in eps:
+        c = t.clips[t.clips.episode == ep] if len(t.clips) else t.clips
+        mods = ["video"] + [m for m in ("sensor", "scene_graph", "scene_graph_clean")
+                            if len(c) and f"{m}_ok" in c and c[f"{m}_ok"].any()]
+        lines.append(f"{ep:24s} {len(c):4d} clips  {'+'.join(mods) if len(c) else '-'}")
+        for r in t.issues[t.issues.episode == ep].itertuples():
+            lines.append(f"    {r.kind:9s} [{r.modality}] {r.reason}")
+    n_err = int((t.issues.kind == "error").sum())
+    n_exc = int((t.issues.kind == "exclusion").sum())
+    lines.append(f"{len(t)} clips from {t.clips.episode.nunique() if len(t.clips) else 0} recordings; "
+                 f"{n_exc} exclusion(s), {n_err} error(s)")
+    return "\n".join(lines)

@@ -1,0 +1,41 @@
+"""Modalities are names, not branches: one name per feature block, a model is a `+`-joined set."""
+from __future__ import annotations
+
+from enum import Enum
+
+
+class Modality(str, Enum):
+    VISION = "vision"  # Swin3D features, head removed
+    SENSOR = "sensor"  # joint torques + finger positions, K bins max-pooled
+    SCENE_GRAPH = "scene_graph"  # objects x predicates, noisy generator output
+    SCENE_GRAPH_CLEAN = "scene_graph_clean"  # the simulator's true relations (simulated data only)
+
+
+BLOCKS = tuple(m.value for m in Modality)
+# `all` is every real-world modality: the noisy graph, as a generator would give it.
+ALIASES = {"all": ("vision", "sensor", "scene_graph")}
+FEATURE_MODELS = ("vision", "vision+sensor", "vision+scene_graph", "vision+scene_graph_clean", "all",
+                  "sensor", "scene_graph")
+REFERENCE = ("iforest", "ocsvm", "pca")  # scikit-learn detectors on the `all` features
+PIXEL = "pixel_baseline"
+MODEL_NAMES = FEATURE_MODELS + REFERENCE + (PIXEL,)
+
+
+def parse(name: str) -> tuple[str, ...]:
+    """The blocks of a model name, in canonical order: 'sensor+vision' -> ('vision', 'sensor')."""
+    if name in ALIASES:
+        return ALIASES[name]
+    if name in REFERENCE:
+        return ALIASES["all"]
+    parts = [p for p in name.split("+") if p]
+    if not parts:
+        raise ValueError("a model needs at least one modality")
+    unknown = [p for p in parts if p not in BLOCKS]
+    if unknown:
+        raise ValueError(f"unknown modality {unknown[0]!r} in {name!r}; known: {', '.join(BLOCKS)}")
+    return tuple(b for b in BLOCKS if b in parts)
+
+
+def metric_name(model: str) -> str:
+    """MLflow refuses '+' in metric names: 'vision+sensor' -> 'vision-sensor'."""
+    return model.replace("+", "-")

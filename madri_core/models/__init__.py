@@ -1,0 +1,1 @@
+"""Pure networks: no I/O, no logging, no training loops."""

@@ -1,0 +1,120 @@
+"""torchvision's SwinTransformer3d as the action-recognition backbone (head -> the 7 HRI actions).
+
+Pure module file: building, weight loading and the feature view. Nothing is ever downloaded: Kinetics
+weights come from a file the user gives, or from torchvision's cache under $TORCH_HOME."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+from torchvision.models.video import (Swin3D_B_Weights, Swin3D_S_Weights, Swin3D_T_Weights, SwinTransformer3d,
+                                      swin3d_b, swin3d_s, swin3d_t)
+
+BUILDERS = {"swin3d_t": (swin3d_t, Swin3D_T_Weights), "swin3d_s": (swin3d_s, Swin3D_S_Weights),
+            "swin3d_b": (swin3d_b, Swin3D_B_Weights)}
+
+
+class WeightsError(ValueError):
+    pass
+
+
+class ConvStem(nn.Module):
+    """Patch embedding through two 3x3x3 convolutions (stride 1x2x2 each), then a strided projection to
+    the patch grid. Same contract as torchvision's PatchEmbed3d: B C T H W -> B T' H' W' C. A small Swin
+    trained from scratch learns with it where a single patchify layer does not (measured). GroupNorm, not BatchNorm: per-sample statistics keep DDP shards equal to one big batch."""
+
+    def __init__(self, patch_size, in_channels: int = 3, embed_dim: int = 96, norm_layer=None):
+        super().__init__()
+        pt, ph, pw = patch_size
+        if ph % 4 or pw % 4:
+            raise ValueError(f"the conv stem needs spatial patch sizes divisible by 4, got {patch_size}")
+        mid = max(embed_dim // 2, 16)
+        self.body = nn.Sequential(
+            nn.Conv3d(in_channels, mid, 3, stride=(1, 2, 2), padding=1, bias=False), nn.GroupNorm(4, mid), nn.GELU(),
+            nn.Conv3d(mid, mid, 3, stride=(1, 2, 2), padding=1, bias=False), nn.GroupNorm(4, mid), nn.GELU(),
+            nn.Conv3d(mid, embed_dim, (pt, ph // 4, pw // 4), stride=(pt, ph // 4, pw // 4)))
+        self.norm = norm_layer(embed_dim) if norm_layer is not None else nn.Identity()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.body(x)  # B C T' H' W'
+        return self.norm(x.permute(0, 2, 3, 4, 1))  # B T' H' W' C
+
+
+def weights_filename(arch: str) -> str:
+    """The file name torchvision caches Kinetics-400 weights under (the user places it there)."""
+    return BUILDERS[arch][1].KINETICS400_V1.url.rsplit("/", 1)[-1]
+
+
+def find_weights(arch: str, weights: str = "") -> Path | None:
+    """The weights file: the one given (it must exist), else torchvision's cache, else None."""
+    if weights:
+        p = Path(weights).expanduser()
+        if not p.is_file():
+            raise WeightsError(f"{p}: weights file not found (set `weights` to a Kinetics-400 state dict of {arch}, "
+                               "or leave it empty to start from random initialisation)")
+        return p
+    if arch in BUILDERS:
+        p = Path(torch.hub.get_dir()) / "checkpoints" / weights_filename(arch)
+        if p.is_file():
+            return p
+    return None
+
+
+def load_state_dict(model: nn.Module, path: Path) -> None:
+    """Load a state dict into `model`, strictly; a corrupt or mismatched file is a clear error."""
+    try:
+        sd = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise WeightsError(f"{path}: not a readable PyTorch state dict ({type(e).__name__}: {e})") from e
+    if isinstance(sd, dict) and "model" in sd and isinstance(sd["model"], dict):
+        sd = sd["model"]
+    if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
+        raise WeightsError(f"{path}: holds no state dict of tensors")
+    own = model.state_dict()
+    missing = [k for k in own if k not in sd]
+    unexpected = [k for k in sd if k not in own]
+    shapes = [f"{k}: file {tuple(sd[k].shape)} vs model {tuple(own[k].shape)}" for k in own
+              if k in sd and sd[k].shape != own[k].shape]
+    if missing or unexpected or shapes:
+        raise WeightsError(f"{path}: does not match {type(model).__name__} — {len(missing)} missing keys "
+                           f"{missing[:3]}, {len(unexpected)} unexpected {unexpected[:3]}, {len(shapes)} shape "
+                           f"mismatches {shapes[:2]}")
+    model.load_state_dict(sd)
+
+
+def build_backbone(cfg: dict, num_classes: int) -> tuple[SwinTransformer3d, str]:
+    """(model with a `num_classes` head, where its weights came from)."""
+    arch = cfg["backbone"]
+    if arch == "custom":
+        patch_embed = ConvStem if cfg["stem"] == "conv" else None
+        model = SwinTransformer3d(patch_size=list(cfg["patch_size"]), embed_dim=cfg["embed_dim"],
+                                  depths=list(cfg["depths"]), num_heads=list(cfg["num_heads"]),
+                                  window_size=list(cfg["window_size"]), stochastic_depth_prob=0.1,
+                                  num_classes=num_classes, patch_embed=patch_embed)
+        if cfg.get("weights"):
+            load_state_dict(model, find_weights(arch, cfg["weights"]))
+            return model, f"file {cfg['weights']}"
+        return model, "random initialisation (custom configuration, no weights)"
+    builder = BUILDERS[arch][0]
+    path = find_weights(arch, cfg.get("weights", ""))
+    model = builder(weights=None, num_classes=400)
+    if path is None:
+        source = "random initialisation (no Kinetics-400 weights file given or cached)"
+    else:
+        load_state_dict(model, path)
+        source = f"Kinetics-400 weights from {path}"
+    model.head = nn.Linear(model.head.in_features, num_classes)
+    return model, source
+
+
+def feature_dim(model: SwinTransformer3d) -> int:
+    return model.num_features
+
+
+def features(model: SwinTransformer3d, x: torch.Tensor) -> torch.Tensor:
+    """B C T H W -> B num_features: the vector before the classifier."""
+    x = model.patch_embed(x)  # B T H W C
+    x = model.features(model.pos_drop(x))
+    x = model.norm(x).permute(0, 4, 1, 2, 3)  # B C T H W
+    return torch.flatten(model.avgpool(x), 1)

@@ -1,0 +1,118 @@
+"""Layered, flat, validated parameter sets: params/base.yaml, then a small difference file.
+
+A difference file names its parent with `extends:` (default base.yaml). Every key must exist in
+base.yaml and keep its type (an int may stand for a float); anything else is an error naming the
+file, raised before any work starts."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import yaml
+
+from . import paths
+
+BASE = "base.yaml"
+
+
+class ParamsError(ValueError):
+    pass
+
+
+def _read(path: Path) -> dict:
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except OSError as e:
+        raise ParamsError(f"{path}: cannot read parameter file ({e})") from e
+    except yaml.YAMLError as e:
+        raise ParamsError(f"{path}: not valid YAML ({e})") from e
+    if doc is None:
+        return {}
+    if not isinstance(doc, dict):
+        raise ParamsError(f"{path}: a parameter file is a flat mapping of keys to values")
+    return doc
+
+
+def _check(key, value, default, path: Path):
+    if isinstance(default, bool) or isinstance(value, bool):
+        ok = isinstance(value, bool) and isinstance(default, bool)
+    elif isinstance(default, float):
+        ok = isinstance(value, (int, float))
+        value = float(value) if ok else value
+    elif isinstance(default, list):
+        ok = isinstance(value, list)
+    else:
+        ok = isinstance(value, type(default))
+    if isinstance(value, dict):
+        ok = False
+    if not ok:
+        raise ParamsError(f"{path}: {key} must be {type(default).__name__} like {default!r}, got {value!r}")
+    return value
+
+
+def load(path: str | Path) -> dict:
+    """The parameters of `path` layered over its parents; adds `name` (the file's stem) unless set."""
+    path = Path(path)
+    if not path.is_absolute() and not path.exists():
+        path = paths.PARAMS / path
+    path = path.resolve()
+    base_path = (paths.PARAMS / BASE).resolve()
+    base = _read(base_path)
+    chain, p, seen = [], path, set()
+    while p != base_path:
+        if p in seen:
+            raise ParamsError(f"{p}: `extends` forms a cycle")
+        seen.add(p)
+        doc = _read(p)
+        chain.append((p, doc))
+        parent = doc.get("extends", BASE)
+        p = (p.parent / parent).resolve()
+        if not p.exists():
+            raise ParamsError(f"{chain[-1][0]}: extends {parent!r}, which does not exist")
+    params = dict(base)
+    for p, doc in reversed(chain):
+        for k, v in doc.items():
+            if k == "extends":
+                continue
+            if k not in base:
+                raise ParamsError(f"{p}: unknown parameter {k!r} (known: see {base_path.name})")
+            params[k] = _check(k, v, base[k], p)
+    if not params.get("name"):
+        params["name"] = path.stem
+    validate(params, path)
+    return params
+
+
+def validate(params: dict, path: Path | str = "<params>") -> None:
+    """Value checks that types alone do not catch."""
+    def need(cond, msg):
+        if not cond:
+            raise ParamsError(f"{path}: {msg}")
+    need(params["partial_clip"] in ("drop", "pad"), f"partial_clip must be drop or pad, got {params['partial_clip']!r}")
+    need(params["clip_frames"] >= 2 and params["clip_stride"] >= 1, "clip_frames >= 2 and clip_stride >= 1")
+    need(1 <= params["frames_kept"] <= params["clip_frames"], "frames_kept must lie in [1, clip_frames]")
+    need(params["crop"] <= params["resize"], "crop must not exceed resize")
+    need(params["sensor_bins"] >= 1, "sensor_bins must be >= 1")
+    need(0.0 <= params["anomaly_fraction"] < 1.0, "anomaly_fraction must lie in [0, 1)")
+    splits = [set(params[k]) for k in ("train_participants", "val_participants", "test_participants")]
+    need(all(splits), "train, val and test participants must each be non-empty")
+    need(not (splits[0] & splits[1] or splits[0] & splits[2] or splits[1] & splits[2]),
+         "a participant sits in more than one split")
+    need(params["extract_mode"] in ("auto", "fp32", "bf16", "compile", "bf16+compile"),
+         f"extract_mode must be auto, fp32, bf16, compile or bf16+compile, got {params['extract_mode']!r}")
+    need(params["backbone"] in ("swin3d_t", "swin3d_s", "swin3d_b", "custom"),
+         f"backbone must be swin3d_t, swin3d_s, swin3d_b or custom, got {params['backbone']!r}")
+    from .modalities import MODEL_NAMES
+    for m in params["models"]:
+        need(m in MODEL_NAMES, f"unknown model {m!r} in models (known: {', '.join(MODEL_NAMES)})")
+
+
+def with_overrides(params: dict, overrides: dict, source: str = "overrides") -> dict:
+    """`params` with some keys replaced (a notebook's `overrides` parameter), type-checked like a file."""
+    base = _read((paths.PARAMS / BASE).resolve())
+    out = dict(params)
+    for k, v in (overrides or {}).items():
+        if k not in base:
+            raise ParamsError(f"{source}: unknown parameter {k!r} (known: see {BASE})")
+        out[k] = _check(k, v, base[k], Path(source))
+    validate(out, source)
+    return out

@@ -1,0 +1,141 @@
+"""Figures and tables of the reports (notebooks 01, 04, 05)."""
+from __future__ import annotations
+
+import matplotlib
+
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pandas as pd
+from sklearn.metrics import roc_curve
+
+from .scoring import evaluate
+from .vocab import ACTIONS
+
+MAIN_COLUMNS = ["model", "eval_set", "auroc", "auroc_lo", "auroc_hi", "aupr", "f1_paper", "f1_deploy", "delay_s",
+                "false_alarms_per_min", "videos_detected", "anomalous_videos"]
+
+
+def confusion(val, test):
+    import seaborn as sns
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5.2))
+    short = [a.replace("Robot ", "R. ").replace("Human ", "H. ") for a in ACTIONS]
+    for ax, cm, title in zip(axes, (val, test), ("validation participants", "held-out test participants")):
+        cm = np.asarray(cm, float)
+        norm = cm / np.maximum(cm.sum(1, keepdims=True), 1)
+        sns.heatmap(norm, annot=cm.astype(int), fmt="d", cmap="Blues", vmin=0, vmax=1, ax=ax, cbar=False,
+                    xticklabels=short, yticklabels=short)
+        ax.set(title=f"Confusion, {title}", xlabel="predicted", ylabel="true")
+    fig.tight_layout()
+    return fig
+
+
+def model_metrics(p: dict, model: str, df: pd.DataFrame, thr: float, thr_k: float) -> pd.DataFrame:
+    """Rows per evaluation set (paper: anomalous test videos; full: every test video) x kind."""
+    test = df[df.split == "test"]
+    rows = []
+    kinds = sorted(k for k in test.anomaly_type.unique() if k)
+    for eval_set in ("paper", "full"):
+        base = test if eval_set == "full" else test[test.anomaly_type != ""]
+        for kind in ["all"] + kinds:
+            sub = base if kind == "all" else base[base.anomaly_type.isin(["", kind])]
+            if eval_set == "paper" and kind != "all":
+                sub = base[base.anomaly_type == kind]
+            if sub.empty or not sub.anomaly.any():
+                continue
+            m = evaluate(sub.score.to_numpy(), sub, thr, thr_k, p["n_thresholds"], p["bootstrap"], p["seed"])
+            rows.append({"model": model, "eval_set": eval_set, "kind": kind, **m})
+    return pd.DataFrame(rows)
+
+
+def summary_table(metrics: pd.DataFrame) -> pd.DataFrame:
+    return metrics[metrics.kind == "all"][MAIN_COLUMNS].reset_index(drop=True)
+
+
+def format_table(summary: pd.DataFrame) -> str:
+    s = summary.copy()
+    s["auroc [95% CI]"] = [f"{a:.2f} [{lo:.2f}, {hi:.2f}]" for a, lo, hi in zip(s.auroc, s.auroc_lo, s.auroc_hi)]
+    s["detected"] = [f"{d}/{n}" for d, n in zip(s.videos_detected, s.anomalous_videos)]
+    cols = ["model", "eval_set", "auroc [95% CI]", "aupr", "f1_paper", "f1_deploy", "delay_s", "false_alarms_per_min",
+            "detected"]
+    return s[cols].to_string(index=False, float_format=lambda v: f"{v:.2f}")
+
+
+def roc_figure(scores: dict[str, pd.DataFrame]):
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5.2))
+    for ax, eval_set in zip(axes, ("paper", "full")):
+        for model, df in scores.items():
+            t = df[df.split == "test"]
+            if eval_set == "paper":
+                t = t[t.anomaly_type != ""]
+            if t.anomaly.nunique() < 2:
+                continue
+            fpr, tpr, _ = roc_curve(t.anomaly, t.score)
+            from sklearn.metrics import auc
+            ax.plot(fpr, tpr, lw=2 if "pixel" in model or model in ("vision", "all") else 1.2,
+                    ls="--" if model in ("iforest", "ocsvm", "pca") else "-", label=f"{model} ({auc(fpr, tpr):.2f})")
+        ax.plot([0, 1], [0, 1], color="grey", lw=0.8, ls=":")
+        ax.set(xlabel="false positive rate", ylabel="true positive rate",
+               title="clips of anomalous test videos (paper)" if eval_set == "paper" else "every test video")
+        ax.legend(fontsize=7, loc="lower right")
+    fig.suptitle("ROC, held-out participants")
+    fig.tight_layout()
+    return fig
+
+
+def error_traces(scores: dict[str, pd.DataFrame], models=("pixel_baseline", "vision", "vision+sensor", "all")):
+    """Per anomaly kind, one test video: each model's min-max error over time, the onset in red."""
+    models = [m for m in models if m in scores] or list(scores)[:4]
+    ref = scores[models[0]]
+    test = ref[(ref.split == "test") & (ref.anomaly_type != "")]
+    kinds = sorted(test.anomaly_type.unique())
+    fig, axes = plt.subplots(max(len(kinds), 1), 1, figsize=(10, 2.1 * max(len(kinds), 1)), squeeze=False)
+    for ax, kind in zip(axes[:, 0], kinds):
+        ep = sorted(test[test.anomaly_type == kind].episode.unique())[0]
+        for m in models:
+            d = scores[m]
+            d = d[d.episode == ep].sort_values("start_s")
+            if len(d):
+                s = d.score.to_numpy()
+                s = (s - s.min()) / (np.ptp(s) or 1)
+                ax.step(d.end_s, s, where="post", label=m)
+        onset = test[test.episode == ep].onset_s.iloc[0]
+        ax.axvline(onset, color="red", lw=1.5)
+        ax.set(ylabel="error (min-max)", title=f"{kind}: {ep}", ylim=(-0.05, 1.05))
+    axes[-1, 0].set_xlabel("seconds from the first frame (clip end)")
+    axes[0, 0].legend(fontsize=7, ncol=len(models), loc="upper left")
+    fig.tight_layout()
+    return fig
+
+
+def kde_figure(scores: dict[str, pd.DataFrame], models=("pixel_baseline", "vision", "vision+sensor", "all")):
+    import seaborn as sns
+    models = [m for m in models if m in scores] or list(scores)[:4]
+    fig, axes = plt.subplots(1, len(models), figsize=(3.6 * len(models), 3.2), squeeze=False)
+    for ax, m in zip(axes[0], models):
+        t = scores[m][scores[m].split == "test"]
+        for lab, name in ((False, "normal"), (True, "anomalous")):
+            v = t[t.anomaly == lab].score
+            if len(v) > 1 and v.std() > 0:
+                sns.kdeplot(v, ax=ax, fill=True, label=name, warn_singular=False)
+        ax.set(title=m, xlabel="reconstruction error")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def pixel_grid(x: np.ndarray, recon: np.ndarray, n: int = 6):
+    """Input frames (top) against reconstructions (bottom) of one clip (1, 1, T, H, W)."""
+    T = x.shape[2]
+    idx = np.linspace(0, T - 1, n).round().astype(int)
+    fig, axes = plt.subplots(2, n, figsize=(1.8 * n, 3.8))
+    for j, t in enumerate(idx):
+        axes[0, j].imshow(x[0, 0, t], cmap="gray", vmin=0, vmax=1)
+        axes[1, j].imshow(recon[0, 0, t], cmap="gray", vmin=0, vmax=1)
+        axes[0, j].set_title(f"frame {t}", fontsize=8)
+        for a in axes[:, j]:
+            a.axis("off")
+    axes[0, 0].text(-0.1, 0.5, "input", transform=axes[0, 0].transAxes, rotation=90, ha="right", va="center")
+    axes[1, 0].text(-0.1, 0.5, "reconstruction", transform=axes[1, 0].transAxes, rotation=90, ha="right", va="center")
+    fig.tight_layout()
+    return fig

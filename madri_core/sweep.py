@@ -1,0 +1,76 @@
+"""The ablation: notebooks 01-05 through papermill over every model, one parent MLflow run with a child
+run per notebook. A failing notebook marks its run FAILED, keeps the executed notebook showing the
+error, and the sweep carries on; the metrics table is printed at the end."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pandas as pd
+
+from . import modalities, params as P, paths, tracking
+from .notebook import run_notebook
+
+
+def jobs(p: dict) -> list[tuple[str, str, dict]]:
+    """(label, notebook, extra parameters) in order."""
+    out = [("finetune", "01_finetune_action_recognition.ipynb", {}),
+           ("extract", "02_extract_features.ipynb", {})]
+    out += [(m, "03_train_autoencoder.ipynb", {"model": m}) for m in p["models"] if m != modalities.PIXEL]
+    if modalities.PIXEL in p["models"]:
+        out.append((modalities.PIXEL, "04_video_reconstruction_baseline.ipynb", {}))
+    out.append(("compare", "05_compare_models.ipynb", {}))
+    return out
+
+
+def ablate(params_file: str, data_dir: str | None = None, progress: bool = True) -> int:
+    from mlflow.tracking import MlflowClient
+
+    from . import report
+    p = P.load(params_file)
+    overrides = {"data_dir": str(Path(data_dir).resolve())} if data_dir else {}
+    p = P.with_overrides(p, overrides)
+    root = Path(p["data_dir"]) if Path(p["data_dir"]).is_absolute() else paths.ROOT / p["data_dir"]
+    if not (root / "manifest.csv").exists():
+        raise FileNotFoundError(f"{root}: no manifest.csv; generate it (`python -m madri_core simulate`) or point "
+                                "data_dir at your recordings")
+    params_path = str(Path(params_file).resolve() if Path(params_file).exists() else (paths.PARAMS / params_file).resolve())
+    exp = tracking.setup()
+    client = MlflowClient(tracking.tracking_uri())
+    parent = client.create_run(exp, run_name=f"ablation {p['name']}", tags={"madri.params": params_path})
+    pid = parent.info.run_id
+    for k, v in p.items():
+        client.log_param(pid, k, str(v)[:500])
+    run = paths.run_dir(p["name"])
+    run.mkdir(parents=True, exist_ok=True)
+    print(f"ablation {p['name']}: {len(jobs(p))} notebooks; MLflow {tracking.tracking_uri()} (parent run {pid})")
+    timings, failed = [], []
+    for label, nb, extra in jobs(p):
+        child = client.create_run(exp, run_name=f"{label} {p['name']}",
+                                  tags={"mlflow.parentRunId": pid, "madri.stage": nb.split("_")[0], "model": label})
+        cid = child.info.run_id
+        out_name = nb if not extra else nb.replace(".ipynb", f"_{label}.ipynb")
+        t0 = time.perf_counter()
+        status = "FINISHED"
+        try:
+            run_notebook(nb, p["name"], {"params_file": params_path, "run_id": cid, "overrides": overrides, **extra},
+                         out_name=out_name)
+        except Exception as e:  # papermill's execution error names the cell; the notebook keeps the traceback
+            status = "FAILED"
+            failed.append(label)
+            msg = str(e).strip().splitlines()
+            print(f"  FAILED {label}: {msg[-1] if msg else type(e).__name__} (see {run / out_name})")
+        dt = time.perf_counter() - t0
+        client.set_terminated(cid, status)
+        timings.append({"stage": label, "notebook": out_name, "status": status, "seconds": round(dt, 1)})
+        print(f"  {status.lower():8s} {label:28s} {dt:7.1f} s", flush=True)
+    pd.DataFrame(timings).to_csv(run / "timings.csv", index=False)
+    total = sum(t["seconds"] for t in timings)
+    client.log_metric(pid, "sweep_s", total)
+    client.set_terminated(pid, "FAILED" if failed else "FINISHED")
+    metrics = run / "metrics.csv"
+    if metrics.exists():
+        print(f"\nmetrics ({metrics}; held-out participants {', '.join(p['test_participants'])}):")
+        print(report.format_table(report.summary_table(pd.read_csv(metrics))))
+    print(f"\nsweep: {total / 60:.1f} min; {len(failed)} failed" + (f": {', '.join(failed)}" if failed else ""))
+    return 1 if failed else 0

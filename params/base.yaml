@@ -1,0 +1,86 @@
+# The paper's configuration (madri-paper.tex, ../shared/reference/anchors.md). Every key of every
+# other parameter file must appear here; a difference file changes only what differs.
+name: ""                      # run name: outputs go to results/<name>/ (default: the file's stem)
+data_dir: data/sim_default_seed0   # dataset folder in the manifest layout (relative to the repo root)
+seed: 0                       # every random choice derives from this
+
+# --- split, by participant (no episode on two sides) ---
+train_participants: [P1, P2, P3, P4]
+val_participants: [P5]
+test_participants: [P6]
+
+# --- clips ---
+fps: 15                       # videos are resampled to this rate by presentation timestamps
+clip_frames: 32               # frames per clip (2.133 s at 15 FPS)
+clip_stride: 32               # frames between clip starts (32: non-overlapping, as in the paper)
+partial_clip: drop            # a final clip shorter than clip_frames: drop, or pad with its last frame
+anomaly_fraction: 0.0         # a clip is anomalous when more than this fraction of its frames is
+
+# --- preprocessing (the paper's, in this order): [0,1] -> short side `resize` -> centre crop -> ImageNet norm ---
+resize: 256                   # shorter side after resizing, bilinear
+crop: 224                     # centre crop, square
+frames_kept: 32               # frames of each clip the backbone sees (evenly spaced)
+
+# --- robot sensors ---
+sensor_channels: ["/franka_state_controller/franka_states:tau_J|/franka_state_controller/joint_states:effort", "/franka_gripper/joint_states:position"]  # topic:field; `|` = alternatives, first present wins
+sensor_bins: 8                # temporal bins per clip, max-pooled per bin and channel
+sensor_max_gap_s: 0.5         # an empty bin carries the last value if it is at most this old, else is missing
+
+# --- scene graph ---
+scene_graph_format: auto      # auto (by the file's "format"), madri-scene-graph/1 or oed/1
+
+# --- backbone (torchvision SwinTransformer3d) ---
+backbone: swin3d_t            # swin3d_t | swin3d_s | swin3d_b | custom (the sizes below)
+weights: ""                   # Kinetics-400 state-dict file; empty: $TORCH_HOME cache, else random init
+embed_dim: 96                 # custom only
+depths: [2, 2, 6, 2]          # custom only
+num_heads: [3, 6, 12, 24]     # custom only
+window_size: [8, 7, 7]        # custom only
+patch_size: [2, 4, 4]         # custom only
+stem: patch                   # patch (torchvision's) | conv (two strided 3x3x3 convs before the patch merge; custom only)
+
+# --- fine-tuning (the authors': AdamW 1e-5, wd 0.1, ReduceLROnPlateau, batch 8, 50 epochs) ---
+ft_epochs: 50
+ft_batch_size: 8
+ft_lr: 0.00001
+ft_weight_decay: 0.1
+ft_schedule: plateau          # plateau (ReduceLROnPlateau on val macro-F1) | cosine
+ft_patience: 8                # early stopping: epochs without a better val macro-F1
+ft_class_weights: true        # weight cross-entropy by inverse class frequency
+ft_train_stride: 32           # stride of training clips (< clip_frames: overlapping clips, more data)
+ft_crop_jitter: 0             # pixels of random crop offset during training (0: centre crop)
+
+# --- feature extraction ---
+extract_batch: 4              # clips per forward pass
+extract_mode: auto            # auto (time fp32 / bf16 / compile and keep the fastest that matches fp32) | fp32 | bf16 | compile | bf16+compile
+
+# --- feature autoencoders (the authors' settings) ---
+ae_single_layers: 1           # one-modality models: encoder layers (= decoder layers)
+ae_single_bottleneck: 32
+ae_single_lr: 0.001
+ae_multi_enc_layers: 3        # multimodal models
+ae_multi_dec_layers: 2
+ae_multi_bottleneck: 16
+ae_multi_lr: 0.0001
+ae_dropout: 0.1
+ae_weight_decay: 0.1
+ae_epochs: 30
+ae_batch_size: 32
+ae_patience: 10               # early stopping on the normal validation loss
+
+# --- full-video baseline ---
+pixel_frames: 32              # grayscale frames per clip
+pixel_size: 224               # square crop side
+pixel_channels: [16, 32, 64]  # conv widths per encoder stage
+pixel_epochs: 30
+pixel_batch_size: 4
+pixel_lr: 0.001
+
+# --- scoring ---
+n_thresholds: 100             # the paper's sweep over [0, 1]
+threshold_percentile: 95.0    # deployable: percentile of normal validation errors
+threshold_k: 3.0              # deployable: mean + k std of normal validation errors
+bootstrap: 1000               # resamples of test videos for the confidence intervals
+
+# --- the sweep ---
+models: [vision, vision+sensor, vision+scene_graph, vision+scene_graph_clean, all, sensor, scene_graph, iforest, ocsvm, pca, pixel_baseline]

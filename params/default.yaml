@@ -1,0 +1,41 @@
+# The embedded default: the simulated dataset on a 2-core CPU. Differences from the paper (base.yaml):
+# - backbone: a CPU-sized SwinTransformer3d of the same class (embed 32, depths 1-1-2-1, 1.5 M params,
+#   256-d features instead of 768) with a conv stem, trained from scratch (no Kinetics weights here),
+#   16 of each clip's 32 frames at 112x112 (short side 128): the paper's swin3d_t at 32x224x224 costs
+#   ~4 s per clip on this CPU, which would not fit the sweep's 25 minutes;
+# - fine-tuning: lr 3e-4 with a cosine schedule (the paper's 1e-5 suits pretrained weights, not a
+#   network starting from random), 20 epochs, overlapping training clips (stride 16) for more data;
+# - split: the default dataset puts its joint faults in P1-P2 and its person-disappears runs in P5-P6,
+#   so train P1, P3 / validate P6 / test P2, P4, P5 is the split that holds out every failure kind
+#   (chosen from the manifest's labels, before any score was seen);
+# - partial_clip pad: a joint-fault recording ends 1.2 s after the safety stop, shorter than a clip,
+#   so without padding no clip would hold the fault;
+# - autoencoders: 200 epochs with early stopping (patience 20): ~160 normal training clips give 5 steps
+#   an epoch, against the authors' ~80;
+# - pixel baseline: 16 grayscale frames at 64x64 and narrower convs (8-16-32).
+extends: base.yaml
+train_participants: [P1, P3]
+val_participants: [P6]
+test_participants: [P2, P4, P5]
+partial_clip: pad
+resize: 128
+crop: 112
+frames_kept: 16
+backbone: custom
+embed_dim: 32
+depths: [1, 1, 2, 1]
+num_heads: [1, 2, 4, 8]
+stem: conv
+ft_epochs: 20
+ft_lr: 0.0003
+ft_schedule: cosine
+ft_patience: 6
+ft_train_stride: 16
+extract_batch: 8
+ae_epochs: 200
+ae_patience: 20
+pixel_frames: 16
+pixel_size: 64
+pixel_channels: [8, 16, 32]
+pixel_epochs: 15
+pixel_batch_size: 8

@@ -1,0 +1,21 @@
+# The tiny sweep the tests run on the smoke dataset (3 participants x 3 trials, 96x72): every notebook
+# and every model, in minutes. Its numbers mean nothing.
+extends: default.yaml
+data_dir: data/sim_smoke_seed0
+train_participants: [P1]
+val_participants: [P2]
+test_participants: [P3]
+resize: 64
+crop: 56
+frames_kept: 8
+embed_dim: 16
+depths: [1, 1]
+num_heads: [1, 2]
+ft_epochs: 2
+ft_train_stride: 32
+extract_mode: fp32
+ae_epochs: 5
+pixel_frames: 8
+pixel_size: 32
+pixel_epochs: 2
+bootstrap: 50
