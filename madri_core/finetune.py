@@ -94,7 +94,7 @@ def scores(y_true, y_pred) -> dict:
 
 def config_id(params: dict) -> str:
     keys = BACKBONE_KEYS + ("weights", "resize", "crop", "frames_kept", "ft_lr", "ft_batch_size", "ft_weight_decay",
-                            "ft_schedule", "ft_class_weights", "ft_train_stride", "ft_crop_jitter", "seed",
+                            "ft_schedule", "ft_class_weights", "ft_train_stride", "ft_crop_jitter", "ft_color_jitter", "seed",
                             "train_participants", "val_participants", "clip_frames", "fps")
     return hashlib.sha256(json.dumps({k: params[k] for k in keys}, sort_keys=True).encode()).hexdigest()[:12]
 
@@ -179,6 +179,8 @@ def fit(params: dict, Xtr: torch.Tensor, ytr: np.ndarray, Xva: torch.Tensor, yva
         for xb, yb in tqdm(loader, desc=f"epoch {ep}/{epochs}", unit="batch", disable=not progress or rank, leave=False):
             if jitter:
                 xb = random_crop(xb, jitter, g)
+            if params["ft_color_jitter"]:
+                xb = color_jitter(xb, params["ft_color_jitter"], g)
             losses.append(train_step(net, opt, xb, yb, weights))
         tr_loss = float(np.mean(losses)) if losses else float("nan")
         metrics = {"train_loss": tr_loss, "lr": opt.param_groups[0]["lr"]}
@@ -217,6 +219,15 @@ def random_crop(x: torch.Tensor, jitter: int, g: torch.Generator) -> torch.Tenso
     h, w = x.shape[-2] - 2 * jitter, x.shape[-1] - 2 * jitter
     i, j = (int(v) for v in torch.randint(0, 2 * jitter + 1, (2,), generator=g))
     return x[..., i:i + h, j:j + w]
+
+
+def color_jitter(x: torch.Tensor, amount: float, g: torch.Generator) -> torch.Tensor:
+    """Per clip and channel, a random gain in [1 - a, 1 + a] and offset in [-a, a] (normalised units):
+    people's clothes and the lighting change between participants, the actions do not."""
+    b, c = x.shape[:2]
+    gain = 1 + (torch.rand(b, c, 1, 1, 1, generator=g) * 2 - 1) * amount
+    off = (torch.rand(b, c, 1, 1, 1, generator=g) * 2 - 1) * amount
+    return x.float() * gain + off
 
 
 def center(x: torch.Tensor, jitter: int) -> torch.Tensor:

@@ -1,6 +1,6 @@
 """Layered, flat, validated parameter sets: params/base.yaml, then a small difference file.
 
-A difference file names its parent with `extends:` (default base.yaml). Every key must exist in
+A difference file names its parent with `extends:` (beside the file, else in params/; without it, params/base.yaml). Every key must exist in
 base.yaml and keep its type (an int may stand for a float); anything else is an error naming the
 file, raised before any work starts."""
 from __future__ import annotations
@@ -64,8 +64,12 @@ def load(path: str | Path) -> dict:
         seen.add(p)
         doc = _read(p)
         chain.append((p, doc))
-        parent = doc.get("extends", BASE)
-        p = (p.parent / parent).resolve()
+        parent = doc.get("extends")
+        if parent is None:
+            p = base_path
+            continue
+        here, there = (p.parent / parent).resolve(), (paths.PARAMS / parent).resolve()
+        p = here if here.exists() else there
         if not p.exists():
             raise ParamsError(f"{chain[-1][0]}: extends {parent!r}, which does not exist")
     params = dict(base)

@@ -49,6 +49,7 @@ ft_patience: 8                # early stopping: epochs without a better val macr
 ft_class_weights: true        # weight cross-entropy by inverse class frequency
 ft_train_stride: 32           # stride of training clips (< clip_frames: overlapping clips, more data)
 ft_crop_jitter: 0             # pixels of random crop offset during training (0: centre crop)
+ft_color_jitter: 0.0          # random per-channel gain/offset during training (0: none)
 
 # --- feature extraction ---
 extract_batch: 4              # clips per forward pass

@@ -4,7 +4,8 @@
 #   16 of each clip's 32 frames at 112x112 (short side 128): the paper's swin3d_t at 32x224x224 costs
 #   ~4 s per clip on this CPU, which would not fit the sweep's 25 minutes;
 # - fine-tuning: lr 3e-4 with a cosine schedule (the paper's 1e-5 suits pretrained weights, not a
-#   network starting from random), 20 epochs, overlapping training clips (stride 16) for more data;
+#   network starting from random), 12 epochs, overlapping training clips (stride 16) for more data
+#   (an epoch of ~440 clips takes ~50 s here);
 # - split: the default dataset puts its joint faults in P1-P2 and its person-disappears runs in P5-P6,
 #   so train P1, P3 / validate P6 / test P2, P4, P5 is the split that holds out every failure kind
 #   (chosen from the manifest's labels, before any score was seen);
@@ -26,10 +27,10 @@ embed_dim: 32
 depths: [1, 1, 2, 1]
 num_heads: [1, 2, 4, 8]
 stem: conv
-ft_epochs: 20
+ft_epochs: 12
 ft_lr: 0.0003
 ft_schedule: cosine
-ft_patience: 6
+ft_patience: 5
 ft_train_stride: 16
 extract_batch: 8
 ae_epochs: 200

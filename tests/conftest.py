@@ -1,11 +1,19 @@
 """One smoke dataset for the whole session: the real generator, shrunk (9 short episodes, 96x72)."""
 import json
+import os
+import tempfile
 from pathlib import Path
 
 import pandas as pd
 import pytest
 
 from madri_core.sim.dataset import Options, generate_dataset
+
+
+def pytest_configure(config):
+    # no test writes into the repository's results/ (caches, MLflow, executed notebooks)
+    os.environ.setdefault("MADRI_RESULTS", tempfile.mkdtemp(prefix="madri-test-results-"))
+    os.environ.pop("MLFLOW_TRACKING_URI", None)
 
 
 @pytest.fixture(scope="session")

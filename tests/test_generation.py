@@ -12,7 +12,7 @@ from madri_core import paths
 from madri_core.io.bags import ARM_TOPIC, GRIPPER_TOPIC, read_joint_states
 from madri_core.sim import dataset as ds
 from madri_core.sim.dataset import CLOCK_ORIGIN_S, Options, generate_dataset, generate_episode
-from madri_core.sim.participants import plan_episodes
+from madri_core.sim.participants import PROFILES, plan_episodes
 
 CLI = [sys.executable, "-m", "madri_core"]
 
@@ -93,9 +93,10 @@ def test_interrupted_generation_resumes(tmp_path, monkeypatch):
     stamp = (done / "info.json").stat().st_mtime_ns
     monkeypatch.setattr(ds, "generate_episode", real)
     stats = generate_dataset(out, opts, progress=False)
-    assert stats["generated"] == 7 and (out / "manifest.csv").exists()
+    n = PROFILES["smoke"]["participants"] * PROFILES["smoke"]["trials"]
+    assert stats["generated"] == n - 1 and (out / "manifest.csv").exists()
     assert (out / "episodes" / calls[0] / "info.json").stat().st_mtime_ns == stamp
-    assert len((out / "manifest.csv").read_text().splitlines()) == 9
+    assert len((out / "manifest.csv").read_text().splitlines()) == n + 1
     assert not list(out.glob("episodes/.*.tmp"))
 
 
@@ -111,5 +112,6 @@ def test_overview_notebook_runs_on_the_smoke_dataset(smoke, tmp_path, monkeypatc
     assert images >= 4  # actions, failures, torques, scene graph
     last = nb.cells[-1].outputs[-1]["data"]["text/plain"]
     recorded = eval(last)  # the notebook's recorded dict
-    assert recorded["episodes"] == 8 and recorded["failures"] == 6
+    cfg = PROFILES["smoke"]
+    assert recorded["episodes"] == cfg["participants"] * cfg["trials"] and recorded["failures"] == cfg["failures"]
     assert recorded["graph_relations_clean"] > 0 and recorded["graph_relations_noisy"] > 0

@@ -9,7 +9,9 @@ from typing import Iterable, Iterator
 import av
 import numpy as np
 
-EPS = 1e-6  # seconds: a frame stamped this close after a tick still counts as at the tick
+# seconds: a frame stamped this close after a tick still counts as at the tick. Containers round
+# timestamps (MKV and WebM to the millisecond), so a frame due exactly at a tick may read 0.5 ms late.
+EPS = 2e-3
 
 
 class VideoError(ValueError):

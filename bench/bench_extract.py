@@ -1,0 +1,63 @@
+"""Seconds per clip for feature extraction (the backbone's forward pass, head removed) at the paper's
+configuration (swin3d_t, 32x224x224) and at the CPU default, per inference mode and batch size.
+`python bench/bench_extract.py [--compile] [--batch 1 4]`; writes results/bench/extract.csv."""
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+from common import machine, timeit, write_table
+
+from madri_core import features as fx
+from madri_core import params as P
+from madri_core.models.swin import build_backbone
+
+CLIP_S = 32 / 15  # seconds of video in a clip
+FLOPS = {"fp32": 320e9, "bf16": 1680e9}  # measured GEMM throughput of this CPU (anchors.md)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--configs", nargs="+", default=["default.yaml", "base.yaml"])
+    ap.add_argument("--batch", nargs="+", type=int, default=[1, 4])
+    ap.add_argument("--compile", action="store_true", help="also torch.compile (minutes to compile at paper size)")
+    args = ap.parse_args(argv)
+    modes = ["fp32", "bf16"] + (["compile", "bf16+compile"] if args.compile else [])
+    rows = []
+    for cfg in args.configs:
+        p = P.load(cfg)
+        torch.manual_seed(0)
+        model, _ = build_backbone(p, 7)
+        model.eval()
+        macs = _macs(model, p)
+        for batch in args.batch:
+            x = torch.randn(batch, 3, p["frames_kept"], p["crop"], p["crop"])
+            ref = None
+            for mode in modes:
+                run = fx.runner(model, mode)
+                t0 = time.perf_counter()
+                y = run(x)
+                first = time.perf_counter() - t0
+                s = timeit(lambda: run(x), repeats=2 if p["crop"] > 150 else 5, warmup=0) / batch
+                ref = y if ref is None else ref
+                cos = torch.nn.functional.cosine_similarity(y, ref, dim=1).min().item()
+                floor = 2 * macs / FLOPS["bf16" if "bf16" in mode else "fp32"]
+                rows.append({"config": f"{p['backbone']} {p['frames_kept']}x{p['crop']}^2", "batch": batch, "mode": mode,
+                             "s_per_clip": s, "x_real_time": CLIP_S / s, "floor_s": floor, "x_floor": s / floor,
+                             "first_call_s": first, "min_cosine": cos, **machine()})
+                print(rows[-1], flush=True)
+    write_table("extract", rows)
+
+
+def _macs(model, p) -> float:
+    """Multiply-accumulates of one clip, counted with torch's flop counter."""
+    from torch.utils.flop_counter import FlopCounterMode
+    x = torch.randn(1, 3, p["frames_kept"], p["crop"], p["crop"])
+    with FlopCounterMode(display=False) as fc, torch.inference_mode():
+        fx.FeatureNet(model)(x)
+    return fc.get_total_flops() / 2
+
+
+if __name__ == "__main__":
+    main()

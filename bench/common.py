@@ -1,0 +1,51 @@
+"""Shared by the benchmarks: print a table and write results/bench/<name>.csv."""
+from __future__ import annotations
+
+import csv
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from madri_core import paths  # noqa: E402
+
+
+def machine() -> dict:
+    import torch
+    return {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(), "threads": torch.get_num_threads()}
+
+
+def write_table(name: str, rows: list[dict]) -> Path:
+    out = paths.bench_dir() / f"{name}.csv"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cols = list(dict.fromkeys(k for r in rows for k in r))
+    with open(out, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols)
+        w.writeheader()
+        w.writerows(rows)
+    widths = {c: max(len(c), *(len(_fmt(r.get(c, ""))) for r in rows)) for c in cols}
+    print("\n" + "  ".join(c.rjust(widths[c]) for c in cols))
+    for r in rows:
+        print("  ".join(_fmt(r.get(c, "")).rjust(widths[c]) for c in cols))
+    print(f"written: {out}")
+    return out
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def timeit(fn, repeats: int = 3, warmup: int = 1) -> float:
+    """Median seconds of fn()."""
+    for _ in range(warmup):
+        fn()
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return sorted(ts)[len(ts) // 2]

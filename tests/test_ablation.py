@@ -1,0 +1,98 @@
+"""The smoke ablation through papermill, end to end, checked through its files and the MLflow client;
+a failing notebook marks its run FAILED and the sweep carries on."""
+import subprocess
+import sys
+
+import nbformat
+import pandas as pd
+import pytest
+from mlflow.tracking import MlflowClient
+
+from madri_core import modalities, paths, tracking
+
+CLI = [sys.executable, "-m", "madri_core"]
+REQUIRED = ["model", "eval_set", "auroc", "auroc_lo", "auroc_hi", "aupr", "f1_paper", "f1_deploy", "delay_s",
+            "false_alarms_per_min"]
+
+
+def recorded(nb_path):
+    nb = nbformat.read(nb_path, as_version=4)
+    cell = [c for c in nb.cells if c.cell_type == "code" and c.source.startswith("recorded")][-1]
+    return eval(cell.outputs[-1]["data"]["text/plain"])
+
+
+def runs_of(parent_name):
+    client = MlflowClient(tracking.tracking_uri())
+    exp = client.get_experiment_by_name(tracking.EXPERIMENT)
+    parents = client.search_runs([exp.experiment_id], f"attributes.run_name = '{parent_name}'")
+    assert len(parents) == 1
+    parent = parents[0]
+    children = client.search_runs([exp.experiment_id], f"tags.mlflow.parentRunId = '{parent.info.run_id}'")
+    return client, parent, {c.data.tags["model"]: c for c in children}
+
+
+@pytest.fixture(scope="module")
+def sweep(smoke):
+    r = subprocess.run(CLI + ["ablate", "--params", "smoke.yaml", "--data", str(smoke)], capture_output=True, text=True)
+    return r
+
+
+def test_the_smoke_sweep_writes_every_output_and_prints_the_table(sweep):
+    assert sweep.returncode == 0, sweep.stdout[-3000:] + sweep.stderr[-3000:]
+    run = paths.run_dir("smoke")
+    m = pd.read_csv(run / "metrics.csv")
+    assert set(REQUIRED) <= set(m.columns)
+    assert set(m.model) == set(modalities.MODEL_NAMES) and set(m.eval_set) == {"paper", "full"}
+    main = m[m.kind == "all"]
+    assert main.auroc.between(0, 1).all() and (main.auroc_lo <= main.auroc + 1e-9).all()
+    assert (run / "roc.png").stat().st_size > 10_000 and (run / "error_traces.png").exists()
+    for nb in ("01_finetune_action_recognition.ipynb", "02_extract_features.ipynb", "03_train_autoencoder_all.ipynb",
+               "04_video_reconstruction_baseline.ipynb", "05_compare_models.ipynb"):
+        assert (run / nb).exists(), nb
+    for model in ("vision", "vision+sensor", "pixel_baseline", "iforest"):
+        assert model in sweep.stdout
+    assert "0 failed" in sweep.stdout
+    # the comparison notebook's recorded values are the table's
+    rec = recorded(run / "05_compare_models.ipynb")
+    for r in main.itertuples():
+        assert rec[f"{r.model}/{r.eval_set}"] == pytest.approx(r.auroc, abs=1e-4)
+    ft = recorded(run / "01_finetune_action_recognition.ipynb")
+    assert ft["epochs"] >= 1 and ft["train_clips"] > 0 and "random initialisation" in ft["weights_source"]
+
+
+def test_mlflow_holds_the_parent_its_children_their_metrics_and_artifacts(sweep):
+    assert sweep.returncode == 0
+    client, parent, kids = runs_of("ablation smoke")
+    assert parent.info.status == "FINISHED" and parent.data.params["crop"] == "56"
+    assert set(kids) == {"finetune", "extract", "compare", *modalities.MODEL_NAMES}
+    assert all(k.info.status == "FINISHED" for k in kids.values())
+    assert "val_macro_f1" in kids["finetune"].data.metrics
+    assert len(client.get_metric_history(kids["finetune"].info.run_id, "train_loss")) >= 1
+    assert [a.path for a in client.list_artifacts(kids["finetune"].info.run_id, "checkpoint")] == ["checkpoint/best.pt"]
+    for model in ("vision+sensor", "pixel_baseline", "ocsvm"):
+        k = kids[model]
+        assert 0 <= k.data.metrics["paper/auroc"] <= 1 and "full/false_alarms_per_min" in k.data.metrics
+        assert "scores.parquet" in [a.path for a in client.list_artifacts(k.info.run_id)]
+    assert "reconstruction_grid.png" in [a.path for a in client.list_artifacts(kids["pixel_baseline"].info.run_id)]
+    cmp_art = [a.path for a in client.list_artifacts(kids["compare"].info.run_id)]
+    assert {"roc.png", "metrics.csv"} <= set(cmp_art)
+    assert "paper/auroc/vision-sensor" in kids["compare"].data.metrics
+    uri = client.get_run(kids["compare"].info.run_id).info.artifact_uri
+    assert uri.startswith(paths.mlflow_artifacts().as_uri())  # under results/, wherever the notebook ran
+
+
+def test_a_failing_notebook_is_marked_failed_and_the_sweep_carries_on(smoke, tmp_path):
+    f = tmp_path / "smoke_fail.yaml"
+    f.write_text("extends: smoke.yaml\nmodels: [vision, vision+sensor]\nae_multi_bottleneck: 0\n")
+    r = subprocess.run(CLI + ["ablate", "--params", str(f), "--data", str(smoke)], capture_output=True, text=True)
+    assert r.returncode == 1
+    assert "FAILED vision+sensor" in r.stdout and "1 failed: vision+sensor" in r.stdout
+    run = paths.run_dir("smoke_fail")
+    nb = (run / "03_train_autoencoder_vision+sensor.ipynb").read_text()
+    assert "must be positive" in nb  # the executed notebook shows the error
+    m = pd.read_csv(run / "metrics.csv")
+    assert set(m.model) == {"vision"}  # the rest finished and was compared
+    _, parent, kids = runs_of("ablation smoke_fail")
+    assert parent.info.status == "FAILED"
+    assert kids["vision+sensor"].info.status == "FAILED"
+    assert kids["vision"].info.status == "FINISHED" and kids["compare"].info.status == "FINISHED"

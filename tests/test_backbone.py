@@ -1,0 +1,141 @@
+"""The Swin3D backbone: weights files, the small configuration learning, DDP equal to one process,
+checkpoints that carry their meta and resume."""
+import os
+
+import numpy as np
+import pytest
+import torch
+import torch.multiprocessing as mp
+
+from madri_core import finetune as ft
+from madri_core import params as P
+from madri_core.models.swin import WeightsError, build_backbone, find_weights, weights_filename
+from madri_core.vocab import ACTIONS
+
+SMOKE = P.load("smoke.yaml")
+
+
+def test_a_state_dict_file_loads_into_swin3d_t(tmp_path, monkeypatch):
+    from torchvision.models.video import swin3d_t
+    ref = swin3d_t(weights=None)  # Kinetics-shaped: 400 classes
+    path = tmp_path / "k400.pth"
+    torch.save(ref.state_dict(), path)
+    cfg = {**P.load("base.yaml"), "weights": str(path)}
+    model, source = build_backbone(cfg, len(ACTIONS))
+    assert str(path) in source and model.head.out_features == 7 and model.num_features == 768
+    key = "features.0.0.attn.qkv.weight"
+    assert torch.equal(model.state_dict()[key], ref.state_dict()[key])
+    # the torchvision cache under TORCH_HOME, under the file's original name
+    cache = tmp_path / "th" / "hub" / "checkpoints"
+    cache.mkdir(parents=True)
+    os.replace(path, cache / weights_filename("swin3d_t"))
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "th"))
+    assert find_weights("swin3d_t") == cache / "swin3d_t-7615ae03.pth"
+    _, source = build_backbone({**cfg, "weights": ""}, 7)
+    assert "swin3d_t-7615ae03.pth" in source
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "empty"))
+    _, source = build_backbone({**cfg, "weights": ""}, 7)
+    assert source.startswith("random initialisation")
+
+
+def test_missing_corrupt_and_mismatched_weights_fail_clearly(tmp_path):
+    cfg = P.load("base.yaml")
+    with pytest.raises(WeightsError, match="nothere.pth: weights file not found"):
+        build_backbone({**cfg, "weights": str(tmp_path / "nothere.pth")}, 7)
+    bad = tmp_path / "corrupt.pth"
+    bad.write_bytes(b"PK\x03\x04 not really a zip")
+    with pytest.raises(WeightsError, match="corrupt.pth: not a readable PyTorch state dict"):
+        build_backbone({**cfg, "weights": str(bad)}, 7)
+    small, _ = build_backbone(SMOKE, 7)  # another architecture's weights
+    other = tmp_path / "other.pth"
+    torch.save(small.state_dict(), other)
+    with pytest.raises(WeightsError, match="other.pth: does not match SwinTransformer3d.*missing keys"):
+        build_backbone({**cfg, "weights": str(other)}, 7)
+
+
+def _no_stochastic_depth(model):
+    """Stochastic depth drops random samples: different draws in different processes by design."""
+    from torchvision.ops import StochasticDepth
+    for m in model.modules():
+        if isinstance(m, StochasticDepth):
+            m.p = 0.0
+    return model
+
+
+def _batch(n=8, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    p = SMOKE
+    x = torch.randn(n, 3, p["frames_kept"], p["crop"], p["crop"], generator=g)
+    y = torch.arange(n) % len(ACTIONS)
+    x[:, 0] += y.view(-1, 1, 1, 1).float()  # learnable: the class shifts the first channel
+    return x, y
+
+
+def test_the_small_configuration_trains_and_its_loss_falls():
+    torch.manual_seed(0)
+    model, _ = build_backbone(SMOKE, len(ACTIONS))
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    x, y = _batch()
+    w = ft.class_weights(y.numpy())
+    losses = [ft.train_step(model, opt, x, y, w) for _ in range(8)]
+    assert losses[-1] < 0.7 * losses[0], losses
+
+
+def _ddp_worker(rank, world, port, x, y, out):
+    import torch.distributed as dist
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    dist.init_process_group("gloo", rank=rank, world_size=world)
+    torch.manual_seed(0)
+    model = _no_stochastic_depth(build_backbone(SMOKE, len(ACTIONS))[0])
+    net = torch.nn.parallel.DistributedDataParallel(model)
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)
+    w = ft.class_weights(y.numpy())
+    half = len(x) // world
+    ft.train_step(net, opt, x[rank * half:(rank + 1) * half], y[rank * half:(rank + 1) * half], w)
+    if rank == 0:
+        torch.save(model.state_dict(), out)
+    dist.destroy_process_group()
+
+
+def test_two_gloo_processes_equal_one_process_on_the_same_batch(tmp_path):
+    x, y = _batch(8, seed=1)
+    torch.manual_seed(0)
+    model = _no_stochastic_depth(build_backbone(SMOKE, len(ACTIONS))[0])
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)
+    ft.train_step(model, opt, x, y, ft.class_weights(y.numpy()))
+    out = tmp_path / "ddp.pt"
+    port = 29500 + os.getpid() % 1000
+    mp.spawn(_ddp_worker, args=(2, port, x, y, str(out)), nprocs=2, join=True)
+    ddp = torch.load(out)
+    for k, v in model.state_dict().items():
+        torch.testing.assert_close(ddp[k], v, rtol=1e-4, atol=1e-6, msg=k)
+
+
+def test_checkpoints_carry_their_meta_and_training_resumes(tmp_path, capsys):
+    p = {**SMOKE, "ft_epochs": 3, "ft_patience": 10}
+    x, y = _batch(8)
+    xv, yv = _batch(7, seed=2)
+    ck_dir = tmp_path / "ck"
+    ft.fit(p, x, y.numpy(), xv, yv.numpy(), ck_dir, run_id="abc", progress=False, max_epochs=2)  # "interrupted"
+    last = ft.load_checkpoint(ck_dir / "last.pt")
+    assert last["state"]["epoch"] == 2
+    best = ft.load_checkpoint(ck_dir / "best.pt")
+    meta = best["meta"]
+    assert meta["classes"] == list(ACTIONS) and meta["clip_frames"] == 32 and meta["fps"] == 15
+    assert meta["preprocess"]["crop"] == p["crop"] and meta["config"]["embed_dim"] == p["embed_dim"]
+    assert meta["mlflow_run_id"] == "abc" and "random initialisation" in meta["weights_source"]
+    out = ft.fit(p, x, y.numpy(), xv, yv.numpy(), ck_dir, progress=True)
+    assert "resuming" in capsys.readouterr().out
+    assert out["state"]["epoch"] == 3 and len(out["state"]["history"]) == 3
+    # the resumed run equals an uninterrupted one
+    fresh = ft.fit(p, x, y.numpy(), xv, yv.numpy(), tmp_path / "fresh", progress=False)
+    a, b = ft.load_checkpoint(ck_dir / "last.pt")["model"], ft.load_checkpoint(tmp_path / "fresh" / "last.pt")["model"]
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], msg=k)
+    model = ft.model_from_checkpoint(best)
+    assert model(x[:2]).shape == (2, 7)
+    (tmp_path / "bad.pt").write_bytes(b"junk")
+    with pytest.raises(ValueError, match="bad.pt: not a readable checkpoint"):
+        ft.load_checkpoint(tmp_path / "bad.pt")
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        ft.load_checkpoint(tmp_path / "none.pt")

@@ -1,0 +1,93 @@
+"""One contract over every detector; planted anomalies above an AUROC floor; save/load; attribution."""
+import numpy as np
+import pytest
+import torch
+from sklearn.metrics import roc_auc_score
+
+from madri_core.detectors import Detector, FeatureAEDetector, PixelAEDetector, SklearnDetector
+from madri_core.models.autoencoder import FeatureAutoencoder
+
+
+def normal_data(n, rng, dim=40):
+    """Normal rows lie near a 4-d subspace (as features of normal behaviour do), on an offset scale."""
+    basis = np.random.default_rng(99).normal(size=(4, dim))
+    return (rng.normal(size=(n, 4)) @ basis + 0.05 * rng.normal(size=(n, dim))) * 3 + 10
+
+
+def feature_detectors():
+    return [FeatureAEDetector(bottleneck=4, enc_layers=2, dec_layers=2, lr=3e-3, epochs=40, batch_size=32, patience=40,
+                              dropout=0.0, progress=False),
+            FeatureAEDetector(bottleneck=8, enc_layers=1, dec_layers=1, lr=3e-3, epochs=40, batch_size=32, patience=40,
+                              dropout=0.1, progress=False),
+            SklearnDetector("iforest"), SklearnDetector("ocsvm"), SklearnDetector("pca")]
+
+
+@pytest.mark.parametrize("det", feature_detectors(), ids=lambda d: f"{d.name}")
+def test_contract_and_planted_anomalies(det, tmp_path):
+    rng = np.random.default_rng(0)
+    Xtr, Xva = normal_data(400, rng), normal_data(100, rng)
+    normal = normal_data(100, rng)
+    planted = normal_data(100, rng) + rng.normal(0, 3, (100, 40))  # off the normal subspace
+    assert det.fit(Xtr, Xva) is det
+    learned = [k for k in vars(det) if k.endswith("_")]
+    assert learned, "learned statistics end in _"
+    s = det.decision_function(np.vstack([normal, planted]))
+    assert s.shape == (200,) and np.isfinite(s).all()
+    auroc = roc_auc_score(np.r_[np.zeros(100), np.ones(100)], s)
+    floor = 0.7 if det.name == "iforest" else 0.9  # an isolation forest is weak in 40-d against subspace outliers
+    assert auroc > floor, auroc
+    path = det.save(tmp_path / "det.joblib")
+    back = Detector.load(path)
+    np.testing.assert_allclose(back.decision_function(normal), det.decision_function(normal), rtol=1e-5)
+    with pytest.raises(ValueError, match="NaN"):
+        det.decision_function(np.where(np.eye(5, 40) > 0, np.nan, normal[:5]))
+
+
+def test_standardisation_is_fitted_on_the_training_rows_only():
+    rng = np.random.default_rng(1)
+    Xtr, Xva = normal_data(200, rng), normal_data(50, rng) + 100
+    det = FeatureAEDetector(bottleneck=4, enc_layers=1, dec_layers=1, epochs=2, progress=False).fit(Xtr, Xva)
+    np.testing.assert_allclose(det.mean_, Xtr.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(det.scale_, Xtr.std(0), rtol=1e-4)
+
+
+def test_block_attribution_names_the_modality_that_raised_the_alarm():
+    rng = np.random.default_rng(2)
+    X = np.hstack([normal_data(500, rng, 30), normal_data(500, rng, 10)[:, ::-1]])
+    det = FeatureAEDetector(bottleneck=8, enc_layers=2, dec_layers=2, lr=3e-3, epochs=60, patience=60, dropout=0.0,
+                            blocks={"vision": 30, "sensor": 10}, progress=False).fit(X[:400], X[400:])
+    odd = X[400:].copy()
+    odd[:, 30:] += rng.normal(0, 5, (100, 10))  # only the sensor block is off
+    e = det.block_errors(odd)
+    n = det.block_errors(X[400:])
+    rel = {b: e[b] / n[b].mean() for b in e}  # error relative to the block's normal error
+    assert rel["sensor"].mean() > 1.5 * rel["vision"].mean()
+    assert (rel["sensor"] > rel["vision"]).mean() > 0.8
+    with pytest.raises(ValueError, match="add up to"):
+        FeatureAEDetector(blocks={"vision": 3}, progress=False).fit(X[:10])
+
+
+def test_the_authors_architecture():
+    m = FeatureAutoencoder(1765, bottleneck=16, enc_layers=3, dec_layers=2)
+    lin = [l for l in m.modules() if isinstance(l, torch.nn.Linear)]
+    assert [(l.in_features, l.out_features) for l in lin] == [(1765, 1182), (1182, 599), (599, 16), (16, 890),
+                                                              (890, 1765)]
+    assert isinstance(m.decoder[-1], torch.nn.Linear)  # the last decoder layer is a plain Linear
+    blocks = [b for b in m.encoder] + [b for b in m.decoder[:-1]]
+    assert all([type(x) for x in b] == [torch.nn.Linear, torch.nn.BatchNorm1d, torch.nn.ReLU, torch.nn.Dropout]
+               for b in blocks)
+    v = FeatureAutoencoder(768, bottleneck=32, enc_layers=1, dec_layers=1)
+    assert [(l.in_features, l.out_features) for l in v.modules() if isinstance(l, torch.nn.Linear)] == [(768, 32), (32, 768)]
+
+
+def test_the_pixel_baseline_follows_the_same_contract(tmp_path):
+    rng = np.random.default_rng(0)
+    X = (rng.random((12, 1, 8, 32, 32)) * 40 + 100).astype(np.uint8)
+    det = PixelAEDetector(channels=(4, 8), epochs=2, batch_size=4, progress=False)
+    assert det.fit(X[:8], X[8:]) is det
+    s = det.decision_function(X)
+    assert s.shape == (12,)
+    back = Detector.load(det.save(tmp_path / "px.joblib"))
+    np.testing.assert_allclose(back.decision_function(X), s, rtol=1e-5)
+    with pytest.raises(ValueError, match="trained on"):
+        det.decision_function(X[:, :, :, :16, :16])

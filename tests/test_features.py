@@ -1,0 +1,72 @@
+"""Feature extraction: head removed, sharded extraction equal to one process, the cache, inference modes."""
+import numpy as np
+import pytest
+import torch
+
+from madri_core import features as fx
+from madri_core import params as P
+from madri_core.ingest import table as tables
+from madri_core.ingest.preprocess import Preprocess
+from madri_core.models.swin import build_backbone, features
+
+SMOKE = P.load("smoke.yaml")
+
+
+@pytest.fixture(scope="module")
+def setup(smoke):
+    torch.manual_seed(0)
+    model, _ = build_backbone(SMOKE, 7)
+    t = tables.load(smoke, SMOKE, progress=False)
+    return model.eval(), t, Preprocess.from_params(SMOKE)
+
+
+def test_features_are_the_vector_before_the_head(setup):
+    model, _, _ = setup
+    x = torch.randn(2, 3, SMOKE["frames_kept"], SMOKE["crop"], SMOKE["crop"])
+    with torch.inference_mode():
+        f = features(model, x)
+        assert f.shape == (2, model.num_features)
+        torch.testing.assert_close(model.head(f), model(x))
+
+
+def test_sharded_extraction_equals_one_process(setup):
+    model, t, pre = setup
+    whole, info = fx.extract(model, t, pre, batch=4, mode="fp32", progress=False)
+    assert whole.shape == (len(t), model.num_features) and info["clips"] == len(t)
+    parts = [fx.shard_of(t, r, 2) for r in range(2)]
+    assert not set(parts[0]) & set(parts[1]) and len(parts[0]) + len(parts[1]) == len(t)
+    assert not set(t.clips.episode.iloc[parts[0]]) & set(t.clips.episode.iloc[parts[1]])  # by recording
+    merged = np.zeros_like(whole)
+    for rows in reversed(parts):  # rank 1 first: order does not matter
+        f, _ = fx.extract(model, t, pre, batch=3, mode="fp32", rows=rows, progress=False)
+        merged[rows] = f
+    np.testing.assert_allclose(merged, whole, rtol=1e-4, atol=1e-5)
+
+
+def test_sharded_stage_merges_and_the_cache_is_reused(smoke, monkeypatch):
+    from madri_core import finetune as ft
+    from madri_core import paths, stages
+    p = {**SMOKE, "data_dir": str(smoke), "name": "feat_test"}
+    torch.manual_seed(0)
+    model, _ = build_backbone(p, 7)
+    ck = paths.finetune_dir(p["name"]) / "best.pt"
+    ft._save({"model": model.state_dict(), "meta": {"config": {k: p[k] for k in ft.BACKBONE_KEYS},
+                                                      "classes": ["a"] * 7}}, ck)
+    r1 = stages.extract(p, progress=False, rank=1, world=2)  # rank 1 writes its shard
+    r0 = stages.extract(p, progress=False, rank=0, world=2)  # rank 0 writes its own and merges
+    assert not r0["reused"] and not r1["reused"]
+    t = stages.feature_table(p)
+    one, _ = fx.extract(model.eval(), t, Preprocess.from_params(p), mode="fp32", progress=False)
+    np.testing.assert_allclose(t.blocks["vision"], one, rtol=1e-4, atol=1e-5)
+    calls = []
+    monkeypatch.setattr(fx, "extract", lambda *a, **k: calls.append(1))
+    assert stages.extract(p, progress=False)["reused"] and not calls
+    assert not list(paths.cache_dir("features").glob("*shard*"))
+
+
+def test_choose_mode_keeps_a_mode_that_matches_fp32(setup):
+    model, _, _ = setup
+    x = torch.randn(2, 3, SMOKE["frames_kept"], SMOKE["crop"], SMOKE["crop"])
+    r = fx.choose_mode(model, x, candidates=("fp32", "bf16"), repeats=1)
+    assert r["mode"] in ("fp32", "bf16") and r["timings"]["fp32"]["min_cosine"] == pytest.approx(1.0)
+    assert r["timings"][r["mode"]]["min_cosine"] >= 0.999

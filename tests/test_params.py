@@ -1,0 +1,45 @@
+"""Layered, flat, validated parameter files: unknown keys and wrong types fail before any work."""
+import pytest
+
+from madri_core import params as P
+
+
+def test_layering_applies_base_then_parents_then_the_file(tmp_path):
+    p = P.load("smoke.yaml")
+    d = P.load("default.yaml")
+    b = P.load("base.yaml")
+    assert b["backbone"] == "swin3d_t" and b["crop"] == 224 and b["clip_frames"] == 32
+    assert d["backbone"] == "custom" and d["crop"] == 112 and d["ae_multi_bottleneck"] == b["ae_multi_bottleneck"]
+    assert p["crop"] == 56 and p["backbone"] == "custom" and p["name"] == "smoke" and d["name"] == "default"
+    f = tmp_path / "mine.yaml"
+    f.write_text(f"extends: {P.paths.PARAMS / 'default.yaml'}\nae_epochs: 7\nft_lr: 1\n")
+    q = P.load(f)
+    assert q["ae_epochs"] == 7 and q["ft_lr"] == 1.0 and isinstance(q["ft_lr"], float) and q["name"] == "mine"
+
+
+@pytest.mark.parametrize("text,match", [
+    ("ae_epoch: 3\n", r"bad.yaml: unknown parameter 'ae_epoch'"),
+    ("ae_epochs: three\n", r"bad.yaml: ae_epochs must be int"),
+    ("ft_class_weights: 1\n", r"bad.yaml: ft_class_weights must be bool"),
+    ("depths: 3\n", r"bad.yaml: depths must be list"),
+    ("partial_clip: keep\n", r"partial_clip must be drop or pad"),
+    ("models: [vision, telepathy]\n", r"unknown model 'telepathy'"),
+    ("val_participants: [P1]\n", r"more than one split"),
+    ("extends: nowhere.yaml\n", r"extends 'nowhere.yaml', which does not exist"),
+    ("- a\n- b\n", r"flat mapping"),
+    ("a: [\n", r"not valid YAML"),
+])
+def test_bad_files_fail_with_the_file_and_the_reason(tmp_path, text, match):
+    f = tmp_path / "bad.yaml"
+    f.write_text(text)
+    with pytest.raises(P.ParamsError, match=match):
+        P.load(f)
+
+
+def test_overrides_are_checked_like_a_file():
+    p = P.load("smoke.yaml")
+    assert P.with_overrides(p, {"ae_epochs": 2})["ae_epochs"] == 2
+    with pytest.raises(P.ParamsError, match="unknown parameter 'nope'"):
+        P.with_overrides(p, {"nope": 1})
+    with pytest.raises(P.ParamsError, match="crop must be int"):
+        P.with_overrides(p, {"crop": "big"})

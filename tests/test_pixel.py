@@ -1,0 +1,55 @@
+"""The full-video baseline: shapes at the configured sizes, training lowers the loss, injected visual
+anomalies score above normal clips."""
+import numpy as np
+import pytest
+import torch
+from sklearn.metrics import roc_auc_score
+
+from madri_core import params as P
+from madri_core.detectors import PixelAEDetector
+from madri_core.finetune import clip_tensors
+from madri_core.ingest import table as tables
+from madri_core.ingest.preprocess import Preprocess
+from madri_core.models.pixel_autoencoder import PixelAutoencoder
+
+
+@pytest.mark.parametrize("name", ["smoke.yaml", "default.yaml", "base.yaml"])
+def test_output_shape_equals_input_shape_at_the_configured_sizes(name):
+    p = P.load(name)
+    net = PixelAutoencoder(1, p["pixel_channels"]).eval()
+    x = torch.rand(1, 1, p["pixel_frames"], p["pixel_size"], p["pixel_size"])
+    with torch.inference_mode():
+        assert net(x).shape == x.shape
+    with pytest.raises(ValueError, match="divisible"):
+        net(torch.rand(1, 1, p["pixel_frames"], p["pixel_size"] + 4, p["pixel_size"]))
+
+
+@pytest.fixture(scope="module")
+def pixel_clips(smoke):
+    p = P.load("smoke.yaml")
+    t = tables.load(smoke, p, progress=False)
+    pre = Preprocess(32, 32, 8, grayscale=True, normalize=False)
+    X = (clip_tensors(t, pre, progress=False).float() * 255).round().to(torch.uint8)
+    normal = (t.clips.anomaly_type == "").to_numpy()
+    return X[torch.from_numpy(normal)], t.clips[normal]
+
+
+def test_training_lowers_the_loss_and_injected_anomalies_score_higher(pixel_clips):
+    X, clips = pixel_clips
+    train = torch.from_numpy((clips.participant != "P3").to_numpy())
+    Xtr, Xte = X[train], X[~train]
+    det = PixelAEDetector(channels=(8, 16), epochs=25, batch_size=4, lr=3e-3, patience=25, progress=False)
+    det.fit(Xtr)
+    h = det.history_["train_loss"]
+    assert h[-1] < 0.6 * h[0], h
+    normal = det.decision_function(Xte)
+    pasted = Xte.clone()
+    pasted[..., 10:20, 12:22] = 255  # a bright object pasted into every frame
+    flipped = torch.flip(Xte, dims=[-2])  # the scene upside down
+    frozen = Xte[:, :, :1].expand_as(Xte).clone()  # every frame frozen on the first
+    y = np.r_[np.zeros(len(Xte)), np.ones(len(Xte))]
+    assert roc_auc_score(y, np.r_[normal, det.decision_function(pasted)]) > 0.95
+    assert roc_auc_score(y, np.r_[normal, det.decision_function(flipped)]) > 0.95
+    # Frozen frames are NOT caught: a still clip is easier to reconstruct than a moving one, so it
+    # scores at or below normal. A limitation of pixel reconstruction, stated by this assertion.
+    assert roc_auc_score(y, np.r_[normal, det.decision_function(frozen)]) < 0.6

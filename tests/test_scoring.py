@@ -1,0 +1,73 @@
+"""The paper's threshold sweep, AUROC, deployable thresholds, delays and false alarms on hand-computed cases."""
+import numpy as np
+import pandas as pd
+import pytest
+
+from madri_core import scoring
+
+
+def test_minmax_is_per_video():
+    s = np.array([1.0, 3.0, 5.0, 10.0, 20.0, 7.0, 7.0])
+    v = np.array(["a", "a", "a", "b", "b", "c", "c"])
+    np.testing.assert_allclose(scoring.minmax_per_video(s, v), [0, 0.5, 1, 0, 1, 0, 0])
+
+
+def test_paper_sweep_on_a_hand_computed_case():
+    # video a: errors 1, 2, 3, 4 (last two anomalous) -> 0, 1/3, 2/3, 1
+    # video b: errors 10, 30, 20 (middle anomalous)   -> 0, 1, 0.5
+    s = np.array([1, 2, 3, 4, 10, 30, 20.0])
+    y = np.array([0, 0, 1, 1, 0, 1, 0], bool)
+    v = np.array(list("aaaabbb"))
+    r = scoring.paper_protocol(s, y, v, n_thresholds=101)
+    # threshold in (0.5, 2/3]: alarms on 2/3, 1, 1 -> all 3 anomalies, no false alarm: F1 = 1
+    assert r["f1"] == pytest.approx(1.0)
+    assert 0.5 < r["threshold"] <= 2 / 3 + 1e-9
+    # on raw scores no single threshold is perfect (video b's normal 20 > video a's anomalous 3, 4)
+    assert scoring._auroc(y, s) == pytest.approx(8 / 12)  # pairs (anomalous > normal): 3:2, 4:2, 30:4 of 3 x 4
+
+
+def test_auroc_and_aupr_by_hand():
+    y = np.array([0, 0, 1, 1])
+    s = np.array([0.1, 0.4, 0.35, 0.8])
+    m = scoring.evaluate(s, pd.DataFrame({"anomaly": y.astype(bool), "episode": list("aabb"), "end_s": [1, 2, 1, 2],
+                                          "start_s": [0, 1, 0, 1], "onset_s": [np.nan, np.nan, 0.0, 0.0]}),
+                         threshold=0.5, n_boot=20)
+    assert m["auroc"] == pytest.approx(0.75)
+    assert m["aupr"] == pytest.approx((1 + 2 / 3) / 2)  # precisions at the two positives' ranks
+    assert m["precision_deploy"] == 1.0 and m["recall_deploy"] == 0.5
+
+
+def test_deployable_thresholds_never_use_the_minimum():
+    normal = np.arange(1, 101, dtype=float)
+    assert scoring.fit_threshold(normal, "percentile", 95) == pytest.approx(95.05)
+    assert scoring.fit_threshold(normal, "mean_std", k=3) == pytest.approx(normal.mean() + 3 * normal.std())
+    assert scoring.fit_threshold(normal, "percentile", 95) > normal.min()
+    for bad in ({"percentile": 0.0}, {"percentile": 10.0}, {"percentile": 100.0}):
+        with pytest.raises(ValueError, match="percentile"):
+            scoring.fit_threshold(normal, "percentile", **bad)
+    with pytest.raises(ValueError, match="at least 2"):
+        scoring.fit_threshold([1.0], "percentile")
+
+
+def test_detection_delay_and_false_alarms():
+    # video a anomalous from 3.0 s; clips end at 2, 4, 6, 8; alarms at the clip ending 2 (before the onset:
+    # a false alarm, not a detection) and 6 -> delay 3.0 s. Video b normal, 4 clips of 2 s with 1 alarm.
+    end = np.array([2, 4, 6, 8, 2, 4, 6, 8.0])
+    df = pd.DataFrame({"a": [1, 0, 1, 0, 0, 1, 0, 0], "y": [0, 1, 1, 1, 0, 0, 0, 0], "v": list("aaaabbbb"),
+                       "onset": [3.0] * 4 + [np.nan] * 4})
+    d = scoring.detection_delays(df.a, df.y, df.v, end, df.onset)
+    assert d.to_dict() == {"a": 3.0}
+    assert scoring.false_alarms_per_min(df.a, df.y, df.v, np.full(8, 2.0)) == pytest.approx(1 / (8 / 60))
+    missed = scoring.detection_delays(np.zeros(8, bool), df.y, df.v, end, df.onset)
+    assert np.isnan(missed["a"])
+
+
+def test_bootstrap_resamples_videos_and_brackets_the_estimate():
+    rng = np.random.default_rng(0)
+    v = np.repeat(np.arange(20), 10)
+    y = rng.random(200) < 0.3
+    s = y * 1.0 + rng.normal(0, 0.8, 200)
+    lo, hi = scoring.bootstrap_auroc(s, y, v, n=300, seed=1)
+    a = scoring._auroc(y, s)
+    assert lo < a < hi and hi - lo < 0.3
+    assert scoring.bootstrap_auroc(s, y, v, n=300, seed=1) == (lo, hi)  # same seed, same interval
