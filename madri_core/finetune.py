@@ -170,6 +170,7 @@ def fit(params: dict, Xtr: torch.Tensor, ytr: np.ndarray, Xva: torch.Tensor, yva
     stop_at = min(epochs, max_epochs or epochs)
     while state["epoch"] < stop_at and state["bad"] < params["ft_patience"]:
         ep = state["epoch"] + 1
+        torch.manual_seed(params["seed"] * 1000 + ep)  # stochastic depth: the same draws after a resume
         if size > 1:
             sampler.set_epoch(ep)
         else:

@@ -10,8 +10,12 @@ from . import paths
 EXPERIMENT = "madri"
 
 
+def default_uri() -> str:
+    return f"sqlite:///{paths.mlflow_db()}"
+
+
 def tracking_uri() -> str:
-    return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{paths.mlflow_db()}"
+    return os.environ.get("MLFLOW_TRACKING_URI") or default_uri()
 
 
 def setup() -> str:
@@ -19,10 +23,12 @@ def setup() -> str:
     for a local store, whatever the working directory)."""
     import mlflow
     paths.results_dir().mkdir(parents=True, exist_ok=True)
-    mlflow.set_tracking_uri(tracking_uri())
+    uri = tracking_uri()
+    mlflow.set_tracking_uri(uri)  # (MLflow also exports it as MLFLOW_TRACKING_URI to child processes)
     exp = mlflow.get_experiment_by_name(EXPERIMENT)
     if exp is None:
-        loc = None if os.environ.get("MLFLOW_TRACKING_URI") else paths.mlflow_artifacts().as_uri()
+        # the project's own store keeps artifacts beside it; a server decides for itself
+        loc = paths.mlflow_artifacts().as_uri() if uri == default_uri() else None
         exp_id = mlflow.create_experiment(EXPERIMENT, artifact_location=loc)
     else:
         exp_id = exp.experiment_id

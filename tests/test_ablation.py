@@ -17,7 +17,7 @@ REQUIRED = ["model", "eval_set", "auroc", "auroc_lo", "auroc_hi", "aupr", "f1_pa
 
 def recorded(nb_path):
     nb = nbformat.read(nb_path, as_version=4)
-    cell = [c for c in nb.cells if c.cell_type == "code" and c.source.startswith("recorded")][-1]
+    cell = [c for c in nb.cells if c.cell_type == "code" and "recorded = " in c.source][-1]
     return eval(cell.outputs[-1]["data"]["text/plain"])
 
 

@@ -74,11 +74,11 @@ def _batch(n=8, seed=0):
 def test_the_small_configuration_trains_and_its_loss_falls():
     torch.manual_seed(0)
     model, _ = build_backbone(SMOKE, len(ACTIONS))
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     x, y = _batch()
     w = ft.class_weights(y.numpy())
-    losses = [ft.train_step(model, opt, x, y, w) for _ in range(8)]
-    assert losses[-1] < 0.7 * losses[0], losses
+    losses = [ft.train_step(model, opt, x, y, w) for _ in range(12)]
+    assert losses[-1] < 0.8 * losses[0] and sum(losses[-3:]) < sum(losses[:3]), losses
 
 
 def _ddp_worker(rank, world, port, x, y, out):

@@ -31,7 +31,7 @@ def pixel_clips(smoke):
     pre = Preprocess(32, 32, 8, grayscale=True, normalize=False)
     X = (clip_tensors(t, pre, progress=False).float() * 255).round().to(torch.uint8)
     normal = (t.clips.anomaly_type == "").to_numpy()
-    return X[torch.from_numpy(normal)], t.clips[normal]
+    return X[torch.as_tensor(np.array(normal))], t.clips[normal]
 
 
 def test_training_lowers_the_loss_and_injected_anomalies_score_higher(pixel_clips):
@@ -43,12 +43,16 @@ def test_training_lowers_the_loss_and_injected_anomalies_score_higher(pixel_clip
     h = det.history_["train_loss"]
     assert h[-1] < 0.6 * h[0], h
     normal = det.decision_function(Xte)
-    pasted = Xte.clone()
-    pasted[..., 10:20, 12:22] = 255  # a bright object pasted into every frame
+    dark = Xte.clone()
+    dark[..., 10:20, 12:22] = 0  # a dark object pasted into every frame
+    chk = (torch.arange(10)[:, None] // 2 + torch.arange(10)[None] // 2) % 2 * 255
+    textured = Xte.clone()
+    textured[..., 10:20, 12:22] = chk.to(torch.uint8)  # a textured one
     flipped = torch.flip(Xte, dims=[-2])  # the scene upside down
     frozen = Xte[:, :, :1].expand_as(Xte).clone()  # every frame frozen on the first
     y = np.r_[np.zeros(len(Xte)), np.ones(len(Xte))]
-    assert roc_auc_score(y, np.r_[normal, det.decision_function(pasted)]) > 0.95
+    assert roc_auc_score(y, np.r_[normal, det.decision_function(dark)]) > 0.95
+    assert roc_auc_score(y, np.r_[normal, det.decision_function(textured)]) > 0.95
     assert roc_auc_score(y, np.r_[normal, det.decision_function(flipped)]) > 0.95
     # Frozen frames are NOT caught: a still clip is easier to reconstruct than a moving one, so it
     # scores at or below normal. A limitation of pixel reconstruction, stated by this assertion.
