@@ -23,7 +23,7 @@ def main(argv=None):
     ap.add_argument("--batch", nargs="+", type=int, default=[1, 4])
     ap.add_argument("--compile", action="store_true", help="also torch.compile (minutes to compile at paper size)")
     args = ap.parse_args(argv)
-    modes = ["fp32", "bf16"] + (["compile", "bf16+compile"] if args.compile else [])
+    modes = ["fp32", "bf16", "sdpa", "bf16+sdpa"] + (["compile", "bf16+compile"] if args.compile else [])
     rows = []
     for cfg in args.configs:
         p = P.load(cfg)

@@ -35,7 +35,8 @@ def main(argv=None):
         pre = Preprocess.from_params(p)
         t0, n, batch = time.perf_counter(), 0, []
         for video, idx in t.clips.groupby("video", sort=False).indices.items():
-            for clip in load_clip_frames(Path(video), [t.blocks["frames"][i] for i in idx]):
+            keep = pre.keep(t.blocks["frames"].shape[1])  # as extraction does: RGB only for the kept frames
+            for clip in load_clip_frames(Path(video), [t.blocks["frames"][i][keep] for i in idx]):
                 x = pre(clip)
                 n += 1
                 if len(batch) < 2:

@@ -1,6 +1,6 @@
 """The cost argument of the paper: the pixel autoencoder against the feature autoencoder of the same
 sweep, at the paper's sizes and at the CPU default — parameters, training time per clip per epoch,
-inference time per clip, peak memory (one process per measurement) — and the same with the Swin3D
+inference time per clip, peak memory above the imported libraries (one process per measurement) — and the same with the Swin3D
 extraction counted into the feature path. `python bench/bench_pixel_vs_feature.py`;
 writes results/bench/pixel_vs_feature.csv."""
 from __future__ import annotations
@@ -23,6 +23,8 @@ FEATURE_DIM = {"base.yaml": 768 + 72 + 962, "default.yaml": 256 + 72 + 962}  # t
 
 def measure(kind: str, cfg: str, clips: int) -> dict:
     p = P.load(cfg)
+    import madri_core.detectors  # noqa: F401  (everything imported: the baseline RSS below is the libraries')
+    base_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     torch.manual_seed(0)
     if kind == "pixel":
         from madri_core.models.pixel_autoencoder import PixelAutoencoder
@@ -35,17 +37,19 @@ def measure(kind: str, cfg: str, clips: int) -> dict:
                                  p["ae_multi_dec_layers"], p["ae_dropout"])
         X = torch.randn(clips, FEATURE_DIM[cfg])
         batch = p["ae_batch_size"]
-    else:  # the backbone's extraction, which the feature path needs first
-        from madri_core.models.swin import build_backbone, features
+    else:  # the backbone's extraction (its fastest path here, bf16 + SDPA), which the feature path needs first
+        from madri_core.features import runner
+        from madri_core.models.swin import build_backbone
         net, _ = build_backbone(p, 7)
         net.eval()
+        run = runner(net, "bf16+sdpa")
         X = torch.randn(clips, 3, p["frames_kept"], p["crop"], p["crop"])
+        run(X[:1])  # warm-up
         t0 = time.perf_counter()
-        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
-            for i in range(0, clips, 2):
-                features(net, X[i:i + 2])
+        for i in range(clips):
+            run(X[i:i + 1])
         return {"params": sum(q.numel() for q in net.parameters()), "infer_s_per_clip": (time.perf_counter() - t0) / clips,
-                "train_s_per_clip_epoch": float("nan"), "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+                "train_s_per_clip_epoch": float("nan"), "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - base_mb}
     opt = torch.optim.AdamW(net.parameters(), lr=1e-3)
     net.train()
     t0 = time.perf_counter()
@@ -63,7 +67,7 @@ def measure(kind: str, cfg: str, clips: int) -> dict:
             net(X[i:i + batch])
     infer = (time.perf_counter() - t0) / clips
     return {"params": sum(q.numel() for q in net.parameters()), "train_s_per_clip_epoch": train,
-            "infer_s_per_clip": infer, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+            "infer_s_per_clip": infer, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - base_mb}
 
 
 def main(argv=None):

@@ -21,7 +21,7 @@ from .ingest.preprocess import Preprocess
 from .ingest.table import ClipTable
 from .models.swin import features as swin_features
 
-MODES = ("fp32", "bf16", "compile", "bf16+compile")
+MODES = ("fp32", "bf16", "sdpa", "bf16+sdpa", "compile", "bf16+compile")
 
 
 class FeatureNet(torch.nn.Module):
@@ -34,7 +34,16 @@ class FeatureNet(torch.nn.Module):
 
 
 def runner(model: torch.nn.Module, mode: str):
-    """A callable x -> float32 features for the given inference mode."""
+    """A callable x -> float32 features for the given inference mode: `bf16` autocast, `sdpa` (window
+    attention through the fused SDPA kernel, models/fast_attention.py), `compile`, joined by +."""
+    unknown = set(mode.split("+")) - {"fp32", "bf16", "sdpa", "compile"}
+    if unknown:
+        raise ValueError(f"unknown inference mode {mode!r}; choose from {', '.join(MODES)}")
+    if "sdpa" in mode:
+        import copy
+
+        from .models.fast_attention import use_sdpa
+        model = use_sdpa(copy.deepcopy(model))
     net = FeatureNet(model).eval()
     fn = torch.compile(net) if "compile" in mode else net
     bf16 = mode.startswith("bf16")
@@ -47,7 +56,7 @@ def runner(model: torch.nn.Module, mode: str):
     return run
 
 
-def choose_mode(model, sample: torch.Tensor, candidates=("fp32", "bf16"), repeats: int = 2) -> dict:
+def choose_mode(model, sample: torch.Tensor, candidates=("fp32", "bf16", "sdpa", "bf16+sdpa"), repeats: int = 2) -> dict:
     """Time each mode on `sample` (a batch); keep the fastest whose features match fp32 (min cosine >= 0.999)."""
     ref, out = None, {}
     for mode in candidates:
@@ -87,7 +96,8 @@ def extract(model, table: ClipTable, pre: Preprocess, batch: int = 4, mode: str 
     for video, idx in sub.groupby("video", sort=False).indices.items():
         idx = rows[idx]
         pending, where = [], []
-        frames = load_clip_frames(Path(video), [table.blocks["frames"][i] for i in idx])
+        keep = pre.keep(table.blocks["frames"].shape[1])  # RGB only for the frames the backbone sees
+        frames = load_clip_frames(Path(video), [table.blocks["frames"][i][keep] for i in idx])
         for i, clip in zip(idx, frames):
             pending.append(pre(clip))
             where.append(pos[int(i)])

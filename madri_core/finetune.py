@@ -32,8 +32,9 @@ def clip_tensors(table: ClipTable, pre: Preprocess, progress: bool = True, desc:
     out = [None] * len(table)
     frames = table.blocks["frames"]
     bar = tqdm(total=len(table), desc=desc, unit="clip", disable=not progress)
+    keep = pre.keep(frames.shape[1])  # decode to RGB only the frames the model sees
     for video, idx in table.clips.groupby("video", sort=False).indices.items():
-        for i, clip in zip(idx, load_clip_frames(Path(video), [frames[i] for i in idx])):
+        for i, clip in zip(idx, load_clip_frames(Path(video), [frames[i][keep] for i in idx])):
             out[i] = pre(clip).half()
             bar.update()
     bar.close()

@@ -101,8 +101,8 @@ def validate(params: dict, path: Path | str = "<params>") -> None:
     need(all(splits), "train, val and test participants must each be non-empty")
     need(not (splits[0] & splits[1] or splits[0] & splits[2] or splits[1] & splits[2]),
          "a participant sits in more than one split")
-    need(params["extract_mode"] in ("auto", "fp32", "bf16", "compile", "bf16+compile"),
-         f"extract_mode must be auto, fp32, bf16, compile or bf16+compile, got {params['extract_mode']!r}")
+    modes = ("auto", "fp32", "bf16", "sdpa", "bf16+sdpa", "compile", "bf16+compile")
+    need(params["extract_mode"] in modes, f"extract_mode must be one of {', '.join(modes)}, got {params['extract_mode']!r}")
     need(params["backbone"] in ("swin3d_t", "swin3d_s", "swin3d_b", "custom"),
          f"backbone must be swin3d_t, swin3d_s, swin3d_b or custom, got {params['backbone']!r}")
     from .modalities import MODEL_NAMES

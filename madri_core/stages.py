@@ -56,11 +56,17 @@ def finetune(p: dict, run_id: str = "", progress: bool = True, max_epochs: int |
     Xtr = ft.clip_tensors(train_t, pre, progress, "decode train clips")
     Xva = ft.clip_tensors(val_t, pre, progress, "decode val clips")
     ytr, yva = train_t.clips.action_idx.to_numpy(), val_t.clips.action_idx.to_numpy()
-    mlflow.log_params({"train_clips": len(Xtr), "val_clips": len(Xva)})
+    rank, _ = ft.world()
+    logging = rank == 0 and mlflow.active_run() is not None  # under torchrun only rank 0 logs and saves
+    if logging:
+        mlflow.log_params({"train_clips": len(Xtr), "val_clips": len(Xva)})
     t0 = time.perf_counter()
     out = ft.fit(p, Xtr, ytr, Xva, yva, paths.finetune_dir(p["name"]), run_id,
-                 on_epoch=lambda ep, m: mlflow.log_metrics(m, step=ep), progress=progress, max_epochs=max_epochs)
+                 on_epoch=(lambda ep, m: mlflow.log_metrics(m, step=ep)) if logging else None, progress=progress,
+                 max_epochs=max_epochs)
     train_s = time.perf_counter() - t0
+    if rank != 0:
+        return {"state": out["state"]}
     print(f"backbone: {out['meta']['weights_source']}")
     mlflow.set_tag("weights_source", out["meta"]["weights_source"])
     best = ft.load_checkpoint(out["best"])

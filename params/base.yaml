@@ -53,7 +53,7 @@ ft_color_jitter: 0.0          # random per-channel gain/offset during training (
 
 # --- feature extraction ---
 extract_batch: 4              # clips per forward pass
-extract_mode: auto            # auto (time fp32 / bf16 / compile and keep the fastest that matches fp32) | fp32 | bf16 | compile | bf16+compile
+extract_mode: auto            # auto (time fp32 / bf16 / sdpa / bf16+sdpa, keep the fastest that matches fp32) | fp32 | bf16 | sdpa | bf16+sdpa | compile | bf16+compile
 
 # --- feature autoencoders (the authors' settings) ---
 ae_single_layers: 1           # one-modality models: encoder layers (= decoder layers)

@@ -4,8 +4,10 @@
 #   16 of each clip's 32 frames at 112x112 (short side 128): the paper's swin3d_t at 32x224x224 costs
 #   ~4 s per clip on this CPU, which would not fit the sweep's 25 minutes;
 # - fine-tuning: lr 3e-4 with a cosine schedule (the paper's 1e-5 suits pretrained weights, not a
-#   network starting from random), 12 epochs, overlapping training clips (stride 16) for more data
-#   (an epoch of ~440 clips takes ~50 s here);
+#   network starting from random), 14 epochs, overlapping training clips (stride 16) for more data
+#   (an epoch of ~440 clips takes ~55 s here), crop (4 px) and colour (0.2) jitter: people's clothes
+#   and the lighting differ between participants, the actions do not (val macro-F1 0.69 with them
+#   against 0.67 without);
 # - split: the default dataset puts its joint faults in P1-P2 and its person-disappears runs in P5-P6,
 #   so train P1, P3 / validate P6 / test P2, P4, P5 is the split that holds out every failure kind
 #   (chosen from the manifest's labels, before any score was seen);
@@ -27,11 +29,13 @@ embed_dim: 32
 depths: [1, 1, 2, 1]
 num_heads: [1, 2, 4, 8]
 stem: conv
-ft_epochs: 12
+ft_epochs: 14
 ft_lr: 0.0003
 ft_schedule: cosine
 ft_patience: 5
 ft_train_stride: 16
+ft_crop_jitter: 4
+ft_color_jitter: 0.2
 extract_batch: 8
 ae_epochs: 200
 ae_patience: 20

@@ -70,3 +70,19 @@ def test_choose_mode_keeps_a_mode_that_matches_fp32(setup):
     r = fx.choose_mode(model, x, candidates=("fp32", "bf16"), repeats=1)
     assert r["mode"] in ("fp32", "bf16") and r["timings"]["fp32"]["min_cosine"] == pytest.approx(1.0)
     assert r["timings"][r["mode"]]["min_cosine"] >= 0.999
+
+
+@pytest.mark.parametrize("cfg", ["smoke.yaml", "default.yaml"])
+def test_sdpa_window_attention_equals_torchvision(cfg):
+    """The fused path gives torchvision's numbers, shifted windows and padding included."""
+    p = P.load(cfg)
+    torch.manual_seed(0)
+    model, _ = build_backbone(p, 7)
+    model.eval()
+    x = torch.randn(2, 3, p["frames_kept"], p["crop"], p["crop"])
+    ref = fx.runner(model, "fp32")(x)
+    fast = fx.runner(model, "sdpa")(x)
+    torch.testing.assert_close(fast, ref, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(fx.runner(model, "fp32")(x), ref)  # the original model is left as it was
+    with pytest.raises(ValueError, match="unknown inference mode"):
+        fx.runner(model, "fp16")
