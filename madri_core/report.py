@@ -72,7 +72,8 @@ def roc_figure(scores: dict[str, pd.DataFrame]):
                 continue
             fpr, tpr, _ = roc_curve(t.anomaly, t.score)
             from sklearn.metrics import auc
-            ax.plot(fpr, tpr, lw=2 if "pixel" in model or model in ("vision", "all") else 1.2,
+            color = "black" if model == "pixel_baseline" else plt.cm.tab10(list(scores).index(model) % 10)
+            ax.plot(fpr, tpr, lw=2 if "pixel" in model or model in ("vision", "all") else 1.2, color=color,
                     ls="--" if model in ("iforest", "ocsvm", "pca") else "-", label=f"{model} ({auc(fpr, tpr):.2f})")
         ax.plot([0, 1], [0, 1], color="grey", lw=0.8, ls=":")
         ax.set(xlabel="false positive rate", ylabel="true positive rate",
