@@ -120,8 +120,8 @@ def extract(p: dict, run_id: str = "", progress: bool = True, rank: int = 0, wor
         print("inference modes (s per clip, min cosine to fp32): " + ", ".join(
             f"{m} {v['s_per_clip']:.4f} / {v['min_cosine']:.5f}" for m, v in choice["timings"].items()) + f" -> {mode}")
     feats, timing = fx.extract(model, t, pre, p["extract_batch"], mode, rows, progress)
-    info = {"mode": mode, "clips": len(t), "dim": int(feats.shape[1]), "world": world, **timing,
-            "mode_timings": choice["timings"] if choice else {}}
+    info = {**timing, "shard_clips": timing["clips"], "mode": mode, "clips": len(t), "dim": int(feats.shape[1]),
+            "world": world, "mode_timings": choice["timings"] if choice else {}}
     if world == 1:
         fx.save_features(out, t.clips.clip_id, feats, info)
     else:
