@@ -42,12 +42,7 @@ def _overview(args) -> int:
 
 def _prepare(args) -> int:
     from .ingest import table as tables
-    from .params import ParamsError, load
-    try:
-        p = load(args.params)
-    except ParamsError as e:
-        print(f"madri prepare: error: {e}", file=sys.stderr)
-        return 2
+    p = _params_or_exit(args, "prepare")
     data = Path(args.data)
     try:
         t = tables.load(data, p, progress=not args.quiet, cache=not args.out_of_cache)

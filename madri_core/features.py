@@ -93,25 +93,26 @@ def extract(model, table: ClipTable, pre: Preprocess, batch: int = 4, mode: str 
     sub = table.clips.iloc[rows]
     t_model, t0 = 0.0, time.perf_counter()
     bar = tqdm(total=len(rows), desc=f"extract ({mode})", unit="clip", disable=not progress)
+    keep = pre.keep(table.blocks["frames"].shape[1])  # RGB only for the frames the backbone sees
+    pending, where = [], []
+
+    def flush():
+        nonlocal t_model, pending, where
+        t1 = time.perf_counter()
+        feats[where] = run(torch.stack(pending)).numpy()
+        t_model += time.perf_counter() - t1
+        bar.update(len(pending))
+        pending, where = [], []
+
     for video, idx in sub.groupby("video", sort=False).indices.items():
         idx = rows[idx]
-        pending, where = [], []
-        keep = pre.keep(table.blocks["frames"].shape[1])  # RGB only for the frames the backbone sees
-        frames = load_clip_frames(Path(video), [table.blocks["frames"][i][keep] for i in idx])
-        for i, clip in zip(idx, frames):
+        for i, clip in zip(idx, load_clip_frames(Path(video), [table.blocks["frames"][i][keep] for i in idx])):
             pending.append(pre(clip))
             where.append(pos[int(i)])
             if len(pending) == batch:
-                t1 = time.perf_counter()
-                feats[where] = run(torch.stack(pending)).numpy()
-                t_model += time.perf_counter() - t1
-                bar.update(len(pending))
-                pending, where = [], []
+                flush()
         if pending:
-            t1 = time.perf_counter()
-            feats[where] = run(torch.stack(pending)).numpy()
-            t_model += time.perf_counter() - t1
-            bar.update(len(pending))
+            flush()
     bar.close()
     total = time.perf_counter() - t0
     n = max(len(rows), 1)

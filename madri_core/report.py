@@ -7,7 +7,7 @@ import matplotlib
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
-from sklearn.metrics import roc_curve
+from sklearn.metrics import auc, roc_curve
 
 from .scoring import evaluate
 from .vocab import ACTIONS
@@ -38,9 +38,7 @@ def model_metrics(p: dict, model: str, df: pd.DataFrame, thr: float, thr_k: floa
     for eval_set in ("paper", "full"):
         base = test if eval_set == "full" else test[test.anomaly_type != ""]
         for kind in ["all"] + kinds:
-            sub = base if kind == "all" else base[base.anomaly_type.isin(["", kind])]
-            if eval_set == "paper" and kind != "all":
-                sub = base[base.anomaly_type == kind]
+            sub = base if kind == "all" else base[base.anomaly_type.isin(["", kind])]  # paper: no "" rows
             if sub.empty or not sub.anomaly.any():
                 continue
             m = evaluate(sub.score.to_numpy(), sub, thr, thr_k, p["n_thresholds"], p["bootstrap"], p["seed"])
@@ -71,7 +69,6 @@ def roc_figure(scores: dict[str, pd.DataFrame]):
             if t.anomaly.nunique() < 2:
                 continue
             fpr, tpr, _ = roc_curve(t.anomaly, t.score)
-            from sklearn.metrics import auc
             color = "black" if model == "pixel_baseline" else plt.cm.tab10(list(scores).index(model) % 10)
             ax.plot(fpr, tpr, lw=2 if "pixel" in model or model in ("vision", "all") else 1.2, color=color,
                     ls="--" if model in ("iforest", "ocsvm", "pca") else "-", label=f"{model} ({auc(fpr, tpr):.2f})")

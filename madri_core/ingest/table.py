@@ -171,7 +171,6 @@ def _episode(root: Path, row, params: dict, spec: ClipSpec, issues: list) -> tup
                 note("error", root / row[col], col, str(e))
         elif col == "scene_graph":
             note("exclusion", row["video"], col, "no scene graph in the manifest")
-    n_sensor = None
     rows, blocks = [], {"frames": [], "sensor": [], "scene_graph": [], "scene_graph_clean": []}
     for i, w in enumerate(windows):
         src = ticks[w]
@@ -194,7 +193,6 @@ def _episode(root: Path, row, params: dict, spec: ClipSpec, issues: list) -> tup
         blocks["frames"].append(src)
         if streams is not None:
             v, ok = sensor_block(streams, r["t0_clock"], r["t1_clock"], params["sensor_bins"], params["sensor_max_gap_s"])
-            n_sensor = len(v)
         else:
             v, ok = None, False
         blocks["sensor"].append(v)
