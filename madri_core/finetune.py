@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 from pathlib import Path
 from typing import Callable
@@ -54,7 +55,8 @@ def class_weights(y: np.ndarray, n: int = len(ACTIONS)) -> torch.Tensor:
 
 def loss_fn(logits: torch.Tensor, y: torch.Tensor, weights: torch.Tensor | None) -> torch.Tensor:
     """Weighted cross-entropy averaged over the batch's rows (not over the weights), so that the mean
-    of DDP shards' losses equals the loss of the whole batch."""
+    of DDP shards' losses equals the loss of the whole batch. `y`: class indices, or (rows, classes)
+    probabilities (soft targets)."""
     loss = nn.functional.cross_entropy(logits, y, weight=weights, reduction="none")
     return loss.mean()
 
@@ -96,7 +98,8 @@ def scores(y_true, y_pred) -> dict:
 def config_id(params: dict) -> str:
     keys = BACKBONE_KEYS + ("weights", "resize", "crop", "frames_kept", "ft_lr", "ft_batch_size", "ft_weight_decay",
                             "ft_schedule", "ft_class_weights", "ft_train_stride", "ft_crop_jitter", "ft_color_jitter", "seed",
-                            "train_participants", "val_participants", "clip_frames", "fps")
+                            "train_participants", "val_participants", "clip_frames", "fps", "ft_label", "ft_warmup_epochs",
+                            "ft_drop_path")
     return hashlib.sha256(json.dumps({k: params[k] for k in keys}, sort_keys=True).encode()).hexdigest()[:12]
 
 
@@ -127,12 +130,27 @@ def model_from_checkpoint(ck: dict) -> nn.Module:
     return model.eval()
 
 
+def lr_lambda(step: int, warmup: int, total: int) -> float:
+    """Linear warm-up over `warmup` steps, then a cosine from 1 to 0 at step `total`."""
+    if step < warmup:
+        return (step + 1) / warmup
+    return 0.5 * (1 + math.cos(math.pi * min(step - warmup, total - warmup) / max(total - warmup, 1)))
+
+
 def fit(params: dict, Xtr: torch.Tensor, ytr: np.ndarray, Xva: torch.Tensor, yva: np.ndarray, ckpt_dir: Path,
         run_id: str = "", on_epoch: Callable[[int, dict], None] | None = None, progress: bool = True,
-        max_epochs: int | None = None) -> dict:
+        max_epochs: int | None = None, soft: np.ndarray | None = None) -> dict:
     """Train with AdamW + a schedule + early stopping on validation macro-F1. Writes
-    `ckpt_dir/last.pt` (resumable, every epoch) and `ckpt_dir/best.pt` (the best weights + meta)."""
+    `ckpt_dir/last.pt` (resumable, every epoch) and `ckpt_dir/best.pt` (the best weights + meta).
+    `ytr` are the majority labels; with `ft_label: fraction` the targets are `soft` instead, each clip's
+    share of frames per action (the clip table's `actions` block)."""
     rank, size = world()
+    if params["ft_label"] == "fraction":
+        if soft is None or len(soft) != len(ytr):
+            raise ValueError("ft_label: fraction needs the training clips' action fractions (the clip table's `actions` block)")
+        targets = torch.as_tensor(np.asarray(soft, np.float32))
+    else:
+        targets = torch.tensor(np.asarray(ytr), dtype=torch.long)
     torch.manual_seed(params["seed"])
     model, source = build_backbone(params, len(ACTIONS))
     meta = {"classes": list(ACTIONS), "clip_frames": params["clip_frames"], "fps": params["fps"],
@@ -141,8 +159,14 @@ def fit(params: dict, Xtr: torch.Tensor, ytr: np.ndarray, Xva: torch.Tensor, yva
             "feature_dim": model.num_features, "params_name": params["name"]}
     opt = torch.optim.AdamW(model.parameters(), lr=params["ft_lr"], weight_decay=params["ft_weight_decay"])
     epochs = params["ft_epochs"]
-    if params["ft_schedule"] == "cosine":
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs, 1))
+    bs = max(1, params["ft_batch_size"] // size)
+    ds = TensorDataset(Xtr, targets)
+    per_rank = -(-len(ds) // size)  # what DistributedSampler gives each rank
+    drop_last = per_rank > bs  # a partial last batch is dropped unless it is the only one
+    per_epoch = per_rank // bs if drop_last else 1
+    if params["ft_schedule"] == "cosine":  # stepped every batch
+        warm, total = params["ft_warmup_epochs"] * per_epoch, max(epochs * per_epoch, 1)
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: lr_lambda(i, warm, total))
     else:
         sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="max", factor=0.5, patience=3)
     state = {"epoch": 0, "best_f1": -1.0, "bad": 0, "history": []}
@@ -163,8 +187,6 @@ def fit(params: dict, Xtr: torch.Tensor, ytr: np.ndarray, Xva: torch.Tensor, yva
     net = model
     if size > 1:
         net = nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
-    ds = TensorDataset(Xtr, torch.tensor(np.asarray(ytr), dtype=torch.long))
-    bs = max(1, params["ft_batch_size"] // size)
     g = torch.Generator().manual_seed(params["seed"])
     sampler = DistributedSampler(ds, size, rank, shuffle=True, seed=params["seed"]) if size > 1 else RandomSampler(ds, generator=g)
     jitter = params["ft_crop_jitter"]
@@ -177,13 +199,15 @@ def fit(params: dict, Xtr: torch.Tensor, ytr: np.ndarray, Xva: torch.Tensor, yva
         else:
             g.manual_seed(params["seed"] * 1000 + ep)  # the same order after a resume
         losses = []
-        loader = DataLoader(ds, batch_size=bs, sampler=sampler, drop_last=len(ds) > bs)
+        loader = DataLoader(ds, batch_size=bs, sampler=sampler, drop_last=drop_last)
         for xb, yb in tqdm(loader, desc=f"epoch {ep}/{epochs}", unit="batch", disable=not progress or rank, leave=False):
             if jitter:
                 xb = random_crop(xb, jitter, g)
             if params["ft_color_jitter"]:
                 xb = color_jitter(xb, params["ft_color_jitter"], g)
             losses.append(train_step(net, opt, xb, yb, weights))
+            if params["ft_schedule"] == "cosine":
+                sched.step()
         tr_loss = float(np.mean(losses)) if losses else float("nan")
         metrics = {"train_loss": tr_loss, "lr": opt.param_groups[0]["lr"]}
         if rank == 0:
@@ -200,9 +224,7 @@ def fit(params: dict, Xtr: torch.Tensor, ytr: np.ndarray, Xva: torch.Tensor, yva
         if size > 1:
             dist.broadcast(flag, 0)
             state["bad"], state["best_f1"] = int(flag[0]), float(flag[1])
-        if params["ft_schedule"] == "cosine":
-            sched.step()
-        else:
+        if params["ft_schedule"] == "plateau":
             sched.step(state["best_f1"] if rank == 0 else float(flag[1]))
         state["epoch"] = ep
         state["history"].append(metrics)

@@ -101,6 +101,10 @@ def validate(params: dict, path: Path | str = "<params>") -> None:
     need(all(splits), "train, val and test participants must each be non-empty")
     need(not (splits[0] & splits[1] or splits[0] & splits[2] or splits[1] & splits[2]),
          "a participant sits in more than one split")
+    need(params["ft_schedule"] in ("plateau", "cosine"), f"ft_schedule must be plateau or cosine, got {params['ft_schedule']!r}")
+    need(params["ft_label"] in ("majority", "fraction"), f"ft_label must be majority or fraction, got {params['ft_label']!r}")
+    need(0 <= params["ft_warmup_epochs"] < max(params["ft_epochs"], 1), "ft_warmup_epochs must lie in [0, ft_epochs)")
+    need(0.0 <= params["ft_drop_path"] < 1.0, "ft_drop_path must lie in [0, 1)")
     modes = ("auto", "fp32", "bf16", "sdpa", "bf16+sdpa", "compile", "bf16+compile")
     need(params["extract_mode"] in modes, f"extract_mode must be one of {', '.join(modes)}, got {params['extract_mode']!r}")
     need(params["backbone"] in ("swin3d_t", "swin3d_s", "swin3d_b", "custom"),

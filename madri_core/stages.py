@@ -63,7 +63,7 @@ def finetune(p: dict, run_id: str = "", progress: bool = True, max_epochs: int |
     t0 = time.perf_counter()
     out = ft.fit(p, Xtr, ytr, Xva, yva, paths.finetune_dir(p["name"]), run_id,
                  on_epoch=(lambda ep, m: mlflow.log_metrics(m, step=ep)) if logging else None, progress=progress,
-                 max_epochs=max_epochs)
+                 max_epochs=max_epochs, soft=train_t.blocks["actions"])
     train_s = time.perf_counter() - t0
     if rank != 0:
         return {"state": out["state"]}

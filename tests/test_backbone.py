@@ -81,6 +81,37 @@ def test_the_small_configuration_trains_and_its_loss_falls():
     assert losses[-1] < 0.8 * losses[0] and sum(losses[-3:]) < sum(losses[:3]), losses
 
 
+def test_soft_targets_teach_each_actions_share_of_the_clip():
+    """`ft_label: fraction`: a clip half one action and half another is trained towards 0.5 / 0.5."""
+    torch.manual_seed(0)
+    model, _ = _no_stochastic_depth(build_backbone(SMOKE, len(ACTIONS))[0]), None
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    x, y = _batch(8)
+    x[0, 1] += 4.0  # clip 0 looks like no other clip (the others shift channel 0 by their class)
+    soft = torch.nn.functional.one_hot(y, len(ACTIONS)).float()
+    soft[0] = 0.0
+    soft[0, [2, 5]] = 0.5  # clip 0: half "Human Handover", half "Robot Picking Object"
+    # the loss is cross-entropy against the shares
+    logits = torch.randn(8, len(ACTIONS))
+    manual = -(soft * logits.log_softmax(1)).sum(1).mean()
+    torch.testing.assert_close(ft.loss_fn(logits, soft, None), manual)
+    for _ in range(25):
+        ft.train_step(model, opt, x, soft, None)
+    model.eval()
+    with torch.no_grad():
+        prob = model(x[:1]).softmax(1)[0]
+    assert prob[2] > 0.25 and prob[5] > 0.25 and prob[2] + prob[5] > 0.7, prob
+
+
+def test_fraction_labels_need_the_shares_and_warm_up_then_anneal(tmp_path):
+    x, y = _batch(8)
+    with pytest.raises(ValueError, match="action fractions"):
+        ft.fit({**SMOKE, "ft_label": "fraction"}, x, y.numpy(), x, y.numpy(), tmp_path, progress=False)
+    lr = [ft.lr_lambda(i, 4, 20) for i in range(21)]
+    assert lr[:4] == [0.25, 0.5, 0.75, 1.0] and lr[4] == 1.0 and lr[20] == pytest.approx(0.0, abs=1e-12)
+    assert all(a >= b for a, b in zip(lr[4:], lr[5:]))  # the cosine only falls after the warm-up
+
+
 def _ddp_worker(rank, world, port, x, y, out):
     import torch.distributed as dist
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))

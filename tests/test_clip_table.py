@@ -34,6 +34,8 @@ def test_table_of_the_smoke_dataset(smoke, manifest):
         first = g.iloc[0]
         counts = lab.iloc[:32].action.value_counts()
         assert first.action == counts.index[0]  # the majority of the clip's frames
+        share = t.blocks["actions"][g.index[0]]  # the soft label: each action's share of the frames
+        np.testing.assert_allclose(share, [counts.get(a, 0) / 32 for a in ACTIONS], atol=1e-6)
         assert np.allclose(np.diff(g.start_s), 32 / 15)
         assert first.t0_clock == pytest.approx(float(row["video_start_s"]))
         # an anomalous clip holds an anomalous frame; a clip before the onset holds none

@@ -2,7 +2,8 @@
 
 Rows are clips; `blocks` holds one (clips, width) array per modality (`sensor`, `scene_graph`,
 `scene_graph_clean`; `vision` joins after feature extraction) plus `frames`, the source frame index
-at each tick. Problems are recorded in `issues` (episode, file, kind, modality, reason):
+at each tick, and `actions`, the fraction of the clip's frames labelled with each of the 7 actions
+(its soft label; `action` is the majority). Problems are recorded in `issues` (episode, file, kind, modality, reason):
   error      a broken input (unreadable file, a bag from another recording): fix it;
   exclusion  a recording or modality left out with a reason (no bag, too short a video).
 The cache key hashes the manifest, every input's size and mtime, the parameters that shape the table
@@ -26,7 +27,7 @@ from .clips import ClipSpec, VideoError, clip_windows, frame_times, resample
 from .graphs import GraphError, frame_matrices, graph_block
 from .sensors import SensorError, read_streams, sensor_block, time_range
 
-VERSION = "clip-table/1"
+VERSION = "clip-table/2"
 MANIFEST_REQUIRED = ("episode", "participant", "video", "video_start_s", "labels")
 TABLE_PARAMS = ("fps", "clip_frames", "clip_stride", "partial_clip", "anomaly_fraction", "sensor_channels",
                 "sensor_bins", "sensor_max_gap_s", "scene_graph_format")
@@ -171,7 +172,7 @@ def _episode(root: Path, row, params: dict, spec: ClipSpec, issues: list) -> tup
                 note("error", root / row[col], col, str(e))
         elif col == "scene_graph":
             note("exclusion", row["video"], col, "no scene graph in the manifest")
-    rows, blocks = [], {"frames": [], "sensor": [], "scene_graph": [], "scene_graph_clean": []}
+    rows, blocks = [], {"frames": [], "actions": [], "sensor": [], "scene_graph": [], "scene_graph_clean": []}
     for i, w in enumerate(windows):
         src = ticks[w]
         real = len(np.unique(w))  # ticks that are not padding
@@ -191,6 +192,7 @@ def _episode(root: Path, row, params: dict, spec: ClipSpec, issues: list) -> tup
              "video": str(video)}
         r["action_idx"] = ACTIONS.index(r["action"])
         blocks["frames"].append(src)
+        blocks["actions"].append(np.array([np.mean(actions == a) for a in ACTIONS], np.float32))
         if streams is not None:
             v, ok = sensor_block(streams, r["t0_clock"], r["t1_clock"], params["sensor_bins"], params["sensor_max_gap_s"])
         else:
@@ -222,7 +224,7 @@ def build(root: Path, params: dict, progress: bool = True) -> ClipTable:
     root = Path(root).resolve()
     m = read_manifest(root)
     spec = ClipSpec.from_params(params)
-    rows, parts, issues = [], {"frames": [], "sensor": [], "scene_graph": [], "scene_graph_clean": []}, []
+    rows, parts, issues = [], {"frames": [], "actions": [], "sensor": [], "scene_graph": [], "scene_graph_clean": []}, []
     for _, row in tqdm(list(m.iterrows()), desc="clip table", unit="recording", disable=not progress):
         got = _episode(root, row, params, spec, issues)
         if got is None:
@@ -232,7 +234,8 @@ def build(root: Path, params: dict, progress: bool = True) -> ClipTable:
         for k in parts:
             parts[k] += b[k]
     clips = pd.DataFrame(rows)
-    blocks = {"frames": np.stack(parts["frames"]).astype(np.int32) if rows else np.zeros((0, spec.length), np.int32)}
+    blocks = {"frames": np.stack(parts["frames"]).astype(np.int32) if rows else np.zeros((0, spec.length), np.int32),
+              "actions": np.stack(parts["actions"]) if rows else np.zeros((0, len(ACTIONS)), np.float32)}
     for k in ("sensor", "scene_graph", "scene_graph_clean"):
         width = next((len(p) for p in parts[k] if p is not None), None)
         if width is not None:

@@ -90,7 +90,7 @@ def build_backbone(cfg: dict, num_classes: int) -> tuple[SwinTransformer3d, str]
         patch_embed = ConvStem if cfg["stem"] == "conv" else None
         model = SwinTransformer3d(patch_size=list(cfg["patch_size"]), embed_dim=cfg["embed_dim"],
                                   depths=list(cfg["depths"]), num_heads=list(cfg["num_heads"]),
-                                  window_size=list(cfg["window_size"]), stochastic_depth_prob=0.1,
+                                  window_size=list(cfg["window_size"]), stochastic_depth_prob=cfg.get("ft_drop_path", 0.1),
                                   num_classes=num_classes, patch_embed=patch_embed)
         if cfg.get("weights"):
             load_state_dict(model, find_weights(arch, cfg["weights"]))
