@@ -29,12 +29,13 @@ def paper_protocol(scores, labels, videos, n_thresholds: int = 100) -> dict:
     threshold). Returns f1, threshold, and the normalised scores."""
     labels = np.asarray(labels, bool)
     norm = minmax_per_video(scores, np.asarray(videos))
-    best_f1, best_t = -1.0, 1.0
-    for t in np.linspace(0.0, 1.0, n_thresholds):
-        f1 = f1_score(labels, norm >= t, zero_division=0.0)
-        if f1 >= best_f1:
-            best_f1, best_t = f1, t
-    return {"f1": float(best_f1), "threshold": float(best_t), "normalised": norm}
+    thresholds = np.linspace(0.0, 1.0, n_thresholds)
+    pred = norm[None, :] >= thresholds[:, None]  # thresholds x clips
+    tp = (pred & labels).sum(1)
+    denom = pred.sum(1) + labels.sum()  # F1 = 2 tp / (predicted + actual positives); 0 where both are 0
+    f1 = np.where(denom > 0, 2 * tp / np.maximum(denom, 1), 0.0)
+    best = len(f1) - 1 - int(np.argmax(f1[::-1]))  # ties: the higher threshold
+    return {"f1": float(f1[best]), "threshold": float(thresholds[best]), "normalised": norm}
 
 
 def fit_threshold(normal_val_scores, method: str = "percentile", percentile: float = 95.0, k: float = 3.0) -> float:
@@ -85,13 +86,41 @@ def _auroc(y, s) -> float:
 
 def bootstrap_auroc(scores, labels, videos, n: int = 1000, seed: int = 0) -> tuple[float, float]:
     """95 % interval of the clip AUROC, resampling whole videos with replacement (a video drawn twice
-    counts twice)."""
+    counts twice). All resamples at once: a resample is a vector of per-video draw counts w, and its
+    AUROC is sum_ij w[v(i)] w[v(j)] [s_i > s_j] / (P N) over anomalous i and normal j (ties count 1/2),
+    so one (anomalous clips x videos) table of pair counts serves every resample."""
+    scores, labels, videos = np.asarray(scores, float), np.asarray(labels, bool), np.asarray(videos)
+    vid, order = pd.factorize(videos)  # video index per clip, videos in order of appearance
+    g = len(order)
+    rng = np.random.default_rng(seed)
+    draws = rng.integers(0, g, (n, g)) if n else np.zeros((0, g), int)
+    w = np.stack([np.bincount(d, minlength=g) for d in draws]).astype(float) if n else np.zeros((0, g))
+    pos, neg = np.flatnonzero(labels), np.flatnonzero(~labels)
+    if not len(pos) or not len(neg):
+        return np.nan, np.nan
+    sp, sn = scores[pos], scores[neg]
+    pair = (sp[:, None] > sn[None, :]) + 0.5 * (sp[:, None] == sn[None, :])  # anomalous x normal clips
+    by_video = np.zeros((len(pos), g))
+    np.add.at(by_video.T, vid[neg], pair.T)  # anomalous clips x videos: pair counts against each video's normal clips
+    num = (w[:, vid[pos]] * (w @ by_video.T)).sum(1)
+    n_pos = w @ np.bincount(vid[pos], minlength=g)
+    n_neg = w @ np.bincount(vid[neg], minlength=g)
+    ok = (n_pos > 0) & (n_neg > 0)
+    vals = num[ok] / (n_pos[ok] * n_neg[ok])
+    if len(vals) < max(10, n // 10):
+        return np.nan, np.nan
+    return float(np.percentile(vals, 2.5)), float(np.percentile(vals, 97.5))
+
+
+def _bootstrap_auroc_loop(scores, labels, videos, n: int = 1000, seed: int = 0) -> tuple[float, float]:
+    """The same interval one resample at a time (the definition; tests compare the two)."""
     scores, labels, videos = np.asarray(scores, float), np.asarray(labels, bool), np.asarray(videos)
     groups = [np.flatnonzero(videos == v) for v in pd.unique(videos)]
     rng = np.random.default_rng(seed)
+    draws = rng.integers(0, len(groups), (n, len(groups)))
     vals = []
-    for _ in range(n):
-        idx = np.concatenate([groups[i] for i in rng.integers(0, len(groups), len(groups))])
+    for d in draws:
+        idx = np.concatenate([groups[i] for i in d])
         a = _auroc(labels[idx], scores[idx])
         if np.isfinite(a):
             vals.append(a)

@@ -71,3 +71,21 @@ def test_bootstrap_resamples_videos_and_brackets_the_estimate():
     a = scoring._auroc(y, s)
     assert lo < a < hi and hi - lo < 0.3
     assert scoring.bootstrap_auroc(s, y, v, n=300, seed=1) == (lo, hi)  # same seed, same interval
+    # the all-resamples-at-once computation equals resampling one at a time, ties and uneven videos included
+    v2 = np.repeat(np.arange(12), rng.integers(3, 15, 12))
+    y2 = rng.random(len(v2)) < 0.3
+    s2 = np.round(y2 + rng.normal(0, 0.8, len(v2)), 1)
+    assert scoring.bootstrap_auroc(s2, y2, v2[::-1], n=200, seed=3) == \
+        pytest.approx(scoring._bootstrap_auroc_loop(s2, y2, v2[::-1], n=200, seed=3), abs=1e-12)
+
+
+def test_the_threshold_sweep_equals_sklearns_f1_at_every_threshold():
+    from sklearn.metrics import f1_score
+    rng = np.random.default_rng(4)
+    v = np.repeat(np.arange(6), 15)
+    y = rng.random(len(v)) < 0.4
+    s = np.round(y + rng.normal(0, 1.0, len(v)), 1)
+    got = scoring.paper_protocol(s, y, v, 50)
+    f1 = [f1_score(y, got["normalised"] >= t, zero_division=0.0) for t in np.linspace(0, 1, 50)]
+    best = max(i for i, f in enumerate(f1) if f == max(f1))  # ties: the higher threshold
+    assert got["f1"] == pytest.approx(max(f1)) and got["threshold"] == pytest.approx(np.linspace(0, 1, 50)[best])
