@@ -99,7 +99,7 @@ def config_id(params: dict) -> str:
     keys = BACKBONE_KEYS + ("weights", "resize", "crop", "frames_kept", "ft_lr", "ft_batch_size", "ft_weight_decay",
                             "ft_schedule", "ft_class_weights", "ft_train_stride", "ft_crop_jitter", "ft_color_jitter", "seed",
                             "train_participants", "val_participants", "clip_frames", "fps", "ft_label", "ft_warmup_epochs",
-                            "ft_drop_path")
+                            "ft_drop_path", "ft_time_reversal")
     return hashlib.sha256(json.dumps({k: params[k] for k in keys}, sort_keys=True).encode()).hexdigest()[:12]
 
 
@@ -190,6 +190,7 @@ def fit(params: dict, Xtr: torch.Tensor, ytr: np.ndarray, Xva: torch.Tensor, yva
     g = torch.Generator().manual_seed(params["seed"])
     sampler = DistributedSampler(ds, size, rank, shuffle=True, seed=params["seed"]) if size > 1 else RandomSampler(ds, generator=g)
     jitter = params["ft_crop_jitter"]
+    reversal = reversal_map(params["ft_time_reversal"])
     stop_at = min(epochs, max_epochs or epochs)
     while state["epoch"] < stop_at and state["bad"] < params["ft_patience"]:
         ep = state["epoch"] + 1
@@ -205,6 +206,8 @@ def fit(params: dict, Xtr: torch.Tensor, ytr: np.ndarray, Xva: torch.Tensor, yva
                 xb = random_crop(xb, jitter, g)
             if params["ft_color_jitter"]:
                 xb = color_jitter(xb, params["ft_color_jitter"], g)
+            if params["ft_time_reversal"]:
+                xb, yb = time_reversal(xb, yb, reversal, g)
             losses.append(train_step(net, opt, xb, yb, weights))
             if params["ft_schedule"] == "cosine":
                 sched.step()
@@ -252,6 +255,31 @@ def color_jitter(x: torch.Tensor, amount: float, g: torch.Generator) -> torch.Te
     gain = 1 + (torch.rand(b, c, 1, 1, 1, generator=g) * 2 - 1) * amount
     off = (torch.rand(b, c, 1, 1, 1, generator=g) * 2 - 1) * amount
     return x.float() * gain + off
+
+
+def reversal_map(pairs: list) -> torch.Tensor:
+    """Class index -> the class a clip of it shows when played backwards (itself unless paired)."""
+    m = torch.arange(len(ACTIONS))
+    for a, b in pairs:
+        m[ACTIONS.index(a)], m[ACTIONS.index(b)] = ACTIONS.index(b), ACTIONS.index(a)
+    return m
+
+
+def time_reversal(x: torch.Tensor, y: torch.Tensor, mapping: torch.Tensor, g: torch.Generator):
+    """Each clip (B C T H W) played backwards with probability 1/2, its label mapped to the action it
+    then shows (placing played backwards is picking up): the pair differs only in the order of frames,
+    so the network has to use the order. `y`: class indices or (B, classes) shares."""
+    flip = torch.rand(len(x), generator=g) < 0.5
+    if not flip.any():
+        return x, y
+    x, y = x.clone(), y.clone()
+    x[flip] = x[flip].flip(2)
+    if y.dim() == 1:
+        y[flip] = mapping[y[flip]]
+    else:
+        inv = torch.argsort(mapping)  # shares: column c of the new target is column mapping^-1(c) of the old
+        y[flip] = y[flip][:, inv]
+    return x, y
 
 
 def center(x: torch.Tensor, jitter: int) -> torch.Tensor:

@@ -105,6 +105,12 @@ def validate(params: dict, path: Path | str = "<params>") -> None:
     need(params["ft_label"] in ("majority", "fraction"), f"ft_label must be majority or fraction, got {params['ft_label']!r}")
     need(0 <= params["ft_warmup_epochs"] < max(params["ft_epochs"], 1), "ft_warmup_epochs must lie in [0, ft_epochs)")
     need(0.0 <= params["ft_drop_path"] < 1.0, "ft_drop_path must lie in [0, 1)")
+    pairs = params["ft_time_reversal"]
+    need(all(isinstance(q, list) and len(q) == 2 for q in pairs), "ft_time_reversal is a list of [action, action] pairs")
+    from .vocab import ACTIONS
+    named = [a for q in pairs for a in q]
+    need(all(a in ACTIONS for a in named), f"ft_time_reversal names an unknown action (known: {', '.join(ACTIONS)})")
+    need(len(set(named)) == len(named), "ft_time_reversal names an action twice")
     modes = ("auto", "fp32", "bf16", "sdpa", "bf16+sdpa", "compile", "bf16+compile")
     need(params["extract_mode"] in modes, f"extract_mode must be one of {', '.join(modes)}, got {params['extract_mode']!r}")
     need(params["backbone"] in ("swin3d_t", "swin3d_s", "swin3d_b", "custom"),

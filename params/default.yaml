@@ -1,13 +1,17 @@
 # The embedded default: the simulated dataset on a 2-core CPU. Differences from the paper (base.yaml):
 # - backbone: a CPU-sized SwinTransformer3d of the same class (embed 32, depths 1-1-2-1, 1.5 M params,
 #   256-d features instead of 768) with a conv stem, trained from scratch (no Kinetics weights here),
-#   16 of each clip's 32 frames at 112x112 (short side 128): the paper's swin3d_t at 32x224x224 costs
-#   ~4 s per clip on this CPU, which would not fit the sweep's 25 minutes;
+#   16 of each clip's 32 frames at 112x112 (short side 128), patches of 4 frames x 4 x 4 pixels (the
+#   paper's 2 x 4 x 4 costs 2.7x more per clip here for the same validation macro-F1 per epoch, so 4
+#   frames buy ~3x the epochs): the paper's swin3d_t at 32x224x224 costs ~4 s per clip on this CPU,
+#   which would not fit the sweep's 25 minutes;
 # - fine-tuning: lr 3e-4 with a cosine schedule (the paper's 1e-5 suits pretrained weights, not a
-#   network starting from random), 14 epochs, overlapping training clips (stride 16) for more data
-#   (an epoch of ~440 clips takes ~55 s here), crop (4 px) and colour (0.2) jitter: people's clothes
-#   and the lighting differ between participants, the actions do not (val macro-F1 0.69 with them
-#   against 0.67 without);
+#   network starting from random), 55 epochs (patience 20: validation on one participant jumps by
+#   +-0.05 between epochs, and the best epochs come late, when the cosine has annealed), overlapping training clips (stride 16) for
+#   more data (an epoch of ~440 clips takes ~17 s here), crop (4 px) and colour (0.2) jitter: people's
+#   clothes and the lighting differ between participants, the actions do not. Measured on validation
+#   (P6) only, 8-45 epochs: 6e-4 with warm-up and no stochastic depth, batch 4, soft (fraction) labels,
+#   embed 64, and time reversal all gave the same or worse validation macro-F1;
 # - split: the default dataset puts its joint faults in P1-P2 and its person-disappears runs in P5-P6,
 #   so train P1, P3 / validate P6 / test P2, P4, P5 is the split that holds out every failure kind
 #   (chosen from the manifest's labels, before any score was seen);
@@ -29,10 +33,11 @@ embed_dim: 32
 depths: [1, 1, 2, 1]
 num_heads: [1, 2, 4, 8]
 stem: conv
-ft_epochs: 14
+patch_size: [4, 4, 4]
+ft_epochs: 55
 ft_lr: 0.0003
 ft_schedule: cosine
-ft_patience: 5
+ft_patience: 20
 ft_train_stride: 16
 ft_crop_jitter: 4
 ft_color_jitter: 0.2

@@ -170,3 +170,29 @@ def test_checkpoints_carry_their_meta_and_training_resumes(tmp_path, capsys):
         ft.load_checkpoint(tmp_path / "bad.pt")
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         ft.load_checkpoint(tmp_path / "none.pt")
+
+
+def test_time_reversal_plays_clips_backwards_and_swaps_the_paired_actions():
+    pairs = [["Place", "Robot Picking Object"], ["Human Handover", "Robot Handover"]]
+    m = ft.reversal_map(pairs)
+    idx = ACTIONS.index
+    assert m[idx("Place")] == idx("Robot Picking Object") and m[idx("Robot Handover")] == idx("Human Handover")
+    assert m[idx("Idle")] == idx("Idle") and m[idx("Move with Cup")] == idx("Move with Cup")
+    x = torch.arange(3.0).view(1, 1, 3, 1, 1).repeat(64, 2, 1, 4, 4)  # frames 0, 1, 2
+    y = torch.arange(64) % len(ACTIONS)
+    soft = torch.nn.functional.one_hot(y, len(ACTIONS)).float() * 0.75
+    soft[:, idx("Idle")] += 0.25
+    g = torch.Generator().manual_seed(0)
+    xr, yr = ft.time_reversal(x, y, m, g)
+    g = torch.Generator().manual_seed(0)
+    xs, ys = ft.time_reversal(x, soft, m, g)
+    flipped = xr[:, 0, 0, 0, 0] == 2.0
+    assert 10 < flipped.sum() < 54  # about half
+    assert torch.equal(xr[flipped, :, :, 0, 0], x[flipped, :, :, 0, 0].flip(2)) and torch.equal(xr[~flipped], x[~flipped])
+    assert torch.equal(yr[flipped], m[y[flipped]]) and torch.equal(yr[~flipped], y[~flipped])
+    assert torch.equal(xs, xr) and torch.equal(ys.argmax(1), yr)  # shares move with their action
+    assert torch.allclose(ys[:, idx("Idle")][yr != idx("Idle")], torch.tensor(0.25))
+    with pytest.raises(P.ParamsError, match="unknown action"):
+        P.with_overrides(SMOKE, {"ft_time_reversal": [["Place", "Juggling"]]})
+    with pytest.raises(P.ParamsError, match="twice"):
+        P.with_overrides(SMOKE, {"ft_time_reversal": [["Place", "Idle"], ["Idle", "Robot Handover"]]})
