@@ -8,7 +8,7 @@
 # - fine-tuning: lr 3e-4 with a cosine schedule (the paper's 1e-5 suits pretrained weights, not a
 #   network starting from random), 55 epochs (patience 20: validation on one participant jumps by
 #   +-0.05 between epochs, and the best epochs come late, when the cosine has annealed), overlapping training clips (stride 16) for
-#   more data (an epoch of ~440 clips takes ~17 s here), crop (4 px) and colour (0.2) jitter: people's
+#   more data (an epoch of ~440 clips takes ~18 s here), crop (4 px) and colour (0.2) jitter: people's
 #   clothes and the lighting differ between participants, the actions do not. Measured on validation
 #   (P6) only, 8-45 epochs: 6e-4 with warm-up and no stochastic depth, batch 4, soft (fraction) labels,
 #   embed 64, and time reversal all gave the same or worse validation macro-F1;
