@@ -90,14 +90,14 @@ def bootstrap_auroc(scores, labels, videos, n: int = 1000, seed: int = 0) -> tup
     AUROC is sum_ij w[v(i)] w[v(j)] [s_i > s_j] / (P N) over anomalous i and normal j (ties count 1/2),
     so one (anomalous clips x videos) table of pair counts serves every resample."""
     scores, labels, videos = np.asarray(scores, float), np.asarray(labels, bool), np.asarray(videos)
-    vid, order = pd.factorize(videos)  # video index per clip, videos in order of appearance
-    g = len(order)
-    rng = np.random.default_rng(seed)
-    draws = rng.integers(0, g, (n, g)) if n else np.zeros((0, g), int)
-    w = np.stack([np.bincount(d, minlength=g) for d in draws]).astype(float) if n else np.zeros((0, g))
     pos, neg = np.flatnonzero(labels), np.flatnonzero(~labels)
     if not len(pos) or not len(neg):
         return np.nan, np.nan
+    vid, order = pd.factorize(videos)  # video index per clip, videos in order of appearance
+    g = len(order)
+    draws = np.random.default_rng(seed).integers(0, g, (n, g))
+    w = np.zeros((n, g))
+    np.add.at(w, (np.arange(n)[:, None], draws), 1.0)  # per resample, how often each video was drawn
     sp, sn = scores[pos], scores[neg]
     pair = (sp[:, None] > sn[None, :]) + 0.5 * (sp[:, None] == sn[None, :])  # anomalous x normal clips
     by_video = np.zeros((len(pos), g))
@@ -107,23 +107,6 @@ def bootstrap_auroc(scores, labels, videos, n: int = 1000, seed: int = 0) -> tup
     n_neg = w @ np.bincount(vid[neg], minlength=g)
     ok = (n_pos > 0) & (n_neg > 0)
     vals = num[ok] / (n_pos[ok] * n_neg[ok])
-    if len(vals) < max(10, n // 10):
-        return np.nan, np.nan
-    return float(np.percentile(vals, 2.5)), float(np.percentile(vals, 97.5))
-
-
-def _bootstrap_auroc_loop(scores, labels, videos, n: int = 1000, seed: int = 0) -> tuple[float, float]:
-    """The same interval one resample at a time (the definition; tests compare the two)."""
-    scores, labels, videos = np.asarray(scores, float), np.asarray(labels, bool), np.asarray(videos)
-    groups = [np.flatnonzero(videos == v) for v in pd.unique(videos)]
-    rng = np.random.default_rng(seed)
-    draws = rng.integers(0, len(groups), (n, len(groups)))
-    vals = []
-    for d in draws:
-        idx = np.concatenate([groups[i] for i in d])
-        a = _auroc(labels[idx], scores[idx])
-        if np.isfinite(a):
-            vals.append(a)
     if len(vals) < max(10, n // 10):
         return np.nan, np.nan
     return float(np.percentile(vals, 2.5)), float(np.percentile(vals, 97.5))

@@ -6,6 +6,23 @@ import pytest
 from madri_core import scoring
 
 
+def bootstrap_auroc_loop(scores, labels, videos, n: int = 1000, seed: int = 0) -> tuple[float, float]:
+    """The interval by its definition, one resample at a time."""
+    scores, labels, videos = np.asarray(scores, float), np.asarray(labels, bool), np.asarray(videos)
+    groups = [np.flatnonzero(videos == v) for v in pd.unique(videos)]
+    rng = np.random.default_rng(seed)
+    draws = rng.integers(0, len(groups), (n, len(groups)))
+    vals = []
+    for d in draws:
+        idx = np.concatenate([groups[i] for i in d])
+        a = scoring._auroc(labels[idx], scores[idx])
+        if np.isfinite(a):
+            vals.append(a)
+    if len(vals) < max(10, n // 10):
+        return np.nan, np.nan
+    return float(np.percentile(vals, 2.5)), float(np.percentile(vals, 97.5))
+
+
 def test_minmax_is_per_video():
     s = np.array([1.0, 3.0, 5.0, 10.0, 20.0, 7.0, 7.0])
     v = np.array(["a", "a", "a", "b", "b", "c", "c"])
@@ -76,7 +93,7 @@ def test_bootstrap_resamples_videos_and_brackets_the_estimate():
     y2 = rng.random(len(v2)) < 0.3
     s2 = np.round(y2 + rng.normal(0, 0.8, len(v2)), 1)
     assert scoring.bootstrap_auroc(s2, y2, v2[::-1], n=200, seed=3) == \
-        pytest.approx(scoring._bootstrap_auroc_loop(s2, y2, v2[::-1], n=200, seed=3), abs=1e-12)
+        pytest.approx(bootstrap_auroc_loop(s2, y2, v2[::-1], n=200, seed=3), abs=1e-12)
 
 
 def test_the_threshold_sweep_equals_sklearns_f1_at_every_threshold():
