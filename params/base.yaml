@@ -37,7 +37,7 @@ depths: [2, 2, 6, 2]          # custom only
 num_heads: [3, 6, 12, 24]     # custom only
 window_size: [8, 7, 7]        # custom only
 patch_size: [2, 4, 4]         # custom only
-stem: patch                   # patch (torchvision's) | conv (two strided 3x3x3 convs before the patch merge; custom only)
+stem: patch                   # patch (torchvision's) | conv (two strided 3x3x3 convs before the patch merge) | motion (conv, also fed each frame's difference from the previous one); conv and motion: custom only
 
 # --- fine-tuning (the authors': AdamW 1e-5, wd 0.1, ReduceLROnPlateau, batch 8, 50 epochs) ---
 ft_epochs: 50

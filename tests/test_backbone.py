@@ -196,3 +196,29 @@ def test_time_reversal_plays_clips_backwards_and_swaps_the_paired_actions():
         P.with_overrides(SMOKE, {"ft_time_reversal": [["Place", "Juggling"]]})
     with pytest.raises(P.ParamsError, match="twice"):
         P.with_overrides(SMOKE, {"ft_time_reversal": [["Place", "Idle"], ["Idle", "Robot Handover"]]})
+
+
+def test_the_motion_stem_sees_what_moved_and_which_way():
+    cfg = P.with_overrides(SMOKE, {"stem": "motion"})
+    torch.manual_seed(0)
+    model, _ = build_backbone(cfg, len(ACTIONS))
+    stem = model.patch_embed
+    first = stem.body[0]
+    assert first.in_channels == 6  # RGB and the frame-to-frame difference, from a 3-channel input
+    with torch.no_grad():
+        first.weight[:, :3] = 0  # only the difference channels are left
+    model.eval()
+    t, h = cfg["frames_kept"], cfg["crop"]
+    static = torch.rand(1, 3, 1, h, h).repeat(1, 1, t, 1, 1)
+    ramp = torch.linspace(0, 1, t).view(1, 1, t, 1, 1)
+    with torch.no_grad():
+        # a still scene of any content gives what an empty one gives: the static part is cancelled
+        assert torch.allclose(stem(static), stem(torch.zeros_like(static)), atol=1e-5)
+        # a brightening and a darkening scene (the same frames, reversed) are told apart
+        up, down = stem(static + ramp), stem(static + ramp.flip(2))
+        assert not torch.allclose(up, down, atol=1e-3)
+        assert model(static + ramp).shape == (1, len(ACTIONS))
+    with pytest.raises(P.ParamsError, match="custom backbone only"):
+        P.with_overrides(P.load("base.yaml"), {"stem": "motion"})
+    with pytest.raises(P.ParamsError, match="stem must be"):
+        P.with_overrides(SMOKE, {"stem": "convolution"})

@@ -4,6 +4,7 @@ Pure module file: building, weight loading and the feature view. Nothing is ever
 weights come from a file the user gives, or from torchvision's cache under $TORCH_HOME."""
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -22,10 +23,16 @@ class WeightsError(ValueError):
 class ConvStem(nn.Module):
     """Patch embedding through two 3x3x3 convolutions (stride 1x2x2 each), then a strided projection to
     the patch grid. Same contract as torchvision's PatchEmbed3d: B C T H W -> B T' H' W' C. A small Swin
-    trained from scratch learns with it where a single patchify layer does not (measured). GroupNorm, not BatchNorm: per-sample statistics keep DDP shards equal to one big batch."""
+    trained from scratch learns with it where a single patchify layer does not (measured). GroupNorm, not BatchNorm: per-sample statistics keep DDP shards equal to one big batch.
 
-    def __init__(self, patch_size, in_channels: int = 3, embed_dim: int = 96, norm_layer=None):
+    `motion`: the convolutions also see each frame's difference from the one before (zero for the
+    first), signed: what moved, and which way, with the static scene (clothes, furniture) cancelled.
+    The input stays B 3 T H W; the difference is computed inside, so extraction needs nothing else."""
+
+    def __init__(self, patch_size, in_channels: int = 3, embed_dim: int = 96, norm_layer=None, motion: bool = False):
         super().__init__()
+        self.motion = motion
+        in_channels = 2 * in_channels if motion else in_channels
         pt, ph, pw = patch_size
         if ph % 4 or pw % 4:
             raise ValueError(f"the conv stem needs spatial patch sizes divisible by 4, got {patch_size}")
@@ -37,8 +44,13 @@ class ConvStem(nn.Module):
         self.norm = norm_layer(embed_dim) if norm_layer is not None else nn.Identity()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.motion:
+            x = torch.cat([x, torch.cat([torch.zeros_like(x[:, :, :1]), x.diff(dim=2)], 2)], 1)
         x = self.body(x)  # B C T' H' W'
         return self.norm(x.permute(0, 2, 3, 4, 1))  # B T' H' W' C
+
+
+STEMS = {"patch": None, "conv": ConvStem, "motion": partial(ConvStem, motion=True)}  # None: torchvision's PatchEmbed3d
 
 
 def weights_filename(arch: str) -> str:
@@ -87,7 +99,7 @@ def build_backbone(cfg: dict, num_classes: int) -> tuple[SwinTransformer3d, str]
     """(model with a `num_classes` head, where its weights came from)."""
     arch = cfg["backbone"]
     if arch == "custom":
-        patch_embed = ConvStem if cfg["stem"] == "conv" else None
+        patch_embed = STEMS[cfg["stem"]]
         model = SwinTransformer3d(patch_size=list(cfg["patch_size"]), embed_dim=cfg["embed_dim"],
                                   depths=list(cfg["depths"]), num_heads=list(cfg["num_heads"]),
                                   window_size=list(cfg["window_size"]), stochastic_depth_prob=cfg.get("ft_drop_path", 0.1),
