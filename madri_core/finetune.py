@@ -25,7 +25,7 @@ from .ingest.table import ClipTable
 from .models.swin import build_backbone
 from .vocab import ACTIONS
 
-BACKBONE_KEYS = ("backbone", "embed_dim", "depths", "num_heads", "window_size", "patch_size", "stem")
+BACKBONE_KEYS = ("backbone", "embed_dim", "depths", "num_heads", "window_size", "patch_size", "stem", "time_bins")
 
 
 def clip_tensors(table: ClipTable, pre: Preprocess, progress: bool = True, desc: str = "decode clips") -> torch.Tensor:
@@ -124,7 +124,7 @@ def load_checkpoint(path: Path) -> dict:
 
 
 def model_from_checkpoint(ck: dict) -> nn.Module:
-    cfg = dict(ck["meta"]["config"], weights="")
+    cfg = {"time_bins": 1, **ck["meta"]["config"], "weights": ""}  # checkpoints from before time_bins pooled globally
     model, _ = build_backbone(cfg, len(ck["meta"]["classes"]))
     model.load_state_dict(ck["model"])
     return model.eval()

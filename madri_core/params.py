@@ -115,6 +115,7 @@ def validate(params: dict, path: Path | str = "<params>") -> None:
     need(params["extract_mode"] in modes, f"extract_mode must be one of {', '.join(modes)}, got {params['extract_mode']!r}")
     need(params["backbone"] in ("swin3d_t", "swin3d_s", "swin3d_b", "custom"),
          f"backbone must be swin3d_t, swin3d_s, swin3d_b or custom, got {params['backbone']!r}")
+    need(isinstance(params["time_bins"], int) and params["time_bins"] >= 1, "time_bins must be an integer >= 1")
     need(params["stem"] in ("patch", "conv", "motion"), f"stem must be patch, conv or motion, got {params['stem']!r}")
     need(params["stem"] == "patch" or params["backbone"] == "custom",
          f"stem {params['stem']!r} is for the custom backbone only (swin3d_t/s/b keep torchvision's patch embedding, "

@@ -9,7 +9,7 @@ import torch.multiprocessing as mp
 
 from madri_core import finetune as ft
 from madri_core import params as P
-from madri_core.models.swin import WeightsError, build_backbone, find_weights, weights_filename
+from madri_core.models.swin import WeightsError, build_backbone, features, find_weights, weights_filename
 from madri_core.vocab import ACTIONS
 
 SMOKE = P.load("smoke.yaml")
@@ -222,3 +222,34 @@ def test_the_motion_stem_sees_what_moved_and_which_way():
         P.with_overrides(P.load("base.yaml"), {"stem": "motion"})
     with pytest.raises(P.ParamsError, match="stem must be"):
         P.with_overrides(SMOKE, {"stem": "convolution"})
+
+
+def test_time_bins_keep_the_order_of_events_in_the_features_and_the_checkpoint(tmp_path):
+    cfg = P.with_overrides(SMOKE, {"time_bins": 2})
+    torch.manual_seed(0)
+    model, _ = build_backbone(cfg, len(ACTIONS))
+    model.eval()
+    flat, _ = build_backbone(SMOKE, len(ACTIONS))
+    x = _batch(3)[0].float()
+    with torch.no_grad():
+        f = features(model, x)
+        assert f.shape == (3, 2 * flat.num_features) and model.num_features == 2 * flat.num_features
+        torch.testing.assert_close(model.head(f), model(x))  # extraction gives what the head was trained on
+        # the two bins are the first and the second half of the clip's last-stage tokens, in that order
+        tok = model.norm(model.features(model.patch_embed(x))).mean(dim=(2, 3))  # B T C
+        half = tok.shape[1] // 2
+        torch.testing.assert_close(f.view(3, -1, 2)[..., 0], tok[:, :half].mean(1))
+        torch.testing.assert_close(f.view(3, -1, 2)[..., 1], tok[:, half:].mean(1))
+    p = {**cfg, "ft_epochs": 1}
+    x8, y8 = _batch(8)
+    ft.fit(p, x8, y8.numpy(), x8[:4], y8[:4].numpy(), tmp_path / "ck", progress=False)
+    best = ft.load_checkpoint(tmp_path / "ck" / "best.pt")
+    assert best["meta"]["config"]["time_bins"] == 2 and best["meta"]["feature_dim"] == 2 * flat.num_features
+    again = ft.model_from_checkpoint(best)
+    old = dict(best, meta={**best["meta"], "config": {k: v for k, v in best["meta"]["config"].items() if k != "time_bins"}})
+    with pytest.raises(RuntimeError, match="size mismatch"):  # a checkpoint without the key pooled globally
+        ft.model_from_checkpoint(old)
+    with torch.no_grad():
+        assert features(again, x8[:2].float()).shape[1] == 2 * flat.num_features
+    with pytest.raises(P.ParamsError, match="time_bins"):
+        P.with_overrides(SMOKE, {"time_bins": 0})

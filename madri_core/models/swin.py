@@ -106,8 +106,8 @@ def build_backbone(cfg: dict, num_classes: int) -> tuple[SwinTransformer3d, str]
                                   num_classes=num_classes, patch_embed=patch_embed)
         if cfg.get("weights"):
             load_state_dict(model, find_weights(arch, cfg["weights"]))
-            return model, f"file {cfg['weights']}"
-        return model, "random initialisation (custom configuration, no weights)"
+            return with_time_bins(model, cfg.get("time_bins", 1)), f"file {cfg['weights']}"
+        return with_time_bins(model, cfg.get("time_bins", 1)), "random initialisation (custom configuration, no weights)"
     builder = BUILDERS[arch][0]
     path = find_weights(arch, cfg.get("weights", ""))
     model = builder(weights=None, num_classes=400)
@@ -117,7 +117,21 @@ def build_backbone(cfg: dict, num_classes: int) -> tuple[SwinTransformer3d, str]
         load_state_dict(model, path)
         source = f"Kinetics-400 weights from {path}"
     model.head = nn.Linear(model.head.in_features, num_classes)
-    return model, source
+    return with_time_bins(model, cfg.get("time_bins", 1)), source
+
+
+def with_time_bins(model: SwinTransformer3d, bins: int) -> SwinTransformer3d:
+    """Pool the last stage over space and over `bins` consecutive stretches of time instead of over
+    everything: the head (and the feature vector, `bins` x num_features long) sees what happened in the
+    first part of the clip apart from what happened later. One bin is torchvision's global pooling.
+    Placing a cup and picking it up show the same arm, cup and box in opposite orders: a global average
+    cannot tell them apart unless the blocks have encoded the order into every token."""
+    if bins == 1:
+        return model
+    model.avgpool = nn.AdaptiveAvgPool3d((bins, 1, 1))
+    model.head = nn.Linear(model.head.in_features * bins, model.head.out_features)
+    model.num_features = model.num_features * bins
+    return model
 
 
 def feature_dim(model: SwinTransformer3d) -> int:
