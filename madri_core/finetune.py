@@ -25,7 +25,8 @@ from .ingest.table import ClipTable
 from .models.swin import build_backbone
 from .vocab import ACTIONS
 
-BACKBONE_KEYS = ("backbone", "embed_dim", "depths", "num_heads", "window_size", "patch_size", "stem", "time_bins")
+BACKBONE_KEYS = ("backbone", "embed_dim", "depths", "num_heads", "window_size", "patch_size", "stem", "time_bins", "pos_embed",
+                 "frames_kept", "crop")  # the input size: a position embedding is built for it
 
 
 def clip_tensors(table: ClipTable, pre: Preprocess, progress: bool = True, desc: str = "decode clips") -> torch.Tensor:
@@ -124,7 +125,7 @@ def load_checkpoint(path: Path) -> dict:
 
 
 def model_from_checkpoint(ck: dict) -> nn.Module:
-    cfg = {"time_bins": 1, **ck["meta"]["config"], "weights": ""}  # checkpoints from before time_bins pooled globally
+    cfg = {"time_bins": 1, "pos_embed": False, **ck["meta"]["config"], "weights": ""}  # older checkpoints: neither
     model, _ = build_backbone(cfg, len(ck["meta"]["classes"]))
     model.load_state_dict(ck["model"])
     return model.eval()

@@ -120,6 +120,7 @@ def validate(params: dict, path: Path | str = "<params>") -> None:
     need(params["stem"] == "patch" or params["backbone"] == "custom",
          f"stem {params['stem']!r} is for the custom backbone only (swin3d_t/s/b keep torchvision's patch embedding, "
          "which their Kinetics weights fit)")
+    need(not params["pos_embed"] or params["stem"] in ("conv", "motion"), "pos_embed needs stem conv or motion")
     from .modalities import MODEL_NAMES
     for m in params["models"]:
         need(m in MODEL_NAMES, f"unknown model {m!r} in models (known: {', '.join(MODEL_NAMES)})")

@@ -253,3 +253,25 @@ def test_time_bins_keep_the_order_of_events_in_the_features_and_the_checkpoint(t
         assert features(again, x8[:2].float()).shape[1] == 2 * flat.num_features
     with pytest.raises(P.ParamsError, match="time_bins"):
         P.with_overrides(SMOKE, {"time_bins": 0})
+
+
+def test_the_position_embedding_tells_tokens_where_and_when_they_are(tmp_path):
+    cfg = P.with_overrides(SMOKE, {"stem": "conv", "pos_embed": True})
+    torch.manual_seed(0)
+    model, _ = build_backbone(cfg, len(ACTIONS))
+    plain, _ = build_backbone({**cfg, "pos_embed": False}, len(ACTIONS))
+    t, h = cfg["frames_kept"], cfg["crop"]
+    empty = torch.zeros(1, 3, t, h, h)
+    with torch.no_grad():
+        tok, flat = model.patch_embed(empty), plain.patch_embed(empty)  # B T' H' W' C
+    assert torch.allclose(flat, flat[:, :1, :1, :1].expand_as(flat))  # without it an empty scene is the same everywhere
+    assert not torch.allclose(tok[:, 0], tok[:, -1]) and not torch.allclose(tok[:, :, 1, 1], tok[:, :, -2, -2])
+    with pytest.raises(ValueError, match=r"position embedding is for clips of \(8, 56, 56\)"):
+        model(torch.zeros(1, 3, t, h + 8, h + 8))
+    x8, y8 = _batch(8)
+    ft.fit({**cfg, "ft_epochs": 1, "ft_crop_jitter": 0}, x8, y8.numpy(), x8[:4], y8[:4].numpy(), tmp_path / "ck", progress=False)
+    best = ft.load_checkpoint(tmp_path / "ck" / "best.pt")
+    again = ft.model_from_checkpoint(best)
+    assert torch.equal(again.patch_embed.pos_embed, best["model"]["patch_embed.pos_embed"])
+    with pytest.raises(P.ParamsError, match="pos_embed needs stem conv or motion"):
+        P.with_overrides(SMOKE, {"stem": "patch", "pos_embed": True})

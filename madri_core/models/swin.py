@@ -27,9 +27,15 @@ class ConvStem(nn.Module):
 
     `motion`: the convolutions also see each frame's difference from the one before (zero for the
     first), signed: what moved, and which way, with the static scene (clothes, furniture) cancelled.
-    The input stays B 3 T H W; the difference is computed inside, so extraction needs nothing else."""
+    The input stays B 3 T H W; the difference is computed inside, so extraction needs nothing else.
 
-    def __init__(self, patch_size, in_channels: int = 3, embed_dim: int = 96, norm_layer=None, motion: bool = False):
+    `input_size` (T, H, W): adds a learned absolute position embedding over the patch grid of that input
+    (Swin has only relative position biases). With a fixed camera, where a token sits (over the box, at
+    the handover point) and when (early or late in the clip) is information: the cup in the gripper
+    above the box early in a clip is a placing, late in it a picking up."""
+
+    def __init__(self, patch_size, in_channels: int = 3, embed_dim: int = 96, norm_layer=None, motion: bool = False,
+                 input_size: tuple[int, int, int] | None = None):
         super().__init__()
         self.motion = motion
         in_channels = 2 * in_channels if motion else in_channels
@@ -42,12 +48,21 @@ class ConvStem(nn.Module):
             nn.Conv3d(mid, mid, 3, stride=(1, 2, 2), padding=1, bias=False), nn.GroupNorm(4, mid), nn.GELU(),
             nn.Conv3d(mid, embed_dim, (pt, ph // 4, pw // 4), stride=(pt, ph // 4, pw // 4)))
         self.norm = norm_layer(embed_dim) if norm_layer is not None else nn.Identity()
+        self.input_size = tuple(input_size) if input_size else None
+        if self.input_size:
+            with torch.no_grad():
+                grid = self.body(torch.zeros(1, in_channels, *self.input_size)).shape[2:]
+            self.pos_embed = nn.Parameter(torch.zeros(1, *grid, embed_dim))
+            nn.init.trunc_normal_(self.pos_embed, std=0.02)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.input_size and tuple(x.shape[2:]) != self.input_size:
+            raise ValueError(f"this backbone's position embedding is for clips of {self.input_size} (frames, height, "
+                             f"width); got {tuple(x.shape[2:])}: preprocess with the checkpoint's frames_kept and crop")
         if self.motion:
             x = torch.cat([x, torch.cat([torch.zeros_like(x[:, :, :1]), x.diff(dim=2)], 2)], 1)
-        x = self.body(x)  # B C T' H' W'
-        return self.norm(x.permute(0, 2, 3, 4, 1))  # B T' H' W' C
+        x = self.norm(self.body(x).permute(0, 2, 3, 4, 1))  # B T' H' W' C
+        return x + self.pos_embed if self.input_size else x
 
 
 STEMS = {"patch": None, "conv": ConvStem, "motion": partial(ConvStem, motion=True)}  # None: torchvision's PatchEmbed3d
@@ -100,6 +115,8 @@ def build_backbone(cfg: dict, num_classes: int) -> tuple[SwinTransformer3d, str]
     arch = cfg["backbone"]
     if arch == "custom":
         patch_embed = STEMS[cfg["stem"]]
+        if cfg.get("pos_embed"):
+            patch_embed = partial(patch_embed, input_size=(cfg["frames_kept"], cfg["crop"], cfg["crop"]))
         model = SwinTransformer3d(patch_size=list(cfg["patch_size"]), embed_dim=cfg["embed_dim"],
                                   depths=list(cfg["depths"]), num_heads=list(cfg["num_heads"]),
                                   window_size=list(cfg["window_size"]), stochastic_depth_prob=cfg.get("ft_drop_path", 0.1),
