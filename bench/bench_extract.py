@@ -1,6 +1,7 @@
 """Seconds per clip for feature extraction (the backbone's forward pass, head removed) at the paper's
 configuration (swin3d_t, 32x224x224) and at the CPU default, per inference mode and batch size.
-`python bench/bench_extract.py [--compile] [--batch 1 4]`; writes results/bench/extract.csv."""
+`python bench/bench_extract.py [--configs default.yaml] [--compile] [--batch 1 4]`; writes
+results/bench/extract.csv (the rows of configs not measured this time are kept)."""
 from __future__ import annotations
 
 import argparse
@@ -47,7 +48,7 @@ def main(argv=None):
                              "s_per_clip": s, "x_real_time": CLIP_S / s, "floor_s": floor, "x_floor": s / floor,
                              "first_call_s": first, "min_cosine": cos, **machine()})
                 print(rows[-1], flush=True)
-    write_table("extract", rows)
+    write_table("extract", rows, keep_others_by="config")
 
 
 def _macs(model, p) -> float:

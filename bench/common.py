@@ -17,9 +17,16 @@ def machine() -> dict:
     return {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(), "threads": torch.get_num_threads()}
 
 
-def write_table(name: str, rows: list[dict]) -> Path:
+def write_table(name: str, rows: list[dict], keep_others_by: str | None = None) -> Path:
+    """Write rows to results/bench/<name>.csv and print them. `keep_others_by`: a column; rows already
+    in the file whose value there matches none of the new rows' are kept (a run over some configs
+    updates those and leaves the others' measurements)."""
     out = paths.bench_dir() / f"{name}.csv"
     out.parent.mkdir(parents=True, exist_ok=True)
+    if keep_others_by and out.exists():
+        new = {str(r[keep_others_by]) for r in rows}
+        with open(out, newline="") as f:
+            rows = [r for r in csv.DictReader(f) if r.get(keep_others_by) not in new] + rows
     cols = list(dict.fromkeys(k for r in rows for k in r))
     with open(out, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols)

@@ -128,10 +128,14 @@ def file_sha(path: Path) -> str:
     return h.hexdigest()
 
 
+FEATURES_VERSION = "global-mean/2"  # what `models.swin.features` computes; a change invalidates cached features
+
+
 def cache_path(ckpt: Path, pre: Preprocess, table: ClipTable) -> Path:
-    """Features are reused while the checkpoint's bytes, the preprocessing and the clip table are unchanged."""
-    key = hashlib.sha256(json.dumps({"ckpt": file_sha(ckpt), "pre": pre.describe(), "table": table.key},
-                                    sort_keys=True).encode()).hexdigest()[:16]
+    """Features are reused while the checkpoint's bytes, the preprocessing, the clip table and the
+    definition of the feature vector are unchanged."""
+    key = hashlib.sha256(json.dumps({"ckpt": file_sha(ckpt), "pre": pre.describe(), "table": table.key,
+                                     "features": FEATURES_VERSION}, sort_keys=True).encode()).hexdigest()[:16]
     return paths.cache_dir("features") / f"{key}.npz"
 
 

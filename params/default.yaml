@@ -33,10 +33,13 @@ embed_dim: 32
 depths: [1, 1, 2, 1]
 num_heads: [1, 2, 4, 8]
 stem: conv
+pos_embed: true
+time_bins: 4
 patch_size: [4, 4, 4]
 ft_epochs: 55
 ft_lr: 0.0003
 ft_schedule: cosine
+ft_warmup_epochs: 2
 ft_patience: 20
 ft_train_stride: 16
 ft_crop_jitter: 4

@@ -8,10 +8,12 @@ test_participants: [P3]
 resize: 64
 crop: 56
 frames_kept: 8
+time_bins: 2                  # 8 frames in 4-frame patches: 2 temporal tokens
 embed_dim: 16
 depths: [1, 1]
 num_heads: [1, 2]
 ft_epochs: 2
+ft_warmup_epochs: 1
 ft_train_stride: 32
 extract_mode: fp32
 ae_epochs: 5

@@ -62,10 +62,11 @@ def _no_stochastic_depth(model):
     return model
 
 
-def _batch(n=8, seed=0):
+def _batch(n=8, seed=0, pad=0):
+    """`pad`: clips `pad` pixels wider on each side, as training preprocesses them for crop jitter."""
     g = torch.Generator().manual_seed(seed)
     p = SMOKE
-    x = torch.randn(n, 3, p["frames_kept"], p["crop"], p["crop"], generator=g)
+    x = torch.randn(n, 3, p["frames_kept"], p["crop"] + 2 * pad, p["crop"] + 2 * pad, generator=g)
     y = torch.arange(n) % len(ACTIONS)
     x[:, 0] += y.view(-1, 1, 1, 1).float()  # learnable: the class shifts the first channel
     return x, y
@@ -144,8 +145,9 @@ def test_two_gloo_processes_equal_one_process_on_the_same_batch(tmp_path):
 
 def test_checkpoints_carry_their_meta_and_training_resumes(tmp_path, capsys):
     p = {**SMOKE, "ft_epochs": 3, "ft_patience": 10}
-    x, y = _batch(8)
-    xv, yv = _batch(7, seed=2)
+    j = p["ft_crop_jitter"]
+    x, y = _batch(8, pad=j)
+    xv, yv = _batch(7, seed=2, pad=j)
     ck_dir = tmp_path / "ck"
     ft.fit(p, x, y.numpy(), xv, yv.numpy(), ck_dir, run_id="abc", progress=False, max_epochs=2)  # "interrupted"
     last = ft.load_checkpoint(ck_dir / "last.pt")
@@ -164,7 +166,7 @@ def test_checkpoints_carry_their_meta_and_training_resumes(tmp_path, capsys):
     for k in a:
         torch.testing.assert_close(a[k], b[k], msg=k)
     model = ft.model_from_checkpoint(best)
-    assert model(x[:2]).shape == (2, 7)
+    assert model(ft.center(x[:2], j)).shape == (2, 7)
     (tmp_path / "bad.pt").write_bytes(b"junk")
     with pytest.raises(ValueError, match="bad.pt: not a readable checkpoint"):
         ft.load_checkpoint(tmp_path / "bad.pt")
@@ -224,33 +226,32 @@ def test_the_motion_stem_sees_what_moved_and_which_way():
         P.with_overrides(SMOKE, {"stem": "convolution"})
 
 
-def test_time_bins_keep_the_order_of_events_in_the_features_and_the_checkpoint(tmp_path):
+def test_time_bins_keep_the_order_of_events_for_the_head_and_the_checkpoint(tmp_path):
     cfg = P.with_overrides(SMOKE, {"time_bins": 2})
     torch.manual_seed(0)
     model, _ = build_backbone(cfg, len(ACTIONS))
     model.eval()
-    flat, _ = build_backbone(SMOKE, len(ACTIONS))
+    flat, _ = build_backbone({**SMOKE, "time_bins": 1}, len(ACTIONS))
     x = _batch(3)[0].float()
     with torch.no_grad():
-        f = features(model, x)
-        assert f.shape == (3, 2 * flat.num_features) and model.num_features == 2 * flat.num_features
-        torch.testing.assert_close(model.head(f), model(x))  # extraction gives what the head was trained on
-        # the two bins are the first and the second half of the clip's last-stage tokens, in that order
         tok = model.norm(model.features(model.patch_embed(x))).mean(dim=(2, 3))  # B T C
         half = tok.shape[1] // 2
-        torch.testing.assert_close(f.view(3, -1, 2)[..., 0], tok[:, :half].mean(1))
-        torch.testing.assert_close(f.view(3, -1, 2)[..., 1], tok[:, half:].mean(1))
-    p = {**cfg, "ft_epochs": 1}
+        bins = torch.stack([tok[:, :half].mean(1), tok[:, half:].mean(1)], -1).flatten(1)  # the first half, then the second
+        torch.testing.assert_close(model.head(bins), model(x))  # the head sees both halves, in order
+        assert model.head.in_features == 2 * model.num_features == 2 * flat.num_features
+        # the feature vector stays the global average, num_features long: the mean of the bins
+        torch.testing.assert_close(features(model, x), tok.mean(1))
+        assert features(model, x).shape == (3, flat.num_features)
+    p = {**cfg, "ft_epochs": 1, "ft_crop_jitter": 0}
     x8, y8 = _batch(8)
     ft.fit(p, x8, y8.numpy(), x8[:4], y8[:4].numpy(), tmp_path / "ck", progress=False)
     best = ft.load_checkpoint(tmp_path / "ck" / "best.pt")
-    assert best["meta"]["config"]["time_bins"] == 2 and best["meta"]["feature_dim"] == 2 * flat.num_features
+    assert best["meta"]["config"]["time_bins"] == 2 and best["meta"]["feature_dim"] == flat.num_features
     again = ft.model_from_checkpoint(best)
     old = dict(best, meta={**best["meta"], "config": {k: v for k, v in best["meta"]["config"].items() if k != "time_bins"}})
     with pytest.raises(RuntimeError, match="size mismatch"):  # a checkpoint without the key pooled globally
         ft.model_from_checkpoint(old)
-    with torch.no_grad():
-        assert features(again, x8[:2].float()).shape[1] == 2 * flat.num_features
+    assert again.head.in_features == 2 * flat.num_features and torch.equal(again.head.weight, best["model"]["head.weight"])
     with pytest.raises(P.ParamsError, match="time_bins"):
         P.with_overrides(SMOKE, {"time_bins": 0})
 

@@ -20,13 +20,20 @@ def setup(smoke):
     return model.eval(), t, Preprocess.from_params(SMOKE)
 
 
-def test_features_are_the_vector_before_the_head(setup):
-    model, _, _ = setup
+@pytest.mark.parametrize("bins", [1, 2])
+def test_features_are_the_pooled_vector_the_head_sees(bins):
+    torch.manual_seed(0)
+    model, _ = build_backbone({**SMOKE, "time_bins": bins}, 7)
+    model.eval()
+    seen = []
+    model.head.register_forward_pre_hook(lambda m, a: seen.append(a[0]))
     x = torch.randn(2, 3, SMOKE["frames_kept"], SMOKE["crop"], SMOKE["crop"])
     with torch.inference_mode():
         f = features(model, x)
-        assert f.shape == (2, model.num_features)
-        torch.testing.assert_close(model.head(f), model(x))
+        model(x)
+    assert f.shape == (2, model.num_features)
+    # one bin: exactly the head's input; several: their mean (the bins are channel-major, C x bins)
+    torch.testing.assert_close(f, seen[0].view(2, model.num_features, bins).mean(-1))
 
 
 def test_sharded_extraction_equals_one_process(setup):

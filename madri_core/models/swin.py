@@ -138,16 +138,16 @@ def build_backbone(cfg: dict, num_classes: int) -> tuple[SwinTransformer3d, str]
 
 
 def with_time_bins(model: SwinTransformer3d, bins: int) -> SwinTransformer3d:
-    """Pool the last stage over space and over `bins` consecutive stretches of time instead of over
-    everything: the head (and the feature vector, `bins` x num_features long) sees what happened in the
-    first part of the clip apart from what happened later. One bin is torchvision's global pooling.
-    Placing a cup and picking it up show the same arm, cup and box in opposite orders: a global average
-    cannot tell them apart unless the blocks have encoded the order into every token."""
+    """The classifier head sees the last stage pooled over space and over `bins` consecutive stretches
+    of time instead of over everything: what happened in the first part of the clip apart from what
+    happened later. Placing a cup and picking it up show the same arm, cup and box in opposite orders;
+    a global average cannot tell them apart unless the blocks have encoded the order into every token.
+    One bin is torchvision's global pooling. The feature vector (`features`) stays the global average,
+    num_features long, whatever the bins: the mean of equal bins."""
     if bins == 1:
         return model
     model.avgpool = nn.AdaptiveAvgPool3d((bins, 1, 1))
     model.head = nn.Linear(model.head.in_features * bins, model.head.out_features)
-    model.num_features = model.num_features * bins
     return model
 
 
@@ -156,8 +156,10 @@ def feature_dim(model: SwinTransformer3d) -> int:
 
 
 def features(model: SwinTransformer3d, x: torch.Tensor) -> torch.Tensor:
-    """B C T H W -> B num_features: the vector before the classifier."""
+    """B C T H W -> B num_features: the last stage, normalised and averaged over time and space (the
+    vector torchvision's classifier sees; with `time_bins` the head sees the bins, the features their mean:
+    for detection the paper's num_features-long vector, measured better on validation videos for the
+    multimodal models than the bins laid side by side)."""
     x = model.patch_embed(x)  # B T H W C
     x = model.features(model.pos_drop(x))
-    x = model.norm(x).permute(0, 4, 1, 2, 3)  # B C T H W
-    return torch.flatten(model.avgpool(x), 1)
+    return model.norm(x).mean(dim=(1, 2, 3))
