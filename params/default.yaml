@@ -1,6 +1,13 @@
 # The embedded default: the simulated dataset on a 2-core CPU. Differences from the paper (base.yaml):
 # - backbone: a CPU-sized SwinTransformer3d of the same class (embed 32, depths 1-1-2-1, 1.5 M params,
 #   256-d features instead of 768) with a conv stem, trained from scratch (no Kinetics weights here),
+#   a learned absolute position embedding on the patch grid (pos_embed: the camera is fixed, so where
+#   and when a token is carries information) and a head that sees the last stage in 4 stretches of time
+#   (time_bins: placing and picking up are the same scene in opposite orders); the features for
+#   detection stay the 256-d global average. Validation (P6) macro-F1 after 20-epoch screens: conv stem
+#   0.61, + time_bins 4 0.66, + pos_embed (with a 2-epoch warm-up; without one the loss stuck at 1.87)
+#   0.72; the motion stem 0.58, native-scale frames (resize 144) 0.58, time_bins 2 0.62. Over 55 epochs
+#   the best validation macro-F1 is no higher than without them (0.78 vs 0.77). Input:
 #   16 of each clip's 32 frames at 112x112 (short side 128), patches of 4 frames x 4 x 4 pixels (the
 #   paper's 2 x 4 x 4 costs 2.7x more per clip here for the same validation macro-F1 per epoch, so 4
 #   frames buy ~3x the epochs): the paper's swin3d_t at 32x224x224 costs ~4 s per clip on this CPU,
@@ -8,7 +15,7 @@
 # - fine-tuning: lr 3e-4 with a cosine schedule (the paper's 1e-5 suits pretrained weights, not a
 #   network starting from random), 55 epochs (patience 20: validation on one participant jumps by
 #   +-0.05 between epochs, and the best epochs come late, when the cosine has annealed), overlapping training clips (stride 16) for
-#   more data (an epoch of ~440 clips takes ~18 s here), crop (4 px) and colour (0.2) jitter: people's
+#   more data (an epoch of ~440 clips takes ~17 s here), crop (4 px) and colour (0.2) jitter: people's
 #   clothes and the lighting differ between participants, the actions do not. Measured on validation
 #   (P6) only, 8-45 epochs: 6e-4 with warm-up and no stochastic depth, batch 4, soft (fraction) labels,
 #   embed 64, and time reversal all gave the same or worse validation macro-F1;
