@@ -274,5 +274,9 @@ def test_the_position_embedding_tells_tokens_where_and_when_they_are(tmp_path):
     best = ft.load_checkpoint(tmp_path / "ck" / "best.pt")
     again = ft.model_from_checkpoint(best)
     assert torch.equal(again.patch_embed.pos_embed, best["model"]["patch_embed.pos_embed"])
+    # a custom state-dict file of this configuration (binned head, position embedding) loads as `weights`
+    torch.save(best["model"], tmp_path / "custom.pt")
+    loaded, source = build_backbone({**cfg, "weights": str(tmp_path / "custom.pt")}, len(ACTIONS))
+    assert "custom.pt" in source and torch.equal(loaded.head.weight, best["model"]["head.weight"])
     with pytest.raises(P.ParamsError, match="pos_embed needs stem conv or motion"):
         P.with_overrides(SMOKE, {"stem": "patch", "pos_embed": True})

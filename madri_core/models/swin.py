@@ -121,10 +121,11 @@ def build_backbone(cfg: dict, num_classes: int) -> tuple[SwinTransformer3d, str]
                                   depths=list(cfg["depths"]), num_heads=list(cfg["num_heads"]),
                                   window_size=list(cfg["window_size"]), stochastic_depth_prob=cfg.get("ft_drop_path", 0.1),
                                   num_classes=num_classes, patch_embed=patch_embed)
+        model = with_time_bins(model, cfg.get("time_bins", 1))  # before loading: a custom file holds the binned head
         if cfg.get("weights"):
             load_state_dict(model, find_weights(arch, cfg["weights"]))
-            return with_time_bins(model, cfg.get("time_bins", 1)), f"file {cfg['weights']}"
-        return with_time_bins(model, cfg.get("time_bins", 1)), "random initialisation (custom configuration, no weights)"
+            return model, f"file {cfg['weights']}"
+        return model, "random initialisation (custom configuration, no weights)"
     builder = BUILDERS[arch][0]
     path = find_weights(arch, cfg.get("weights", ""))
     model = builder(weights=None, num_classes=400)
