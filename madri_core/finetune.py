@@ -8,6 +8,7 @@ import hashlib
 import json
 import math
 import os
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
 
@@ -138,13 +139,32 @@ def lr_lambda(step: int, warmup: int, total: int) -> float:
     return 0.5 * (1 + math.cos(math.pi * min(step - warmup, total - warmup) / max(total - warmup, 1)))
 
 
+@contextmanager
+def deterministic():
+    """PyTorch's deterministic algorithms for the duration (restored after). Swin's relative position
+    bias is a gather whose backward on the CPU accumulates in thread order by default: two runs with
+    the same seed drifted apart after a few epochs (measured) until this was on."""
+    before = torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(before[0], warn_only=before[1])
+
+
 def fit(params: dict, Xtr: torch.Tensor, ytr: np.ndarray, Xva: torch.Tensor, yva: np.ndarray, ckpt_dir: Path,
         run_id: str = "", on_epoch: Callable[[int, dict], None] | None = None, progress: bool = True,
         max_epochs: int | None = None, soft: np.ndarray | None = None) -> dict:
     """Train with AdamW + a schedule + early stopping on validation macro-F1. Writes
     `ckpt_dir/last.pt` (resumable, every epoch) and `ckpt_dir/best.pt` (the best weights + meta).
     `ytr` are the majority labels; with `ft_label: fraction` the targets are `soft` instead, each clip's
-    share of frames per action (the clip table's `actions` block)."""
+    share of frames per action (the clip table's `actions` block). Same seed, same run: deterministic
+    algorithms are on while it trains."""
+    with deterministic():
+        return _fit(params, Xtr, ytr, Xva, yva, ckpt_dir, run_id, on_epoch, progress, max_epochs, soft)
+
+
+def _fit(params, Xtr, ytr, Xva, yva, ckpt_dir, run_id, on_epoch, progress, max_epochs, soft) -> dict:
     rank, size = world()
     if params["ft_label"] == "fraction":
         if soft is None or len(soft) != len(ytr):

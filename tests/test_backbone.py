@@ -280,3 +280,29 @@ def test_the_position_embedding_tells_tokens_where_and_when_they_are(tmp_path):
     assert "custom.pt" in source and torch.equal(loaded.head.weight, best["model"]["head.weight"])
     with pytest.raises(P.ParamsError, match="pos_embed needs stem conv or motion"):
         P.with_overrides(SMOKE, {"stem": "patch", "pos_embed": True})
+
+
+def test_same_seed_same_gradients_the_relative_position_bias_included(tmp_path):
+    """The default's windows are large enough that the CPU's threaded backward of the relative position
+    bias gather accumulates in a different order each time unless deterministic algorithms are on."""
+    p = P.load("default.yaml")
+    torch.manual_seed(0)
+    model = _no_stochastic_depth(build_backbone(p, len(ACTIONS))[0])
+    x, y = torch.randn(2, 3, p["frames_kept"], p["crop"], p["crop"]), torch.tensor([0, 4])
+
+    def grads():
+        model.zero_grad()
+        torch.nn.functional.cross_entropy(model(x), y).backward()
+        return {k: v.grad.clone() for k, v in model.named_parameters()}
+
+    with ft.deterministic():
+        runs = [grads() for _ in range(3)]
+    for g in runs[1:]:
+        for k in g:
+            assert torch.equal(g[k], runs[0][k]), k
+    # fit trains under it and restores the setting afterwards
+    seen = []
+    x8, y8 = _batch(8, pad=SMOKE["ft_crop_jitter"])
+    ft.fit({**SMOKE, "ft_epochs": 1}, x8, y8.numpy(), x8[:4], y8[:4].numpy(), tmp_path / "ck", progress=False,
+           on_epoch=lambda ep, m: seen.append(torch.are_deterministic_algorithms_enabled()))
+    assert seen == [True] and not torch.are_deterministic_algorithms_enabled()
