@@ -86,8 +86,9 @@ NB01 = [
 NB02 = [
     ("md", "# 02 · Extract features (Swin3D, head removed)\n\n"
            "**Input:** `results/<name>/finetune/best.pt`, the dataset.  \n"
-           "**Output:** one `feature_dim`-long vector per clip in `results/cache/features/<key>.npz`, reused "
-           "while the checkpoint, the preprocessing and the clip table are unchanged. With `extract_mode: auto` "
+           "**Output:** one `feature_dim`-long vector per clip (the last stage's global average) in "
+           "`results/cache/features/<key>.npz`, reused while the checkpoint, the preprocessing, the clip table "
+           "and the feature definition are unchanged. With `extract_mode: auto` "
            "fp32 and bf16 autocast are timed on the device and the fastest that matches fp32 is kept. "
            "`torchrun --nproc-per-node N -m madri_core extract --params ...` shards the same work by recording."),
     ("code", "from madri_core import params, stages, tracking"),
