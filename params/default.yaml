@@ -6,8 +6,8 @@
 #   (time_bins: placing and picking up are the same scene in opposite orders); the features for
 #   detection stay the 256-d global average. Validation (P6) macro-F1 after 20-epoch screens: conv stem
 #   0.61, + time_bins 4 0.66, + pos_embed (with a 2-epoch warm-up; without one the loss stuck at 1.87)
-#   0.72; the motion stem 0.58, native-scale frames (resize 144) 0.58, time_bins 2 0.62. Over 55 epochs
-#   the best validation macro-F1 is no higher than without them (0.78 vs 0.77). Input:
+#   0.72; the motion stem 0.58, native-scale frames (resize 144) 0.58, time_bins 2 0.62. Over 55 epochs,
+#   three runs: best validation macro-F1 0.78-0.82 (0.77 without them), within the spread. Input:
 #   16 of each clip's 32 frames at 112x112 (short side 128), patches of 4 frames x 4 x 4 pixels (the
 #   paper's 2 x 4 x 4 costs 2.7x more per clip here for the same validation macro-F1 per epoch, so 4
 #   frames buy ~3x the epochs): the paper's swin3d_t at 32x224x224 costs ~4 s per clip on this CPU,
