@@ -126,7 +126,7 @@ def load_checkpoint(path: Path) -> dict:
 
 
 def model_from_checkpoint(ck: dict) -> nn.Module:
-    cfg = {"time_bins": 1, "pos_embed": False, **ck["meta"]["config"], "weights": ""}  # older checkpoints: neither
+    cfg = dict(ck["meta"]["config"], weights="")  # older checkpoints lack time_bins / pos_embed: build_backbone's defaults
     model, _ = build_backbone(cfg, len(ck["meta"]["classes"]))
     model.load_state_dict(ck["model"])
     return model.eval()

@@ -37,7 +37,7 @@ depths: [2, 2, 6, 2]          # custom only
 num_heads: [3, 6, 12, 24]     # custom only
 window_size: [8, 7, 7]        # custom only
 patch_size: [2, 4, 4]         # custom only
-time_bins: 1                  # the last stage pooled over space and this many stretches of time (1: torchvision's global average; n: features n x num_features long, in order)
+time_bins: 1                  # the classifier head sees the last stage pooled over space and this many consecutive stretches of time, in order (1: torchvision's global average); the features stay the global average
 pos_embed: false              # a learned absolute position embedding (time, height, width) on the patch grid; conv/motion stems only
 stem: patch                   # patch (torchvision's) | conv (two strided 3x3x3 convs before the patch merge) | motion (conv, also fed each frame's difference from the previous one); conv and motion: custom only
 

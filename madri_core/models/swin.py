@@ -112,7 +112,7 @@ def load_state_dict(model: nn.Module, path: Path) -> None:
 
 def build_backbone(cfg: dict, num_classes: int) -> tuple[SwinTransformer3d, str]:
     """(model with a `num_classes` head, where its weights came from)."""
-    arch = cfg["backbone"]
+    arch, bins = cfg["backbone"], cfg.get("time_bins", 1)
     if arch == "custom":
         patch_embed = STEMS[cfg["stem"]]
         if cfg.get("pos_embed"):
@@ -121,7 +121,7 @@ def build_backbone(cfg: dict, num_classes: int) -> tuple[SwinTransformer3d, str]
                                   depths=list(cfg["depths"]), num_heads=list(cfg["num_heads"]),
                                   window_size=list(cfg["window_size"]), stochastic_depth_prob=cfg.get("ft_drop_path", 0.1),
                                   num_classes=num_classes, patch_embed=patch_embed)
-        model = with_time_bins(model, cfg.get("time_bins", 1))  # before loading: a custom file holds the binned head
+        model = with_time_bins(model, bins)  # before loading: a custom file holds the binned head
         if cfg.get("weights"):
             load_state_dict(model, find_weights(arch, cfg["weights"]))
             return model, f"file {cfg['weights']}"
@@ -135,7 +135,7 @@ def build_backbone(cfg: dict, num_classes: int) -> tuple[SwinTransformer3d, str]
         load_state_dict(model, path)
         source = f"Kinetics-400 weights from {path}"
     model.head = nn.Linear(model.head.in_features, num_classes)
-    return with_time_bins(model, cfg.get("time_bins", 1)), source
+    return with_time_bins(model, bins), source
 
 
 def with_time_bins(model: SwinTransformer3d, bins: int) -> SwinTransformer3d:
