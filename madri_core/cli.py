@@ -86,7 +86,8 @@ def _finetune(args) -> int:
         with tracking.run(name=f"finetune {p['name']}"):
             tracking.log_params(p)
             r = stages.finetune(p)
-        print(f"val macro-F1 {r['val_macro_f1']:.3f}, test macro-F1 {r['test_macro_f1']:.3f}")
+        print(f"single clip: val macro-F1 {r['val_macro_f1']:.3f}, test {r['test_macro_f1']:.3f}; decoded online: "
+              f"val {r['val_macro_f1_online']:.3f}, test {r['test_macro_f1_online']:.3f}")
     else:
         stages.finetune(p, progress=False)
     return 0

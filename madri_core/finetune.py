@@ -82,11 +82,17 @@ def train_step(model: nn.Module, opt: torch.optim.Optimizer, x: torch.Tensor, y:
 
 
 @torch.inference_mode()
-def predict(model: nn.Module, X: torch.Tensor, batch: int = 16) -> np.ndarray:
+def logits(model: nn.Module, X: torch.Tensor, batch: int = 16) -> np.ndarray:
+    """(clips, classes) scores of the classifier, in eval mode."""
     model.eval()
     dev = next(model.parameters()).device
-    return torch.cat([model(X[i:i + batch].to(dev).float()).argmax(1).cpu() for i in range(0, len(X), batch)]).numpy() \
-        if len(X) else np.zeros(0, int)
+    if not len(X):
+        return np.zeros((0, len(ACTIONS)), np.float32)
+    return torch.cat([model(X[i:i + batch].to(dev).float()).float().cpu() for i in range(0, len(X), batch)]).numpy()
+
+
+def predict(model: nn.Module, X: torch.Tensor, batch: int = 16) -> np.ndarray:
+    return logits(model, X, batch).argmax(1) if len(X) else np.zeros(0, int)
 
 
 def scores(y_true, y_pred) -> dict:

@@ -104,6 +104,7 @@ def validate(params: dict, path: Path | str = "<params>") -> None:
     need(params["ft_schedule"] in ("plateau", "cosine"), f"ft_schedule must be plateau or cosine, got {params['ft_schedule']!r}")
     need(params["ft_label"] in ("majority", "fraction"), f"ft_label must be majority or fraction, got {params['ft_label']!r}")
     need(0 <= params["ft_warmup_epochs"] < max(params["ft_epochs"], 1), "ft_warmup_epochs must lie in [0, ft_epochs)")
+    need(params["grammar_smoothing"] > 0, "grammar_smoothing must be > 0 (a failure may break the task's script)")
     need(0.0 <= params["ft_drop_path"] < 1.0, "ft_drop_path must lie in [0, 1)")
     pairs = params["ft_time_reversal"]
     need(all(isinstance(q, list) and len(q) == 2 for q in pairs), "ft_time_reversal is a list of [action, action] pairs")

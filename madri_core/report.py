@@ -16,17 +16,51 @@ MAIN_COLUMNS = ["model", "eval_set", "auroc", "auroc_lo", "auroc_hi", "aupr", "f
                 "false_alarms_per_min", "videos_detected", "anomalous_videos"]
 
 
-def confusion(val, test):
+def confusion(panels: dict):
+    """One heat map per {title: confusion matrix}, two per row; rows normalised, counts written in."""
     import seaborn as sns
-    fig, axes = plt.subplots(1, 2, figsize=(13, 5.2))
+    n = len(panels)
+    rows = -(-n // 2)
+    fig, axes = plt.subplots(rows, min(n, 2), figsize=(13 if n > 1 else 6.5, 5.2 * rows), squeeze=False)
     short = [a.replace("Robot ", "R. ").replace("Human ", "H. ") for a in ACTIONS]
-    for ax, cm, title in zip(axes, (val, test), ("validation participants", "held-out test participants")):
+    for ax, (title, cm) in zip(axes.flat, panels.items()):
         cm = np.asarray(cm, float)
         norm = cm / np.maximum(cm.sum(1, keepdims=True), 1)
         sns.heatmap(norm, annot=cm.astype(int), fmt="d", cmap="Blues", vmin=0, vmax=1, ax=ax, cbar=False,
                     xticklabels=short, yticklabels=short)
         ax.set(title=f"Confusion, {title}", xlabel="predicted", ylabel="true")
+    for ax in list(axes.flat)[n:]:
+        ax.axis("off")
     fig.tight_layout()
+    return fig
+
+
+def action_timelines(clips: pd.DataFrame, labels: dict, episodes: int = 6):
+    """Each of the first `episodes` episodes of a clip table as strips of clips coloured by action, one
+    strip per {name: action index per clip} (e.g. the truth, the classifier, the decoded labels)."""
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Patch
+    colours = plt.get_cmap("tab10").colors[:len(ACTIONS)]
+    names = list(labels)
+    eps = list(dict.fromkeys(clips.episode))[:episodes]
+    fig, axes = plt.subplots(len(eps), 1, figsize=(11, 0.45 * len(names) * len(eps) + 1.2), squeeze=False)
+    for ax, ep in zip(axes[:, 0], eps):
+        idx = np.flatnonzero((clips.episode == ep).to_numpy())
+        idx = idx[np.argsort(clips["clip"].to_numpy()[idx], kind="stable")]
+        grid = np.array([np.asarray(labels[k])[idx] for k in names])
+        ax.imshow(grid, cmap=ListedColormap(colours), vmin=-0.5, vmax=len(ACTIONS) - 0.5, aspect="auto",
+                  interpolation="nearest")
+        wrong = grid[1:] != grid[0]
+        for r, c in zip(*np.nonzero(wrong)):
+            ax.text(c, r + 1, "x", ha="center", va="center", fontsize=8, color="white")
+        anomaly = clips.anomaly_type.iloc[idx[0]] if "anomaly_type" in clips else ""
+        ax.set_yticks(range(len(names)), names, fontsize=8)
+        ax.set_xticks(range(len(idx)))
+        ax.set_title(f"{ep}" + (f" ({anomaly})" if anomaly else ""), fontsize=9, loc="left")
+    axes[-1, 0].set_xlabel("clip (2.13 s each); x: differs from the truth")
+    fig.legend(handles=[Patch(color=c, label=a) for c, a in zip(colours, ACTIONS)], loc="upper center",
+               ncol=4, fontsize=8, bbox_to_anchor=(0.5, 1.0))
+    fig.tight_layout(rect=(0, 0, 1, 0.94))
     return fig
 
 

@@ -46,6 +46,9 @@ def finetune(p: dict, run_id: str = "", progress: bool = True, max_epochs: int |
 
     from . import finetune as ft
     from . import report
+    from .grammar import DECODINGS, Grammar
+    from .grammar import sequences as grammar_sequences
+    from .vocab import ACTIONS
     jitter = p["ft_crop_jitter"]
     pre = Preprocess(p["resize"], p["crop"] + 2 * jitter, p["frames_kept"])
     train_t = clip_table(p, progress, clip_stride=p["ft_train_stride"])
@@ -75,22 +78,48 @@ def finetune(p: dict, run_id: str = "", progress: bool = True, max_epochs: int |
     Xte = ft.clip_tensors(test_t, Preprocess(p["resize"], p["crop"], p["frames_kept"]), progress, "decode test clips")
     if jitter:
         Xva = ft.center(Xva, jitter)
-    val = ft.scores(yva, ft.predict(model, Xva))
-    test = ft.scores(test_t.clips.action_idx.to_numpy(), ft.predict(model, Xte))
-    mlflow.log_metrics({"best_val_macro_f1": val["macro_f1"], "best_val_accuracy": val["accuracy"],
-                        "test_macro_f1": test["macro_f1"], "test_accuracy": test["accuracy"],
-                        "best_epoch": best["meta"]["epoch"], "train_s": train_s})
-    fig = report.confusion(val["confusion"], test["confusion"])
+    lg = {"val": ft.logits(model, Xva), "test": ft.logits(model, Xte)}
+    y = {"val": yva, "test": test_t.clips.action_idx.to_numpy()}
+    clips = {"val": val_t.clips, "test": test_t.clips}
+    # the task's script, learnt from the training participants' clip labels, decodes each episode
+    gram = Grammar.fit(grammar_sequences(eval_t.clips[split == "train"]), len(ACTIONS), p["grammar_smoothing"])
+    gram.save(paths.finetune_dir(p["name"]) / "grammar.json")
+    res = {}
+    for name in ("val", "test"):
+        res[name] = ft.scores(y[name], lg[name].argmax(1))
+        for how in DECODINGS:
+            res[f"{name}_{how}"] = ft.scores(y[name], gram.decode(clips[name], lg[name], how))
+    val, test = res["val"], res["test"]
+    metrics = {"best_val_macro_f1": val["macro_f1"], "best_val_accuracy": val["accuracy"],
+               "test_macro_f1": test["macro_f1"], "test_accuracy": test["accuracy"],
+               "best_epoch": best["meta"]["epoch"], "train_s": train_s}
+    for name in ("val", "test"):
+        for how in DECODINGS:
+            r = res[f"{name}_{how}"]
+            metrics.update({f"{name}_macro_f1_{how}": r["macro_f1"], f"{name}_accuracy_{how}": r["accuracy"]})
+    mlflow.log_metrics(metrics)
+    fig = report.confusion({"validation, single clip": val["confusion"], "held-out test, single clip": test["confusion"],
+                            "validation, decoded online": res["val_online"]["confusion"],
+                            "held-out test, decoded online": res["test_online"]["confusion"]})
     fig.savefig(paths.finetune_dir(p["name"]) / "confusion.png", dpi=110, bbox_inches="tight")
     mlflow.log_figure(fig, "confusion.png")
+    tl = report.action_timelines(test_t.clips, {"true": y["test"], "single clip": lg["test"].argmax(1),
+                                                "decoded online": gram.decode(clips["test"], lg["test"], "online")})
+    tl.savefig(paths.finetune_dir(p["name"]) / "timelines.png", dpi=110, bbox_inches="tight")
+    mlflow.log_figure(tl, "timelines.png")
     mlflow.log_artifact(str(out["best"]), "checkpoint")
+    mlflow.log_artifact(str(paths.finetune_dir(p["name"]) / "grammar.json"), "checkpoint")
     hist = pd.DataFrame(out["state"]["history"])
+    decoded = pd.DataFrame([{"split": name, "decoding": how, "macro_f1": res[k]["macro_f1"], "accuracy": res[k]["accuracy"]}
+                            for name in ("val", "test") for how, k in (("single clip", name), *((h, f"{name}_{h}") for h in DECODINGS))])
     return {"epochs": int(out["state"]["epoch"]), "best_epoch": int(best["meta"]["epoch"]),
             "val_macro_f1": val["macro_f1"], "val_accuracy": val["accuracy"], "test_macro_f1": test["macro_f1"],
-            "test_accuracy": test["accuracy"], "train_clips": int(len(ytr)), "val_clips": int(len(yva)),
+            "test_accuracy": test["accuracy"],
+            **{f"{name}_macro_f1_{how}": res[f"{name}_{how}"]["macro_f1"] for name in ("val", "test") for how in DECODINGS},
+            "decoding": decoded, "train_clips": int(len(ytr)), "val_clips": int(len(yva)),
             "test_clips": int(len(test_t)), "history": hist, "val_confusion": val["confusion"],
             "test_confusion": test["confusion"], "weights_source": out["meta"]["weights_source"],
-            "train_s": train_s, "figure": fig}
+            "train_s": train_s, "figure": fig, "timelines": tl}
 
 
 # ---------------------------------------------------------------- 02 extraction

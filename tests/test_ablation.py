@@ -58,6 +58,7 @@ def test_the_smoke_sweep_writes_every_output_and_prints_the_table(sweep):
         assert rec[f"{r.model}/{r.eval_set}"] == pytest.approx(r.auroc, abs=1e-4)
     ft = recorded(run / "01_finetune_action_recognition.ipynb")
     assert ft["epochs"] >= 1 and ft["train_clips"] > 0 and "random initialisation" in ft["weights_source"]
+    assert 0 <= ft["test_macro_f1_online"] <= 1 and (paths.finetune_dir("smoke") / "grammar.json").exists()
 
 
 def test_mlflow_holds_the_parent_its_children_their_metrics_and_artifacts(sweep):
@@ -68,7 +69,11 @@ def test_mlflow_holds_the_parent_its_children_their_metrics_and_artifacts(sweep)
     assert all(k.info.status == "FINISHED" for k in kids.values())
     assert "val_macro_f1" in kids["finetune"].data.metrics
     assert len(client.get_metric_history(kids["finetune"].info.run_id, "train_loss")) >= 1
-    assert [a.path for a in client.list_artifacts(kids["finetune"].info.run_id, "checkpoint")] == ["checkpoint/best.pt"]
+    assert [a.path for a in client.list_artifacts(kids["finetune"].info.run_id, "checkpoint")] == \
+        ["checkpoint/best.pt", "checkpoint/grammar.json"]
+    ft_metrics = kids["finetune"].data.metrics
+    assert all(0 <= ft_metrics[f"{s}_macro_f1_{how}"] <= 1 for s in ("val", "test") for how in ("online", "offline"))
+    assert {"confusion.png", "timelines.png"} <= {a.path for a in client.list_artifacts(kids["finetune"].info.run_id)}
     for model in ("vision+sensor", "pixel_baseline", "ocsvm"):
         k = kids[model]
         assert 0 <= k.data.metrics["paper/auroc"] <= 1 and "full/false_alarms_per_min" in k.data.metrics

@@ -24,6 +24,7 @@ def test_layering_applies_base_then_parents_then_the_file(tmp_path):
     ("depths: 3\n", r"bad.yaml: depths must be list"),
     ("partial_clip: keep\n", r"partial_clip must be drop or pad"),
     ("models: [vision, telepathy]\n", r"unknown model 'telepathy'"),
+    ("grammar_smoothing: 0\n", r"grammar_smoothing must be > 0"),
     ("val_participants: [P1]\n", r"more than one split"),
     ("extends: nowhere.yaml\n", r"extends 'nowhere.yaml', which does not exist"),
     ("- a\n- b\n", r"flat mapping"),
