@@ -84,17 +84,20 @@ def finetune(p: dict, run_id: str = "", progress: bool = True, max_epochs: int |
     # the task's script, learnt from the training participants' clip labels, decodes each episode
     gram = Grammar.fit(grammar_sequences(eval_t.clips[split == "train"]), len(ACTIONS), p["grammar_smoothing"])
     gram.save(paths.finetune_dir(p["name"]) / "grammar.json")
-    res = {}
+    pred = {}
     for name in ("val", "test"):
-        res[name] = ft.scores(y[name], lg[name].argmax(1))
+        pred[name] = lg[name].argmax(1)
         for how in DECODINGS:
-            res[f"{name}_{how}"] = ft.scores(y[name], gram.decode(clips[name], lg[name], how))
+            pred[f"{name}_{how}"] = gram.decode(clips[name], lg[name], how)
+        # the script alone, no video: each clip gets the likeliest action at its place in the episode
+        pred[f"{name}_script"] = gram.decode(clips[name], np.zeros_like(lg[name]), "online")
+    res = {k: ft.scores(y[k.split("_")[0]], v) for k, v in pred.items()}
     val, test = res["val"], res["test"]
     metrics = {"best_val_macro_f1": val["macro_f1"], "best_val_accuracy": val["accuracy"],
                "test_macro_f1": test["macro_f1"], "test_accuracy": test["accuracy"],
                "best_epoch": best["meta"]["epoch"], "train_s": train_s}
     for name in ("val", "test"):
-        for how in DECODINGS:
+        for how in (*DECODINGS, "script"):
             r = res[f"{name}_{how}"]
             metrics.update({f"{name}_macro_f1_{how}": r["macro_f1"], f"{name}_accuracy_{how}": r["accuracy"]})
     mlflow.log_metrics(metrics)
@@ -104,14 +107,16 @@ def finetune(p: dict, run_id: str = "", progress: bool = True, max_epochs: int |
     fig.savefig(paths.finetune_dir(p["name"]) / "confusion.png", dpi=110, bbox_inches="tight")
     mlflow.log_figure(fig, "confusion.png")
     tl = report.action_timelines(test_t.clips, {"true": y["test"], "single clip": lg["test"].argmax(1),
-                                                "decoded online": gram.decode(clips["test"], lg["test"], "online")})
+                                                "decoded online": pred["test_online"]})
     tl.savefig(paths.finetune_dir(p["name"]) / "timelines.png", dpi=110, bbox_inches="tight")
     mlflow.log_figure(tl, "timelines.png")
     mlflow.log_artifact(str(out["best"]), "checkpoint")
     mlflow.log_artifact(str(paths.finetune_dir(p["name"]) / "grammar.json"), "checkpoint")
     hist = pd.DataFrame(out["state"]["history"])
     decoded = pd.DataFrame([{"split": name, "decoding": how, "macro_f1": res[k]["macro_f1"], "accuracy": res[k]["accuracy"]}
-                            for name in ("val", "test") for how, k in (("single clip", name), *((h, f"{name}_{h}") for h in DECODINGS))])
+                            for name in ("val", "test")
+                            for how, k in (("single clip", name), *((h, f"{name}_{h}") for h in DECODINGS),
+                                           ("script alone (no video)", f"{name}_script"))])
     return {"epochs": int(out["state"]["epoch"]), "best_epoch": int(best["meta"]["epoch"]),
             "val_macro_f1": val["macro_f1"], "val_accuracy": val["accuracy"], "test_macro_f1": test["macro_f1"],
             "test_accuracy": test["accuracy"],

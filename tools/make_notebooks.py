@@ -62,8 +62,9 @@ NB01 = [
     ("md", "# 01 · Fine-tune action recognition (Swin3D)\n\n"
            "**Input:** a dataset in the manifest layout, a parameter set (`params/`).  \n"
            "**Output:** `results/<name>/finetune/best.pt` (weights + classes, clip length, frame rate, "
-           "preprocessing, configuration, MLflow run id) and `last.pt` (resumable), the confusion matrices, "
-           "per-epoch loss / accuracy / macro-F1 in MLflow.\n\n"
+           "preprocessing, configuration, MLflow run id) and `last.pt` (resumable), `grammar.json` (the task's "
+           "script, for decoding), the confusion matrices and action timelines, per-epoch loss / accuracy / "
+           "macro-F1 in MLflow.\n\n"
            "Train and validation clips come from different participants (`train_participants`, "
            "`val_participants`); the test participants are only scored at the end. Re-running resumes from "
            "`last.pt` when the configuration is unchanged."),
@@ -76,9 +77,23 @@ NB01 = [
     ("code", "result['history'].plot(subplots=True, figsize=(8, 6), marker='o');"),
     ("md", "## Confusion matrices of the best epoch (like the paper's Fig. 3)"),
     ("code", "result['figure']"),
+    ("md", "## Decoding with the task's script\n"
+           "Within one 2-second clip, placing the cup and picking it up again are the same scene in opposite "
+           "orders, and so are the two handovers; where the clip sits in the episode tells them apart. "
+           "`madri_core/grammar.py` learns the script from the training participants' clip labels (states: an "
+           "action and how many stretches of it came before) and decodes each episode's classifier scores: "
+           "**online** calls each clip from it and the clips before it (what a robot can use live), **offline** "
+           "takes the most likely path of the whole episode (Viterbi). *Single clip* is the network alone, *script "
+           "alone* the likeliest action at each clip's place in the episode without looking at the video (how much "
+           "the order alone gives away); the features for anomaly detection are the same either way."),
+    ("code", "result['decoding'].pivot(index='decoding', columns='split', values='macro_f1')"
+             ".loc[['single clip', 'online', 'offline', 'script alone (no video)']].round(3)"),
+    ("code", "result['timelines']"),
     ("code", "# recorded for tests and for the comparison\n"
              "recorded = {k: result[k] for k in ('epochs', 'best_epoch', 'val_macro_f1', 'val_accuracy', "
-             "'test_macro_f1', 'test_accuracy', 'train_clips', 'val_clips', 'test_clips', 'weights_source')}\n"
+             "'test_macro_f1', 'test_accuracy', 'val_macro_f1_online', 'test_macro_f1_online', "
+             "'val_macro_f1_offline', 'test_macro_f1_offline', 'train_clips', 'val_clips', 'test_clips', "
+             "'weights_source')}\n"
              "recorded"),
     ("code", END),
 ]
