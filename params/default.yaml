@@ -19,8 +19,8 @@
 #   clothes and the lighting differ between participants, the actions do not. Measured on validation
 #   (P6) only, 8-45 epochs: 6e-4 with warm-up and no stochastic depth, batch 4, soft (fraction) labels,
 #   embed 64, and time reversal all gave the same or worse validation macro-F1;
-# - decoding (same as the paper's base.yaml; the paper has none): the clip classifier's scores are also decoded
-#   with the task's script (madri_core/grammar.py, grammar_smoothing 0.1, not tuned): held-out test macro-F1
+# - decoding (not in the paper; every parameter set does it): the clip classifier's scores are also decoded
+#   with the task's script (madri_core/grammar.py, base.yaml's grammar_smoothing 0.1): held-out test macro-F1
 #   0.68 single clip, 0.87 online, 0.89 offline; the features for detection are the network's either way;
 # - split: the default dataset puts its joint faults in P1-P2 and its person-disappears runs in P5-P6,
 #   so train P1, P3 / validate P6 / test P2, P4, P5 is the split that holds out every failure kind
