@@ -57,7 +57,8 @@ def action_timelines(clips: pd.DataFrame, labels: dict, episodes: int = 6):
         ax.set_yticks(range(len(names)), names, fontsize=8)
         ax.set_xticks(range(len(idx)))
         ax.set_title(f"{ep}" + (f" ({anomaly})" if anomaly else ""), fontsize=9, loc="left")
-    axes[-1, 0].set_xlabel("clip (2.13 s each); x: differs from the truth")
+    secs = float((clips.end_s - clips.start_s).median()) if "end_s" in clips and len(clips) else float("nan")
+    axes[-1, 0].set_xlabel(f"clip ({secs:.2f} s each); x: differs from the truth")
     fig.legend(handles=[Patch(color=c, label=a) for c, a in zip(colours, ACTIONS)], loc="upper center",
                ncol=4, fontsize=8, bbox_to_anchor=(0.5, 1.0))
     fig.tight_layout(rect=(0, 0, 1, 0.94))
