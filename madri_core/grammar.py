@@ -69,7 +69,7 @@ class Grammar:
         """`sequences`: the clip labels (action indices) of each normal training episode, in order."""
         seqs = [occurrences(s) for s in sequences if len(s)]
         if not seqs:
-            raise ValueError("the task grammar needs at least one training episode with labelled clips")
+            raise ValueError("the task grammar needs at least one normal training episode with labelled clips")
         if smoothing <= 0:
             raise ValueError(f"grammar smoothing must be > 0 (got {smoothing}): a failure may break the script")
         states = sorted({s for q in seqs for s in q})

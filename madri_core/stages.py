@@ -56,6 +56,12 @@ def finetune(p: dict, run_id: str = "", progress: bool = True, max_epochs: int |
     eval_t = clip_table(p, progress)
     split = split_of(eval_t.clips, p)
     val_t, test_t = eval_t.subset(split == "val"), eval_t.subset(split == "test")
+    # the task's script, learnt from the training participants' clip labels, decodes each episode (fitted
+    # first: training participants without a normal episode fail here, before any training)
+    try:
+        gram = Grammar.fit(grammar_sequences(eval_t.clips[split == "train"]), len(ACTIONS), p["grammar_smoothing"])
+    except ValueError as e:
+        raise ValueError(f"{data_root(p)}, train_participants {p['train_participants']}: {e}") from e
     Xtr = ft.clip_tensors(train_t, pre, progress, "decode train clips")
     Xva = ft.clip_tensors(val_t, pre, progress, "decode val clips")
     ytr, yva = train_t.clips.action_idx.to_numpy(), val_t.clips.action_idx.to_numpy()
@@ -78,12 +84,10 @@ def finetune(p: dict, run_id: str = "", progress: bool = True, max_epochs: int |
     Xte = ft.clip_tensors(test_t, Preprocess(p["resize"], p["crop"], p["frames_kept"]), progress, "decode test clips")
     if jitter:
         Xva = ft.center(Xva, jitter)
+    gram.save(paths.finetune_dir(p["name"]) / "grammar.json")
     lg = {"val": ft.logits(model, Xva), "test": ft.logits(model, Xte)}
     y = {"val": yva, "test": test_t.clips.action_idx.to_numpy()}
     clips = {"val": val_t.clips, "test": test_t.clips}
-    # the task's script, learnt from the training participants' clip labels, decodes each episode
-    gram = Grammar.fit(grammar_sequences(eval_t.clips[split == "train"]), len(ACTIONS), p["grammar_smoothing"])
-    gram.save(paths.finetune_dir(p["name"]) / "grammar.json")
     pred = {}
     for name in ("val", "test"):
         pred[name] = lg[name].argmax(1)

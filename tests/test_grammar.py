@@ -105,7 +105,7 @@ def test_a_saved_grammar_decodes_the_same(tmp_path):
 
 
 def test_bad_input_fails_with_the_reason():
-    with pytest.raises(ValueError, match="at least one training episode"):
+    with pytest.raises(ValueError, match="at least one normal training episode"):
         Grammar.fit([], len(ACTIONS))
     with pytest.raises(ValueError, match="smoothing must be > 0"):
         Grammar.fit([SCRIPT], len(ACTIONS), smoothing=0)
@@ -116,3 +116,12 @@ def test_bad_input_fails_with_the_reason():
         g.decode(table({"a": SCRIPT}), ambiguous_logits(SCRIPT), "psychic")
     with pytest.raises(ValueError, match="10 clips but 9 rows"):
         g.decode(table({"a": SCRIPT}), ambiguous_logits(SCRIPT)[:9], "online")
+
+
+def test_fine_tuning_without_a_normal_training_episode_stops_before_training(smoke, tmp_path, monkeypatch):
+    from madri_core import params, stages
+    monkeypatch.setenv("MADRI_RESULTS", str(tmp_path))
+    p = params.with_overrides(params.load("smoke.yaml"), {"data_dir": str(smoke), "train_participants": ["P9"]})
+    with pytest.raises(ValueError, match=r"train_participants \['P9'\]: the task grammar needs at least one normal"):
+        stages.finetune(p, progress=False)
+    assert not (tmp_path / "smoke" / "finetune" / "last.pt").exists()
