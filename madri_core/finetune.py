@@ -92,7 +92,7 @@ def logits(model: nn.Module, X: torch.Tensor, batch: int = 16) -> np.ndarray:
 
 
 def predict(model: nn.Module, X: torch.Tensor, batch: int = 16) -> np.ndarray:
-    return logits(model, X, batch).argmax(1) if len(X) else np.zeros(0, int)
+    return logits(model, X, batch).argmax(1)
 
 
 def scores(y_true, y_pred) -> dict:

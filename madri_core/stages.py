@@ -100,9 +100,9 @@ def finetune(p: dict, run_id: str = "", progress: bool = True, max_epochs: int |
     metrics = {"best_val_macro_f1": val["macro_f1"], "best_val_accuracy": val["accuracy"],
                "test_macro_f1": test["macro_f1"], "test_accuracy": test["accuracy"],
                "best_epoch": best["meta"]["epoch"], "train_s": train_s}
-    for name in ("val", "test"):
-        for how in (*DECODINGS, "script"):
-            r = res[f"{name}_{how}"]
+    for k, r in res.items():
+        name, _, how = k.partition("_")
+        if how:
             metrics.update({f"{name}_macro_f1_{how}": r["macro_f1"], f"{name}_accuracy_{how}": r["accuracy"]})
     mlflow.log_metrics(metrics)
     fig = report.confusion({"validation, single clip": val["confusion"], "held-out test, single clip": test["confusion"],
@@ -110,17 +110,16 @@ def finetune(p: dict, run_id: str = "", progress: bool = True, max_epochs: int |
                             "held-out test, decoded online": res["test_online"]["confusion"]})
     fig.savefig(paths.finetune_dir(p["name"]) / "confusion.png", dpi=110, bbox_inches="tight")
     mlflow.log_figure(fig, "confusion.png")
-    tl = report.action_timelines(test_t.clips, {"true": y["test"], "single clip": lg["test"].argmax(1),
+    tl = report.action_timelines(test_t.clips, {"true": y["test"], "single clip": pred["test"],
                                                 "decoded online": pred["test_online"]})
     tl.savefig(paths.finetune_dir(p["name"]) / "timelines.png", dpi=110, bbox_inches="tight")
     mlflow.log_figure(tl, "timelines.png")
     mlflow.log_artifact(str(out["best"]), "checkpoint")
     mlflow.log_artifact(str(paths.finetune_dir(p["name"]) / "grammar.json"), "checkpoint")
     hist = pd.DataFrame(out["state"]["history"])
-    decoded = pd.DataFrame([{"split": name, "decoding": how, "macro_f1": res[k]["macro_f1"], "accuracy": res[k]["accuracy"]}
-                            for name in ("val", "test")
-                            for how, k in (("single clip", name), *((h, f"{name}_{h}") for h in DECODINGS),
-                                           ("script alone (no video)", f"{name}_script"))])
+    label = {"": "single clip", "script": "script alone (no video)"}
+    decoded = pd.DataFrame([{"split": k.partition("_")[0], "decoding": label.get(k.partition("_")[2], k.partition("_")[2]),
+                             "macro_f1": r["macro_f1"], "accuracy": r["accuracy"]} for k, r in res.items()])
     return {"epochs": int(out["state"]["epoch"]), "best_epoch": int(best["meta"]["epoch"]),
             "val_macro_f1": val["macro_f1"], "val_accuracy": val["accuracy"], "test_macro_f1": test["macro_f1"],
             "test_accuracy": test["accuracy"],
