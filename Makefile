@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DATA ?= data/sim_default_seed0
 
-.PHONY: ablation test lab dataset bench mlflow-ui clean-venv
+.PHONY: ablation test test-fast lab dataset bench mlflow-ui clean-venv
 
 $(STAMP): environment.txt pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -24,8 +24,13 @@ ablation: $(STAMP)
 dataset: $(STAMP)
 	$(PY) -m madri_core simulate --profile default --out $(DATA)
 
+# everything, the end-to-end tests included; prints the slowest tests
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=12
+
+# the edit loop: everything except the end-to-end sweeps, notebook runs and torchrun
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not e2e"
 
 bench: $(STAMP)
 	$(PY) bench/bench_simulate.py

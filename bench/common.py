@@ -21,14 +21,13 @@ def write_table(name: str, rows: list[dict], keep_others_by: str | None = None) 
     """Write rows to results/bench/<name>.csv and print them. `keep_others_by`: a column; rows already
     in the file whose value there matches none of the new rows' are kept (a run over some configs
     updates those and leaves the others' measurements)."""
-    out = paths.bench_dir() / f"{name}.csv"
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = paths.bench_table(name)
     if keep_others_by and out.exists():
         new = {str(r[keep_others_by]) for r in rows}
         with open(out, newline="") as f:
             rows = [r for r in csv.DictReader(f) if r.get(keep_others_by) not in new] + rows
     cols = list(dict.fromkeys(k for r in rows for k in r))
-    with open(out, "w", newline="") as f:
+    with paths.atomic_write(out) as tmp, open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols)
         w.writeheader()
         w.writerows(rows)

@@ -79,30 +79,32 @@ def _distributed():
 
 
 def _finetune(args) -> int:
-    from . import stages, tracking
+    from . import tracking
+    from .pipeline import finetune
     p = _params_or_exit(args, "finetune")
     rank, world = _distributed()
     if rank == 0:
-        with tracking.run(name=f"finetune {p['name']}"):
-            tracking.log_params(p)
-            r = stages.finetune(p)
-        print(f"single clip: val macro-F1 {r['val_macro_f1']:.3f}, test {r['test_macro_f1']:.3f}; decoded online: "
-              f"val {r['val_macro_f1_online']:.3f}, test {r['test_macro_f1_online']:.3f}")
+        with tracking.run(name=f"finetune {p['name']}", params=p):
+            r = finetune.run(p)
+        m = r.metrics
+        print(f"single clip: val macro-F1 {m['val_macro_f1']:.3f}, test {m['test_macro_f1']:.3f}; decoded online: "
+              f"val {m['val_macro_f1_online']:.3f}, test {m['test_macro_f1_online']:.3f}")
     else:
-        stages.finetune(p, progress=False)
+        finetune.run(p, progress=False)
     return 0
 
 
 def _extract(args) -> int:
-    from . import stages, tracking
+    from . import tracking
+    from .pipeline import extract
     p = _params_or_exit(args, "extract")
     rank, world = _distributed()
     if rank == 0:
         with tracking.run(name=f"extract {p['name']}"):
-            r = stages.extract(p, rank=rank, world=world)
-        print(f"{r['clips']} clips, {r['dim']}-d features ({r['mode']}): {r['cache']}")
+            r = extract.run(p, rank=rank, world=world)
+        print(f"{r.clips} clips, {r.dim}-d features ({r.mode}): {r.cache}")
     else:
-        stages.extract(p, progress=False, rank=rank, world=world)
+        extract.run(p, progress=False, rank=rank, world=world)
     return 0
 
 

@@ -1,42 +1,79 @@
-"""One contract for every detector (PyOD / scikit-learn style):
+"""One contract for every detector, the way PyOD and scikit-learn users expect it:
 
-    det.fit(X_normal, X_val=None) -> det          trained on normal rows only
-    det.decision_function(X) -> (n,) scores       higher = more anomalous
+    det.fit(X, y=None, *, X_val=None) -> det   trained on normal rows only; the alarm threshold is learnt
+                                               from the normal validation rows X_val (`threshold_`)
+    det.decision_function(X) -> (n,) scores    higher = more anomalous
+    det.predict(X) -> (n,) 0/1                 1 where the score exceeds `threshold_`
     det.save(path); Detector.load(path)
 
-Learned statistics end in `_` and stay on the object. FeatureAEDetector is MADRI's model,
-PixelAEDetector the full-video baseline, SklearnDetector the reference detectors."""
+The threshold's method and parameters are constructor arguments (`threshold`, `percentile`, `k`); the
+validation scores behind it stay on the object (`val_scores_`), saved and loaded with it. Learned
+statistics end in `_`. FeatureAEDetector is MADRI's model, PixelAEDetector the full-video baseline,
+ReferenceDetector the scikit-learn references (a Pipeline: `Standardize` then the estimator)."""
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import joblib
 import numpy as np
 import torch
+from sklearn.base import BaseEstimator, TransformerMixin
+from sklearn.pipeline import Pipeline
 from torch import nn
 from tqdm.auto import tqdm
 
+from . import paths
 from .models.autoencoder import FeatureAutoencoder
 from .models.pixel_autoencoder import PixelAutoencoder
+from .scoring import fit_threshold
 
 
 class Detector:
+    """The shared half of the contract: thresholds, predict, save/load. A subclass implements
+    `_fit(X, X_val)` and `decision_function(X)`."""
+
     name = "detector"
 
-    def fit(self, X, X_val=None) -> "Detector":
+    def __init__(self, threshold: str = "percentile", percentile: float = 95.0, k: float = 3.0):
+        self.threshold, self.percentile, self.k = threshold, percentile, k
+        self.history_: dict = {"train_loss": [], "val_loss": []}
+
+    def fit(self, X, y=None, *, X_val=None) -> "Detector":
+        """Train on the normal rows X (y is ignored: the detectors are unsupervised); with X_val (normal
+        validation rows, at least 2), learn `threshold_` from their scores."""
+        self._fit(X, X_val)
+        self.threshold_ = None
+        self.val_scores_ = None
+        if X_val is not None and len(X_val):
+            self.val_scores_ = self.decision_function(X_val)
+            self.threshold_ = fit_threshold(self.val_scores_, self.threshold, self.percentile, self.k)
+        return self
+
+    def _fit(self, X, X_val) -> None:
         raise NotImplementedError
 
     def decision_function(self, X) -> np.ndarray:
         raise NotImplementedError
 
+    def predict(self, X) -> np.ndarray:
+        """0 (normal) / 1 (anomaly): the score against the threshold learnt at fit time."""
+        if getattr(self, "threshold_", None) is None:
+            raise ValueError(f"{self.name}: no threshold learnt; fit with X_val (normal validation rows) first")
+        return (self.decision_function(X) > self.threshold_).astype(int)
+
+    def describe(self) -> dict:
+        """The settings worth logging beside the run (MLflow params)."""
+        return {"threshold": self.threshold, "threshold_percentile": self.percentile, "threshold_k": self.k}
+
+    def block_errors(self, X) -> dict[str, np.ndarray]:
+        """The error per modality block (which modality raised the alarm); detectors without blocks: none."""
+        return {}
+
     def save(self, path: Path) -> Path:
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        joblib.dump(self, tmp)
-        os.replace(tmp, path)
+        with paths.atomic_write(path) as tmp:
+            joblib.dump(self, tmp)
         return path
 
     @staticmethod
@@ -55,6 +92,22 @@ def _finite(X: np.ndarray, what: str = "X") -> np.ndarray:
         raise ValueError(f"{what} holds NaN or inf in {int((~np.isfinite(X)).any(1).sum())} rows: leave out "
                          "clips with incomplete modalities before fitting or scoring")
     return X
+
+
+class Standardize(TransformerMixin, BaseEstimator):
+    """Zero mean, unit variance per column, fitted on the training rows; constant columns stay unscaled.
+    float32 throughout, like the features (scikit-learn's StandardScaler accumulates in float64 and
+    would change every score in its last digits)."""
+
+    def fit(self, X, y=None):
+        X = _finite(X, "training features")
+        self.mean_ = X.mean(0)
+        sd = X.std(0)
+        self.scale_ = np.where(sd > 1e-6, sd, 1.0).astype(np.float32)
+        return self
+
+    def transform(self, X):
+        return (_finite(X) - self.mean_) / self.scale_
 
 
 @dataclass
@@ -125,42 +178,43 @@ def _recon_error(net: nn.Module, X: torch.Tensor, batch: int, reduce_dims=None) 
 
 
 class FeatureAEDetector(Detector):
-    """MLP autoencoder on standardised features (mean/std fitted on the training rows only).
+    """MLP autoencoder on standardised features (fitted on the training rows only).
     Score: mean absolute reconstruction error. `blocks` (name -> width, in column order) lets
     `block_errors` split the error by modality."""
 
     name = "feature_ae"
 
     def __init__(self, bottleneck=16, enc_layers=3, dec_layers=2, dropout=0.1, lr=1e-4, weight_decay=0.1,
-                 epochs=30, batch_size=32, patience=10, seed=0, blocks: dict | None = None, progress=True):
+                 epochs=30, batch_size=32, patience=10, seed=0, blocks: dict | None = None, progress=True,
+                 threshold="percentile", percentile=95.0, k=3.0):
+        super().__init__(threshold, percentile, k)
         self.config = dict(bottleneck=bottleneck, enc_layers=enc_layers, dec_layers=dec_layers, dropout=dropout)
         self.train_cfg = TrainConfig(epochs, batch_size, lr, weight_decay, patience, seed)
         self.blocks = dict(blocks or {})
         self.progress = progress
 
-    def _std(self, X):
-        return torch.from_numpy((_finite(X) - self.mean_) / self.scale_)
+    def describe(self) -> dict:
+        return {**self.config, **super().describe()}
 
-    def fit(self, X, X_val=None):
+    def _std(self, X):
+        return torch.from_numpy(self.scaler_.transform(X))
+
+    def _fit(self, X, X_val):
         X = _finite(X, "training features")
         if len(X) < 2:
             raise ValueError(f"need at least 2 normal training rows, got {len(X)}")
         if self.blocks and sum(self.blocks.values()) != X.shape[1]:
             raise ValueError(f"blocks {self.blocks} add up to {sum(self.blocks.values())}, X has {X.shape[1]} columns")
         torch.manual_seed(self.train_cfg.seed)
-        self.mean_ = X.mean(0)
-        sd = X.std(0)
-        self.scale_ = np.where(sd > 1e-6, sd, 1.0).astype(np.float32)  # constant columns stay unscaled
+        self.scaler_ = Standardize().fit(X)
         self.net_ = FeatureAutoencoder(X.shape[1], **self.config)
         V = self._std(X_val) if X_val is not None and len(X_val) else None
         self.history_ = fit_epochs(self.net_, self._std(X), V, self.train_cfg, "autoencoder", self.progress)
-        return self
 
     def decision_function(self, X):
         return _recon_error(self.net_, self._std(X), 256).numpy().astype(np.float64)
 
     def block_errors(self, X) -> dict[str, np.ndarray]:
-        """Mean absolute error of each modality block per row: which modality raised the alarm."""
         E = _recon_error(self.net_, self._std(X), 256, reduce_dims=False).numpy()
         out, i = {}, 0
         for name, w in (self.blocks or {"all": E.shape[1]}).items():
@@ -169,41 +223,44 @@ class FeatureAEDetector(Detector):
         return out
 
 
-class SklearnDetector(Detector):
-    """Reference detectors from scikit-learn on standardised features: iforest, ocsvm, pca
-    (PCA reconstruction error, components explaining 90 % of the variance)."""
+def _reference_estimator(kind: str, n_rows: int, seed: int):
+    from sklearn.decomposition import PCA
+    from sklearn.ensemble import IsolationForest
+    from sklearn.svm import OneClassSVM
+    if kind == "iforest":
+        return IsolationForest(n_estimators=200, random_state=seed)
+    if kind == "ocsvm":
+        return OneClassSVM(gamma="scale", nu=0.1)
+    # components explaining 90 % of the variance
+    return PCA(n_components=min(0.9, n_rows - 1) if n_rows > 2 else 1, svd_solver="full", random_state=seed)
+
+
+class ReferenceDetector(Detector):
+    """Reference detectors on standardised features, each a scikit-learn Pipeline (Standardize, then the
+    estimator): iforest (Isolation Forest), ocsvm (One-Class SVM), pca (PCA reconstruction error, the
+    components explaining 90 % of the variance). PyOD wraps the same two scikit-learn estimators with a
+    shifted score; its PCA scores distances to the principal hyperplanes, not the reconstruction error."""
 
     KINDS = ("iforest", "ocsvm", "pca")
 
-    def __init__(self, kind: str = "iforest", seed: int = 0):
+    def __init__(self, kind: str = "iforest", seed: int = 0, threshold="percentile", percentile=95.0, k=3.0):
         if kind not in self.KINDS:
             raise ValueError(f"unknown reference detector {kind!r}; choose one of {self.KINDS}")
+        super().__init__(threshold, percentile, k)
         self.kind, self.seed, self.name = kind, seed, kind
 
-    def fit(self, X, X_val=None):
-        from sklearn.decomposition import PCA
-        from sklearn.ensemble import IsolationForest
-        from sklearn.svm import OneClassSVM
+    def _fit(self, X, X_val):
         X = _finite(X, "training features")
-        self.mean_ = X.mean(0)
-        sd = X.std(0)
-        self.scale_ = np.where(sd > 1e-6, sd, 1.0)
-        Z = (X - self.mean_) / self.scale_
-        if self.kind == "iforest":
-            self.model_ = IsolationForest(n_estimators=200, random_state=self.seed).fit(Z)
-        elif self.kind == "ocsvm":
-            self.model_ = OneClassSVM(gamma="scale", nu=0.1).fit(Z)
-        else:
-            self.model_ = PCA(n_components=min(0.9, len(Z) - 1) if len(Z) > 2 else 1, svd_solver="full",
-                              random_state=self.seed).fit(Z)
-        return self
+        self.pipeline_ = Pipeline([("scale", Standardize()),
+                                   ("model", _reference_estimator(self.kind, len(X), self.seed))]).fit(X)
 
     def decision_function(self, X):
-        Z = (_finite(X) - self.mean_) / self.scale_
+        X = _finite(X)
         if self.kind == "pca":
-            R = self.model_.inverse_transform(self.model_.transform(Z))
-            return np.abs(Z - R).mean(1)
-        return -self.model_.score_samples(Z)
+            Z = self.pipeline_[:-1].transform(X)
+            pca = self.pipeline_[-1]
+            return np.abs(Z - pca.inverse_transform(pca.transform(Z))).mean(1)
+        return -self.pipeline_.score_samples(X)
 
 
 class PixelAEDetector(Detector):
@@ -213,10 +270,14 @@ class PixelAEDetector(Detector):
     name = "pixel_baseline"
 
     def __init__(self, channels=(16, 32, 64), lr=1e-3, epochs=30, batch_size=4, patience=10, seed=0,
-                 weight_decay=0.0, progress=True):
+                 weight_decay=0.0, progress=True, threshold="percentile", percentile=95.0, k=3.0):
+        super().__init__(threshold, percentile, k)
         self.channels = tuple(channels)
         self.train_cfg = TrainConfig(epochs, batch_size, lr, weight_decay, patience, seed)
         self.progress = progress
+
+    def describe(self) -> dict:
+        return {"channels": str(self.channels), **super().describe()}
 
     @staticmethod
     def _tensor(X) -> torch.Tensor:
@@ -225,7 +286,7 @@ class PixelAEDetector(Detector):
             raise ValueError(f"pixel clips must be shaped (clips, channels, T, H, W), got {tuple(X.shape)}")
         return X
 
-    def fit(self, X, X_val=None):
+    def _fit(self, X, X_val):
         X = self._tensor(X)
         torch.manual_seed(self.train_cfg.seed)
         self.net_ = PixelAutoencoder(X.shape[1], self.channels)
@@ -233,7 +294,6 @@ class PixelAEDetector(Detector):
         self.input_shape_ = tuple(X.shape[1:])
         V = self._tensor(X_val) if X_val is not None and len(X_val) else None
         self.history_ = fit_epochs(self.net_, X, V, self.train_cfg, "pixel autoencoder", self.progress)
-        return self
 
     def decision_function(self, X):
         X = self._tensor(X)

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import time
 from pathlib import Path
 
@@ -136,14 +135,50 @@ def cache_path(ckpt: Path, pre: Preprocess, table: ClipTable) -> Path:
     definition of the feature vector are unchanged."""
     key = hashlib.sha256(json.dumps({"ckpt": file_sha(ckpt), "pre": pre.describe(), "table": table.key,
                                      "features": FEATURES_VERSION}, sort_keys=True).encode()).hexdigest()[:16]
-    return paths.cache_dir("features") / f"{key}.npz"
+    return paths.feature_cache(key)
+
+
+# what inference must take from the checkpoint: the clip and the preprocessing it was trained on
+INFERENCE_KEYS = ("fps", "clip_frames", "resize", "crop", "frames_kept")
+
+
+def preprocess_of(ck: dict, params: dict, ckpt: Path) -> Preprocess:
+    """The preprocessing a checkpoint was trained with (clip length, frame rate, resize, crop, frames),
+    built from its metadata. Parameters that disagree stop here, naming both values: features computed
+    on clips the network never saw the like of are a silent train/inference mismatch."""
+    meta = ck["meta"]
+    pre = dict(meta["preprocess"])
+    trained = {"fps": meta["fps"], "clip_frames": meta["clip_frames"], "resize": pre["resize"], "crop": pre["crop"],
+               "frames_kept": pre["frames_kept"]}
+    wrong = [k for k in INFERENCE_KEYS if params[k] != trained[k]]
+    if wrong:
+        raise ValueError(f"{ckpt}: the parameters ({params['name']}) disagree with the checkpoint: " + "; ".join(
+            f"{k} is {params[k]!r} in the parameters, {trained[k]!r} in the checkpoint" for k in wrong)
+            + ". Use the parameters it was trained with, or fine-tune again.")
+    return Preprocess(pre["resize"], pre["crop"], pre["frames_kept"], pre.get("grayscale", False), pre.get("normalize", True))
 
 
 def save_features(path: Path, clip_ids, feats: np.ndarray, info: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}.npz")
-    np.savez(tmp, clip_id=np.asarray(clip_ids, dtype=str), features=feats, info=json.dumps(info))
-    os.replace(tmp, path)
+    with paths.atomic_write(path) as tmp:
+        np.savez(tmp, clip_id=np.asarray(clip_ids, dtype=str), features=feats, info=json.dumps(info))
+
+
+def merge_shards(out: Path, table: ClipTable, world: int, info: dict) -> None:
+    """The torchrun ranks' shards into one cache file in the table's row order (equal to one process)."""
+    shards = [paths.feature_shard(out, r, world) for r in range(world)]
+    missing = [s for s in shards if not s.exists()]
+    if missing:
+        raise FileNotFoundError(f"feature shard(s) missing: {missing}")
+    ids, feats = [], []
+    for s in shards:
+        z = np.load(s)
+        ids += list(z["clip_id"])
+        feats.append(z["features"])
+    index = {c: i for i, c in enumerate(ids)}
+    merged = np.concatenate(feats)[[index[c] for c in table.clips.clip_id]]
+    save_features(out, table.clips.clip_id, merged, info)
+    for s in shards:
+        s.unlink()
 
 
 def load_features(path: Path, table: ClipTable) -> np.ndarray:

@@ -20,6 +20,7 @@ from torch import nn
 from torch.utils.data import DataLoader, DistributedSampler, RandomSampler, TensorDataset
 from tqdm.auto import tqdm
 
+from . import paths
 from .ingest.clips import load_clip_frames
 from .ingest.preprocess import Preprocess
 from .ingest.table import ClipTable
@@ -103,19 +104,33 @@ def scores(y_true, y_pred) -> dict:
             "confusion": confusion_matrix(y_true, y_pred, labels=labels).tolist()}
 
 
+# Keys that cannot change the fine-tuned weights: what later stages, scoring and the sweep use, the run's
+# name. Every other key is part of the resume identity, so a key added to base.yaml counts unless listed here.
+NOT_WEIGHTS = ("name", "test_participants", "grammar_smoothing", "extract_batch", "extract_mode",
+               "ae_single_layers", "ae_single_bottleneck", "ae_single_lr", "ae_multi_enc_layers", "ae_multi_dec_layers",
+               "ae_multi_bottleneck", "ae_multi_lr", "ae_dropout", "ae_weight_decay", "ae_epochs", "ae_batch_size",
+               "ae_patience", "pixel_frames", "pixel_size", "pixel_channels", "pixel_epochs", "pixel_batch_size",
+               "pixel_lr", "n_thresholds", "threshold_percentile", "threshold_k", "bootstrap", "models")
+
+
 def config_id(params: dict) -> str:
-    keys = BACKBONE_KEYS + ("weights", "resize", "crop", "frames_kept", "ft_lr", "ft_batch_size", "ft_weight_decay",
-                            "ft_schedule", "ft_class_weights", "ft_train_stride", "ft_crop_jitter", "ft_color_jitter", "seed",
-                            "train_participants", "val_participants", "clip_frames", "fps", "ft_label", "ft_warmup_epochs",
-                            "ft_drop_path", "ft_time_reversal")
-    return hashlib.sha256(json.dumps({k: params[k] for k in keys}, sort_keys=True).encode()).hexdigest()[:12]
+    """The resume identity of fine-tuning: a hash of every parameter except NOT_WEIGHTS."""
+    return hashlib.sha256(json.dumps({k: v for k, v in params.items() if k not in NOT_WEIGHTS}, sort_keys=True,
+                                     default=str).encode()).hexdigest()[:12]
 
 
-def _save(obj: dict, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+def checkpoint_meta(params: dict, model: nn.Module, source: str, run_id: str = "") -> dict:
+    """What a checkpoint carries to be used alone: classes, clip length, frame rate, preprocessing (extraction
+    builds its own from these), the backbone's configuration, where its weights came from, the MLflow run."""
+    return {"classes": list(ACTIONS), "clip_frames": params["clip_frames"], "fps": params["fps"],
+            "preprocess": Preprocess.from_params(params).describe(), "config": {k: params[k] for k in BACKBONE_KEYS},
+            "weights_source": source, "mlflow_run_id": run_id, "config_id": config_id(params),
+            "feature_dim": model.num_features, "params_name": params["name"]}
+
+
+def save(obj: dict, path: Path) -> None:
+    with paths.atomic_write(Path(path)) as tmp:
+        torch.save(obj, tmp)
 
 
 def load_checkpoint(path: Path) -> dict:
@@ -180,10 +195,7 @@ def _fit(params, Xtr, ytr, Xva, yva, ckpt_dir, run_id, on_epoch, progress, max_e
         targets = torch.tensor(np.asarray(ytr), dtype=torch.long)
     torch.manual_seed(params["seed"])
     model, source = build_backbone(params, len(ACTIONS))
-    meta = {"classes": list(ACTIONS), "clip_frames": params["clip_frames"], "fps": params["fps"],
-            "preprocess": Preprocess.from_params(params).describe(), "config": {k: params[k] for k in BACKBONE_KEYS},
-            "weights_source": source, "mlflow_run_id": run_id, "config_id": config_id(params),
-            "feature_dim": model.num_features, "params_name": params["name"]}
+    meta = checkpoint_meta(params, model, source, run_id)
     opt = torch.optim.AdamW(model.parameters(), lr=params["ft_lr"], weight_decay=params["ft_weight_decay"])
     epochs = params["ft_epochs"]
     bs = max(1, params["ft_batch_size"] // size)
@@ -247,7 +259,7 @@ def _fit(params, Xtr, ytr, Xva, yva, ckpt_dir, run_id, on_epoch, progress, max_e
             better = val["macro_f1"] > state["best_f1"] + 1e-9
             if better:
                 state["best_f1"], state["bad"] = val["macro_f1"], 0
-                _save({"model": {k: v.cpu() for k, v in model.state_dict().items()}, "meta": {**meta, "epoch": ep, "val": val}}, Path(ckpt_dir) / "best.pt")
+                save({"model": {k: v.cpu() for k, v in model.state_dict().items()}, "meta": {**meta, "epoch": ep, "val": val}}, Path(ckpt_dir) / "best.pt")
             else:
                 state["bad"] += 1
         flag = torch.tensor([state["bad"], state["best_f1"]], dtype=torch.float64)
@@ -259,7 +271,7 @@ def _fit(params, Xtr, ytr, Xva, yva, ckpt_dir, run_id, on_epoch, progress, max_e
         state["epoch"] = ep
         state["history"].append(metrics)
         if rank == 0:
-            _save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+            save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                    "state": state, "meta": meta}, last)
             if on_epoch:
                 on_epoch(ep, metrics)

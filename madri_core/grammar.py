@@ -26,6 +26,8 @@ import pandas as pd
 from hmmlearn.base import BaseHMM
 from scipy.special import log_softmax
 
+from . import paths
+
 DECODINGS = ("online", "offline")
 
 
@@ -142,9 +144,8 @@ class Grammar:
         return cls([tuple(s) for s in d["states"]], np.asarray(d["startprob"]), np.asarray(d["transmat"]), d["n_actions"])
 
     def save(self, path: Path) -> None:
-        tmp = Path(path).with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.to_dict()))
-        tmp.replace(path)
+        with paths.atomic_write(Path(path)) as tmp:
+            tmp.write_text(json.dumps(self.to_dict()))
 
     @classmethod
     def load(cls, path: Path) -> "Grammar":

@@ -1,4 +1,6 @@
-"""Figures of a dataset for notebooks/00_simulated_dataset.ipynb: frames, torques, scene graphs."""
+"""Figures of a dataset for notebooks/00_simulated_dataset.ipynb: frames, torques, scene graphs — read
+with the pipeline's own readers (ingest/: frames by timestamp at the clip rate, sensor channels with
+their `tau_J | effort` alternatives, scene graphs by `t_s`), so the overview shows what the models see."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -7,21 +9,38 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 
-from .io.bags import ARM_TOPIC, GRIPPER_TOPIC, read_joint_states
-from .io.scene_graphs import clip_matrix, read_sidecar
-from .io.video import read_frames
+from . import params
+from .ingest.clips import frame_times, load_clip_frames, resample
+from .ingest.graphs import frame_matrices, graph_block
+from .ingest.sensors import read_streams
+from .ingest.table import read_manifest
 from .vocab import ACTIONS, AG_OBJECTS, AG_PREDICATES
+
+BASE = params.load("base.yaml")  # fps, clip length, sensor channels: the pipeline's defaults
 
 
 def load_manifest(root: Path) -> pd.DataFrame:
-    root = Path(root)
-    m = pd.read_csv(root / "manifest.csv", dtype={"anomaly_type": str}, keep_default_na=False)
-    m["anomaly_onset_s"] = pd.to_numeric(m["anomaly_onset_s"], errors="coerce")
+    m = read_manifest(Path(root))
+    for c in ("anomaly_onset_s", "duration_s", "video_start_s"):
+        m[c] = pd.to_numeric(m[c], errors="coerce")
     return m
 
 
 def load_labels(root: Path, row) -> pd.DataFrame:
     return pd.read_csv(Path(root) / row["labels"], keep_default_na=False)
+
+
+def frames_at(video: Path, seconds, fps: float = BASE["fps"]) -> list[np.ndarray]:
+    """RGB frames shown at these times (s from the first frame) on the pipeline's `fps` ticks: the
+    latest frame at or before each tick, as the clip table resamples."""
+    src = resample(frame_times(video), fps)
+    ticks = np.clip(np.round(np.asarray(seconds, float) * fps).astype(int), 0, len(src) - 1)
+    order = np.argsort(src[ticks], kind="stable")
+    clip = next(load_clip_frames(Path(video), [src[ticks][order]]))
+    out = [None] * len(ticks)
+    for k, i in enumerate(order):
+        out[i] = clip[k]
+    return out
 
 
 def summary(root: Path) -> pd.DataFrame:
@@ -33,7 +52,7 @@ def summary(root: Path) -> pd.DataFrame:
     return t
 
 
-def action_frames(root: Path, max_cols: int = 7):
+def action_frames(root: Path):
     """One frame from the middle of each action's first occurrence in the first normal episode."""
     m = load_manifest(root)
     row = m[m["anomaly_type"] == ""].iloc[0]
@@ -43,12 +62,12 @@ def action_frames(root: Path, max_cols: int = 7):
         idx = lab.index[lab["action"] == a]
         if len(idx):
             run = idx[: np.argmax(np.diff(np.r_[idx, idx[-1] + 2]) > 1) + 1]
-            picks.append((a, int(run[len(run) // 2])))
-    frames = read_frames(Path(root) / row["video"], [i for _, i in picks])
+            picks.append((a, float(lab.t_s[run[len(run) // 2]])))
+    frames = frames_at(Path(root) / row["video"], [t for _, t in picks])
     fig, axes = plt.subplots(1, len(picks), figsize=(2.4 * len(picks), 2.2))
-    for ax, (a, i), f in zip(np.atleast_1d(axes), picks, frames):
+    for ax, (a, t), f in zip(np.atleast_1d(axes), picks, frames):
         ax.imshow(f)
-        ax.set_title(f"{a}\nframe {i}", fontsize=8)
+        ax.set_title(f"{a}\n{t:.1f} s", fontsize=8)
         ax.axis("off")
     fig.suptitle(f"actions of {row['episode']} (normal)")
     fig.tight_layout()
@@ -61,13 +80,10 @@ def anomaly_frames(root: Path, offsets_s=(-1.0, 0.0, 1.0, 2.0)):
     rows = m[m["anomaly_type"] != ""].drop_duplicates("anomaly_type")
     fig, axes = plt.subplots(len(rows), len(offsets_s), figsize=(2.4 * len(offsets_s), 2.0 * len(rows)), squeeze=False)
     for r, (_, row) in enumerate(rows.iterrows()):
-        n = int(round(row["duration_s"] * 15))
-        idx = [int(np.clip(round((row["anomaly_onset_s"] + o) * 15), 0, n - 1)) for o in offsets_s]
-        frames = read_frames(Path(root) / row["video"], sorted(set(idx)))
-        lookup = dict(zip(sorted(set(idx)), frames))
-        for c, (o, i) in enumerate(zip(offsets_s, idx)):
+        frames = frames_at(Path(root) / row["video"], [max(row["anomaly_onset_s"] + o, 0.0) for o in offsets_s])
+        for c, (o, f) in enumerate(zip(offsets_s, frames)):
             ax = axes[r, c]
-            ax.imshow(lookup[i])
+            ax.imshow(f)
             ax.set_xticks([])
             ax.set_yticks([])
             ax.set_title(f"onset {o:+.0f} s", fontsize=8)
@@ -77,8 +93,9 @@ def anomaly_frames(root: Path, offsets_s=(-1.0, 0.0, 1.0, 2.0)):
     return fig
 
 
-def torque_traces(root: Path, episodes=None):
-    """Measured joint torques and finger positions from the bags, the failure onset in red."""
+def torque_traces(root: Path, episodes=None, channels=BASE["sensor_channels"]):
+    """Measured joint torques and finger positions from the bags (the pipeline's sensor channels), the
+    failure onset in red."""
     m = load_manifest(root)
     if episodes is None:
         episodes = [m[m["anomaly_type"] == ""].iloc[0]["episode"]] + list(
@@ -87,13 +104,11 @@ def torque_traces(root: Path, episodes=None):
     fig, axes = plt.subplots(len(rows), 2, figsize=(12, 1.9 * len(rows)), squeeze=False,
                              gridspec_kw={"width_ratios": [3, 1]})
     for r, (ep, row) in enumerate(rows.iterrows()):
-        bag = Path(root) / row["bag"]
-        t, tau = read_joint_states(bag, ARM_TOPIC, "effort")
-        tg, fq = read_joint_states(bag, GRIPPER_TOPIC, "position")
+        torques, fingers = read_streams(Path(root) / row["bag"], channels)
         t0 = row["video_start_s"]
-        axes[r, 0].plot(t - t0, tau, lw=0.8)
-        axes[r, 1].plot(tg - t0, fq * 1000, lw=0.8)
-        axes[r, 0].set_ylabel(f"{ep}\n{row['anomaly_type'] or 'normal'}\nNm", fontsize=8)
+        axes[r, 0].plot(torques.stamps - t0, torques.values, lw=0.8)
+        axes[r, 1].plot(fingers.stamps - t0, fingers.values * 1000, lw=0.8)
+        axes[r, 0].set_ylabel(f"{ep}\n{row['anomaly_type'] or 'normal'}\n{torques.field}, Nm", fontsize=8)
         axes[r, 1].set_ylabel("finger mm", fontsize=8)
         if not np.isnan(row["anomaly_onset_s"]):
             for ax in axes[r]:
@@ -106,11 +121,13 @@ def torque_traces(root: Path, episodes=None):
     return fig
 
 
-def scene_graph_clip(root: Path, episode: str, start_frame: int, length: int = 32):
-    """One clip's person-object relations, clean against noisy, as objects x predicates heatmaps."""
-    m = load_manifest(root).set_index("episode")
-    row = m.loc[episode]
-    mats = {k: clip_matrix(read_sidecar(Path(root) / row[k]), start_frame, start_frame + length)
+def scene_graph_clip(root: Path, episode: str, clip: int, clip_frames: int = BASE["clip_frames"],
+                     fps: float = BASE["fps"]):
+    """One clip's person-object relations, clean against noisy, as objects x predicates heatmaps (the
+    clip table's graph block: the highest score over the frames whose t_s falls in the clip)."""
+    row = load_manifest(root).set_index("episode").loc[episode]
+    start, end = clip * clip_frames / fps, (clip + 1) * clip_frames / fps
+    mats = {k: graph_block(*frame_matrices(Path(root) / row[k]), start, end)[0].reshape(len(AG_OBJECTS), len(AG_PREDICATES))
             for k in ("scene_graph_clean", "scene_graph")}
     used = np.where((mats["scene_graph_clean"] + mats["scene_graph"]).sum(1) > 0)[0]
     fig, axes = plt.subplots(1, 2, figsize=(13, 0.35 * len(used) + 2.0), sharey=True)
@@ -118,6 +135,6 @@ def scene_graph_clip(root: Path, episode: str, start_frame: int, length: int = 3
         im = ax.imshow(mat[used], vmin=0, vmax=1, cmap="viridis", aspect="auto")
         ax.set_yticks(range(len(used)), [AG_OBJECTS[i] for i in used], fontsize=8)
         ax.set_xticks(range(len(AG_PREDICATES)), AG_PREDICATES, rotation=90, fontsize=7)
-        ax.set_title(f"{k.replace('_', ' ')}: {episode}, frames {start_frame}-{start_frame + length - 1}", fontsize=9)
+        ax.set_title(f"{k.replace('_', ' ')}: {episode}, clip {clip} ({start:.2f}-{end:.2f} s)", fontsize=9)
     fig.colorbar(im, ax=axes, shrink=0.8, label="max score over the clip")
     return fig, mats

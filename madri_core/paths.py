@@ -1,12 +1,44 @@
-"""Every output location of the project; nothing else builds these paths by hand."""
+"""Every output location of the project, one function per artefact, and `atomic_write`: nothing else
+builds these paths by hand or writes a result in place."""
 from __future__ import annotations
 
 import os
+import shutil
+from contextlib import contextmanager
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 NOTEBOOKS = ROOT / "notebooks"
 PARAMS = ROOT / "params"
+
+
+@contextmanager
+def atomic_write(path: Path):
+    """Yields a temporary path beside `path` (same suffix, so writers that go by the extension work;
+    a folder when the caller makes one); on success it replaces `path` in one rename, on any error it is
+    removed. A step killed half-way never leaves a half-written result under the final name."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
+    _remove(tmp)
+    try:
+        yield tmp
+        if path.is_dir() and tmp.is_dir():  # a folder cannot be replaced by rename: move the old one aside
+            old = path.with_name(f".{path.name}.old{os.getpid()}")
+            os.replace(path, old)
+            os.replace(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, path)
+    finally:
+        _remove(tmp)
+
+
+def _remove(p: Path) -> None:
+    if p.is_dir():
+        shutil.rmtree(p, ignore_errors=True)
+    elif p.exists():
+        p.unlink()
 
 
 def data_dir() -> Path:
@@ -23,6 +55,15 @@ def sim_dataset(profile: str, seed: int = 0) -> Path:
     return data_dir() / f"sim_{profile}_seed{seed}"
 
 
+def notebook_source(notebook: str) -> Path:
+    return NOTEBOOKS / notebook
+
+
+def params_file(name: str) -> Path:
+    return PARAMS / name
+
+
+# ---------------------------------------------------------------- one run: results/<name>/
 def run_dir(name: str) -> Path:
     """results/<params name>/: executed notebooks, figures, tables of one run."""
     return results_dir() / name
@@ -32,13 +73,23 @@ def executed_notebook(name: str, notebook: str) -> Path:
     return run_dir(name) / Path(notebook).name
 
 
-def bench_dir() -> Path:
-    return results_dir() / "bench"
+def recorded(name: str, notebook: str) -> Path:
+    """The values an executed notebook records (JSON beside it): what tests and later notebooks read."""
+    return executed_notebook(name, notebook).with_suffix(".json")
 
 
-def cache_dir(kind: str) -> Path:
-    """results/cache/<kind>/: derived data keyed by its inputs (clip tables, features)."""
-    return results_dir() / "cache" / kind
+def metrics_csv(name: str) -> Path:
+    """Every model's metrics of the run (notebook 05)."""
+    return run_dir(name) / "metrics.csv"
+
+
+def timings_csv(name: str) -> Path:
+    return run_dir(name) / "timings.csv"
+
+
+def figure(name: str, filename: str) -> Path:
+    """A figure of the comparison: roc.png, error_traces.png, kde.png."""
+    return run_dir(name) / filename
 
 
 def finetune_dir(name: str) -> Path:
@@ -46,9 +97,65 @@ def finetune_dir(name: str) -> Path:
     return run_dir(name) / "finetune"
 
 
+def checkpoint(name: str, which: str = "best") -> Path:
+    """finetune/best.pt (the weights extraction uses) or finetune/last.pt (resumable)."""
+    if which not in ("best", "last"):
+        raise ValueError(f"checkpoint is 'best' or 'last', not {which!r}")
+    return finetune_dir(name) / f"{which}.pt"
+
+
+def grammar_file(name: str) -> Path:
+    return finetune_dir(name) / "grammar.json"
+
+
+def finetune_figure(name: str, filename: str) -> Path:
+    """confusion.png, timelines.png."""
+    return finetune_dir(name) / filename
+
+
 def model_dir(name: str, model: str) -> Path:
-    """One detector's outputs: detector.joblib, scores.parquet, metrics.json."""
+    """One detector's outputs: detector.joblib, scores.parquet, metrics.csv."""
     return run_dir(name) / "models" / model
+
+
+def detector_file(name: str, model: str) -> Path:
+    return model_dir(name, model) / "detector.joblib"
+
+
+def scores_file(name: str, model: str) -> Path:
+    return model_dir(name, model) / "scores.parquet"
+
+
+def model_metrics(name: str, model: str) -> Path:
+    return model_dir(name, model) / "metrics.csv"
+
+
+# ---------------------------------------------------------------- caches, benchmarks, MLflow
+def cache_dir(kind: str) -> Path:
+    """results/cache/<kind>/: derived data keyed by its inputs (clip tables, features)."""
+    return results_dir() / "cache" / kind
+
+
+def clip_table_cache(key: str) -> Path:
+    """A clip table's folder: clips.parquet, blocks.npz, issues.csv, done."""
+    return cache_dir("clip_table") / key
+
+
+def feature_cache(key: str) -> Path:
+    return cache_dir("features") / f"{key}.npz"
+
+
+def feature_shard(cache: Path, rank: int, world: int) -> Path:
+    """One torchrun rank's part of a feature cache file."""
+    return cache.with_name(f"{cache.stem}.shard{rank}of{world}.npz")
+
+
+def bench_dir() -> Path:
+    return results_dir() / "bench"
+
+
+def bench_table(name: str) -> Path:
+    return bench_dir() / f"{name}.csv"
 
 
 def mlflow_db() -> Path:

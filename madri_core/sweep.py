@@ -9,6 +9,7 @@ from pathlib import Path
 import pandas as pd
 
 from . import modalities, params as P, paths, tracking
+from .ingest.contract import MANIFEST
 from .notebook import run_notebook
 
 
@@ -24,31 +25,21 @@ def jobs(p: dict) -> list[tuple[str, str, dict]]:
 
 
 def ablate(params_file: str, data_dir: str | None = None, progress: bool = True) -> int:
-    from mlflow.tracking import MlflowClient
-
     from . import report
     p = P.load(params_file)
     overrides = {"data_dir": str(Path(data_dir).resolve())} if data_dir else {}
     p = P.with_overrides(p, overrides)
     root = Path(p["data_dir"]) if Path(p["data_dir"]).is_absolute() else paths.ROOT / p["data_dir"]
-    if not (root / "manifest.csv").exists():
-        raise FileNotFoundError(f"{root}: no manifest.csv; generate it (`python -m madri_core simulate`) or point "
+    if not (root / MANIFEST).exists():
+        raise FileNotFoundError(f"{root}: no {MANIFEST}; generate it (`python -m madri_core simulate`) or point "
                                 "data_dir at your recordings")
-    params_path = str(Path(params_file).resolve() if Path(params_file).exists() else (paths.PARAMS / params_file).resolve())
-    exp = tracking.setup()
-    client = MlflowClient(tracking.tracking_uri())
-    parent = client.create_run(exp, run_name=f"ablation {p['name']}", tags={"madri.params": params_path})
-    pid = parent.info.run_id
-    for k, v in p.items():
-        client.log_param(pid, k, str(v)[:500])
-    run = paths.run_dir(p["name"])
-    run.mkdir(parents=True, exist_ok=True)
-    print(f"ablation {p['name']}: {len(jobs(p))} notebooks; MLflow {tracking.tracking_uri()} (parent run {pid})")
+    params_path = str(Path(params_file).resolve() if Path(params_file).exists() else paths.params_file(params_file).resolve())
+    sweep = tracking.Sweep(p["name"], p, tags={"madri.params": params_path})
+    paths.run_dir(p["name"]).mkdir(parents=True, exist_ok=True)
+    print(f"ablation {p['name']}: {len(jobs(p))} notebooks; MLflow {tracking.tracking_uri()} (parent run {sweep.parent})")
     timings, failed = [], []
     for label, nb, extra in jobs(p):
-        child = client.create_run(exp, run_name=f"{label} {p['name']}",
-                                  tags={"mlflow.parentRunId": pid, "madri.stage": nb.split("_")[0], "model": label})
-        cid = child.info.run_id
+        cid = sweep.child(label, nb.split("_")[0])
         out_name = nb if not extra else nb.replace(".ipynb", f"_{label}.ipynb")
         t0 = time.perf_counter()
         status = "FINISHED"
@@ -59,16 +50,18 @@ def ablate(params_file: str, data_dir: str | None = None, progress: bool = True)
             status = "FAILED"
             failed.append(label)
             msg = str(e).strip().splitlines()
-            print(f"  FAILED {label}: {msg[-1] if msg else type(e).__name__} (see {run / out_name})")
+            print(f"  FAILED {label}: {msg[-1] if msg else type(e).__name__} "
+                  f"(see {paths.executed_notebook(p['name'], out_name)})")
         dt = time.perf_counter() - t0
-        client.set_terminated(cid, status)
+        sweep.end(cid, failed=status == "FAILED")
         timings.append({"stage": label, "notebook": out_name, "status": status, "seconds": round(dt, 1)})
         print(f"  {status.lower():8s} {label:28s} {dt:7.1f} s", flush=True)
-    pd.DataFrame(timings).to_csv(run / "timings.csv", index=False)
+    with paths.atomic_write(paths.timings_csv(p["name"])) as tmp:
+        pd.DataFrame(timings).to_csv(tmp, index=False)
     total = sum(t["seconds"] for t in timings)
-    client.log_metric(pid, "sweep_s", total)
-    client.set_terminated(pid, "FAILED" if failed else "FINISHED")
-    metrics = run / "metrics.csv"
+    sweep.log_metric("sweep_s", total)
+    sweep.end(sweep.parent, failed=bool(failed))
+    metrics = paths.metrics_csv(p["name"])
     if metrics.exists():
         print(f"\nmetrics ({metrics}; held-out participants {', '.join(p['test_participants'])}):")
         print(report.format_table(report.summary_table(pd.read_csv(metrics))))

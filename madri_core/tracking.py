@@ -1,9 +1,13 @@
-"""MLflow: an absolute tracking URI (a SQLite database under results/ unless MLFLOW_TRACKING_URI is
-set, e.g. a shared server with a PostgreSQL backend) and one experiment for the project."""
+"""Every MLflow call of the package: an absolute tracking URI (a SQLite database under results/ unless
+MLFLOW_TRACKING_URI is set, e.g. a shared server with a PostgreSQL backend), one experiment for the
+project, the notebook's run as a context, the sweep's parent and child runs, and logging helpers that
+log into the active run (and do nothing without one: a stage called outside a run, or on a torchrun
+rank other than 0, logs nothing)."""
 from __future__ import annotations
 
 import os
 from contextlib import contextmanager
+from pathlib import Path
 
 from . import paths
 
@@ -37,16 +41,71 @@ def setup() -> str:
 
 
 @contextmanager
-def run(run_id: str = "", name: str | None = None, tags: dict | None = None):
-    """The notebook's MLflow run: the one the sweep created (run_id), or a new one when run by hand.
-    An exception marks it FAILED."""
+def run(run_id: str = "", name: str | None = None, tags: dict | None = None, params: dict | None = None):
+    """The notebook's MLflow run: the one the sweep created (run_id), or a new one when run by hand;
+    `params` are logged on entry. An exception inside marks it FAILED (and is raised)."""
     import mlflow
     setup()
     with mlflow.start_run(run_id=run_id or None, run_name=None if run_id else name, tags=tags) as r:
+        if params:
+            log_params(params)
         yield r
+
+
+def active() -> bool:
+    import mlflow
+    return mlflow.active_run() is not None
 
 
 def log_params(params: dict, prefix: str = "") -> None:
     import mlflow
-    flat = {f"{prefix}{k}": (str(v)[:500]) for k, v in params.items()}
-    mlflow.log_params(flat)
+    if active():
+        mlflow.log_params({f"{prefix}{k}": str(v)[:500] for k, v in params.items()})
+
+
+def log_metrics(metrics: dict, step: int | None = None) -> None:
+    import mlflow
+    if active():
+        mlflow.log_metrics({k: float(v) for k, v in metrics.items()}, step=step)
+
+
+def set_tag(key: str, value: str) -> None:
+    import mlflow
+    if active():
+        mlflow.set_tag(key, value)
+
+
+def log_figure(fig, filename: str) -> None:
+    import mlflow
+    if active():
+        mlflow.log_figure(fig, filename)
+
+
+def log_artifact(path: Path, folder: str | None = None) -> None:
+    import mlflow
+    if active():
+        mlflow.log_artifact(str(path), folder)
+
+
+class Sweep:
+    """The ablation's runs through the client (no active-run state): one parent, a child per notebook."""
+
+    def __init__(self, name: str, params: dict, tags: dict):
+        from mlflow.tracking import MlflowClient
+        self.experiment = setup()
+        self.client = MlflowClient(tracking_uri())
+        self.parent = self.client.create_run(self.experiment, run_name=f"ablation {name}", tags=tags).info.run_id
+        self.name = name
+        for k, v in params.items():
+            self.client.log_param(self.parent, k, str(v)[:500])
+
+    def child(self, label: str, stage: str) -> str:
+        return self.client.create_run(self.experiment, run_name=f"{label} {self.name}",
+                                      tags={"mlflow.parentRunId": self.parent, "madri.stage": stage,
+                                            "model": label}).info.run_id
+
+    def end(self, run_id: str, failed: bool) -> None:
+        self.client.set_terminated(run_id, "FAILED" if failed else "FINISHED")
+
+    def log_metric(self, key: str, value: float) -> None:
+        self.client.log_metric(self.parent, key, value)

@@ -50,3 +50,21 @@ def write_bag(path: Path, streams: dict, fmt: str = "ros2", storage: str = "sqli
                 # bag receive time: in stamp order + 1 ms (the header stamp is what counts)
                 writer.write(conn, ns + 1_000_000, ser(msg, msgtype))
     return path
+
+
+def read_field(bag: Path, topic: str, field: str) -> tuple[np.ndarray, np.ndarray]:
+    """(stamps s, values (samples, width)) of one topic:field, through the pipeline's reader."""
+    from madri_core.ingest.sensors import read_streams
+    s = read_streams(bag, [f"{topic}:{field}"])[0]
+    return s.stamps, s.values
+
+
+def sidecar_frames(path: Path) -> list[dict]:
+    """The raw frames of a simulator sidecar (the file format itself: subjects other than the person,
+    the scores as written), checked against its tag."""
+    import json
+
+    from madri_core.ingest.contract import SIDECAR_FORMAT
+    doc = json.loads(Path(path).read_text())
+    assert doc["format"] == SIDECAR_FORMAT
+    return doc["frames"]

@@ -1,24 +1,25 @@
 """The smoke ablation through papermill, end to end, checked through its files and the MLflow client;
 a failing notebook marks its run FAILED and the sweep carries on."""
+import shutil
 import subprocess
 import sys
 
-import nbformat
 import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 
 from madri_core import modalities, paths, tracking
+from madri_core.notebook import recorded as read_recorded
+
+pytestmark = pytest.mark.e2e
 
 CLI = [sys.executable, "-m", "madri_core"]
 REQUIRED = ["model", "eval_set", "auroc", "auroc_lo", "auroc_hi", "aupr", "f1_paper", "f1_deploy", "delay_s",
             "false_alarms_per_min"]
 
 
-def recorded(nb_path):
-    nb = nbformat.read(nb_path, as_version=4)
-    cell = [c for c in nb.cells if c.cell_type == "code" and "recorded = " in c.source][-1]
-    return eval(cell.outputs[-1]["data"]["text/plain"])
+def recorded(nb_name, run="smoke"):
+    return read_recorded(paths.recorded(run, nb_name))
 
 
 def runs_of(parent_name):
@@ -53,10 +54,10 @@ def test_the_smoke_sweep_writes_every_output_and_prints_the_table(sweep):
         assert model in sweep.stdout
     assert "0 failed" in sweep.stdout
     # the comparison notebook's recorded values are the table's
-    rec = recorded(run / "05_compare_models.ipynb")
+    rec = recorded("05_compare_models.ipynb")
     for r in main.itertuples():
         assert rec[f"{r.model}/{r.eval_set}"] == pytest.approx(r.auroc, abs=1e-4)
-    ft = recorded(run / "01_finetune_action_recognition.ipynb")
+    ft = recorded("01_finetune_action_recognition.ipynb")
     assert ft["epochs"] >= 1 and ft["train_clips"] > 0 and "random initialisation" in ft["weights_source"]
     assert 0 <= ft["test_macro_f1_online"] <= 1 and (paths.finetune_dir("smoke") / "grammar.json").exists()
 
@@ -86,15 +87,21 @@ def test_mlflow_holds_the_parent_its_children_their_metrics_and_artifacts(sweep)
     assert uri.startswith(paths.mlflow_artifacts().as_uri())  # under results/, wherever the notebook ran
 
 
-def test_a_failing_notebook_is_marked_failed_and_the_sweep_carries_on(smoke, tmp_path):
+def test_a_failing_notebook_is_marked_failed_and_the_sweep_carries_on(sweep, smoke, tmp_path):
     f = tmp_path / "smoke_fail.yaml"
     f.write_text("extends: smoke.yaml\nmodels: [vision, vision+sensor]\nae_multi_bottleneck: 0\n")
+    # the smoke sweep's fine-tuning resumes here at its last epoch: neither the run's name nor a detector's
+    # setting is part of the resume identity, so no second network is trained
+    shutil.copytree(paths.finetune_dir("smoke"), paths.finetune_dir("smoke_fail"))
     r = subprocess.run(CLI + ["ablate", "--params", str(f), "--data", str(smoke)], capture_output=True, text=True)
     assert r.returncode == 1
+    assert "resuming from" in (paths.executed_notebook("smoke_fail", "01_finetune_action_recognition.ipynb")).read_text()
     assert "FAILED vision+sensor" in r.stdout and "1 failed: vision+sensor" in r.stdout
     run = paths.run_dir("smoke_fail")
     nb = (run / "03_train_autoencoder_vision+sensor.ipynb").read_text()
     assert "must be positive" in nb  # the executed notebook shows the error
+    assert not paths.recorded("smoke_fail", "03_train_autoencoder_vision+sensor.ipynb").exists()  # nothing recorded
+    assert recorded("03_train_autoencoder_vision.ipynb", "smoke_fail")["model"] == "vision"
     m = pd.read_csv(run / "metrics.csv")
     assert set(m.model) == {"vision"}  # the rest finished and was compared
     _, parent, kids = runs_of("ablation smoke_fail")

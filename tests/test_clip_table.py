@@ -70,7 +70,9 @@ def damaged(smoke, tmp_path_factory):
     write_video(root / "short.mp4", np.arange(20) / 15)  # shorter than one clip
     m.loc[4, "video"] = "short.mp4"
     # NaN torques in recording 5: rewrite its bag with a stretch of NaN
-    from madri_core.io.bags import ARM_TOPIC, GRIPPER_TOPIC, read_joint_states
+    from madri_core.ingest.contract import ARM_TOPIC, GRIPPER_TOPIC
+
+    from .bags import read_field as read_joint_states
     bag = root / m.loc[5, "bag"]
     t, tau = read_joint_states(bag, ARM_TOPIC, "effort")
     tg, fing = read_joint_states(bag, GRIPPER_TOPIC, "position")

@@ -6,13 +6,15 @@ import pandas as pd
 import pytest
 from rosbags.highlevel import AnyReader
 
-from madri_core.io.bags import ARM_TOPIC, GRIPPER_TOPIC, JOINT_STATE, bag_path, read_joint_states
-from madri_core.io.scene_graphs import clip_matrix, read_sidecar
-from madri_core.io.video import probe
-from madri_core.sim.dataset import MANIFEST_COLUMNS, Options, generate_episode
+from madri_core.ingest.clips import frame_times
+from madri_core.ingest.contract import ARM_TOPIC, GRIPPER_TOPIC, JOINT_STATE, MANIFEST_COLUMNS, bag_path
+from madri_core.ingest.graphs import frame_matrices, graph_block
+from madri_core.sim.dataset import Options, generate_episode
 from madri_core.sim.participants import PROFILES, plan_episodes
 from madri_core.vocab import ACTIONS, AG_OBJECTS, AG_PREDICATES, ANOMALY_KINDS
 
+from .bags import read_field as read_joint_states
+from .bags import sidecar_frames as read_sidecar
 from .conftest import episode_info
 
 
@@ -32,12 +34,11 @@ def test_manifest_layout(smoke, manifest):
 
 def test_videos_decode_at_15_fps_with_manifest_duration(smoke, manifest):
     for _, row in manifest.iterrows():
-        p = probe(smoke / row["video"])
-        assert p["fps"] == pytest.approx(15.0)
-        assert p["frames"] / 15 == pytest.approx(float(row["duration_s"]), abs=1e-6)
-        assert np.allclose(np.diff(p["times"]), 1 / 15, atol=1e-3)
+        times = frame_times(smoke / row["video"])
+        assert np.allclose(np.diff(times), 1 / 15, atol=1e-3)
+        assert len(times) / 15 == pytest.approx(float(row["duration_s"]), abs=1e-6)
         labels = pd.read_csv(smoke / row["labels"], keep_default_na=False)
-        assert len(labels) == p["frames"]
+        assert len(labels) == len(times)
 
 
 def _check_bag(path: Path, video_start: float, duration: float):
@@ -99,8 +100,10 @@ def test_scene_graphs_clean_and_noisy(smoke, manifest):
     true = {tuple(t[:3]) for f in clean for t in f["triplets"]}
     seen = {tuple(t[:3]) for f in noisy for t in f["triplets"]}
     assert seen - true and sum(len(f["triplets"]) for f in noisy) != sum(len(f["triplets"]) for f in clean)
-    m = clip_matrix(clean, 32, 64)
-    assert m.shape == (37, 26) and m[AG_OBJECTS.index("table")].max() == 1.0
+    t, mats = frame_matrices(smoke / row["scene_graph_clean"])  # what the pipeline reads: the person's relations
+    m, ok = graph_block(t, mats, 32 / 15, 64 / 15)
+    m = m.reshape(len(AG_OBJECTS), len(AG_PREDICATES))
+    assert ok and m.shape == (37, 26) and m[AG_OBJECTS.index("table")].max() == 1.0
     # the person walks in from out of view holding the cup
     assert not any(t[0] == "person" for t in clean[0]["triplets"])
     first = next(f for f in clean if any(t[0] == "person" and t[2] == "cup/glass/bottle" for t in f["triplets"]))

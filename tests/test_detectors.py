@@ -4,7 +4,7 @@ import pytest
 import torch
 from sklearn.metrics import roc_auc_score
 
-from madri_core.detectors import Detector, FeatureAEDetector, PixelAEDetector, SklearnDetector
+from madri_core.detectors import Detector, FeatureAEDetector, PixelAEDetector, ReferenceDetector
 from madri_core.models.autoencoder import FeatureAutoencoder
 
 
@@ -19,43 +19,70 @@ def feature_detectors():
                               dropout=0.0, progress=False),
             FeatureAEDetector(bottleneck=8, enc_layers=1, dec_layers=1, lr=3e-3, epochs=40, batch_size=32, patience=40,
                               dropout=0.1, progress=False),
-            SklearnDetector("iforest"), SklearnDetector("ocsvm"), SklearnDetector("pca")]
+            ReferenceDetector("iforest"), ReferenceDetector("ocsvm"), ReferenceDetector("pca")]
 
 
 @pytest.mark.parametrize("det", feature_detectors(), ids=lambda d: f"{d.name}")
 def test_contract_and_planted_anomalies(det, tmp_path):
+    """The same contract for the autoencoders and the scikit-learn references: fit returns self, learns a
+    threshold from the normal validation rows, scores planted anomalies above a floor, predicts 0/1 from
+    that threshold, and survives save/load."""
     rng = np.random.default_rng(0)
     Xtr, Xva = normal_data(400, rng), normal_data(100, rng)
     normal = normal_data(100, rng)
     planted = normal_data(100, rng) + rng.normal(0, 3, (100, 40))  # off the normal subspace
-    assert det.fit(Xtr, Xva) is det
+    with pytest.raises(ValueError, match="no threshold"):
+        det.fit(Xtr).predict(normal)  # without validation rows nothing to calibrate on
+    assert det.fit(Xtr, X_val=Xva) is det
     learned = [k for k in vars(det) if k.endswith("_")]
-    assert learned, "learned statistics end in _"
-    s = det.decision_function(np.vstack([normal, planted]))
+    assert {"threshold_", "val_scores_"} <= set(learned), "learned statistics end in _"
+    assert det.threshold_ == pytest.approx(np.percentile(det.decision_function(Xva), 95))
+    X = np.vstack([normal, planted])
+    s = det.decision_function(X)
     assert s.shape == (200,) and np.isfinite(s).all()
     auroc = roc_auc_score(np.r_[np.zeros(100), np.ones(100)], s)
     floor = 0.7 if det.name == "iforest" else 0.9  # an isolation forest is weak in 40-d against subspace outliers
     assert auroc > floor, auroc
+    pred = det.predict(X)
+    assert set(np.unique(pred)) <= {0, 1}
+    np.testing.assert_array_equal(pred, (s > det.threshold_).astype(int))  # the threshold learnt at fit time
+    assert pred[:100].mean() < 0.2 and pred[100:].mean() > pred[:100].mean()
     path = det.save(tmp_path / "det.joblib")
     back = Detector.load(path)
+    assert back.threshold_ == det.threshold_
+    np.testing.assert_array_equal(back.predict(X), pred)
     np.testing.assert_allclose(back.decision_function(normal), det.decision_function(normal), rtol=1e-5)
     with pytest.raises(ValueError, match="NaN"):
         det.decision_function(np.where(np.eye(5, 40) > 0, np.nan, normal[:5]))
 
 
+def test_the_threshold_method_is_a_constructor_argument():
+    rng = np.random.default_rng(3)
+    Xtr, Xva = normal_data(200, rng), normal_data(60, rng)
+    det = ReferenceDetector("pca", threshold="mean_std", k=2.0).fit(Xtr, X_val=Xva)
+    v = det.decision_function(Xva)
+    assert det.threshold_ == pytest.approx(v.mean() + 2.0 * v.std())
+    assert ReferenceDetector("pca", percentile=80.0).fit(Xtr, X_val=Xva).threshold_ == pytest.approx(np.percentile(v, 80))
+    with pytest.raises(ValueError, match="unknown threshold method"):
+        ReferenceDetector("pca", threshold="minimum").fit(Xtr, X_val=Xva)
+
+
 def test_standardisation_is_fitted_on_the_training_rows_only():
     rng = np.random.default_rng(1)
     Xtr, Xva = normal_data(200, rng), normal_data(50, rng) + 100
-    det = FeatureAEDetector(bottleneck=4, enc_layers=1, dec_layers=1, epochs=2, progress=False).fit(Xtr, Xva)
-    np.testing.assert_allclose(det.mean_, Xtr.mean(0), rtol=1e-5)
-    np.testing.assert_allclose(det.scale_, Xtr.std(0), rtol=1e-4)
+    for det in (FeatureAEDetector(bottleneck=4, enc_layers=1, dec_layers=1, epochs=2, progress=False),
+                ReferenceDetector("ocsvm")):
+        det.fit(Xtr, X_val=Xva)
+        scaler = det.scaler_ if isinstance(det, FeatureAEDetector) else det.pipeline_["scale"]
+        np.testing.assert_allclose(scaler.mean_, Xtr.mean(0), rtol=1e-5)
+        np.testing.assert_allclose(scaler.scale_, Xtr.std(0), rtol=1e-4)
 
 
 def test_block_attribution_names_the_modality_that_raised_the_alarm():
     rng = np.random.default_rng(2)
     X = np.hstack([normal_data(500, rng, 30), normal_data(500, rng, 10)[:, ::-1]])
     det = FeatureAEDetector(bottleneck=8, enc_layers=2, dec_layers=2, lr=3e-3, epochs=60, patience=60, dropout=0.0,
-                            blocks={"vision": 30, "sensor": 10}, progress=False).fit(X[:400], X[400:])
+                            blocks={"vision": 30, "sensor": 10}, progress=False).fit(X[:400], X_val=X[400:])
     odd = X[400:].copy()
     odd[:, 30:] += rng.normal(0, 5, (100, 10))  # only the sensor block is off
     e = det.block_errors(odd)
@@ -84,10 +111,12 @@ def test_the_pixel_baseline_follows_the_same_contract(tmp_path):
     rng = np.random.default_rng(0)
     X = (rng.random((12, 1, 8, 32, 32)) * 40 + 100).astype(np.uint8)
     det = PixelAEDetector(channels=(4, 8), epochs=2, batch_size=4, progress=False)
-    assert det.fit(X[:8], X[8:]) is det
+    assert det.fit(X[:8], X_val=X[8:]) is det
+    assert det.threshold_ == pytest.approx(np.percentile(det.decision_function(X[8:]), 95))
     s = det.decision_function(X)
     assert s.shape == (12,)
     back = Detector.load(det.save(tmp_path / "px.joblib"))
     np.testing.assert_allclose(back.decision_function(X), s, rtol=1e-5)
+    np.testing.assert_array_equal(back.predict(X), (s > det.threshold_).astype(int))
     with pytest.raises(ValueError, match="trained on"):
         det.decision_function(X[:, :, :, :16, :16])

@@ -52,22 +52,21 @@ def test_sharded_extraction_equals_one_process(setup):
 
 def test_sharded_stage_merges_and_the_cache_is_reused(smoke, monkeypatch):
     from madri_core import finetune as ft
-    from madri_core import paths, stages
+    from madri_core import paths
+    from madri_core.pipeline import extract
     p = {**SMOKE, "data_dir": str(smoke), "name": "feat_test"}
     torch.manual_seed(0)
-    model, _ = build_backbone(p, 7)
-    ck = paths.finetune_dir(p["name"]) / "best.pt"
-    ft._save({"model": model.state_dict(), "meta": {"config": {k: p[k] for k in ft.BACKBONE_KEYS},
-                                                      "classes": ["a"] * 7}}, ck)
-    r1 = stages.extract(p, progress=False, rank=1, world=2)  # rank 1 writes its shard
-    r0 = stages.extract(p, progress=False, rank=0, world=2)  # rank 0 writes its own and merges
-    assert not r0["reused"] and not r1["reused"]
-    t = stages.feature_table(p)
+    model, source = build_backbone(p, 7)
+    ft.save({"model": model.state_dict(), "meta": ft.checkpoint_meta(p, model, source)}, paths.checkpoint(p["name"]))
+    r1 = extract.run(p, progress=False, rank=1, world=2)  # rank 1 writes its shard
+    r0 = extract.run(p, progress=False, rank=0, world=2)  # rank 0 writes its own and merges
+    assert not r0.reused and not r1.reused
+    t = extract.feature_table(p)
     one, _ = fx.extract(model.eval(), t, Preprocess.from_params(p), mode="fp32", progress=False)
     np.testing.assert_allclose(t.blocks["vision"], one, rtol=1e-4, atol=1e-5)
     calls = []
     monkeypatch.setattr(fx, "extract", lambda *a, **k: calls.append(1))
-    assert stages.extract(p, progress=False)["reused"] and not calls
+    assert extract.run(p, progress=False).reused and not calls
     assert not list(paths.cache_dir("features").glob("*shard*"))
 
 

@@ -9,10 +9,12 @@ import numpy as np
 import pytest
 
 from madri_core import paths
-from madri_core.io.bags import ARM_TOPIC, GRIPPER_TOPIC, read_joint_states
+from madri_core.ingest.contract import ARM_TOPIC, GRIPPER_TOPIC
 from madri_core.sim import dataset as ds
 from madri_core.sim.dataset import CLOCK_ORIGIN_S, Options, generate_dataset, generate_episode
 from madri_core.sim.participants import PROFILES, plan_episodes
+
+from .bags import read_field as read_joint_states
 
 CLI = [sys.executable, "-m", "madri_core"]
 
@@ -97,11 +99,13 @@ def test_interrupted_generation_resumes(tmp_path, monkeypatch):
     assert stats["generated"] == n - 1 and (out / "manifest.csv").exists()
     assert (out / "episodes" / calls[0] / "info.json").stat().st_mtime_ns == stamp
     assert len((out / "manifest.csv").read_text().splitlines()) == n + 1
-    assert not list(out.glob("episodes/.*.tmp"))
+    assert not list(out.glob("episodes/.*.tmp*"))  # no half-written episode folder
 
 
+@pytest.mark.e2e
 def test_overview_notebook_runs_on_the_smoke_dataset(smoke, tmp_path, monkeypatch):
     import nbformat
+    from madri_core.notebook import recorded as read_recorded
     from madri_core.notebook import run_notebook
 
     monkeypatch.setenv("MADRI_RESULTS", str(tmp_path))
@@ -110,8 +114,7 @@ def test_overview_notebook_runs_on_the_smoke_dataset(smoke, tmp_path, monkeypatc
     nb = nbformat.read(out, as_version=4)
     images = sum("image/png" in o.get("data", {}) for c in nb.cells for o in c.get("outputs", []))
     assert images >= 4  # actions, failures, torques, scene graph
-    last = nb.cells[-1].outputs[-1]["data"]["text/plain"]
-    recorded = eval(last)  # the notebook's recorded dict
+    recorded = read_recorded(paths.recorded("smoke", out.name))  # the JSON the notebook's last cell wrote
     cfg = PROFILES["smoke"]
     assert recorded["episodes"] == cfg["participants"] * cfg["trials"] and recorded["failures"] == cfg["failures"]
     assert recorded["graph_relations_clean"] > 0 and recorded["graph_relations_noisy"] > 0

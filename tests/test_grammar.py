@@ -119,9 +119,10 @@ def test_bad_input_fails_with_the_reason():
 
 
 def test_fine_tuning_without_a_normal_training_episode_stops_before_training(smoke, tmp_path, monkeypatch):
-    from madri_core import params, stages
+    from madri_core import params
+    from madri_core.pipeline import finetune
     monkeypatch.setenv("MADRI_RESULTS", str(tmp_path))
     p = params.with_overrides(params.load("smoke.yaml"), {"data_dir": str(smoke), "train_participants": ["P9"]})
     with pytest.raises(ValueError, match=r"train_participants \['P9'\]: the task grammar needs at least one normal"):
-        stages.finetune(p, progress=False)
+        finetune.run(p, progress=False)
     assert not (tmp_path / "smoke" / "finetune" / "last.pt").exists()

@@ -3,12 +3,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from madri_core.io.bags import ARM_TOPIC, GRIPPER_TOPIC, read_joint_states
-from madri_core.io.scene_graphs import read_sidecar
+from madri_core.ingest.contract import ARM_TOPIC, GRIPPER_TOPIC
 from madri_core.sim.episode import simulate
 from madri_core.sim.participants import plan_episodes, with_anomaly
 from madri_core.sim.world import TABLE_TOP
 
+from .bags import read_field as read_joint_states
+from .bags import sidecar_frames as read_sidecar
 from .conftest import episode_info, row_of
 
 

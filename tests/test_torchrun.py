@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from madri_core import paths, tracking
@@ -13,6 +14,7 @@ from madri_core import paths, tracking
 TORCHRUN = [str(Path(sys.executable).with_name("torchrun")), "--nproc-per-node", "2", "-m", "madri_core"]
 
 
+@pytest.mark.e2e
 def test_finetune_and_extract_under_torchrun(smoke, tmp_path):
     env = {**os.environ, "MADRI_RESULTS": str(tmp_path)}
     r = subprocess.run(TORCHRUN + ["finetune", "--params", "smoke.yaml", "--data", str(smoke)], env=env,

@@ -19,8 +19,8 @@ import numpy as np
 
 from ..vocab import AG_ATTENTION, AG_CONTACTING, AG_OBJECTS, AG_PREDICATES, AG_SPATIAL
 
-SIDECAR = "madri-scene-graph/1"
-OED = "oed/1"
+from .contract import OED_FORMAT as OED
+from .contract import SIDECAR_FORMAT as SIDECAR
 
 
 class GraphError(ValueError):

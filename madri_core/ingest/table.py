@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -23,12 +21,12 @@ from tqdm.auto import tqdm
 
 from .. import paths
 from ..vocab import ACTIONS
+from .contract import MANIFEST, MANIFEST_OPTIONAL, MANIFEST_REQUIRED
 from .clips import ClipSpec, VideoError, clip_windows, frame_times, resample
 from .graphs import GraphError, frame_matrices, graph_block
 from .sensors import SensorError, read_streams, sensor_block, time_range
 
 VERSION = "clip-table/2"
-MANIFEST_REQUIRED = ("episode", "participant", "video", "video_start_s", "labels")
 TABLE_PARAMS = ("fps", "clip_frames", "clip_stride", "partial_clip", "anomaly_fraction", "sensor_channels",
                 "sensor_bins", "sensor_max_gap_s", "scene_graph_format")
 
@@ -57,23 +55,22 @@ class ClipTable:
         df = self.clips.copy()
         for k, v in self.blocks.items():
             df[k] = list(v)
-        tmp = Path(path).with_name(Path(path).name + ".tmp")
-        df.to_parquet(tmp, index=False)
-        os.replace(tmp, path)
+        with paths.atomic_write(Path(path)) as tmp:
+            df.to_parquet(tmp, index=False)
 
 
 def read_manifest(root: Path) -> pd.DataFrame:
     root = Path(root)
-    path = root / "manifest.csv"
+    path = root / MANIFEST
     if not path.exists():
-        raise FileNotFoundError(f"{path}: no manifest.csv in the dataset folder (see the README's data contract)")
+        raise FileNotFoundError(f"{path}: no {MANIFEST} in the dataset folder (see the README's data contract)")
     m = pd.read_csv(path, keep_default_na=False, dtype=str)
     missing = [c for c in MANIFEST_REQUIRED if c not in m.columns]
     if missing:
         raise ValueError(f"{path}: missing column(s) {missing} (required: {list(MANIFEST_REQUIRED)})")
     if m.episode.duplicated().any():
         raise ValueError(f"{path}: duplicated episode {m.episode[m.episode.duplicated()].iloc[0]!r}")
-    for c in ("bag", "scene_graph", "scene_graph_clean", "anomaly_type", "anomaly_onset_s", "trial"):
+    for c in MANIFEST_OPTIONAL:
         if c not in m.columns:
             m[c] = ""
     return m
@@ -100,7 +97,7 @@ def cache_key(root: Path, params: dict) -> str:
     root = Path(root).resolve()
     m = read_manifest(root)
     h = hashlib.sha256()
-    h.update(json.dumps({"version": VERSION, "root": str(root), "manifest": (root / "manifest.csv").read_text(),
+    h.update(json.dumps({"version": VERSION, "root": str(root), "manifest": (root / MANIFEST).read_text(),
                          "files": _fingerprint(root, m), "params": {k: params[k] for k in TABLE_PARAMS}},
                         sort_keys=True, default=str).encode())
     return h.hexdigest()[:16]
@@ -247,7 +244,7 @@ def load(root: Path, params: dict, progress: bool = True, cache: bool = True) ->
     """The clip table of a dataset, from the cache when its inputs and parameters are unchanged."""
     root = Path(root).resolve()
     key = cache_key(root, params)
-    folder = paths.cache_dir("clip_table") / key
+    folder = paths.clip_table_cache(key)
     if cache and (folder / "done").exists():
         arrays = np.load(folder / "blocks.npz")
         return ClipTable(pd.read_parquet(folder / "clips.parquet"), {k: arrays[k] for k in arrays.files},
@@ -255,15 +252,12 @@ def load(root: Path, params: dict, progress: bool = True, cache: bool = True) ->
     table = build(root, params, progress)
     table.key = key
     if cache:
-        tmp = folder.with_name(f".{key}.tmp{os.getpid()}")
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
-        table.clips.to_parquet(tmp / "clips.parquet", index=False)
-        np.savez(tmp / "blocks.npz", **table.blocks)
-        table.issues.to_csv(tmp / "issues.csv", index=False)
-        (tmp / "done").write_text(key)
-        shutil.rmtree(folder, ignore_errors=True)
-        os.replace(tmp, folder)
+        with paths.atomic_write(folder) as tmp:
+            tmp.mkdir(parents=True)
+            table.clips.to_parquet(tmp / "clips.parquet", index=False)
+            np.savez(tmp / "blocks.npz", **table.blocks)
+            table.issues.to_csv(tmp / "issues.csv", index=False)
+            (tmp / "done").write_text(key)
     return table
 
 

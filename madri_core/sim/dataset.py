@@ -27,14 +27,14 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from .. import __version__
-from ..io.bags import BAG_FORMATS, bag_path, write_joint_states
-from ..io.video import VideoWriter
+from .. import paths
+from ..ingest.contract import (BAG_FORMATS, LABEL_COLUMNS, LABELS, MANIFEST, MANIFEST_COLUMNS, SCENE_GRAPH,
+                               SCENE_GRAPH_CLEAN, VIDEO, bag_path)
 from .episode import EpisodeSpec, simulate
 from .participants import PROFILES, plan_episodes
 from .scene_graph import add_noise
+from .writers import VideoWriter, write_csv, write_joint_states, write_scene_graph
 
-MANIFEST_COLUMNS = ("episode", "participant", "trial", "video", "video_start_s", "bag", "scene_graph", "labels",
-                    "anomaly_type", "anomaly_onset_s", "duration_s", "scene_graph_clean")
 CLOCK_ORIGIN_S = 1_767_225_600  # 2026-01-01T00:00:00Z: episodes are recorded an hour apart from here
 
 
@@ -74,20 +74,6 @@ class Options:
         return d
 
 
-def _write_csv(path: Path, header, rows) -> None:
-    with open(path, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(header)
-        w.writerows(rows)
-
-
-def _write_graph(path: Path, spec: EpisodeSpec, frame_t, video_start, graphs) -> None:
-    frames = [{"frame": i, "t_s": round(t - video_start, 6), "triplets": [list(x) for x in g]}
-              for i, (t, g) in enumerate(zip(frame_t, graphs))]
-    with open(path, "w") as f:
-        json.dump({"format": "madri-scene-graph/1", "fps": spec.fps, "frames": frames}, f, separators=(",", ":"))
-
-
 def _to_video_time(info: dict, video_start: float) -> dict:
     """The simulator's event times (`*_t`, s of sim time) as `*_s`, seconds from the first frame."""
     out = {}
@@ -106,10 +92,14 @@ def _to_video_time(info: dict, video_start: float) -> dict:
 def generate_episode(spec: EpisodeSpec, folder: Path, opts: Options, clock_s: int) -> dict:
     """Simulate one episode into `folder` (which must not exist) and return its manifest row."""
     t0 = time.perf_counter()
-    tmp = folder.with_name(f".{folder.name}.tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    writer = VideoWriter(tmp / "video.mp4", spec.fps, spec.width, spec.height)
+    with paths.atomic_write(folder) as tmp:
+        tmp.mkdir(parents=True)
+        _write_episode(spec, tmp, opts, clock_s, t0)
+    return manifest_row(folder, opts)
+
+
+def _write_episode(spec: EpisodeSpec, tmp: Path, opts: Options, clock_s: int, t0: float) -> None:
+    writer = VideoWriter(tmp / VIDEO, spec.fps, spec.width, spec.height)
     rec = simulate(spec, writer.write)
     writer.close()
     clock_ns = clock_s * 1_000_000_000
@@ -119,16 +109,16 @@ def generate_episode(spec: EpisodeSpec, folder: Path, opts: Options, clock_s: in
                        {"position": rec.finger_q, "velocity": rec.finger_dq, "effort": rec.finger_tau})
     video_start = rec.frame_t[0]
     kind = spec.anomaly or ""
-    _write_csv(tmp / "labels.csv", ("frame", "t_s", "action", "anomaly", "anomaly_type"),
-               [(i, f"{t - video_start:.6f}", a, int(an), kind if an else "")
-                for i, (t, a, an) in enumerate(zip(rec.frame_t, rec.actions, rec.anomalous))])
+    write_csv(tmp / LABELS, LABEL_COLUMNS,
+              [(i, f"{t - video_start:.6f}", a, int(an), kind if an else "")
+               for i, (t, a, an) in enumerate(zip(rec.frame_t, rec.actions, rec.anomalous))])
     noise_rng = np.random.default_rng([spec.seed, 1])
     noisy = [add_noise(g, noise_rng, opts.sg_miss_rate, opts.sg_false_rate, opts.sg_score_jitter) for g in rec.graphs]
-    _write_graph(tmp / "scene_graph.json", spec, rec.frame_t, video_start, noisy)
-    _write_graph(tmp / "scene_graph_clean.json", spec, rec.frame_t, video_start, rec.graphs)
-    _write_csv(tmp / "sim_state.csv", ("frame", "t_s", "cup_x", "cup_y", "cup_z", "grasp_x", "grasp_y", "grasp_z",
-                                       "person_x", "person_y", "person_z"),
-               [(i, f"{t - video_start:.6f}", *(f"{v:.5f}" for v in p)) for i, (t, p) in enumerate(zip(rec.frame_t, rec.poses))])
+    write_scene_graph(tmp / SCENE_GRAPH, spec.fps, rec.frame_t, video_start, noisy)
+    write_scene_graph(tmp / SCENE_GRAPH_CLEAN, spec.fps, rec.frame_t, video_start, rec.graphs)
+    write_csv(tmp / "sim_state.csv", ("frame", "t_s", "cup_x", "cup_y", "cup_z", "grasp_x", "grasp_y", "grasp_z",
+                                      "person_x", "person_y", "person_z"),
+              [(i, f"{t - video_start:.6f}", *(f"{v:.5f}" for v in p)) for i, (t, p) in enumerate(zip(rec.frame_t, rec.poses))])
     onset = "" if rec.anomaly_onset_t is None else f"{max(rec.anomaly_onset_t - video_start, 0.0):.6f}"
     info = {"episode": spec.episode, "participant": spec.participant.pid, "trial": spec.trial, "seed": spec.seed,
             "anomaly_type": kind or None, "anomaly_onset_s": float(onset) if onset else None,
@@ -139,8 +129,6 @@ def generate_episode(spec: EpisodeSpec, folder: Path, opts: Options, clock_s: in
             **_to_video_time(rec.info, video_start), "generation_s": round(time.perf_counter() - t0, 3)}
     with open(tmp / "info.json", "w") as f:
         json.dump(info, f, indent=1, default=float)
-    os.replace(tmp, folder)
-    return manifest_row(folder, opts)
 
 
 def manifest_row(folder: Path, opts: Options) -> dict:
@@ -149,11 +137,11 @@ def manifest_row(folder: Path, opts: Options) -> dict:
     rel = Path("episodes") / folder.name
     onset = info["anomaly_onset_s"]
     return {"episode": folder.name, "participant": info["participant"], "trial": info["trial"],
-            "video": str(rel / "video.mp4"), "video_start_s": f"{info['video_start_s']:.6f}",
-            "bag": str(bag_path(rel, opts.bag_format)), "scene_graph": str(rel / "scene_graph.json"),
-            "labels": str(rel / "labels.csv"), "anomaly_type": info["anomaly_type"] or "",
+            "video": str(rel / VIDEO), "video_start_s": f"{info['video_start_s']:.6f}",
+            "bag": str(bag_path(rel, opts.bag_format)), "scene_graph": str(rel / SCENE_GRAPH),
+            "labels": str(rel / LABELS), "anomaly_type": info["anomaly_type"] or "",
             "anomaly_onset_s": "" if onset is None else f"{onset:.6f}",
-            "duration_s": f"{info['frames'] / info['fps']:.6f}", "scene_graph_clean": str(rel / "scene_graph_clean.json")}
+            "duration_s": f"{info['frames'] / info['fps']:.6f}", "scene_graph_clean": str(rel / SCENE_GRAPH_CLEAN)}
 
 
 def _work(args):
@@ -205,15 +193,8 @@ def generate_dataset(out: Path, opts: Options, force: bool = False, progress: bo
                 rows[row["episode"]], times[row["episode"]] = row, dt
                 bar.update()
     bar.close()
-    _write_csv(partial / "manifest.csv", MANIFEST_COLUMNS,
-               [[rows[s.episode][c] for c in MANIFEST_COLUMNS] for s in specs])
-    if out.exists():
-        old = out.with_name(out.name + ".old")
-        shutil.rmtree(old, ignore_errors=True)
-        os.replace(out, old)
-        os.replace(partial, out)
-        shutil.rmtree(old)
-    else:
-        os.replace(partial, out)
+    write_csv(partial / MANIFEST, MANIFEST_COLUMNS, [[rows[s.episode][c] for c in MANIFEST_COLUMNS] for s in specs])
+    with paths.atomic_write(out) as tmp:  # the finished dataset replaces any old one in one step
+        os.replace(partial, tmp)
     return {"episodes": len(specs), "generated": len(todo), "workers": workers,
             "total_s": time.perf_counter() - t0, "episode_s": times}

@@ -1,5 +1,6 @@
-"""One handover episode: the robot's and the person's scripts, the failure injected into them, and
-the recorder that samples video frames (15 FPS), joint states (30 Hz) and scene-graph state.
+"""One handover episode: the robot's and the person's scripts (the task's named phases), the failure
+hooked into them (sim/failures.py, one class per kind), and the recorder that samples video frames
+(15 FPS), joint states (30 Hz) and a snapshot of the scene for the scene graph.
 
 The person hands the cup to the robot; the robot places it on the box, picks it up again and hands it
 back. Every quantity that ends in a file comes from the physics: torques are the motor torques
@@ -13,8 +14,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pybullet as pb
 
-from ..vocab import AnomalyKind
-from .scene_graph import relations
+from . import failures
+from .scene_graph import Scene, relations
 from .world import (ARM_JOINTS, CUP_HEIGHT, FINGER_FORCE, FINGER_SPEED, FINGER_JOINTS, GRASP_LINK, GRASP_YAW, HOME,
                     JOINT_LOWER, JOINT_UPPER, MAX_TORQUE, TABLE_TOP, Camera, Person, World)
 
@@ -31,6 +32,12 @@ REFLEX_ERROR = 0.03  # rad of tracking error on a joint that triggers the robot'
 BRAKE_TAIL_S = 1.2  # the recording goes on this long after the safety stop, then ends
 GRASP_ORN = pb.getQuaternionFromEuler([math.pi, 0, GRASP_YAW])  # fingers down, closing across the cup
 JOINT_RANGES = [u - l for u, l in zip(JOINT_UPPER, JOINT_LOWER)]
+
+# The task's phases, in order: one robot move each (their labels are the paper's actions).
+PHASES = ("wait_for_person", "approach_handover", "reach_cup", "take_cup", "lift_from_hand", "carry_to_box",
+          "lower_to_box", "release_on_box", "retreat_from_box", "wait_on_box", "reach_box_cup", "pick_from_box",
+          "lift_from_box", "carry_back", "offer", "release_to_person", "retreat_from_person", "return_home", "rest")
+PHASE = {name: i for i, name in enumerate(PHASES)}
 
 
 @dataclass(frozen=True)
@@ -117,7 +124,6 @@ class Episode:
         self.hp2 = self.hp + rng.normal(0, 0.02, 3)
         self.person = Person(self.c, P.shirt, P.skin, P.height)
         self.person_yaw = math.pi / 2  # facing +y, towards the robot's side of the table
-        self.extra = None
         self.tremor_phase = rng.uniform(0, 2 * math.pi, 3)
         # the camera: fixed per episode, jittered per trial, a little shake per frame
         self.camera = Camera(
@@ -132,7 +138,8 @@ class Episode:
         self.cup_robot = None  # weld between the gripper and the cup after a successful grasp
         self.rec = Recording()
         self._build_plan()
-        self._inject()
+        self.failure = failures.make(spec.anomaly)
+        self.failure.plan(self)  # the failure, if any: its times, objects and planned onset
 
     # --- plans ------------------------------------------------------------------------------
     def _build_plan(self):
@@ -169,7 +176,19 @@ class Episode:
             Move("Move No Cup", d(1.8), self.home, OPEN),
             Move("Idle", d(1.0), "hold", OPEN),
         ]
+        assert len(self.moves) == len(PHASES)
+        self.script_len = len(self.moves)  # moves that are the task's phases (an abort appends others)
         self._time_moves()
+
+    def phase_move(self, name: str) -> Move:
+        return self.moves[PHASE[name]]
+
+    def phase_t(self, name: str) -> tuple[float, float]:
+        """(start, end) of a phase in sim time."""
+        return self.move_t[PHASE[name]]
+
+    def has_phase(self, name: str) -> bool:
+        return PHASE[name] < self.script_len
 
     def _time_moves(self):
         t, self.move_t = 0.0, []
@@ -178,75 +197,17 @@ class Episode:
             t += m.duration
         self.t_end = t
 
-    def _move_start(self, index: int) -> float:
-        return self.move_t[index][0]
-
-    def _inject(self):
-        """Plan the failure, if any. Onsets come from the plan or, for contacts, from the physics."""
-        kind, rng = self.spec.anomaly, self.rng
-        self.fault = None
-        self.drift = None
-        self.leave_t = None
-        if kind is None:
-            return
-        kind = AnomalyKind(kind)
-        if kind == AnomalyKind.DROP_CUP:
-            a, b = self.move_t[5]
-            self.drop_t = a + rng.uniform(0.25, 0.75) * (b - a)
-        elif kind == AnomalyKind.COLLISION:
-            self._place_obstacle()
-        elif kind == AnomalyKind.EXTRA_PERSON:
-            P = self.spec.participant
-            self.extra = Person(self.c, (0.75, 0.2, 0.2) if P.shirt[0] < 0.5 else (0.2, 0.6, 0.3),
-                                (0.8, 0.62, 0.5), rng.uniform(1.6, 1.85))
-            self.extra_t = rng.uniform(0.2, 0.65) * self.t_end
-            # walks in behind the robot, from outside the camera's view
-            self.extra_to = np.array([rng.uniform(-0.45, -0.2), rng.uniform(-0.55, -0.15), 0.0])
-            side = np.cross(self.camera.target - self.camera.eye, [0, 0, 1.0])
-            side = np.r_[side[:2] / np.linalg.norm(side[:2]), 0.0]
-            self.extra_from = self.extra_to + side * 0.5
-            while self.camera.in_view(self.extra_from + np.array([0, 0, 1.0]), margin=-0.3):
-                self.extra_from = self.extra_from + side * 0.25
-        elif kind == AnomalyKind.JOINT_FAULT:
-            self.fault = {"joint": int(rng.choice([1, 3, 5])), "t": rng.uniform(0.25, 0.8) * self.t_end,
-                          "keep": 0.05}
-            self._set_onset(self.fault["t"])
-        elif kind == AnomalyKind.FAILED_GRASP:
-            a, b = self.move_t[2]
-            self.drift = (a, a + 0.7 * (b - a), np.array([0.0, -0.03, -0.09]) + rng.normal(0, 0.01, 3))
-            self._set_onset(a)
-        elif kind == AnomalyKind.PERSON_DISAPPEARS:
-            a, _ = self.move_t[5]
-            _, b = self.move_t[9]
-            self.leave_t = rng.uniform(a + 1.0, b)
-            self._set_onset(self.leave_t)
-
-    def _place_obstacle(self):
-        """Stand the lamp on the path of the cup from the handover point to the box, mid-way, where the
-        cup's bottom passes below the lamp's top."""
-        w = self.world
-        a = self.moves[4].target
-        b = self.moves[5].target
-        top = TABLE_TOP + 2 * w.clutter_half[2]
-        us = np.linspace(0.35, 0.7, 36)
-        pts = [a + _minjerk(u) * (b - a) for u in us]
-        low = [p for p in pts if p[2] - GRASP_DEPTH < top - 0.07]
-        p = low[int(self.rng.integers(0, max(1, min(len(low), 8))))] if low else pts[-1]
-        pb.resetBasePositionAndOrientation(w.clutter, [p[0], p[1], TABLE_TOP + w.clutter_half[2]],
-                                           pb.getQuaternionFromEuler([0, 0, self.rng.uniform(-0.3, 0.3)]),
-                                           physicsClientId=self.c)
-
     def _cup_on_box(self):
         """Where the robot reaches to pick the cup up again: where it placed it, corrected by what it
         sees within 5 cm of there (a cup that fell elsewhere is not looked for)."""
         w = self.world
-        placed = self.moves[6].target
+        placed = self.phase_move("lower_to_box").target
         cup = w.pose(w.cup)[0] + np.array([0, 0, GRASP_DEPTH])
         if np.linalg.norm(cup[:2] - placed[:2]) < 0.05:
             return np.array([cup[0], cup[1], placed[2]])
         return np.asarray(placed, float)
 
-    def _set_onset(self, t: float):
+    def set_onset(self, t: float):
         if self.rec.anomaly_onset_t is None:
             self.rec.anomaly_onset_t = float(t)
 
@@ -272,11 +233,7 @@ class Episode:
         """Base position, yaw and hand position (tremor included) of the person at time t."""
         P = self.spec.participant
         base = self.entry + min(t / self.t_arrive, 1.0) * (self.stand - self.entry)
-        yaw = self.person_yaw
-        if self.leave_t is not None and t > self.leave_t:
-            u = (t - self.leave_t) * P.approach_speed / 3.0
-            base = self.stand + min(u, 1.0) * np.array([0.9, -3.0, 0.0])
-            yaw = -math.pi / 2 if u > 0.05 else yaw
+        base, yaw = self.failure.person_base(self, t, base, self.person_yaw)
         self.person.base, self.person.yaw = base, yaw
         rest = self.person.rest_hand()
         (e0, e1) = self.t_extend
@@ -287,19 +244,15 @@ class Episode:
         g = self.grasp_done_t if self.grasp_done_t is not None else self.failed_grasp_t
         if g is not None:  # after letting go of the cup: back to rest over 1 s
             hand = hand_hp + _minjerk((t - g - 0.15) / 1.0) * (rest - hand_hp)
-        if self.drift is not None and t >= self.drift[0] and g is None:
-            a, b, off = self.drift
-            hand = hand + _minjerk((t - a) / (b - a)) * off
         # reaching out again to take the cup back
-        r0 = self._move_start(13) + 0.6 if len(self.moves) > 14 else math.inf
-        r1 = self._move_start(14) + 0.5 if len(self.moves) > 14 else math.inf
+        r0 = self.phase_t("carry_back")[0] + 0.6 if self.has_phase("offer") else math.inf
+        r1 = self.phase_t("offer")[0] + 0.5 if self.has_phase("offer") else math.inf
         hand_hp2 = self.hp2 - HAND_TO_CUP
-        if t >= r0 and self.grasp_done_t is not None and self.leave_t is None:
+        if t >= r0 and self.grasp_done_t is not None and self.failure.person_takes_cup_back(self):
             hand = rest + _minjerk((t - r0) / (r1 - r0)) * (hand_hp2 - rest)
             if self.taken_back_t is not None:
                 hand = hand_hp2 + _minjerk((t - self.taken_back_t - 0.5) / 1.2) * (rest - hand_hp2)
-        if self.leave_t is not None and t > self.leave_t:
-            hand = self.person.rest_hand()
+        hand = self.failure.person_hand(self, t, hand)
         amp = P.tremor_mm / 1000.0
         w = 2 * math.pi * P.tremor_hz * t
         hand = hand + amp * np.array([math.sin(w + self.tremor_phase[0]), math.sin(w + self.tremor_phase[1]),
@@ -334,7 +287,7 @@ class Episode:
             pb.changeConstraint(self.cup_robot, maxForce=60, physicsClientId=self.c)
         return ok
 
-    def _release_from_robot(self):
+    def release_from_robot(self):
         if self.cup_robot is not None:
             pb.removeConstraint(self.cup_robot, physicsClientId=self.c)
             self.cup_robot = None
@@ -343,6 +296,7 @@ class Episode:
         """The robot sees its fingers closed on nothing: it lifts, goes home and waits."""
         m = self.moves
         keep = m[: index + 1]
+        self.script_len = index + 1
         lift = self.hp + np.array([0, 0, 0.1 + GRASP_DEPTH])
         self.moves = keep + [Move("Human Handover", 0.6, lift, OPEN), Move("Move No Cup", 1.8, self.home, OPEN),
                              Move("Idle", 2.0, "hold", OPEN)]
@@ -355,7 +309,6 @@ class Episode:
         self.failed_grasp_t = None
         self.taken_back_t = None
         self._release_later = None
-        self.dropped_in_move = None
         self.idx = 0
         sensor_every = PHYSICS_HZ // spec.sensor_hz
         frame_every = PHYSICS_HZ // spec.fps
@@ -365,8 +318,8 @@ class Episode:
         pb.resetBasePositionAndOrientation(w.cup, list(hand + HAND_TO_CUP), [0, 0, 0, 1], physicsClientId=c)
         self._attach_cup_to_hand(hand)
         idx, move_start_pos, resolved = 0, self.home.copy(), None
-        q_target = self._settle()
-        braked = False
+        self.q_target = q_target = self._settle()
+        self.braked = False
         self.brake_end = None
         k = 0
         while True:
@@ -394,19 +347,17 @@ class Episode:
                 else:
                     resolved = np.asarray(m.target, float)
                 self.prev_target = resolved
-            if not braked and k % IK_EVERY == 0:
+            if not self.braked and k % IK_EVERY == 0:
                 goal = move_start_pos + _minjerk((t - a) / max(b - a, 1e-6)) * (resolved - move_start_pos)
                 q_new = self._ik(goal)
                 dq_target = (q_new - q_target) / (IK_EVERY * self.dt) if k > 0 else np.zeros(7)
-                q_target = q_new
-                forces = list(MAX_TORQUE)
-                if self.fault is not None and t >= self.fault["t"]:
-                    forces[self.fault["joint"]] *= self.fault["keep"]
+                self.q_target = q_target = q_new
+                forces = self.failure.motor_forces(self, t, list(MAX_TORQUE))
                 pb.setJointMotorControlArray(w.robot, list(ARM_JOINTS), pb.POSITION_CONTROL,
                                              targetPositions=list(q_target), targetVelocities=list(dq_target),
                                              positionGains=[KP] * 7, velocityGains=[KV] * 7, forces=forces,
                                              physicsClientId=c)
-                grip = OPEN if self.dropped_in_move == idx else m.grip
+                grip = self.failure.grip(self, idx, m.grip)
                 for j in FINGER_JOINTS:  # the Franka Hand closes at up to 0.1 m/s
                     pb.setJointMotorControl2(w.robot, j, pb.POSITION_CONTROL, targetPosition=grip,
                                              force=FINGER_FORCE, maxVelocity=FINGER_SPEED, physicsClientId=c)
@@ -421,14 +372,7 @@ class Episode:
             pb.stepSimulation(physicsClientId=c)
             k += 1
             t = k * self.dt
-            if self.fault is not None and not braked:
-                braked = self._check_reflex(t, q_target)
-                if braked:
-                    self.brake_end = t + BRAKE_TAIL_S
-                    rec.truncated = True
-            if rec.anomaly_onset_t is None and self.spec.anomaly == AnomalyKind.COLLISION.value:
-                if w.contacts(w.robot, w.clutter) or w.contacts(w.cup, w.clutter):
-                    self._set_onset(t)
+            self.failure.after_step(self, t)
             if k >= offset and k % sensor_every == 0:
                 self._sample_sensors(t)
             if k >= offset and (k - offset) % frame_every == 0:
@@ -451,6 +395,14 @@ class Episode:
             pb.stepSimulation(physicsClientId=self.c)
         return q0
 
+    def brake(self, t: float, tail_s: float) -> None:
+        """The safety stop: every joint's brake holds where it is; the recording ends tail_s later."""
+        pb.setJointMotorControlArray(self.world.robot, list(ARM_JOINTS), pb.VELOCITY_CONTROL,
+                                     targetVelocities=[0.0] * 7, forces=[200.0] * 7, physicsClientId=self.c)
+        self.braked = True
+        self.brake_end = t + tail_s
+        self.rec.truncated = True
+
     def _label(self, idx):
         m = self.moves[min(idx, len(self.moves) - 1)]
         if m.label in ("Move No Cup", "Move with Cup"):  # what the robot carries, not what it planned
@@ -464,47 +416,29 @@ class Episode:
             if ok and self.grasp_done_t is None:
                 self.grasp_done_t = t
                 self._release_from_hand()
-            if not ok and idx <= 3:
+            if not ok and idx <= PHASE["take_cup"]:  # the handover's grasp closed on nothing
                 self.failed_grasp_t = t
                 self._abort_after_failed_grasp(idx)
                 self._release_later = t + 0.25
             self.rec.info.setdefault("grasps", []).append({"t": round(t, 4), "ok": bool(ok)})
         elif m.event == "release":
-            if self.cup_robot is not None and (idx < 14 or self.cup_hand is not None):
-                self._release_from_robot()
+            if self.cup_robot is not None and (idx < PHASE["offer"] or self.cup_hand is not None):
+                self.release_from_robot()
 
     def _events(self, t):
         w = self.world
-        if self.spec.anomaly == AnomalyKind.DROP_CUP.value and self.cup_robot is not None and t >= self.drop_t \
-                and "dropped_t" not in self.rec.info:
-            self._release_from_robot()  # the fingers spring open: a gripper fault
-            self.dropped_in_move = self.idx
-            self.rec.info["dropped_t"] = t
-            self._set_onset(t)
+        self.failure.step(self, t)
         if self._release_later is not None and t >= self._release_later:
             self._release_from_hand()
             self._release_later = None
         # the person takes the cup back when their hand reaches it
         if self.grasp_done_t is not None and self.cup_hand is None and self.taken_back_t is None \
-                and self.leave_t is None and t >= self._move_start(14) + 0.5 and self.cup_robot is not None:
+                and self.failure.person_takes_cup_back(self) and t >= self.phase_t("offer")[0] + 0.5 \
+                and self.cup_robot is not None:
             hand = self.person.hand_pos
             if np.linalg.norm(w.pose(w.cup)[0] - hand) < 0.12:
                 self._attach_cup_to_hand(hand)
                 self.taken_back_t = t
-
-    def _check_reflex(self, t, q_target) -> bool:
-        f = self.fault
-        if t < f["t"]:
-            return False
-        q = self.world.arm_state()[0]
-        if abs(q[f["joint"]] - q_target[f["joint"]]) > REFLEX_ERROR:
-            # brakes: every joint holds where it is
-            pb.setJointMotorControlArray(self.world.robot, list(ARM_JOINTS), pb.VELOCITY_CONTROL,
-                                         targetVelocities=[0.0] * 7, forces=[200.0] * 7, physicsClientId=self.c)
-            self.rec.info["reflex_t"] = t
-            self.rec.info["fault_joint"] = f["joint"] + 1
-            return True
-        return False
 
     def _sample_sensors(self, t):
         q, dq, tau, fq, fdq, ftau = self.world.arm_state()
@@ -522,19 +456,20 @@ class Episode:
         base, yaw, hand = self._person_pose(t)
         self.person.place(base, yaw, hand)
         self.person.hand_pos = hand
-        if self.extra is not None:
-            u = min(max((t - self.extra_t) / 3.0, 0.0), 1.0)
-            eb = self.extra_from + u * (self.extra_to - self.extra_from)
-            self.extra.place_at_rest(eb, 0.0 if u >= 1 else math.atan2(*(self.extra_to - self.extra_from)[1::-1]))
-            if r.anomaly_onset_t is None and self.camera.in_view(self.extra.base + np.array([0, 0, 1.2]), margin=-0.08):
-                self._set_onset(t)
+        self.failure.frame(self, t)
         shake = self.rng.normal(0, 0.003, 3)
         sink(self.camera.render(self.c, shake))
         r.frame_t.append(t)
         r.actions.append(action)
         r.anomalous.append(r.anomaly_onset_t is not None and t >= r.anomaly_onset_t)
-        r.graphs.append(relations(self, t))
+        r.graphs.append(relations(self.scene()))
         r.poses.append(np.r_[w.pose(w.cup)[0], w.pose(w.robot, GRASP_LINK)[0], base])
+
+    def scene(self) -> Scene:
+        """What the scene graph may see now: bodies, the camera, people, who holds the cup."""
+        return Scene(world=self.world, camera=self.camera, person=self.person,
+                     others=self.failure.others_in_scene(self), person_holds_cup=self.cup_hand is not None,
+                     robot_holds_cup=self.cup_robot is not None)
 
     def _final_state(self):
         w = self.world

@@ -7,6 +7,8 @@ related: a person out of view has no relations.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import numpy as np
 
 from ..vocab import AG_OBJECTS, AG_PREDICATES, ROBOT
@@ -30,28 +32,42 @@ def _spatial(camera, subject_pos, object_pos) -> str:
     return "on_the_side_of"
 
 
-def relations(ep, t) -> list:
-    """Clean triplets of episode `ep` (an `episode.Episode`) at time t, score 1.0."""
-    w, cam = ep.world, ep.camera
+@dataclass
+class Scene:
+    """A snapshot of what a scene-graph generator could see: the bodies (world.World), the camera, the
+    participant, anyone else in the scene, and who holds the cup."""
+
+    world: object
+    camera: object
+    person: object
+    others: list = field(default_factory=list)
+    person_holds_cup: bool = False
+    robot_holds_cup: bool = False
+
+
+def relations(scene: Scene) -> list:
+    """Clean triplets of a scene snapshot, score 1.0."""
+    w, cam = scene.world, scene.camera
     cup = w.pose(w.cup)[0]
     objects = {TABLE: np.array([0.5, 0.0, 0.625]), BOX: w.pose(w.box)[0], LAMP: w.pose(w.clutter)[0], CUP: cup}
     visible = {name: pos for name, pos in objects.items() if name == TABLE or cam.in_view(pos)}
     out = []
-    person = ep.person
+    person = scene.person
     head = person.base + np.array([0, 0, 1.55 * person.s])
     chest = person.base + np.array([0, 0, 1.15 * person.s])
     if cam.in_view(head, margin=-0.05) or cam.in_view(chest):
         fwd, _ = person.frame()
         hand = getattr(person, "hand_pos", person.rest_hand())
-        if ep.extra is not None and cam.in_view(ep.extra.base + np.array([0, 0, 1.2])):
-            visible[PERSON] = ep.extra.base + np.array([0, 0, 1.0])
+        for other in scene.others:
+            if cam.in_view(other.base + np.array([0, 0, 1.2])):
+                visible[PERSON] = other.base + np.array([0, 0, 1.0])
         for name, pos in visible.items():
             v = pos - head
             look = np.dot(v / max(np.linalg.norm(v), 1e-6), fwd) > LOOK_COS
             out.append((PERSON, "looking_at" if look else "not_looking_at", name))
             out.append((PERSON, _spatial(cam, chest, pos), name))
             if name == CUP:
-                if ep.cup_hand is not None:
+                if scene.person_holds_cup:
                     contact = "holding"
                 elif np.linalg.norm(hand - cup) < 0.09:
                     contact = "touching"
@@ -65,7 +81,7 @@ def relations(ep, t) -> list:
     for name, body in ((CUP, w.cup), (BOX, w.box), (LAMP, w.clutter)):
         if name not in visible:
             continue
-        if name == CUP and ep.cup_robot is not None:
+        if name == CUP and scene.robot_holds_cup:
             out.append((ROBOT, "holding", name))
         elif w.contacts(w.robot, body):
             out.append((ROBOT, "touching", name))

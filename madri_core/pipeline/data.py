@@ -1,0 +1,44 @@
+"""The run's dataset as the stages see it: the clip table (broken inputs stop the run) and the split."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .. import paths, tracking
+from ..ingest import table as tables
+
+SPLITS = ("train", "val", "test")
+
+
+def data_root(p: dict) -> Path:
+    d = Path(p["data_dir"])
+    return d if d.is_absolute() else (paths.ROOT / d).resolve()
+
+
+def clip_table(p: dict, progress: bool = True, **override) -> tables.ClipTable:
+    """The clip table of the run's dataset; broken inputs stop the run with every error listed."""
+    q = {**p, **override}
+    t = tables.load(data_root(q), q, progress=progress)
+    errs = t.errors()
+    if len(errs):
+        raise ValueError(f"{len(errs)} broken input(s) in {data_root(q)} (run `python -m madri_core prepare "
+                         "--data ...` for the full report):\n" + "\n".join(errs.reason.head(10)))
+    return t
+
+
+def split_of(clips: pd.DataFrame, p: dict) -> np.ndarray:
+    """'train', 'val', 'test' or '' per clip, by participant."""
+    s = np.full(len(clips), "", dtype=object)
+    for name in SPLITS:
+        s[clips.participant.isin(p[f"{name}_participants"]).to_numpy()] = name
+    return s
+
+
+def publish(fig, path: Path) -> Path:
+    """A figure into the run's folder (atomically) and into the active MLflow run, under its file name."""
+    with paths.atomic_write(path) as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    tracking.log_figure(fig, path.name)
+    return path

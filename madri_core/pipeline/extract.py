@@ -1,0 +1,95 @@
+"""Notebook 02: the fine-tuned backbone, head removed -> one vector per clip, into the feature cache.
+The preprocessing comes from the checkpoint (a params file that disagrees stops with both values)."""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .. import paths, tracking
+from ..ingest import table as tables
+from .data import clip_table
+
+
+@dataclass
+class ExtractResult:
+    cache: Path
+    reused: bool
+    mode: str                 # the inference mode used (fp32, bf16, sdpa, bf16+sdpa, ...)
+    clips: int
+    dim: int
+    s_per_clip_total: float   # decode + preprocess + forward, per clip (NaN when reused)
+    s_per_clip_model: float
+    mode_timings: dict = field(default_factory=dict)  # extract_mode auto: every candidate's s/clip and cosine
+
+
+def run(p: dict, progress: bool = True, rank: int = 0, world: int = 1) -> ExtractResult:
+    """Features of every clip into the feature cache (reused when checkpoint, preprocessing and clip
+    table are unchanged). With world > 1, this rank extracts its shard; rank 0 merges all shards."""
+    import torch
+
+    from .. import features as fx
+    from .. import finetune as ft
+    ckpt = paths.checkpoint(p["name"])
+    ck = ft.load_checkpoint(ckpt)
+    pre = fx.preprocess_of(ck, p, ckpt)
+    model = ft.model_from_checkpoint(ck).to(ft.device())
+    t = clip_table(p, progress)
+    out = fx.cache_path(ckpt, pre, t)
+    if out.exists():
+        print(f"features reused: {out}")
+        info = json.loads(str(np.load(out)["info"]))
+        return _result(out, True, info)
+    rows = fx.shard_of(t, rank, world)
+    mode = p["extract_mode"]
+    choice = None
+    if mode == "auto":
+        sample = torch.stack([pre(c) for c in _first_clips(t, p["extract_batch"])])
+        choice = fx.choose_mode(model, sample)
+        mode = choice["mode"]
+        print("inference modes (s per clip, min cosine to fp32): " + ", ".join(
+            f"{m} {v['s_per_clip']:.4f} / {v['min_cosine']:.5f}" for m, v in choice["timings"].items()) + f" -> {mode}")
+    feats, timing = fx.extract(model, t, pre, p["extract_batch"], mode, rows, progress)
+    info = {**timing, "shard_clips": timing["clips"], "mode": mode, "clips": len(t), "dim": int(feats.shape[1]),
+            "world": world, "mode_timings": choice["timings"] if choice else {}}
+    if world == 1:
+        fx.save_features(out, t.clips.clip_id, feats, info)
+    else:
+        fx.save_features(paths.feature_shard(out, rank, world), t.clips.clip_id.iloc[rows], feats, info)
+        if torch.distributed.is_initialized():
+            torch.distributed.barrier()
+        if rank == 0:
+            fx.merge_shards(out, t, world, info)
+    tracking.log_metrics({"s_per_clip_total": timing["s_per_clip_total"], "s_per_clip_model": timing["s_per_clip_model"],
+                          "clips_per_s": timing["clips_per_s"]})
+    tracking.log_params({"inference_mode": mode, "feature_dim": int(feats.shape[1]), "clips": len(t)})
+    return _result(out, False, info)
+
+
+def _result(out: Path, reused: bool, info: dict) -> ExtractResult:
+    return ExtractResult(cache=out, reused=reused, mode=info["mode"], clips=int(info["clips"]), dim=int(info["dim"]),
+                         s_per_clip_total=float(info["s_per_clip_total"]), s_per_clip_model=float(info["s_per_clip_model"]),
+                         mode_timings=info.get("mode_timings", {}))
+
+
+def _first_clips(t: tables.ClipTable, n: int):
+    from ..ingest.clips import load_clip_frames
+    first = t.clips.video.iloc[0]
+    idx = np.flatnonzero(t.clips.video.to_numpy() == first)[:n]
+    return list(load_clip_frames(Path(first), [t.blocks["frames"][i] for i in idx]))
+
+
+def feature_table(p: dict, progress: bool = False) -> tables.ClipTable:
+    """The clip table with the `vision` block from the feature cache."""
+    from .. import features as fx
+    from .. import finetune as ft
+    ckpt = paths.checkpoint(p["name"])
+    pre = fx.preprocess_of(ft.load_checkpoint(ckpt), p, ckpt)
+    t = clip_table(p, progress)
+    path = fx.cache_path(ckpt, pre, t)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no features for this checkpoint and clip table; run notebook 02 first")
+    t.blocks["vision"] = fx.load_features(path, t)
+    return t

@@ -1,0 +1,223 @@
+"""The failures the simulator can inject, one class each. A failure hooks into the episode at fixed
+points; a new kind is one new class here and a name in `vocab.AnomalyKind` (tests/test_simulator_failures.py
+runs one written in the test). Onsets come from the plan or, for contacts and visibility, from the physics.
+
+Hooks (all optional; `ep` is the running `episode.Episode`, `t` seconds of sim time):
+    plan(ep)                    after the task plan is built: choose times, place objects, set a planned onset
+    person_base(ep, t, base, yaw) -> base, yaw      where the person stands and faces
+    person_hand(ep, t, hand) -> hand                the person's hand before tremor
+    person_takes_cup_back(ep) -> bool               whether the person reaches for the cup at the end
+    grip(ep, move, grip) -> grip                    the fingers' target during a move
+    motor_forces(ep, t, forces) -> forces           the arm's motor torque limits
+    step(ep, t)                 before each physics step
+    after_step(ep, t)           after each physics step (contacts, safety stops)
+    frame(ep, t)                before each video frame is rendered
+    others_in_scene(ep) -> list of world.Person     people besides the participant (for the scene graph)
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pybullet as pb
+
+from ..vocab import AnomalyKind
+from .world import TABLE_TOP, Person
+
+REGISTRY: dict[str, type["Failure"]] = {}
+
+
+class Failure:
+    kind: str = ""
+
+    def __init_subclass__(cls, **kw):
+        super().__init_subclass__(**kw)
+        if cls.kind:
+            REGISTRY[cls.kind] = cls
+
+    def plan(self, ep) -> None:
+        pass
+
+    def person_base(self, ep, t, base, yaw):
+        return base, yaw
+
+    def person_hand(self, ep, t, hand):
+        return hand
+
+    def person_takes_cup_back(self, ep) -> bool:
+        return True
+
+    def grip(self, ep, move: int, grip: float) -> float:
+        return grip
+
+    def motor_forces(self, ep, t, forces: list) -> list:
+        return forces
+
+    def step(self, ep, t) -> None:
+        pass
+
+    def after_step(self, ep, t) -> None:
+        pass
+
+    def frame(self, ep, t) -> None:
+        pass
+
+    def others_in_scene(self, ep) -> list:
+        return []
+
+
+def make(kind: str | None) -> Failure:
+    """The failure of that kind (a normal episode: the no-op `Failure`)."""
+    if kind is None:
+        return Failure()
+    if kind not in REGISTRY:
+        raise ValueError(f"no simulated failure {kind!r}; known: {', '.join(sorted(REGISTRY))}")
+    return REGISTRY[kind]()
+
+
+class DropCup(Failure):
+    """The weld to the gripper breaks and the fingers spring open while carrying the cup to the box."""
+
+    kind = AnomalyKind.DROP_CUP.value
+
+    def plan(self, ep):
+        a, b = ep.phase_t("carry_to_box")
+        self.drop_t = a + ep.rng.uniform(0.25, 0.75) * (b - a)
+        self.dropped_in_move = None
+
+    def step(self, ep, t):
+        if ep.cup_robot is not None and t >= self.drop_t and "dropped_t" not in ep.rec.info:
+            ep.release_from_robot()  # the fingers spring open: a gripper fault
+            self.dropped_in_move = ep.idx
+            ep.rec.info["dropped_t"] = t
+            ep.set_onset(t)
+
+    def grip(self, ep, move, grip):
+        from .episode import OPEN
+        return OPEN if self.dropped_in_move == move else grip
+
+
+class Collision(Failure):
+    """The lamp stands on the arm's path from the handover point to the box; the onset is the first contact."""
+
+    kind = AnomalyKind.COLLISION.value
+
+    def plan(self, ep):
+        """Stand the lamp mid-way on the cup's path, where the cup's bottom passes below the lamp's top."""
+        from .episode import GRASP_DEPTH, _minjerk
+        w = ep.world
+        a = ep.phase_move("lift_from_hand").target
+        b = ep.phase_move("carry_to_box").target
+        top = TABLE_TOP + 2 * w.clutter_half[2]
+        us = np.linspace(0.35, 0.7, 36)
+        pts = [a + _minjerk(u) * (b - a) for u in us]
+        low = [p for p in pts if p[2] - GRASP_DEPTH < top - 0.07]
+        p = low[int(ep.rng.integers(0, max(1, min(len(low), 8))))] if low else pts[-1]
+        pb.resetBasePositionAndOrientation(w.clutter, [p[0], p[1], TABLE_TOP + w.clutter_half[2]],
+                                           pb.getQuaternionFromEuler([0, 0, ep.rng.uniform(-0.3, 0.3)]),
+                                           physicsClientId=ep.c)
+
+    def after_step(self, ep, t):
+        w = ep.world
+        if ep.rec.anomaly_onset_t is None and (w.contacts(w.robot, w.clutter) or w.contacts(w.cup, w.clutter)):
+            ep.set_onset(t)
+
+
+class ExtraPerson(Failure):
+    """A second person walks into view behind the robot; the onset is when their head enters the image."""
+
+    kind = AnomalyKind.EXTRA_PERSON.value
+
+    def plan(self, ep):
+        rng, P = ep.rng, ep.spec.participant
+        self.person = Person(ep.c, (0.75, 0.2, 0.2) if P.shirt[0] < 0.5 else (0.2, 0.6, 0.3), (0.8, 0.62, 0.5),
+                             rng.uniform(1.6, 1.85))
+        self.t = rng.uniform(0.2, 0.65) * ep.t_end
+        # walks in behind the robot, from outside the camera's view
+        self.to = np.array([rng.uniform(-0.45, -0.2), rng.uniform(-0.55, -0.15), 0.0])
+        side = np.cross(ep.camera.target - ep.camera.eye, [0, 0, 1.0])
+        side = np.r_[side[:2] / np.linalg.norm(side[:2]), 0.0]
+        self.start = self.to + side * 0.5
+        while ep.camera.in_view(self.start + np.array([0, 0, 1.0]), margin=-0.3):
+            self.start = self.start + side * 0.25
+
+    def frame(self, ep, t):
+        u = min(max((t - self.t) / 3.0, 0.0), 1.0)
+        base = self.start + u * (self.to - self.start)
+        self.person.place_at_rest(base, 0.0 if u >= 1 else math.atan2(*(self.to - self.start)[1::-1]))
+        if ep.rec.anomaly_onset_t is None and ep.camera.in_view(self.person.base + np.array([0, 0, 1.2]), margin=-0.08):
+            ep.set_onset(t)
+
+    def others_in_scene(self, ep):
+        return [self.person]
+
+
+class JointFault(Failure):
+    """One joint's motor loses 95 % of its torque; the arm sags, the tracking error trips the safety stop,
+    the brakes hold and the recording ends BRAKE_TAIL_S later."""
+
+    kind = AnomalyKind.JOINT_FAULT.value
+
+    def plan(self, ep):
+        self.joint = int(ep.rng.choice([1, 3, 5]))
+        self.t = ep.rng.uniform(0.25, 0.8) * ep.t_end
+        self.keep = 0.05
+        ep.set_onset(self.t)
+
+    def motor_forces(self, ep, t, forces):
+        if t >= self.t:
+            forces[self.joint] *= self.keep
+        return forces
+
+    def after_step(self, ep, t):
+        from .episode import REFLEX_ERROR, BRAKE_TAIL_S
+        if ep.braked or t < self.t:
+            return
+        q = ep.world.arm_state()[0]
+        if abs(q[self.joint] - ep.q_target[self.joint]) > REFLEX_ERROR:
+            ep.brake(t, BRAKE_TAIL_S)
+            ep.rec.info["reflex_t"] = t
+            ep.rec.info["fault_joint"] = self.joint + 1
+
+
+class FailedGrasp(Failure):
+    """The person lowers the cup as the robot closes: the fingers close on nothing and the cup falls."""
+
+    kind = AnomalyKind.FAILED_GRASP.value
+
+    def plan(self, ep):
+        a, b = ep.phase_t("reach_cup")
+        self.drift = (a, a + 0.7 * (b - a), np.array([0.0, -0.03, -0.09]) + ep.rng.normal(0, 0.01, 3))
+        ep.set_onset(a)
+
+    def person_hand(self, ep, t, hand):
+        from .episode import _minjerk
+        a, b, off = self.drift
+        if t >= a and ep.grasp_done_t is None and ep.failed_grasp_t is None:
+            hand = hand + _minjerk((t - a) / (b - a)) * off
+        return hand
+
+
+class PersonDisappears(Failure):
+    """The person walks out of view before taking the cup back; the robot waits holding it."""
+
+    kind = AnomalyKind.PERSON_DISAPPEARS.value
+
+    def plan(self, ep):
+        a, _ = ep.phase_t("carry_to_box")
+        _, b = ep.phase_t("wait_on_box")
+        self.leave_t = ep.rng.uniform(a + 1.0, b)
+        ep.set_onset(self.leave_t)
+
+    def person_base(self, ep, t, base, yaw):
+        if t > self.leave_t:
+            u = (t - self.leave_t) * ep.spec.participant.approach_speed / 3.0
+            base = ep.stand + min(u, 1.0) * np.array([0.9, -3.0, 0.0])
+            yaw = -math.pi / 2 if u > 0.05 else yaw
+        return base, yaw
+
+    def person_hand(self, ep, t, hand):
+        return ep.person.rest_hand() if t > self.leave_t else hand
+
+    def person_takes_cup_back(self, ep):
+        return False

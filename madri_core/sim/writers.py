@@ -1,0 +1,96 @@
+"""The simulator's writers of the recording formats (the readers are ingest/'s, for simulated and real
+recordings alike): H.264 MP4 through PyAV, ROS bags through rosbags, scene-graph sidecars, CSV."""
+from __future__ import annotations
+
+import csv
+import json
+from fractions import Fraction
+from pathlib import Path
+
+import av
+import numpy as np
+from rosbags.typesys import Stores, get_typestore
+
+from ..ingest.contract import ARM_NAMES, ARM_TOPIC, BAG_FORMATS, FINGER_NAMES, GRIPPER_TOPIC, JOINT_STATE, SIDECAR_FORMAT
+
+
+class VideoWriter:
+    """H.264 MP4 at a constant frame rate; frames are H x W x 3 uint8 RGB."""
+
+    def __init__(self, path: Path, fps: int, width: int, height: int, crf: int = 20):
+        if width % 2 or height % 2:
+            raise ValueError(f"{path}: H.264 with yuv420p needs even sizes, got {width}x{height}")
+        self.path = Path(path)
+        self.container = av.open(str(self.path), mode="w")
+        self.stream = self.container.add_stream("libx264", rate=fps)
+        self.stream.width, self.stream.height = width, height
+        self.stream.pix_fmt = "yuv420p"
+        self.stream.time_base = Fraction(1, fps)
+        # one thread: the same frames give the same bytes
+        self.stream.codec_context.thread_count = 1
+        self.stream.options = {"crf": str(crf), "preset": "veryfast", "threads": "1"}
+        self.n = 0
+
+    def write(self, rgb: np.ndarray) -> None:
+        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24")
+        frame.pts = self.n
+        for packet in self.stream.encode(frame):
+            self.container.mux(packet)
+        self.n += 1
+
+    def close(self) -> None:
+        for packet in self.stream.encode():
+            self.container.mux(packet)
+        self.container.close()
+
+
+def write_joint_states(path: Path, fmt: str, stamps_ns, arm: dict, fingers: dict) -> None:
+    """Write the arm's and the gripper's JointState streams.
+
+    stamps_ns: int nanoseconds on the recording's clock, one per sample; arm and fingers: dicts of
+    `position`, `velocity`, `effort` arrays shaped (samples, joints)."""
+    if fmt not in BAG_FORMATS:
+        raise ValueError(f"unknown bag format {fmt!r}; choose one of {BAG_FORMATS}")
+    if fmt == "ros1":
+        from rosbags.rosbag1 import Writer
+        store = get_typestore(Stores.ROS1_NOETIC)
+        writer, serialize = Writer(path), store.serialize_ros1
+    else:
+        from rosbags.rosbag2 import Writer
+        store = get_typestore(Stores.ROS2_HUMBLE)
+        writer, serialize = Writer(path, version=9), store.serialize_cdr
+    JointState = store.types[JOINT_STATE]
+    Header, Time = store.types["std_msgs/msg/Header"], store.types["builtin_interfaces/msg/Time"]
+    header_kw = {"seq": 0} if fmt == "ros1" and "seq" in Header.__dataclass_fields__ else {}
+    with writer:
+        conns = {
+            ARM_TOPIC: (writer.add_connection(ARM_TOPIC, JOINT_STATE, typestore=store), ARM_NAMES, arm),
+            GRIPPER_TOPIC: (writer.add_connection(GRIPPER_TOPIC, JOINT_STATE, typestore=store), FINGER_NAMES, fingers),
+        }
+        for i, ns in enumerate(stamps_ns):
+            ns = int(ns)
+            stamp = Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+            for topic, (conn, names, data) in conns.items():
+                if fmt == "ros1" and header_kw:
+                    header_kw["seq"] = i
+                msg = JointState(
+                    header=Header(stamp=stamp, frame_id="", **header_kw), name=list(names),
+                    position=np.asarray(data["position"][i], dtype=np.float64),
+                    velocity=np.asarray(data["velocity"][i], dtype=np.float64),
+                    effort=np.asarray(data["effort"][i], dtype=np.float64))
+                writer.write(conn, ns, serialize(msg, JOINT_STATE))
+
+
+def write_csv(path: Path, header, rows) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(rows)
+
+
+def write_scene_graph(path: Path, fps: int, frame_t, video_start: float, graphs) -> None:
+    """A sidecar: per frame its index, seconds from the first frame and [subject, predicate, object, score]."""
+    frames = [{"frame": i, "t_s": round(t - video_start, 6), "triplets": [list(x) for x in g]}
+              for i, (t, g) in enumerate(zip(frame_t, graphs))]
+    with open(path, "w") as f:
+        json.dump({"format": SIDECAR_FORMAT, "fps": fps, "frames": frames}, f, separators=(",", ":"))

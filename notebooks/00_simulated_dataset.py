@@ -1,0 +1,74 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: MADRI (.venv)
+#     language: python
+#     name: madri
+# ---
+
+# %% [markdown]
+# # 00 · The simulated handover dataset
+#
+# **Input:** a dataset folder in the manifest layout (`python -m madri_core simulate`).  
+# **Output:** this report: episodes per participant, a frame of each action, frames around each failure,
+# torque traces with the onset marked, one clip's scene graph (clean against noisy). Everything is read
+# with the same readers as the pipeline (`madri_core/ingest/`).
+
+# %%
+from pathlib import Path
+
+from madri_core import notebook, overview
+
+# %% tags=["parameters"]
+data_dir = "../data/sim_default_seed0"  # dataset folder holding manifest.csv
+graph_episode = ""  # episode whose scene graph is shown; empty: the first failure
+graph_clip = 2  # which 32-frame clip of it
+record_to = ""  # JSON file for the recorded values (the sweep sets it beside the executed notebook)
+
+# %%
+root = Path(data_dir).resolve()
+manifest = overview.load_manifest(root)
+graph_episode = graph_episode or manifest.loc[manifest.anomaly_type != "", "episode"].iloc[0]
+overview.summary(root)
+
+# %% [markdown]
+# ## The seven actions
+# One frame from the middle of each action in a normal episode.
+
+# %%
+overview.action_frames(root);
+
+# %% [markdown]
+# ## The failures
+# Each row: one failure kind, frames one second before its onset to two after.
+
+# %%
+overview.anomaly_frames(root);
+
+# %% [markdown]
+# ## Joint torques and fingers from the ROS bags
+# Measured torques (`tau_J` of `franka_msgs/FrankaState` where the bag has it, else `effort` of
+# `/franka_state_controller/joint_states`, as the pipeline reads them) and finger positions, the onset in
+# red. The simulator's torques are PyBullet's motor torques: gravity, the cup's load, contacts.
+
+# %%
+overview.torque_traces(root);
+
+# %% [markdown]
+# ## One clip's scene graph
+# The person's relations over one 32-frame clip, the highest score of each (object, predicate): the
+# simulator's truth against the noisy generator's output.
+
+# %%
+fig, mats = overview.scene_graph_clip(root, graph_episode, graph_clip)
+
+# %%
+# recorded for tests and later notebooks
+notebook.record({"episodes": len(manifest), "failures": int((manifest.anomaly_type != "").sum()),
+                 "graph_relations_clean": int((mats["scene_graph_clean"] > 0).sum()),
+                 "graph_relations_noisy": int((mats["scene_graph"] > 0).sum())}, record_to)
