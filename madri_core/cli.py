@@ -31,8 +31,9 @@ def _overview(args) -> int:
     from .notebook import run_notebook
 
     data = Path(args.data) if args.data else paths.sim_dataset("default")
-    if not (data / "manifest.csv").exists():
-        print(f"madri overview: error: {data} holds no manifest.csv; run `python -m madri_core simulate` first",
+    from .ingest.contract import MANIFEST
+    if not (data / MANIFEST).exists():
+        print(f"madri overview: error: {data} holds no {MANIFEST}; run `python -m madri_core simulate` first",
               file=sys.stderr)
         return 2
     out = run_notebook("00_simulated_dataset.ipynb", args.name, {"data_dir": str(data.resolve())})
@@ -124,7 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("simulate", help="generate the simulated handover dataset (PyBullet, Franka Panda)",
                        description="Generate the simulated handover dataset in the layout of real recordings.")
     s.add_argument("--profile", default="default", choices=["default", "smoke"],
-                   help="default: 6 participants x 12 trials, 17 failures; smoke: 8 short episodes for tests")
+                   help="default: 6 participants x 12 trials, 17 failures; smoke: 3 participants x 3 trials, 9 short episodes (6 failures) for tests")
     s.add_argument("--out", help="dataset folder (default: data/sim_<profile>_seed<seed>)")
     s.add_argument("--seed", type=int, default=0, help="the same seed gives the same dataset")
     s.add_argument("--bag-format", default="ros2", choices=["ros2", "ros1"], help="ROS 2 (sqlite3) or ROS 1 .bag")

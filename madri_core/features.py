@@ -1,8 +1,10 @@
 """Feature extraction: the fine-tuned backbone with its head removed -> one vector per clip.
 
-Fast inference on the device at hand: `inference_mode`, batches, and whichever of fp32, bf16 autocast
-and torch.compile is fastest while matching fp32 (cosine >= 0.999). Shardable by recording under
-torchrun: each rank takes a disjoint set of recordings; merging the shards equals one process."""
+Fast inference on the device at hand: `inference_mode`, batches, and (`extract_mode: auto`) whichever of
+fp32, bf16 autocast, fused SDPA window attention and bf16+SDPA is fastest while matching fp32 (min cosine
+>= 0.999); torch.compile only when asked for. The preprocessing is the checkpoint's (`preprocess_of`).
+Shardable by recording under torchrun: each rank takes a disjoint set of recordings; merging the shards
+equals one process."""
 from __future__ import annotations
 
 import hashlib

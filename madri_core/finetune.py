@@ -209,7 +209,7 @@ def _fit(params, Xtr, ytr, Xva, yva, ckpt_dir, run_id, on_epoch, progress, max_e
     else:
         sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="max", factor=0.5, patience=3)
     state = {"epoch": 0, "best_f1": -1.0, "bad": 0, "history": []}
-    last = Path(ckpt_dir) / "last.pt"
+    last, best_path = paths.checkpoint_in(ckpt_dir, "last"), paths.checkpoint_in(ckpt_dir, "best")
     if last.exists():
         ck = load_checkpoint(last)
         if ck["meta"]["config_id"] == meta["config_id"]:
@@ -259,7 +259,7 @@ def _fit(params, Xtr, ytr, Xva, yva, ckpt_dir, run_id, on_epoch, progress, max_e
             better = val["macro_f1"] > state["best_f1"] + 1e-9
             if better:
                 state["best_f1"], state["bad"] = val["macro_f1"], 0
-                save({"model": {k: v.cpu() for k, v in model.state_dict().items()}, "meta": {**meta, "epoch": ep, "val": val}}, Path(ckpt_dir) / "best.pt")
+                save({"model": {k: v.cpu() for k, v in model.state_dict().items()}, "meta": {**meta, "epoch": ep, "val": val}}, best_path)
             else:
                 state["bad"] += 1
         flag = torch.tensor([state["bad"], state["best_f1"]], dtype=torch.float64)
@@ -277,7 +277,7 @@ def _fit(params, Xtr, ytr, Xva, yva, ckpt_dir, run_id, on_epoch, progress, max_e
                 on_epoch(ep, metrics)
             if progress:
                 print(f"epoch {ep}: " + ", ".join(f"{k} {v:.4f}" for k, v in metrics.items()), flush=True)
-    return {"state": state, "meta": meta, "best": Path(ckpt_dir) / "best.pt", "last": last}
+    return {"state": state, "meta": meta, "best": best_path, "last": last}
 
 
 def random_crop(x: torch.Tensor, jitter: int, g: torch.Generator) -> torch.Tensor:

@@ -99,9 +99,14 @@ def finetune_dir(name: str) -> Path:
 
 def checkpoint(name: str, which: str = "best") -> Path:
     """finetune/best.pt (the weights extraction uses) or finetune/last.pt (resumable)."""
+    return checkpoint_in(finetune_dir(name), which)
+
+
+def checkpoint_in(folder: Path, which: str = "best") -> Path:
+    """best.pt or last.pt in a fine-tuning folder (finetune.fit writes both)."""
     if which not in ("best", "last"):
         raise ValueError(f"checkpoint is 'best' or 'last', not {which!r}")
-    return finetune_dir(name) / f"{which}.pt"
+    return Path(folder) / f"{which}.pt"
 
 
 def grammar_file(name: str) -> Path:

@@ -17,6 +17,8 @@ LABELS = "labels.csv"
 SCENE_GRAPH = "scene_graph.json"
 SCENE_GRAPH_CLEAN = "scene_graph_clean.json"
 BAG_FORMATS = ("ros2", "ros1")
+SIM_STATE = "sim_state.csv"  # the simulator's ground truth: nothing downstream may rely on these two
+SIM_INFO = "info.json"
 
 # scene-graph files: the simulator's triplet sidecar and OED's predictions (ingest/graphs.py)
 SIDECAR_FORMAT = "madri-scene-graph/1"

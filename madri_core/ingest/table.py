@@ -4,8 +4,9 @@ Rows are clips; `blocks` holds one (clips, width) array per modality (`sensor`, 
 `scene_graph_clean`; `vision` joins after feature extraction) plus `frames`, the source frame index
 at each tick, and `actions`, the fraction of the clip's frames labelled with each of the 7 actions
 (its soft label; `action` is the majority). Problems are recorded in `issues` (episode, file, kind, modality, reason):
-  error      a broken input (unreadable file, a bag from another recording): fix it;
-  exclusion  a recording or modality left out with a reason (no bag, too short a video).
+  error      a broken input (unreadable file, a bag from another recording, a frame without a label): fix it;
+  exclusion  a recording or modality left out with a reason (no bag, no scene graph, too short a video);
+  note       kept, but worth knowing (clips whose sensor bins had to be left empty: missing in those clips).
 The cache key hashes the manifest, every input's size and mtime, the parameters that shape the table
 and the code version, so a changed input or parameter rebuilds it."""
 from __future__ import annotations

@@ -14,7 +14,6 @@ The dataset is built in `<root>.partial/` and renamed when complete; an interrup
 """
 from __future__ import annotations
 
-import csv
 import json
 import os
 import shutil
@@ -29,7 +28,7 @@ from tqdm.auto import tqdm
 from .. import __version__
 from .. import paths
 from ..ingest.contract import (BAG_FORMATS, LABEL_COLUMNS, LABELS, MANIFEST, MANIFEST_COLUMNS, SCENE_GRAPH,
-                               SCENE_GRAPH_CLEAN, VIDEO, bag_path)
+                               SCENE_GRAPH_CLEAN, SIM_INFO, SIM_STATE, VIDEO, bag_path)
 from .episode import EpisodeSpec, simulate
 from .participants import PROFILES, plan_episodes
 from .scene_graph import add_noise
@@ -116,7 +115,7 @@ def _write_episode(spec: EpisodeSpec, tmp: Path, opts: Options, clock_s: int, t0
     noisy = [add_noise(g, noise_rng, opts.sg_miss_rate, opts.sg_false_rate, opts.sg_score_jitter) for g in rec.graphs]
     write_scene_graph(tmp / SCENE_GRAPH, spec.fps, rec.frame_t, video_start, noisy)
     write_scene_graph(tmp / SCENE_GRAPH_CLEAN, spec.fps, rec.frame_t, video_start, rec.graphs)
-    write_csv(tmp / "sim_state.csv", ("frame", "t_s", "cup_x", "cup_y", "cup_z", "grasp_x", "grasp_y", "grasp_z",
+    write_csv(tmp / SIM_STATE, ("frame", "t_s", "cup_x", "cup_y", "cup_z", "grasp_x", "grasp_y", "grasp_z",
                                       "person_x", "person_y", "person_z"),
               [(i, f"{t - video_start:.6f}", *(f"{v:.5f}" for v in p)) for i, (t, p) in enumerate(zip(rec.frame_t, rec.poses))])
     onset = "" if rec.anomaly_onset_t is None else f"{max(rec.anomaly_onset_t - video_start, 0.0):.6f}"
@@ -127,13 +126,13 @@ def _write_episode(spec: EpisodeSpec, tmp: Path, opts: Options, clock_s: int, t0
             "bag_start_s": clock_s + rec.sensor_t[0], "bag_end_s": clock_s + rec.sensor_t[-1],
             "participant_profile": asdict(spec.participant),
             **_to_video_time(rec.info, video_start), "generation_s": round(time.perf_counter() - t0, 3)}
-    with open(tmp / "info.json", "w") as f:
+    with open(tmp / SIM_INFO, "w") as f:
         json.dump(info, f, indent=1, default=float)
 
 
 def manifest_row(folder: Path, opts: Options) -> dict:
     """The manifest row of a finished episode folder, from its info.json."""
-    info = json.loads((folder / "info.json").read_text())
+    info = json.loads((folder / SIM_INFO).read_text())
     rel = Path("episodes") / folder.name
     onset = info["anomaly_onset_s"]
     return {"episode": folder.name, "participant": info["participant"], "trial": info["trial"],
@@ -173,7 +172,7 @@ def generate_dataset(out: Path, opts: Options, force: bool = False, progress: bo
     rows, todo, times = {}, [], {}
     for i, spec in enumerate(specs):
         folder = partial / "episodes" / spec.episode
-        if (folder / "info.json").exists():
+        if (folder / SIM_INFO).exists():
             rows[spec.episode] = manifest_row(folder, opts)  # done before an interruption
         else:
             shutil.rmtree(folder, ignore_errors=True)
