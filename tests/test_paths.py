@@ -1,0 +1,40 @@
+"""atomic_write: a result appears whole under its name or not at all."""
+import pytest
+
+from madri_core import paths
+
+
+def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
+    out = tmp_path / "metrics.csv"
+    out.write_text("old")
+    with pytest.raises(RuntimeError):
+        with paths.atomic_write(out) as tmp:
+            assert tmp.suffix == ".csv" and tmp.parent == out.parent and tmp != out
+            tmp.write_text("half")
+            raise RuntimeError("killed half-way")
+    assert out.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["metrics.csv"]
+    with paths.atomic_write(out) as tmp:
+        tmp.write_text("new")
+        assert out.read_text() == "old"  # nothing changes under the name until the write is complete
+    assert out.read_text() == "new" and sorted(p.name for p in tmp_path.iterdir()) == ["metrics.csv"]
+
+
+def test_a_folder_is_replaced_whole(tmp_path):
+    out = tmp_path / "cache" / "key"
+    for content in ("first", "second"):
+        with paths.atomic_write(out) as tmp:
+            tmp.mkdir()
+            (tmp / "done").write_text(content)
+        assert (out / "done").read_text() == content
+    assert sorted(p.name for p in out.parent.iterdir()) == ["key"]
+
+
+def test_every_artefact_lives_under_the_run_folder(monkeypatch, tmp_path):
+    monkeypatch.setenv("MADRI_RESULTS", str(tmp_path))
+    run = paths.run_dir("r")
+    for p in (paths.metrics_csv("r"), paths.checkpoint("r"), paths.checkpoint("r", "last"), paths.grammar_file("r"),
+              paths.detector_file("r", "all"), paths.scores_file("r", "all"), paths.recorded("r", "01_x.ipynb")):
+        assert run in p.parents
+    assert paths.recorded("r", "03_train_autoencoder_vision+sensor.ipynb").name == "03_train_autoencoder_vision+sensor.json"
+    with pytest.raises(ValueError, match="'best' or 'last'"):
+        paths.checkpoint("r", "newest")
