@@ -132,10 +132,11 @@ def file_sha(path: Path) -> str:
 FEATURES_VERSION = "global-mean/2"  # what `models.swin.features` computes; a change invalidates cached features
 
 
-def cache_path(ckpt: Path, pre: Preprocess, table: ClipTable) -> Path:
-    """Features are reused while the checkpoint's bytes, the preprocessing, the clip table and the
-    definition of the feature vector are unchanged."""
-    key = hashlib.sha256(json.dumps({"ckpt": file_sha(ckpt), "pre": pre.describe(), "table": table.key,
+def cache_path(ckpt: Path, pre: Preprocess, table: ClipTable, mode: str) -> Path:
+    """Features are reused while the checkpoint's bytes, the preprocessing, the clip table, the inference
+    mode asked for (`extract_mode`: bf16 or SDPA features differ from fp32's by ~1e-5, enough to move the
+    detectors trained on them) and the definition of the feature vector are unchanged."""
+    key = hashlib.sha256(json.dumps({"ckpt": file_sha(ckpt), "pre": pre.describe(), "table": table.key, "mode": mode,
                                      "features": FEATURES_VERSION}, sort_keys=True).encode()).hexdigest()[:16]
     return paths.feature_cache(key)
 

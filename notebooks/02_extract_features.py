@@ -16,8 +16,8 @@
 #
 # **Input:** `results/<name>/finetune/best.pt`, the dataset.  
 # **Output:** one `feature_dim`-long vector per clip (the last stage's global average) in
-# `results/cache/features/<key>.npz`, reused while the checkpoint, the preprocessing, the clip table and
-# the feature definition are unchanged. The clip length, frame rate and preprocessing come from the
+# `results/cache/features/<key>.npz`, reused while the checkpoint, the preprocessing, the clip table, the
+# inference mode asked for and the feature definition are unchanged. The clip length, frame rate and preprocessing come from the
 # checkpoint; parameters that disagree with it stop here, naming both values. With `extract_mode: auto`
 # fp32, bf16 autocast, fused SDPA attention and bf16+SDPA are timed on the device and the fastest whose
 # features match fp32 (min cosine >= 0.999) is kept.

@@ -30,6 +30,8 @@ ft_train_stride: 16           # overlapping training clips: more data (~440 clip
 ft_crop_jitter: 4             # clothes and lighting differ between participants, the actions do not
 ft_color_jitter: 0.2
 extract_batch: 8
+extract_mode: fp32            # not auto: fp32 and SDPA run within 3 % of each other here, so auto's pick (and every
+                              # vision model's numbers, by up to 0.017 AUROC) would depend on the day's timing
 # autoencoders: ~160 normal training clips give 5 steps an epoch (the authors' data ~80)
 ae_epochs: 200
 ae_patience: 20

@@ -67,6 +67,9 @@ def test_sharded_stage_merges_and_the_cache_is_reused(smoke, monkeypatch):
     calls = []
     monkeypatch.setattr(fx, "extract", lambda *a, **k: calls.append(1))
     assert extract.run(p, progress=False).reused and not calls
+    ck, pre = paths.checkpoint(p["name"]), Preprocess.from_params(p)
+    assert fx.cache_path(ck, pre, t, "fp32").exists()
+    assert not fx.cache_path(ck, pre, t, "bf16").exists()  # another inference mode is not served fp32's features
     assert not list(paths.cache_dir("features").glob("*shard*"))
 
 

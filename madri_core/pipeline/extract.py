@@ -37,7 +37,7 @@ def run(p: dict, progress: bool = True, rank: int = 0, world: int = 1) -> Extrac
     pre = fx.preprocess_of(ck, p, ckpt)
     model = ft.model_from_checkpoint(ck).to(ft.device())
     t = clip_table(p, progress)
-    out = fx.cache_path(ckpt, pre, t)
+    out = fx.cache_path(ckpt, pre, t, p["extract_mode"])
     if out.exists():
         print(f"features reused: {out}")
         info = json.loads(str(np.load(out)["info"]))
@@ -88,7 +88,7 @@ def feature_table(p: dict, progress: bool = False) -> tables.ClipTable:
     ckpt = paths.checkpoint(p["name"])
     pre = fx.preprocess_of(ft.load_checkpoint(ckpt), p, ckpt)
     t = clip_table(p, progress)
-    path = fx.cache_path(ckpt, pre, t)
+    path = fx.cache_path(ckpt, pre, t, p["extract_mode"])
     if not path.exists():
         raise FileNotFoundError(f"{path}: no features for this checkpoint and clip table; run notebook 02 first")
     t.blocks["vision"] = fx.load_features(path, t)
