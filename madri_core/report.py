@@ -12,8 +12,9 @@ from sklearn.metrics import auc, roc_curve
 from .scoring import evaluate
 from .vocab import ACTIONS
 
-MAIN_COLUMNS = ["model", "eval_set", "auroc", "auroc_lo", "auroc_hi", "aupr", "f1_paper", "f1_deploy", "delay_s",
-                "false_alarms_per_min", "videos_detected", "anomalous_videos"]
+MAIN_COLUMNS = ["model", "eval_set", "auroc", "auroc_lo", "auroc_hi", "auroc_matched", "auroc_clip_time", "aupr",
+                "prevalence", "f1_paper", "f1_flag_all", "f1_deploy", "delay_s", "false_alarms_per_min", "videos_detected",
+                "anomalous_videos"]
 
 
 def confusion(panels: dict):
@@ -89,9 +90,15 @@ def format_table(summary: pd.DataFrame) -> str:
     s = summary.copy()
     s["auroc [95% CI]"] = [f"{a:.2f} [{lo:.2f}, {hi:.2f}]" for a, lo, hi in zip(s.auroc, s.auroc_lo, s.auroc_hi)]
     s["detected"] = [f"{d}/{n}" for d, n in zip(s.videos_detected, s.anomalous_videos)]
-    cols = ["model", "eval_set", "auroc [95% CI]", "aupr", "f1_paper", "f1_deploy", "delay_s", "false_alarms_per_min",
-            "detected"]
-    return s[cols].to_string(index=False, float_format=lambda v: f"{v:.2f}")
+    # each metric beside what a trivial scorer gets on the same rows: the clip's start time (AUROC), chance
+    # (AUPR = the anomalous fraction), flagging every clip (F1); `matched`: against normal-video clips at the
+    # same clip index, where the start time scores 0.5
+    s["aupr (chance)"] = [f"{a:.2f} ({p:.2f})" for a, p in zip(s.aupr, s.prevalence)]
+    s["f1_paper (all)"] = [f"{a:.2f} ({p:.2f})" for a, p in zip(s.f1_paper, s.f1_flag_all)]
+    s = s.rename(columns={"auroc_matched": "matched", "auroc_clip_time": "start time"})
+    cols = ["model", "eval_set", "auroc [95% CI]", "start time", "matched", "aupr (chance)", "f1_paper (all)", "f1_deploy",
+            "delay_s", "false_alarms_per_min", "detected"]
+    return s[cols].to_string(index=False, float_format=lambda v: f"{v:.2f}", na_rep="-")
 
 
 def roc_figure(scores: dict[str, pd.DataFrame]):

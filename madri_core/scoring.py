@@ -80,6 +80,27 @@ def false_alarms_per_min(alarms, labels, videos, durations_s) -> float:
     return float(normal.a.sum() / (normal.d.sum() / 60.0))
 
 
+def time_matched_auroc(scores, labels, videos, index) -> tuple[float, int]:
+    """AUROC of the anomalous clips against clips of normal videos (videos without an anomalous clip) at the
+    same clip index, ties counting 1/2: a score that knows only where in the recording a clip sits gets 0.5.
+    (Labels run from the onset to the end of a recording, so on the paper's set the clip's time alone
+    ranks anomalies high.) Returns (AUROC, anomalous clips that had a normal clip at their index)."""
+    df = pd.DataFrame({"s": np.asarray(scores, float), "y": np.asarray(labels, bool), "v": np.asarray(videos),
+                       "k": np.asarray(index)})
+    neg = df[~df.groupby("v").y.transform("any")]
+    neg_by_index = {k: g.s.to_numpy() for k, g in neg.groupby("k")}
+    num, pairs, matched = 0.0, 0, 0
+    for k, g in df[df.y].groupby("k"):
+        n = neg_by_index.get(k)
+        if n is None:
+            continue
+        p = g.s.to_numpy()
+        num += float((p[:, None] > n[None, :]).sum() + 0.5 * (p[:, None] == n[None, :]).sum())
+        pairs += len(p) * len(n)
+        matched += len(p)
+    return (num / pairs if pairs else np.nan), matched
+
+
 def _auroc(y, s) -> float:
     return float(roc_auc_score(y, s)) if 0 < np.sum(y) < len(y) else np.nan
 
@@ -136,4 +157,14 @@ def evaluate(scores, clips: pd.DataFrame, threshold: float, threshold_k: float |
            "false_alarms_per_min": false_alarms_per_min(alarms, y, v, clips.end_s - clips.start_s)}
     if threshold_k is not None:
         out["f1_deploy_k"] = float(f1_score(y, s > threshold_k, zero_division=0.0))
+    # what chance and a scorer that knows only time get on the same rows
+    p = float(y.mean()) if len(y) else np.nan
+    start = clips.start_s.to_numpy(float)
+    out.update({"prevalence": p,  # the anomalous fraction: the AUPR of a random scorer
+                "f1_flag_all": 2 * p / (1 + p) if p == p else np.nan,  # the F1 of flagging every clip
+                "auroc_clip_time": _auroc(y, start)})  # the clip's start time as the score
+    if "clip" in clips:
+        k = clips["clip"].to_numpy()
+        out["auroc_matched"], out["n_matched_anomalous"] = time_matched_auroc(s, y, v, k)
+        out["auroc_matched_clip_time"] = time_matched_auroc(start, y, v, k)[0]
     return out

@@ -15,7 +15,7 @@ pytestmark = pytest.mark.e2e
 
 CLI = [sys.executable, "-m", "madri_core"]
 REQUIRED = ["model", "eval_set", "auroc", "auroc_lo", "auroc_hi", "aupr", "f1_paper", "f1_deploy", "delay_s",
-            "false_alarms_per_min"]
+            "false_alarms_per_min", "prevalence", "f1_flag_all", "auroc_clip_time", "auroc_matched", "auroc_matched_clip_time"]
 
 
 def recorded(nb_name, run="smoke"):
@@ -46,6 +46,10 @@ def test_the_smoke_sweep_writes_every_output_and_prints_the_table(sweep):
     assert set(m.model) == set(modalities.MODEL_NAMES) and set(m.eval_set) == {"paper", "full"}
     main = m[m.kind == "all"]
     assert main.auroc.between(0, 1).all() and (main.auroc_lo <= main.auroc + 1e-9).all()
+    full = main[main.eval_set == "full"]
+    assert (full.auroc_matched_clip_time == 0.5).all() and full.auroc_matched.between(0, 1).all()  # time alone: 0.5
+    assert (main.f1_flag_all == 2 * main.prevalence / (1 + main.prevalence)).all()
+    assert "start time" in sweep.stdout and "matched" in sweep.stdout  # the printed table shows the references
     assert (run / "roc.png").stat().st_size > 10_000 and (run / "error_traces.png").exists()
     for nb in ("01_finetune_action_recognition.ipynb", "02_extract_features.ipynb", "03_train_autoencoder_all.ipynb",
                "04_video_reconstruction_baseline.ipynb", "05_compare_models.ipynb"):

@@ -106,3 +106,42 @@ def test_the_threshold_sweep_equals_sklearns_f1_at_every_threshold():
     f1 = [f1_score(y, got["normalised"] >= t, zero_division=0.0) for t in np.linspace(0, 1, 50)]
     best = max(i for i, f in enumerate(f1) if f == max(f1))  # ties: the higher threshold
     assert got["f1"] == pytest.approx(max(f1)) and got["threshold"] == pytest.approx(np.linspace(0, 1, 50)[best])
+
+
+def _episodes(n_anom=4, n_norm=4, clips=10, onset=5):
+    """Recordings of `clips` clips; anomalous ones labelled from clip `onset` to the end (as the paper)."""
+    rows = []
+    for v in range(n_anom + n_norm):
+        for k in range(clips):
+            rows.append({"episode": f"e{v}", "clip": k, "start_s": 2.0 * k, "end_s": 2.0 * k + 2, "anomaly": v < n_anom and k >= onset,
+                         "onset_s": 2.0 * onset if v < n_anom else np.nan})
+    return pd.DataFrame(rows)
+
+
+def test_a_scorer_that_knows_only_time_gets_half_when_time_matched():
+    df = _episodes(n_anom=20, n_norm=20)
+    rng = np.random.default_rng(0)
+    time_only = df.start_s.to_numpy() + rng.normal(0, 0.3, len(df))  # noisy time, nothing else
+    paper = df[df.episode.isin([f"e{i}" for i in range(20)])]
+    m_paper = scoring.evaluate(time_only[paper.index], paper, threshold=1.0, n_boot=20)
+    assert m_paper["auroc"] > 0.9 and m_paper["auroc_clip_time"] == 1.0  # the paper's set: time alone wins
+    m = scoring.evaluate(time_only, df, threshold=1.0, n_boot=20)
+    assert abs(m["auroc_matched"] - 0.5) < 0.05 and m["auroc_matched_clip_time"] == 0.5
+    assert m["n_matched_anomalous"] == 100
+    # a scorer that sees the failure (+1 on anomalous clips) is still found when time-matched
+    seen = time_only + df.anomaly.to_numpy() * 3.0
+    assert scoring.evaluate(seen, df, threshold=1.0, n_boot=20)["auroc_matched"] > 0.95
+
+
+def test_time_matched_auroc_by_hand_and_the_chance_references():
+    # video a: anomalous from clip 1; video b normal. Pairs at the same index: clip 1 (0.9 vs 0.2), clip 2 (0.3 vs 0.3)
+    s = [0.1, 0.9, 0.3, 0.5, 0.2, 0.3]
+    y = [0, 1, 1, 0, 0, 0]
+    auc, n = scoring.time_matched_auroc(s, y, list("aaabbb"), [0, 1, 2, 0, 1, 2])
+    assert auc == pytest.approx((1 + 0.5) / 2) and n == 2
+    df = pd.DataFrame({"episode": list("aaabbb"), "clip": [0, 1, 2, 0, 1, 2], "anomaly": np.array(y, bool),
+                       "start_s": [0, 2, 4, 0, 2, 4.0], "end_s": [2, 4, 6, 2, 4, 6.0], "onset_s": [2.0] * 3 + [np.nan] * 3})
+    m = scoring.evaluate(np.array(s), df, threshold=0.4, n_boot=20)
+    assert m["prevalence"] == pytest.approx(2 / 6) and m["f1_flag_all"] == pytest.approx(2 * (1 / 3) / (1 + 1 / 3))
+    assert m["auroc_matched"] == pytest.approx(0.75) and m["auroc_matched_clip_time"] == 0.5
+    assert np.isnan(scoring.time_matched_auroc(s[:3], y[:3], list("aaa"), [0, 1, 2])[0])  # no normal video: undefined

@@ -14,7 +14,8 @@ from .extract import feature_table
 
 SCORE_COLUMNS = ["clip_id", "episode", "participant", "anomaly_type", "clip", "start_s", "end_s", "onset_s", "anomaly",
                  "action"]
-LOGGED = ("auroc", "aupr", "f1_paper", "f1_deploy", "delay_s", "false_alarms_per_min")
+LOGGED = ("auroc", "auroc_matched", "auroc_clip_time", "aupr", "prevalence", "f1_paper", "f1_flag_all", "f1_deploy",
+          "delay_s", "false_alarms_per_min")
 
 
 @dataclass
