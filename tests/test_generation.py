@@ -93,6 +93,7 @@ def test_interrupted_generation_resumes(tmp_path, monkeypatch):
     assert not out.exists()
     done = out.with_name("ds.partial") / "episodes" / calls[0]
     stamp = (done / "info.json").stat().st_mtime_ns
+    (done.parent / ".p9_t01.tmp4242").mkdir()  # what a kill -9 in the middle of an episode leaves
     monkeypatch.setattr(ds, "generate_episode", real)
     stats = generate_dataset(out, opts, progress=False)
     n = PROFILES["smoke"]["participants"] * PROFILES["smoke"]["trials"]

@@ -167,6 +167,8 @@ def generate_dataset(out: Path, opts: Options, force: bool = False, progress: bo
         if not same:
             shutil.rmtree(partial)
     (partial / "episodes").mkdir(parents=True, exist_ok=True)
+    for stale in (partial / "episodes").glob(".*.tmp*"):  # an episode killed half-way (kill -9): start it again
+        shutil.rmtree(stale, ignore_errors=True)
     cfg_file.write_text(json.dumps(ident, indent=1))
     specs = plan_episodes(opts.profile, opts.seed, opts.width, opts.height)
     rows, todo, times = {}, [], {}
@@ -193,7 +195,15 @@ def generate_dataset(out: Path, opts: Options, force: bool = False, progress: bo
                 bar.update()
     bar.close()
     write_csv(partial / MANIFEST, MANIFEST_COLUMNS, [[rows[s.episode][c] for c in MANIFEST_COLUMNS] for s in specs])
-    with paths.atomic_write(out) as tmp:  # the finished dataset replaces any old one in one step
-        os.replace(partial, tmp)
+    # `<out>.partial` is the build folder itself: it becomes `out` in one rename (an old dataset moved aside
+    # first), so a kill at any moment leaves either the finished dataset or a partial one that resumes
+    if out.exists():
+        old = out.with_name(out.name + ".old")
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(out, old)
+        os.replace(partial, out)
+        shutil.rmtree(old)
+    else:
+        os.replace(partial, out)
     return {"episodes": len(specs), "generated": len(todo), "workers": workers,
             "total_s": time.perf_counter() - t0, "episode_s": times}
