@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DATA ?= data/sim_default_seed0
 
-.PHONY: ablation test test-fast lab dataset bench mlflow-ui clean-venv
+.PHONY: ablation study test test-fast lab dataset bench mlflow-ui clean-venv
 
 $(STAMP): environment.txt pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -20,6 +20,12 @@ ablation: $(STAMP)
 	test -f $(DATA)/manifest.csv || $(PY) -m madri_core simulate --profile default --out $(DATA)
 	$(PY) -m madri_core overview --data $(DATA) --name default
 	$(PY) -m madri_core ablate --params params/default.yaml --data $(DATA)
+
+# The participant-cross-validated study (params/study.yaml) into results/study/, notebook 06 its report.
+# Fold 0 takes `make ablation`'s fine-tuning when it exists; resumes.
+study: $(STAMP)
+	test -f $(DATA)/manifest.csv || $(PY) -m madri_core simulate --profile default --out $(DATA)
+	$(PY) -m madri_core study --params params/study.yaml --data $(DATA)
 
 dataset: $(STAMP)
 	$(PY) -m madri_core simulate --profile default --out $(DATA)

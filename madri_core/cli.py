@@ -119,6 +119,27 @@ def _ablate(args) -> int:
         return 2
 
 
+def _study(args) -> int:
+    from . import study
+    from .notebook import run_notebook
+    from .params import ParamsError
+    try:
+        rc = study.run(args.params, args.data, progress=not args.quiet)
+    except (ParamsError, FileNotFoundError, ValueError) as e:
+        print(f"madri study: error: {e}", file=sys.stderr)
+        return 2
+    from . import params as P
+    p = P.load(args.params)
+    if not (paths.run_dir(p["name"]) / "claims.csv").exists():
+        print(f"madri study: no pooled analysis in {paths.run_dir(p['name'])}: nothing to report", file=sys.stderr)
+        return rc or 1
+    overrides = {"data_dir": str(Path(args.data).resolve())} if args.data else {}
+    out = run_notebook("06_study.ipynb", p["name"], {"params_file": str(Path(args.params).resolve())
+                       if Path(args.params).exists() else args.params, "overrides": overrides})
+    print(f"report: {out}")
+    return rc
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m madri_core", description=__doc__.strip() + " MADRI experiment suite.")
     sub = p.add_subparsers(dest="command", required=True, metavar="SUBCOMMAND")
@@ -164,6 +185,14 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument("--params", default="default.yaml", help="parameter set (params/<name>.yaml)")
     a.add_argument("--data", help="dataset folder (overrides data_dir)")
     a.set_defaults(func=_ablate)
+    st = sub.add_parser("study", help="the participant-cross-validated study: folds x seeds, paired tests, claims",
+                        description="Every fold fine-tunes, extracts and fits every model over several seeds; the "
+                                    "pooled analysis writes results/<name>/ (claims.csv, pooled.csv, ...) and "
+                                    "notebook 06 presents it. Resumes: finished stages are reused.")
+    st.add_argument("--params", default="study.yaml", help="parameter set (params/<name>.yaml)")
+    st.add_argument("--data", help="dataset folder (overrides data_dir)")
+    st.add_argument("--quiet", action="store_true", help="no progress bars")
+    st.set_defaults(func=_study)
     return p
 
 

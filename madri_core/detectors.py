@@ -9,7 +9,8 @@
 The threshold's method and parameters are constructor arguments (`threshold`, `percentile`, `k`); the
 validation scores behind it stay on the object (`val_scores_`), saved and loaded with it. Learned
 statistics end in `_`. FeatureAEDetector is MADRI's model, PixelAEDetector the full-video baseline,
-ReferenceDetector the scikit-learn references (a Pipeline: `Standardize` then the estimator)."""
+ReferenceDetector the scikit-learn references (a Pipeline: `Standardize` then the estimator),
+RuleScorer the trivial references (clip time, gripper and torque rules by task phase)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -261,6 +262,48 @@ class ReferenceDetector(Detector):
             pca = self.pipeline_[-1]
             return np.abs(Z - pca.inverse_transform(pca.transform(Z))).mean(1)
         return -self.pipeline_.score_samples(X)
+
+
+class RuleScorer(Detector):
+    """The trivial references a learned model must beat, fitted on normal training clips only:
+
+    - clip_time: X = [time since the recording started]; the score is that time;
+    - gripper_rule: X = [phase, finger opening per bin]; the largest distance (m) of the opening from
+      the normal training mean of that phase and bin;
+    - torque_rule: X = [phase, joint torque per bin and joint]; the largest deviation from the normal
+      training mean of that phase, bin and joint, in units of its normal standard deviation.
+
+    A phase the training clips never showed falls back to the statistics over every phase."""
+
+    KINDS = ("clip_time", "gripper_rule", "torque_rule")
+
+    def __init__(self, kind: str = "torque_rule", threshold="percentile", percentile=95.0, k=3.0):
+        if kind not in self.KINDS:
+            raise ValueError(f"unknown rule {kind!r}; choose one of {self.KINDS}")
+        super().__init__(threshold, percentile, k)
+        self.kind, self.name = kind, kind
+
+    def _fit(self, X, X_val):
+        X = _finite(X, "training inputs")
+        if self.kind == "clip_time":
+            return
+        if X.shape[1] < 2:
+            raise ValueError(f"{self.kind}: X must hold the phase and at least one value column, got {X.shape[1]} columns")
+        phase, V = X[:, 0].astype(int), X[:, 1:].astype(np.float64)
+        self.global_ = (V.mean(0), V.std(0))
+        self.stats_ = {int(ph): (V[phase == ph].mean(0), V[phase == ph].std(0)) for ph in np.unique(phase)}
+
+    def decision_function(self, X):
+        X = _finite(X)
+        if self.kind == "clip_time":
+            return X[:, 0].astype(np.float64)
+        phase, V = X[:, 0].astype(int), X[:, 1:].astype(np.float64)
+        mu = np.stack([self.stats_.get(int(ph), self.global_)[0] for ph in phase])
+        if self.kind == "gripper_rule":
+            return np.abs(V - mu).max(1)
+        sd = np.stack([self.stats_.get(int(ph), self.global_)[1] for ph in phase])
+        floor = 0.1 * self.global_[1] + 1e-6  # a column constant within a phase: the overall spread sets its unit
+        return (np.abs(V - mu) / np.maximum(sd, floor)).max(1)
 
 
 class PixelAEDetector(Detector):

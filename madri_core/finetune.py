@@ -110,13 +110,19 @@ NOT_WEIGHTS = ("name", "test_participants", "grammar_smoothing", "extract_batch"
                "ae_single_layers", "ae_single_bottleneck", "ae_single_lr", "ae_multi_enc_layers", "ae_multi_dec_layers",
                "ae_multi_bottleneck", "ae_multi_lr", "ae_dropout", "ae_weight_decay", "ae_epochs", "ae_batch_size",
                "ae_patience", "pixel_frames", "pixel_size", "pixel_channels", "pixel_epochs", "pixel_batch_size",
-               "pixel_lr", "n_thresholds", "threshold_percentile", "threshold_k", "bootstrap", "models")
+               "pixel_lr", "n_thresholds", "threshold_percentile", "threshold_k", "bootstrap", "models",
+               "study_folds", "study_backbone_seeds", "study_backbone_folds", "study_detector_seeds", "study_bootstrap",
+               "study_share")
 
 
 def config_id(params: dict) -> str:
-    """The resume identity of fine-tuning: a hash of every parameter except NOT_WEIGHTS."""
-    return hashlib.sha256(json.dumps({k: v for k, v in params.items() if k not in NOT_WEIGHTS}, sort_keys=True,
-                                     default=str).encode()).hexdigest()[:12]
+    """The resume identity of fine-tuning: a hash of every parameter except NOT_WEIGHTS, the dataset by its
+    resolved folder (a relative path, an absolute one and a link to it are the same dataset)."""
+    q = {k: v for k, v in params.items() if k not in NOT_WEIGHTS}
+    if "data_dir" in q:
+        d = Path(q["data_dir"])
+        q["data_dir"] = str((d if d.is_absolute() else paths.ROOT / d).resolve())
+    return hashlib.sha256(json.dumps(q, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
 def checkpoint_meta(params: dict, model: nn.Module, source: str, run_id: str = "") -> dict:

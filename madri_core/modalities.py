@@ -17,8 +17,12 @@ ALIASES = {"all": ("vision", "sensor", "scene_graph")}
 FEATURE_MODELS = ("vision", "vision+sensor", "vision+scene_graph", "vision+scene_graph_clean", "all",
                   "sensor", "scene_graph")
 REFERENCE = ("iforest", "ocsvm", "pca")  # scikit-learn detectors on the `all` features
+# trivial reference scorers: the clip's time; the finger opening and the joint torques against their normal
+# values at the clip's phase of the task (its action)
+RULES = ("clip_time", "gripper_rule", "torque_rule")
 PIXEL = "pixel_baseline"
-MODEL_NAMES = FEATURE_MODELS + REFERENCE + (PIXEL,)
+MODEL_NAMES = FEATURE_MODELS + REFERENCE + RULES + (PIXEL,)
+LEARNED = FEATURE_MODELS + REFERENCE + (PIXEL,)
 
 
 def parse(name: str) -> tuple[str, ...]:
@@ -27,6 +31,8 @@ def parse(name: str) -> tuple[str, ...]:
         return ALIASES[name]
     if name in REFERENCE:
         return ALIASES["all"]
+    if name in RULES:
+        return () if name == "clip_time" else ("sensor",)
     parts = [p for p in name.split("+") if p]
     if not parts:
         raise ValueError("a model needs at least one modality")

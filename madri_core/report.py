@@ -1,8 +1,5 @@
-"""Figures and tables of the reports (notebooks 01, 04, 05)."""
+"""Figures and tables of the reports (notebooks 01, 04, 05, 06)."""
 from __future__ import annotations
-
-import matplotlib
-
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -177,5 +174,97 @@ def pixel_grid(x: np.ndarray, recon: np.ndarray, n: int = 6):
             a.axis("off")
     axes[0, 0].text(-0.1, 0.5, "input", transform=axes[0, 0].transAxes, rotation=90, ha="right", va="center")
     axes[1, 0].text(-0.1, 0.5, "reconstruction", transform=axes[1, 0].transAxes, rotation=90, ha="right", va="center")
+    fig.tight_layout()
+    return fig
+
+
+# ---------------------------------------------------------------- the study (notebook 06)
+def study_table(pooled: pd.DataFrame) -> pd.DataFrame:
+    """The pooled results, each number beside its chance and trivial-scorer value."""
+    p = pooled
+    return pd.DataFrame({
+        "model": p.model, "runs": p.runs,
+        "matched AUROC [95% CI] (chance 0.5)": [f"{a:.2f} [{lo:.2f}, {hi:.2f}]" for a, lo, hi in
+                                                zip(p.auroc_index, p.auroc_index_lo, p.auroc_index_hi)],
+        "seed sd": p.auroc_index_seed_sd.round(3), "clip time, matched": p.auroc_index_clip_time.round(2),
+        "phase-matched AUROC [95% CI]": [f"{a:.2f} [{lo:.2f}, {hi:.2f}]" for a, lo, hi in
+                                         zip(p.auroc_phase, p.auroc_phase_lo, p.auroc_phase_hi)],
+        "clip time, phase": p.auroc_phase_clip_time.round(2),
+        "detected": [f"{d:.2f}" for d in p.detection_rate], "median delay s": p.median_delay_s.round(1),
+        "false alarms / min": p.false_events_per_min.round(2), "event precision": p.event_precision.round(2),
+        "paper protocol AUROC (clip time)": [f"{a:.2f} ({t:.2f})" for a, t in zip(p.auroc_paper_protocol,
+                                                                              p.auroc_paper_clip_time)],
+        "videos (anomalous / normal)": [f"{a} / {n}" for a, n in zip(p.anomalous_videos, p.normal_videos)]})
+
+
+def kind_heatmap(by_kind: pd.DataFrame):
+    """Models x failure kinds: pooled matched AUROC, its 95 % interval written in each cell."""
+    import seaborn as sns
+    grid = by_kind.pivot_table(index="model", columns="kind", values="auroc_index", sort=False)
+    lo = by_kind.pivot_table(index="model", columns="kind", values="lo", sort=False).reindex_like(grid)
+    hi = by_kind.pivot_table(index="model", columns="kind", values="hi", sort=False).reindex_like(grid)
+    videos = by_kind.groupby("kind").videos.max().reindex(grid.columns)
+    text = np.vectorize(lambda a, l_, h: f"{a:.2f}\n[{l_:.2f}, {h:.2f}]" if np.isfinite(a) else "")(grid, lo, hi)
+    fig, ax = plt.subplots(figsize=(1.6 * grid.shape[1] + 2.5, 0.55 * grid.shape[0] + 1.8))
+    sns.heatmap(grid, annot=text, fmt="", cmap="RdBu_r", center=0.5, vmin=0.0, vmax=1.0, ax=ax,
+                annot_kws={"fontsize": 7}, cbar_kws={"label": "matched AUROC (0.5 = chance)"})
+    ax.set_xticklabels([f"{k}\n({int(v)} videos)" for k, v in videos.items()], rotation=0, fontsize=8)
+    ax.set(xlabel="", ylabel="", title="Per failure kind: anomalous clips against normal-video clips at the same "
+           "clip index, pooled over folds and seeds")
+    fig.tight_layout()
+    return fig
+
+
+def matched_roc(scores: pd.DataFrame, models) -> plt.Figure:
+    """Per fold: the time-matched ROC (normal-video clips weighted so each clip index counts as many
+    times as it has anomalous clips), the first backbone and detector seed of each model."""
+    folds = sorted(scores.fold.unique())
+    fig, axes = plt.subplots(1, len(folds), figsize=(5.6 * len(folds), 5), squeeze=False)
+    for ax, f in zip(axes[0], folds):
+        for i, m in enumerate(models):
+            s = scores[(scores.model == m) & (scores.fold == f) & (scores.split == "test") & np.isfinite(scores.score)]
+            if s.empty:
+                continue
+            s = s[(s.backbone == s.backbone.min()) & (s.seed == s.seed.min())]
+            normal = ~s.groupby("episode").anomaly.transform("any")
+            pos = s[s.anomaly].groupby("clip").size()
+            neg = s[normal].groupby("clip").size()
+            w = np.where(s.anomaly, 1.0, s["clip"].map(pos).fillna(0).to_numpy() / s["clip"].map(neg).to_numpy())
+            w = np.where(s.anomaly | normal, w, 0.0)
+            if not (w[~s.anomaly.to_numpy()] > 0).any():
+                continue
+            fpr, tpr, _ = roc_curve(s.anomaly, s.score, sample_weight=w)
+            ls = ":" if m in ("clip_time", "gripper_rule", "torque_rule") else ("--" if m in ("iforest", "ocsvm", "pca") else "-")
+            ax.plot(fpr, tpr, ls=ls, color="black" if m == "pixel_baseline" else plt.cm.tab20(i % 20),
+                    label=f"{m} ({auc(fpr, tpr):.2f})")
+        ax.plot([0, 1], [0, 1], color="grey", lw=0.8, ls=":")
+        tp = ", ".join(sorted(scores[(scores.fold == f) & (scores.split == "test")].participant.unique()))
+        ax.set(xlabel="false positive rate (index-matched normal clips)", ylabel="true positive rate",
+               title=f"fold {f}: test {tp}")
+        ax.legend(fontsize=6.5, loc="lower right")
+    fig.tight_layout()
+    return fig
+
+
+def event_curve_figure(curve: pd.DataFrame, models) -> plt.Figure:
+    """False alarms per minute of normal video against the share of anomalous videos detected and the
+    median delay, as the threshold moves over quantiles of the normal validation scores."""
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
+    for i, m in enumerate(models):
+        c = curve[curve.model == m].sort_values("false_events_per_min")
+        if c.empty:
+            continue
+        kw = dict(color="black" if m == "pixel_baseline" else plt.cm.tab20(i % 20),
+                  ls=":" if m in ("clip_time", "gripper_rule", "torque_rule") else "-", label=m, marker=".", ms=3)
+        axes[0].plot(c.false_events_per_min, c.detection_rate, **kw)
+        axes[1].plot(c.false_events_per_min, c.median_delay_s, **kw)
+    axes[0].set(xlabel="false alarms per minute of normal video", ylabel="anomalous videos detected",
+                title="detection against false alarms (thresholds: quantiles of normal validation scores)")
+    axes[1].set(xlabel="false alarms per minute of normal video", ylabel="median delay from onset (s)",
+                title="delay against false alarms")
+    for ax in axes:
+        ax.set_xscale("symlog", linthresh=0.1)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, ncol=2)
     fig.tight_layout()
     return fig

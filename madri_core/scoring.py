@@ -80,25 +80,171 @@ def false_alarms_per_min(alarms, labels, videos, durations_s) -> float:
     return float(normal.a.sum() / (normal.d.sum() / 60.0))
 
 
-def time_matched_auroc(scores, labels, videos, index) -> tuple[float, int]:
-    """AUROC of the anomalous clips against clips of normal videos (videos without an anomalous clip) at the
-    same clip index, ties counting 1/2: a score that knows only where in the recording a clip sits gets 0.5.
-    (Labels run from the onset to the end of a recording, so on the paper's set the clip's time alone
-    ranks anomalies high.) Returns (AUROC, anomalous clips that had a normal clip at their index)."""
-    df = pd.DataFrame({"s": np.asarray(scores, float), "y": np.asarray(labels, bool), "v": np.asarray(videos),
-                       "k": np.asarray(index)})
-    neg = df[~df.groupby("v").y.transform("any")]
-    neg_by_index = {k: g.s.to_numpy() for k, g in neg.groupby("k")}
+def normal_video(labels, videos) -> np.ndarray:
+    """Per clip: does it belong to a video without any anomalous clip."""
+    y = pd.Series(np.asarray(labels, bool))
+    return ~y.groupby(np.asarray(videos)).transform("any").to_numpy()
+
+
+def matched_auroc(scores, labels, videos, key) -> tuple[float, int]:
+    """AUROC of the anomalous clips against clips of normal videos (videos without an anomalous clip) with
+    the same `key` (the clip index, the task phase), ties counting 1/2: a score that knows only where in
+    the recording or the task a clip sits gets 0.5. (Labels run from the onset to the end of a recording,
+    so on the paper's set the clip's time alone ranks anomalies high.) Returns (AUROC, anomalous clips that
+    had a normal clip with their key)."""
+    df = pd.DataFrame({"s": np.asarray(scores, float), "y": np.asarray(labels, bool), "k": np.asarray(key)})
+    neg = df[normal_video(labels, videos)]
+    neg_by_key = {k: np.sort(g.s.to_numpy()) for k, g in neg.groupby("k")}
     num, pairs, matched = 0.0, 0, 0
     for k, g in df[df.y].groupby("k"):
-        n = neg_by_index.get(k)
+        n = neg_by_key.get(k)
         if n is None:
             continue
         p = g.s.to_numpy()
-        num += float((p[:, None] > n[None, :]).sum() + 0.5 * (p[:, None] == n[None, :]).sum())
+        below, upto = np.searchsorted(n, p, "left"), np.searchsorted(n, p, "right")
+        num += float(below.sum() + 0.5 * (upto - below).sum())
         pairs += len(p) * len(n)
         matched += len(p)
     return (num / pairs if pairs else np.nan), matched
+
+
+def matched_aupr(scores, labels, videos, key) -> float:
+    """Average precision on a balanced, matched set: anomalous clips against normal-video clips with their
+    key, each key's normal clips weighted to count as many as its anomalous clips (keys without both are
+    left out). Chance, and a score that knows only the key, get 0.5."""
+    df = pd.DataFrame({"s": np.asarray(scores, float), "y": np.asarray(labels, bool), "k": np.asarray(key),
+                       "n": normal_video(labels, videos)})
+    df = df[df.y | df.n]
+    pos, neg = df[df.y].groupby("k").size(), df[df.n & ~df.y].groupby("k").size()
+    both = pos.index.intersection(neg.index)
+    df = df[df.k.isin(both)]
+    if not len(both):
+        return np.nan
+    w = np.where(df.y, 1.0, df.k.map(pos).to_numpy(float) / df.k.map(neg).to_numpy(float))
+    return float(average_precision_score(df.y, df.s, sample_weight=w))
+
+
+# ---------------------------------------------------------------- events at a deployable threshold
+def alarm_events(alarms, clips: pd.DataFrame) -> pd.DataFrame:
+    """Consecutive alarmed clips of a video form one event (an operator is alerted once). One row per
+    event: episode, start_s, end_s, clips, true (it reaches past the video's anomaly onset)."""
+    df = clips[["episode", "clip", "start_s", "end_s", "onset_s", "anomaly"]].copy()
+    df["a"] = np.asarray(alarms, bool)
+    df = df.sort_values(["episode", "clip"], kind="stable")
+    rows = []
+    for ep, g in df.groupby("episode", sort=False):
+        a = g.a.to_numpy()
+        run = np.cumsum(np.r_[True, (a[1:] != a[:-1]) | (np.diff(g["clip"].to_numpy()) != 1)])
+        onset = _onset(g)
+        for _, e in g[a].groupby(run[a]):
+            rows.append({"episode": ep, "start_s": float(e.start_s.min()), "end_s": float(e.end_s.max()),
+                         "clips": len(e), "true": bool(np.isfinite(onset) and e.end_s.max() > onset)})
+    return pd.DataFrame(rows, columns=["episode", "start_s", "end_s", "clips", "true"])
+
+
+def _onset(g: pd.DataFrame) -> float:
+    """A video's anomaly onset: its recorded onset, else the start of its first anomalous clip; NaN if normal."""
+    if not g.anomaly.any():
+        return np.nan
+    o = float(g.onset_s.iloc[0])
+    return o if np.isfinite(o) else float(g.start_s[g.anomaly].min())
+
+
+def event_metrics(alarms, clips: pd.DataFrame) -> dict:
+    """Video-level detection at one threshold: anomalous videos detected (an alarm that reaches past the
+    onset), the median delay from the onset to the first such alarm's clip end, false alarm events per
+    minute of normal video, event precision (true events / events) and recall (detected / anomalous videos)."""
+    ev = alarm_events(alarms, clips)
+    anomalous = clips.groupby("episode").anomaly.any()
+    normal_min = float((clips.end_s - clips.start_s)[~clips.episode.map(anomalous).to_numpy(bool)].sum() / 60.0)
+    delays = detection_delays(alarms, clips.anomaly, clips.episode, clips.end_s, clips.onset_s)
+    n_anom = int(anomalous.sum())
+    false_normal = int((~ev.true & ~ev.episode.map(anomalous).astype(bool)).sum()) if len(ev) else 0
+    return {"anomalous_videos": n_anom, "videos_detected": int(delays.notna().sum()),
+            "detection_rate": float(delays.notna().mean()) if n_anom else np.nan,
+            "median_delay_s": float(delays.median()) if delays.notna().any() else np.nan,
+            "false_events_per_min": false_normal / normal_min if normal_min > 0 else np.nan,
+            "event_precision": float(ev.true.mean()) if len(ev) else np.nan,
+            "event_recall": float(delays.notna().mean()) if n_anom else np.nan, "events": int(len(ev))}
+
+
+def event_curve(scores, clips: pd.DataFrame, thresholds=None, n: int = 40) -> pd.DataFrame:
+    """`event_metrics` as the threshold moves (default: `n` quantiles of the scores of normal videos, from
+    the median up, and one above the largest score): the false-alarm / detection / delay trade-off."""
+    s = np.asarray(scores, float)
+    if thresholds is None:
+        anomalous = clips.groupby("episode").anomaly.transform("any").to_numpy(bool)
+        ref = s[~anomalous] if (~anomalous).any() else s
+        thresholds = np.unique(np.r_[np.quantile(ref, np.linspace(0.5, 1.0, n)), s.max() + 1e-9])
+    rows = [{"threshold": float(t), **event_metrics(s > t, clips)} for t in thresholds]
+    return pd.DataFrame(rows)
+
+
+# ---------------------------------------------------------------- paired comparisons
+def _pair_tables(scores, labels, videos, key, fold=None):
+    """Per (anomalous video, normal video): summed pair wins (ties 1/2) and pair counts, over anomalous clips
+    against normal-video clips with the same key (and fold). `scores`: clips, or runs x clips (the wins are
+    averaged over the runs that scored both clips, NaN elsewhere: AUROC is linear in them, so this is the mean
+    AUROC over runs)."""
+    S = np.atleast_2d(np.asarray(scores, float))
+    y = np.asarray(labels, bool)
+    vid, order = pd.factorize(np.asarray(videos))
+    g = len(order)
+    k = pd.factorize(pd.Series(list(zip(np.asarray(key), np.zeros(len(y)) if fold is None else np.asarray(fold)))))[0]
+    nv = normal_video(y, videos)
+    C, M = np.zeros((g, g)), np.zeros((g, g))
+    for kk in np.unique(k[y]):
+        p = np.flatnonzero(y & (k == kk))
+        q = np.flatnonzero(nv & (k == kk))
+        if not len(q):
+            continue
+        sp, sq = S[:, p][:, :, None], S[:, q][:, None, :]
+        valid = np.isfinite(sp) & np.isfinite(sq)  # a run scores only its own fold's clips
+        runs = valid.sum(0)
+        if not runs.any():
+            continue
+        win = np.where(valid, (sp > sq) + 0.5 * (sp == sq), 0.0).sum(0) / np.maximum(runs, 1)
+        np.add.at(C, (vid[p][:, None], vid[q][None, :]), win)
+        np.add.at(M, (vid[p][:, None], vid[q][None, :]), (runs > 0).astype(float))
+    return C, M, g
+
+
+def resample_weights(n_videos: int, n: int, seed: int) -> np.ndarray:
+    """n x videos: how often each video is drawn in each of `n` resamples with replacement."""
+    draws = np.random.default_rng(seed).integers(0, n_videos, (n, n_videos))
+    w = np.zeros((n, n_videos))
+    np.add.at(w, (np.arange(n)[:, None], draws), 1.0)
+    return w
+
+
+def paired_bootstrap(scores_a, scores_b, labels, videos, key, fold=None, n: int = 2000, seed: int = 0) -> dict:
+    """Matched AUROC of model a minus model b on the same clips (both scored on every clip given), with a
+    95 % interval from resampling whole videos (anomalous and normal alike) with replacement; pairs only
+    within a key (clip index or phase) and fold, so scores of different folds' detectors are never ranked
+    against each other. scores_*: clips, or runs (seeds) x clips. Returns auroc_a, auroc_b, diff, lo, hi."""
+    Ca, M, g = _pair_tables(scores_a, labels, videos, key, fold)
+    Cb, _, _ = _pair_tables(scores_b, labels, videos, key, fold)
+    if M.sum() == 0:
+        return {"auroc_a": np.nan, "auroc_b": np.nan, "diff": np.nan, "lo": np.nan, "hi": np.nan}
+    a, b = Ca.sum() / M.sum(), Cb.sum() / M.sum()
+    w = resample_weights(g, n, seed)
+    den = np.einsum("ri,ij,rj->r", w, M, w)
+    ok = den > 0
+    d = (np.einsum("ri,ij,rj->r", w, Ca - Cb, w)[ok] / den[ok])
+    lo, hi = (np.percentile(d, [2.5, 97.5]) if len(d) >= max(10, n // 10) else (np.nan, np.nan))
+    return {"auroc_a": float(a), "auroc_b": float(b), "diff": float(a - b), "lo": float(lo), "hi": float(hi)}
+
+
+def verdict(lo: float, hi: float, expected: float = 1.0) -> str:
+    """A claim that a beats b (expected > 0; < 0: b beats a) against the interval of a - b."""
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        return "not shown"
+    sign = 1.0 if expected >= 0 else -1.0
+    if sign * lo > 0 and sign * hi > 0:
+        return "holds"
+    if sign * lo < 0 and sign * hi < 0:
+        return "reversed"
+    return "not shown"
 
 
 def _auroc(y, s) -> float:
@@ -116,9 +262,7 @@ def bootstrap_auroc(scores, labels, videos, n: int = 1000, seed: int = 0) -> tup
         return np.nan, np.nan
     vid, order = pd.factorize(videos)  # video index per clip, videos in order of appearance
     g = len(order)
-    draws = np.random.default_rng(seed).integers(0, g, (n, g))
-    w = np.zeros((n, g))
-    np.add.at(w, (np.arange(n)[:, None], draws), 1.0)  # per resample, how often each video was drawn
+    w = resample_weights(g, n, seed)  # per resample, how often each video was drawn
     sp, sn = scores[pos], scores[neg]
     pair = (sp[:, None] > sn[None, :]) + 0.5 * (sp[:, None] == sn[None, :])  # anomalous x normal clips
     by_video = np.zeros((len(pos), g))
@@ -165,6 +309,13 @@ def evaluate(scores, clips: pd.DataFrame, threshold: float, threshold_k: float |
                 "auroc_clip_time": _auroc(y, start)})  # the clip's start time as the score
     if "clip" in clips:
         k = clips["clip"].to_numpy()
-        out["auroc_matched"], out["n_matched_anomalous"] = time_matched_auroc(s, y, v, k)
-        out["auroc_matched_clip_time"] = time_matched_auroc(start, y, v, k)[0]
+        out["auroc_matched"], out["n_matched_anomalous"] = matched_auroc(s, y, v, k)
+        out["auroc_matched_clip_time"] = matched_auroc(start, y, v, k)[0]
+        out["aupr_matched"] = matched_aupr(s, y, v, k)  # chance 0.5
+        ev = event_metrics(alarms, clips)
+        out.update({k_: ev[k_] for k_ in ("detection_rate", "median_delay_s", "false_events_per_min",
+                                          "event_precision", "event_recall")})
+    if "action" in clips:  # the phase: the clip's action (its place in the task script)
+        out["auroc_phase"], out["n_phase_anomalous"] = matched_auroc(s, y, v, clips["action"].to_numpy())
+        out["auroc_phase_clip_time"] = matched_auroc(start, y, v, clips["action"].to_numpy())[0]
     return out

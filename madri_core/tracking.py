@@ -88,13 +88,14 @@ def log_artifact(path: Path, folder: str | None = None) -> None:
 
 
 class Sweep:
-    """The ablation's runs through the client (no active-run state): one parent, a child per notebook."""
+    """The ablation's (or the study's) runs through the client (no active-run state): one parent, a child
+    per notebook or stage."""
 
-    def __init__(self, name: str, params: dict, tags: dict):
+    def __init__(self, name: str, params: dict, tags: dict, kind: str = "ablation"):
         from mlflow.tracking import MlflowClient
         self.experiment = setup()
         self.client = MlflowClient(tracking_uri())
-        self.parent = self.client.create_run(self.experiment, run_name=f"ablation {name}", tags=tags).info.run_id
+        self.parent = self.client.create_run(self.experiment, run_name=f"{kind} {name}", tags=tags).info.run_id
         self.name = name
         for k, v in params.items():
             self.client.log_param(self.parent, k, str(v)[:500])
@@ -109,3 +110,11 @@ class Sweep:
 
     def log_metric(self, key: str, value: float) -> None:
         self.client.log_metric(self.parent, key, value)
+
+    def log_metrics(self, run_id: str, metrics: dict) -> None:
+        """Several metrics into one child run in one call."""
+        import time
+
+        from mlflow.entities import Metric
+        now = int(time.time() * 1000)
+        self.client.log_batch(run_id, metrics=[Metric(k, float(v), now, 0) for k, v in metrics.items()])

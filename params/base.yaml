@@ -91,4 +91,13 @@ threshold_k: 3.0              # deployable: mean + k std of normal validation er
 bootstrap: 1000               # resamples of test videos for the confidence intervals
 
 # --- the sweep ---
-models: [vision, vision+sensor, vision+scene_graph, vision+scene_graph_clean, all, sensor, scene_graph, iforest, ocsvm, pca, pixel_baseline]
+models: [vision, vision+sensor, vision+scene_graph, vision+scene_graph_clean, all, sensor, scene_graph, iforest, ocsvm, pca, clip_time, gripper_rule, torque_rule, pixel_baseline]
+# (clip_time, gripper_rule, torque_rule: the trivial reference scorers a learned model must beat)
+
+# --- the study (`make study`, madri_core/study.py): participant cross-validation, seeds, paired tests ---
+study_folds: 2                # folds; every participant is a test participant in exactly one (fold 0 = the split above)
+study_backbone_seeds: 1       # fine-tuning seeds (seed, seed+1, ...) on the folds in study_backbone_folds
+study_backbone_folds: [0]
+study_detector_seeds: 1       # detector seeds per fold and backbone (the rule scorers are deterministic: one)
+study_bootstrap: 2000         # video resamples of the paired bootstrap
+study_share: ""               # a single-split run whose fine-tuning fold 0 takes when its configuration is the same

@@ -22,7 +22,7 @@ def cells(nb):
 
 def test_every_notebook_has_its_pair():
     ipynbs = sorted(paths.NOTEBOOKS.glob("*.ipynb"))
-    assert len(PAIRS) == 6 and [p.with_suffix(".ipynb") for p in PAIRS] == ipynbs
+    assert len(PAIRS) == 7 and [p.with_suffix(".ipynb") for p in PAIRS] == ipynbs
 
 
 def drifted(py: Path, ipynb: Path) -> bool:

@@ -137,11 +137,11 @@ def test_time_matched_auroc_by_hand_and_the_chance_references():
     # video a: anomalous from clip 1; video b normal. Pairs at the same index: clip 1 (0.9 vs 0.2), clip 2 (0.3 vs 0.3)
     s = [0.1, 0.9, 0.3, 0.5, 0.2, 0.3]
     y = [0, 1, 1, 0, 0, 0]
-    auc, n = scoring.time_matched_auroc(s, y, list("aaabbb"), [0, 1, 2, 0, 1, 2])
+    auc, n = scoring.matched_auroc(s, y, list("aaabbb"), [0, 1, 2, 0, 1, 2])
     assert auc == pytest.approx((1 + 0.5) / 2) and n == 2
     df = pd.DataFrame({"episode": list("aaabbb"), "clip": [0, 1, 2, 0, 1, 2], "anomaly": np.array(y, bool),
                        "start_s": [0, 2, 4, 0, 2, 4.0], "end_s": [2, 4, 6, 2, 4, 6.0], "onset_s": [2.0] * 3 + [np.nan] * 3})
     m = scoring.evaluate(np.array(s), df, threshold=0.4, n_boot=20)
     assert m["prevalence"] == pytest.approx(2 / 6) and m["f1_flag_all"] == pytest.approx(2 * (1 / 3) / (1 + 1 / 3))
     assert m["auroc_matched"] == pytest.approx(0.75) and m["auroc_matched_clip_time"] == 0.5
-    assert np.isnan(scoring.time_matched_auroc(s[:3], y[:3], list("aaa"), [0, 1, 2])[0])  # no normal video: undefined
+    assert np.isnan(scoring.matched_auroc(s[:3], y[:3], list("aaa"), [0, 1, 2])[0])  # no normal video: undefined

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -34,10 +35,12 @@ class DetectorResult:
 def make_detector(p: dict, model: str, blocks: dict, progress: bool = True):
     """The detector a model name stands for, configured from the parameters (one-modality autoencoders
     use ae_single_*, multimodal ones ae_multi_*, as the authors)."""
-    from ..detectors import FeatureAEDetector, ReferenceDetector
+    from ..detectors import FeatureAEDetector, ReferenceDetector, RuleScorer
     thr = dict(threshold="percentile", percentile=p["threshold_percentile"], k=p["threshold_k"])
     if model in modalities.REFERENCE:
         return ReferenceDetector(model, seed=p["seed"], **thr)
+    if model in modalities.RULES:
+        return RuleScorer(model, **thr)
     if len(blocks) == 1:
         arch = dict(bottleneck=p["ae_single_bottleneck"], enc_layers=p["ae_single_layers"],
                     dec_layers=p["ae_single_layers"], lr=p["ae_single_lr"])
@@ -49,20 +52,57 @@ def make_detector(p: dict, model: str, blocks: dict, progress: bool = True):
                              progress=progress, **thr)
 
 
-def run(p: dict, model: str, progress: bool = True) -> DetectorResult:
+def sensor_groups(t, p: dict) -> list[int]:
+    """Columns per sensor bin of each channel group of `sensor_channels` (read from the table's first bag)."""
+    from ..ingest.sensors import read_streams
+    from ..ingest.table import read_manifest
+    m = read_manifest(t.root)
+    bags = [b for b in m.bag if isinstance(b, str) and b]
+    if not bags:
+        raise ValueError(f"{t.root}: no recording has a bag, so no sensor rule can run")
+    widths = [s.values.shape[1] for s in read_streams(Path(t.root) / bags[0], p["sensor_channels"])]
+    if sum(widths) * p["sensor_bins"] != t.blocks["sensor"].shape[1]:
+        raise ValueError(f"{t.root / bags[0]}: channel widths {widths} x {p['sensor_bins']} bins do not match the "
+                         f"sensor block's {t.blocks['sensor'].shape[1]} columns")
+    return widths
+
+
+def rule_inputs(model: str, t, p: dict) -> np.ndarray:
+    """The rule scorers' X: [start time], or [phase, finger opening per bin] (the second channel group,
+    summed over fingers), or [phase, joint torques per bin] (the first channel group). The phase is the
+    clip's action, its place in the task script."""
+    start = t.clips.start_s.to_numpy(float)[:, None]
+    if model == "clip_time":
+        return start
+    widths = sensor_groups(t, p)
+    if len(widths) < 2:
+        raise ValueError(f"{model} needs two sensor channel groups (joint torques, finger positions) in "
+                         f"sensor_channels, got {len(widths)}")
+    S = t.blocks["sensor"].reshape(len(t), p["sensor_bins"], sum(widths))
+    V = S[:, :, widths[0]:widths[0] + widths[1]].sum(2) if model == "gripper_rule" else \
+        S[:, :, :widths[0]].reshape(len(t), -1)
+    return np.hstack([t.clips.action_idx.to_numpy(float)[:, None], V])
+
+
+def run(p: dict, model: str, progress: bool = True, table=None) -> DetectorResult:
     """Fit one feature detector on normal clips of normal training videos (its threshold on the normal
-    validation videos); score val and test clips."""
-    t = feature_table(p)
+    validation videos); score val and test clips. `table`: the feature table, when the caller has it."""
+    t = table if table is not None else feature_table(p)
     names = modalities.parse(model)
     missing = [b for b in names if b not in t.blocks]
     if missing:
         raise ValueError(f"model {model!r} needs the {missing[0]!r} block, which this dataset lacks")
-    X = np.hstack([t.blocks[b] for b in names])
+    if model in modalities.RULES:
+        X = rule_inputs(model, t, p)
+        if names:  # a clip without complete sensors gets no sensor rule score
+            X = np.where(np.isfinite(t.blocks["sensor"]).all(1, keepdims=True), X, np.nan)
+    else:
+        X = np.hstack([t.blocks[b] for b in names])
     ok = np.isfinite(X).all(1)
     split = split_of(t.clips, p)
     normal_video = (t.clips.anomaly_type == "").to_numpy()
     excluded = {s: int(((split == s) & ~ok).sum()) for s in SPLITS}
-    if sum(excluded.values()):
+    if sum(excluded.values()) and progress:
         print(f"left out (incomplete {'+'.join(names)}): {excluded}")
     tr = ok & (split == "train") & normal_video
     va = ok & (split == "val") & normal_video

@@ -1,0 +1,410 @@
+"""The participant-cross-validated study (`make study`, params/study.yaml): every fold fine-tunes its own
+backbone, extracts, and fits every model with several detector seeds; the pooled analysis ranks anomalous
+clips only against normal-video clips of the same fold at the same clip index (or task phase), compares
+models with a paired bootstrap over videos and writes the claims table.
+
+    results/<name>/fold{f}_bb{b}/            one fold x backbone seed: finetune/ (checkpoint, grammar)
+    results/<name>/fold{f}_bb{b}/seed{d}/    one detector seed: models/<model>/{scores.parquet,metrics.csv}
+    results/<name>/scores.parquet            every run's test and validation clip scores, long format
+    results/<name>/metrics.csv               per fold x backbone x seed x model (evaluate's columns)
+    results/<name>/pooled.csv                per model, pooled over folds (and seeds): matched AUROC [CI], ...
+    results/<name>/by_kind.csv               per model x failure kind, pooled
+    results/<name>/claims.csv                claim | paper | ours, difference [95 % CI] | verdict (all kinds,
+                                             then per kind)
+    results/<name>/curve.csv                 false alarms / detection / delay as the threshold moves
+
+A finished stage is reused: fine-tuning by its checkpoint and grammar (fold 0, backbone seed 0 takes the
+single-split run's when it has the same configuration), extraction by the feature cache, a detector by
+its metrics file. Pixel baseline and the rule scorers do not depend on the backbone: they run with
+backbone seed 0 only; the rules are deterministic, so they run with detector seed 0 only.
+"""
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from . import modalities, params as P, paths, scoring, tracking
+from .folds import Fold, make_folds
+
+# (a, b, the paper's AUROC of a minus b): ../shared/reference/anchors.md (pixel 0.64, vision 0.70,
+# vision+scene graph 0.60, vision+sensor 0.78, all 0.79); None: the paper does not report it.
+BEST_PAIR, BEST_RULE = "best two-modality model", "best reference scorer"
+CLAIMS = [("vision", modalities.PIXEL, 0.06), ("vision+sensor", "vision", 0.08),
+          ("vision+scene_graph", "vision", -0.10), ("vision+scene_graph_clean", "vision+scene_graph", None),
+          ("all", BEST_PAIR, 0.01)]
+PAIRS = ("vision+sensor", "vision+scene_graph", "vision+scene_graph_clean")
+KEEP = ["clip_id", "episode", "participant", "anomaly_type", "clip", "start_s", "end_s", "onset_s", "anomaly",
+        "action", "split", "score", "alarm"]
+
+
+# ---------------------------------------------------------------- plan
+def participants_of(p: dict) -> list[str]:
+    from .ingest.table import read_manifest
+    from .pipeline.data import data_root
+    return sorted(read_manifest(data_root(p)).participant.astype(str).unique())
+
+
+def plan(p: dict) -> list[Fold]:
+    """The study's folds: fold 0 is the params' own split, the others follow folds.make_folds' rule."""
+    first = {k: p[k] for k in ("train_participants", "val_participants", "test_participants")}
+    return make_folds(participants_of(p), p["study_folds"], len(p["val_participants"]), p["seed"], first=first)
+
+
+def backbone_seeds(p: dict, fold: int) -> list[int]:
+    n = p["study_backbone_seeds"] if fold in p["study_backbone_folds"] else 1
+    return [p["seed"] + b for b in range(n)]
+
+
+def detector_seeds(p: dict, model: str, bb: int) -> list[int]:
+    if model in modalities.RULES:
+        return [p["seed"]] if bb == p["seed"] else []
+    if model == modalities.PIXEL and bb != p["seed"]:
+        return []
+    return [p["seed"] + d for d in range(p["study_detector_seeds"])]
+
+
+def run_name(p: dict, fold: int, bb: int, seed: int | None = None) -> str:
+    name = f"{p['name']}/fold{fold}_bb{bb}"
+    return name if seed is None else f"{name}/seed{seed}"
+
+
+def fold_params(p: dict, fold: Fold, bb: int) -> dict:
+    return {**p, **fold.params(), "seed": bb, "name": run_name(p, fold.index, bb)}
+
+
+# ---------------------------------------------------------------- stages
+def finetune_done(q: dict) -> bool:
+    from . import finetune as ft
+    ck, gram = paths.checkpoint(q["name"]), paths.grammar_file(q["name"])
+    return ck.exists() and gram.exists() and ft.load_checkpoint(ck)["meta"]["config_id"] == ft.config_id(q)
+
+
+def share_checkpoint(q: dict, other: str) -> bool:
+    """Fold 0, backbone seed 0: take the single-split run's fine-tuning when its configuration is the same."""
+    if not other or not finetune_done({**q, "name": other}):
+        return False
+    with paths.atomic_write(paths.finetune_dir(q["name"])) as tmp:
+        shutil.copytree(paths.finetune_dir(other), tmp)
+    return True
+
+
+def run(params_file: str, data_dir: str | None = None, progress: bool = True) -> int:
+    """The whole study; resumes. Returns 1 when a stage failed (the others still ran)."""
+    from .pipeline import extract, finetune
+    p = P.load(params_file)
+    if data_dir:
+        p = P.with_overrides(p, {"data_dir": str(Path(data_dir).resolve())})
+    folds = plan(p)
+    sweep = tracking.Sweep(p["name"], p, tags={"madri.params": str(params_file), "madri.kind": "study"}, kind="study")
+    print(f"study {p['name']}: {len(folds)} folds; MLflow {tracking.tracking_uri()} (parent run {sweep.parent})")
+    for f in folds:
+        print(f"  fold {f.index}: train {', '.join(f.train)} | val {', '.join(f.val)} | test {', '.join(f.test)}")
+    failed, timings = [], []
+
+    def stage(label: str, fn, active: bool = True):
+        cid = sweep.child(label, label.split("/")[-1])
+        t0 = time.perf_counter()
+        ok = True
+        try:
+            if active:
+                with tracking.run(run_id=cid):
+                    fn()
+            else:  # the stage logs through the client itself (many detectors, one child run)
+                fn(cid)
+        except Exception as e:  # the study goes on with the other folds; the child run is FAILED
+            ok = False
+            failed.append(label)
+            print(f"  FAILED {label}: {type(e).__name__}: {str(e).strip().splitlines()[-1] if str(e).strip() else ''}")
+        dt = time.perf_counter() - t0
+        sweep.end(cid, failed=not ok)
+        timings.append({"stage": label, "status": "FINISHED" if ok else "FAILED", "seconds": round(dt, 1)})
+        print(f"  {'finished' if ok else 'failed':8s} {label:34s} {dt:7.1f} s", flush=True)
+        return ok
+
+    for f in folds:
+        for bb in backbone_seeds(p, f.index):
+            q = fold_params(p, f, bb)
+            tag = f"fold{f.index}_bb{bb}"
+
+            def do_finetune(q=q, f=f, bb=bb):
+                if finetune_done(q):
+                    print(f"  fine-tuning reused: {paths.finetune_dir(q['name'])}")
+                    return
+                if f.index == 0 and bb == p["seed"] and share_checkpoint(q, p["study_share"]):
+                    print(f"  fine-tuning shared with results/{p['study_share']} (same configuration)")
+                    return
+                finetune.run(q, progress=progress)
+
+            if not stage(f"{tag}/finetune", do_finetune):
+                continue
+            if not stage(f"{tag}/extract", lambda q=q: extract.run(q, progress=progress)):
+                continue
+            stage(f"{tag}/detect", lambda cid, q=q, f=f, bb=bb: _detect_all(p, q, f.index, bb, progress,
+                                                                             lambda m: sweep.log_metrics(cid, m)),
+                  active=False)
+    t0 = time.perf_counter()
+    stage("pooled", lambda: analyse(p, log=True))
+    with paths.atomic_write(paths.run_dir(p["name"]) / "timings.csv") as tmp:
+        pd.DataFrame(timings).to_csv(tmp, index=False)
+    total = sum(t["seconds"] for t in timings)
+    sweep.log_metric("study_s", total)
+    sweep.end(sweep.parent, failed=bool(failed))
+    claims = paths.run_dir(p["name"]) / "claims.csv"
+    if claims.exists():
+        print("\n" + format_claims(pd.read_csv(claims, keep_default_na=False)))
+    print(f"\nstudy: {total / 60:.1f} min ({time.perf_counter() - t0:.0f} s analysis); {len(failed)} failed"
+          + (f": {', '.join(failed)}" if failed else ""))
+    return 1 if failed else 0
+
+
+def _detect_all(p: dict, q: dict, fold: int, bb: int, progress: bool, log=None) -> None:
+    """Every model x detector seed of one fold and backbone; a finished one (its metrics file) is reused."""
+    from tqdm.auto import tqdm
+
+    from .pipeline import detect, extract, pixel
+    todo = [(m, d) for m in p["models"] for d in detector_seeds(p, m, bb)
+            if not paths.model_metrics(run_name(p, fold, bb, d), m).exists()]
+    if not todo:
+        return
+    t = extract.feature_table(q) if any(m != modalities.PIXEL for m, _ in todo) else None
+    for m, d in tqdm(todo, desc=f"fold {fold} backbone {bb}: detectors", disable=not progress):
+        r = {**q, "seed": d, "name": run_name(p, fold, bb, d)}
+        if m == modalities.PIXEL:
+            res = pixel.run(r, progress=False)
+        else:
+            res = detect.run(r, m, progress=False, table=t)
+        main = res.metrics[(res.metrics.kind == "all") & (res.metrics.eval_set == "full")].iloc[0]
+        if log is not None:
+            log({f"fold{fold}/bb{bb}/seed{d}/{modalities.metric_name(m)}/{k}": float(main[k])
+                 for k in ("auroc_matched", "auroc_phase", "auroc", "detection_rate", "false_events_per_min")
+                 if np.isfinite(main[k])})
+
+
+# ---------------------------------------------------------------- analysis
+def collect(p: dict) -> pd.DataFrame:
+    """Every finished run's clip scores (validation and test), with fold, backbone, seed and model."""
+    parts = []
+    for f in plan(p):
+        for bb in backbone_seeds(p, f.index):
+            for m in p["models"]:
+                for d in detector_seeds(p, m, bb):
+                    path = paths.scores_file(run_name(p, f.index, bb, d), m)
+                    if path.exists():
+                        df = pd.read_parquet(path)[KEEP]
+                        parts.append(df.assign(fold=f.index, backbone=bb, seed=d, model=m))
+    if not parts:
+        raise FileNotFoundError(f"{paths.run_dir(p['name'])}: no finished detector run to analyse")
+    return pd.concat(parts, ignore_index=True)
+
+
+def _runs(scores: pd.DataFrame, model: str, split: str, clips: pd.Index | None = None) -> tuple[np.ndarray, pd.DataFrame]:
+    """runs x clips scores of one model on one split (all folds side by side, NaN where a run belongs to
+    another fold), and the clips' table, in clip-id order. `clips`: keep only these clip ids."""
+    s = scores[(scores.model == model) & (scores.split == split)]
+    if clips is not None:
+        s = s[s.clip_id.isin(clips)]
+    wide = s.pivot_table(index=["backbone", "seed"], columns="clip_id", values="score", aggfunc="first")
+    info = s.drop_duplicates("clip_id").set_index("clip_id").loc[wide.columns]
+    return wide.to_numpy(float), info.reset_index()  # NaN: a run of another fold (pairs stay within a fold)
+
+
+def common_clips(scores: pd.DataFrame, models, split: str = "test") -> pd.Index:
+    """Clip ids every model scored (finite) in every run: a model without a modality for a clip drops it."""
+    keep = None
+    for m in models:
+        s = scores[(scores.model == m) & (scores.split == split)]
+        ok = s.groupby("clip_id").score.apply(lambda x: bool(np.isfinite(x).all()))
+        ids = pd.Index(ok.index[ok.to_numpy()])
+        keep = ids if keep is None else keep.intersection(ids)
+    return keep if keep is not None else pd.Index([])
+
+
+def _matched(W, info: pd.DataFrame, key: str, n: int, seed: int, kind: str | None = None, W_b=None) -> dict:
+    y = info.anomaly.to_numpy(bool)
+    if kind is not None:  # one failure kind: its videos' anomalous clips against every normal video
+        keep = (info.anomaly_type == kind).to_numpy() | scoring.normal_video(y, info.episode.to_numpy())
+        W, info, y = W[:, keep], info[keep], y[keep]
+        W_b = None if W_b is None else W_b[:, keep]
+    k = info["clip"].to_numpy() if key == "index" else info.action.to_numpy()
+    b = np.full_like(W, 0.0) if W_b is None else W_b  # a constant b: every pair a tie, AUROC 0.5
+    r = scoring.paired_bootstrap(W, b, y, info.episode.to_numpy(), k, info.fold.to_numpy(), n, seed)
+    r["videos"] = int(info[info.anomaly].episode.nunique())
+    if r["videos"] < 2:  # one anomalous video: resampling says nothing about other videos of its kind
+        r["lo"] = r["hi"] = np.nan
+    return r
+
+
+def pooled(scores: pd.DataFrame, p: dict, split: str = "test") -> pd.DataFrame:
+    """Per model, pooled over folds: matched AUROC by index and by phase with 95 % intervals (resampling
+    videos), its spread over seeds, the clip-time scorer's matched AUROC on the same clips (the trivial
+    reference), events at each run's deployable threshold (mean over runs), the paper protocol per fold."""
+    rows = []
+    for m in [m for m in p["models"] if (scores.model == m).any()]:
+        W, info = _runs(scores, m, split, common_clips(scores, [m], split))
+        if not info.anomaly.any():
+            continue
+        row = {"model": m, "runs": len(W), "clips": len(info), "anomalous_videos": int(info[info.anomaly].episode.nunique()),
+               "normal_videos": int(info[~info.episode.map(info.groupby("episode").anomaly.any())].episode.nunique())}
+        for key in ("index", "phase"):
+            r = _matched(W, info, key, p["study_bootstrap"], p["seed"])
+            row.update({f"auroc_{key}": r["diff"] + 0.5, f"auroc_{key}_lo": r["lo"] + 0.5, f"auroc_{key}_hi": r["hi"] + 0.5})
+            t = _matched(info.start_s.to_numpy(float)[None, :], info, key, 10, p["seed"])
+            row[f"auroc_{key}_clip_time"] = t["diff"] + 0.5
+        s = scores[(scores.model == m) & (scores.split == split) & scores.clip_id.isin(info.clip_id)]
+        row["auroc_index_seed_sd"] = _spread(s, "seed", s.backbone == p["seed"])
+        row["auroc_index_backbone_sd"] = _spread(s, "backbone", s.fold.isin(p["study_backbone_folds"]))
+        ev = [scoring.event_metrics(g.alarm.to_numpy(), g) for _, g in s.groupby(["backbone", "seed"])]
+        for k in ("detection_rate", "median_delay_s", "false_events_per_min", "event_precision"):
+            row[k] = _mean([e[k] for e in ev])
+        paper = s[s.anomaly_type != ""]
+        aucs = [scoring._auroc(g.anomaly.to_numpy(), g.score.to_numpy()) for _, g in paper.groupby(["fold", "backbone", "seed"])]
+        row["auroc_paper_protocol"] = _mean(aucs)
+        row["auroc_paper_clip_time"] = _mean([scoring._auroc(g.anomaly.to_numpy(), g.start_s.to_numpy())
+                                                         for _, g in paper.groupby("fold")])
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _mean(values) -> float:
+    """The mean of the finite values; NaN when there are none (no run detected anything, say)."""
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if len(v) else np.nan
+
+
+def _spread(s: pd.DataFrame, by: str, where) -> float:
+    """The standard deviation over `by` (detector or backbone seeds) of the matched AUROC: per value of
+    `by`, the mean over its runs of each run's matched AUROC (pairs within a fold and clip index)."""
+    s = s[np.asarray(where)]
+    vals = []
+    for _, g in s.groupby(by):
+        runs = [scoring.matched_auroc(r.score, r.anomaly, r.episode, r.fold.astype(str) + "/" + r["clip"].astype(str))[0]
+                for _, r in g.groupby(["backbone", "seed"])]
+        vals.append(_mean(runs))
+    return float(np.std(vals)) if len(vals) > 1 else np.nan
+
+
+def by_kind(scores: pd.DataFrame, p: dict) -> pd.DataFrame:
+    rows = []
+    kinds = sorted(k for k in scores.anomaly_type.unique() if k)
+    for m in [m for m in p["models"] if (scores.model == m).any()]:
+        W, info = _runs(scores, m, "test", common_clips(scores, [m]))
+        for kind in kinds:
+            if not ((info.anomaly_type == kind) & info.anomaly).any():
+                continue
+            r = _matched(W, info, "index", p["study_bootstrap"], p["seed"], kind)
+            rows.append({"model": m, "kind": kind, "videos": r["videos"], "auroc_index": r["diff"] + 0.5,
+                         "lo": r["lo"] + 0.5, "hi": r["hi"] + 0.5})
+    return pd.DataFrame(rows)
+
+
+def resolve_claims(scores: pd.DataFrame, p: dict) -> list[tuple[str, str, float | None]]:
+    """The claims with their 'best' models chosen on the validation participants (never on the test ones):
+    the best two-modality model and the best reference scorer by validation matched AUROC."""
+    val = pooled(scores, p, "val") if (scores.split == "val").any() else pd.DataFrame(columns=["model", "auroc_index"])
+    best = lambda names: (val[val.model.isin(names)].sort_values("auroc_index", ascending=False).model.tolist() or [None])[0]  # noqa: E731
+    have = set(scores.model)
+    pair, rule = best([m for m in PAIRS if m in have]), best([m for m in modalities.RULES if m in have])
+    out = []
+    for a, b, paper in CLAIMS:
+        b = {BEST_PAIR: pair}.get(b, b)
+        if a in have and b in have:
+            out.append((a, b, paper))
+    if rule is not None:
+        out += [(m, rule, None) for m in p["models"] if m in modalities.LEARNED and m in have]
+    return out
+
+
+def claims(scores: pd.DataFrame, p: dict) -> pd.DataFrame:
+    """claim | paper | ours: matched AUROC difference [95 % CI] by a paired bootstrap over videos, both
+    models on exactly the same clips, pooled over folds and seeds | verdict; overall, then per kind."""
+    rows = []
+    kinds = [None] + sorted(k for k in scores.anomaly_type.unique() if k)
+    for a, b, paper in resolve_claims(scores, p):
+        ids = common_clips(scores, [a, b])
+        Wa, info = _runs(scores, a, "test", ids)
+        Wb, info_b = _runs(scores, b, "test", ids)
+        assert (info_b.clip_id.to_numpy() == info.clip_id.to_numpy()).all()  # both in clip-id order
+        for kind in kinds:
+            if kind is not None and not ((info.anomaly_type == kind) & info.anomaly).any():
+                continue
+            r = _matched(Wa, info, "index", p["study_bootstrap"], p["seed"], kind, W_b=Wb)
+            rows.append({"claim": f"{a} > {b}", "a": a, "b": b, "kind": kind or "all", "videos": r["videos"],
+                         "clips": int(len(info)) if kind is None else int(((info.anomaly_type == kind) | (info.anomaly_type == "")).sum()),
+                         "paper": "" if paper is None else f"{paper:+.2f}",
+                         "auroc_a": r["auroc_a"], "auroc_b": r["auroc_b"], "diff": r["diff"], "lo": r["lo"], "hi": r["hi"],
+                         "verdict": scoring.verdict(r["lo"], r["hi"], 1.0 if paper is None else paper)})
+    return pd.DataFrame(rows)
+
+
+def curve(scores: pd.DataFrame, p: dict, quantiles=None) -> pd.DataFrame:
+    """Per model: the threshold at each quantile of its run's normal validation scores (deployable), the
+    test clips' events, pooled over folds and averaged over runs."""
+    quantiles = np.linspace(0.5, 1.0, 26) if quantiles is None else quantiles
+    rows = []
+    for m in [m for m in p["models"] if (scores.model == m).any()]:
+        s = scores[scores.model == m]
+        for qv in quantiles:
+            runs = []
+            for (bb, d), g in s.groupby(["backbone", "seed"]):
+                test = g[g.split == "test"]
+                alarms = np.zeros(len(test), bool)
+                for f, gf in g.groupby("fold"):
+                    val = gf[(gf.split == "val") & (gf.anomaly_type == "") & np.isfinite(gf.score)].score
+                    if not len(val):
+                        continue
+                    thr = float(np.quantile(val, qv)) if qv < 1 else float(val.max())
+                    sel = (test.fold == f).to_numpy()
+                    alarms[sel] = (test.score[sel] > thr).to_numpy()
+                runs.append(scoring.event_metrics(alarms, test))
+            rows.append({"model": m, "quantile": float(qv),
+                         **{k: _mean([r[k] for r in runs]) for k in
+                            ("detection_rate", "median_delay_s", "false_events_per_min", "event_precision")}})
+    return pd.DataFrame(rows)
+
+
+def analyse(p: dict, log: bool = False) -> dict:
+    """Everything the notebook presents, into results/<name>/ (atomically)."""
+    scores = collect(p)
+    out = {"scores": scores}
+    metrics = []
+    for f in plan(p):
+        for bb in backbone_seeds(p, f.index):
+            for m in p["models"]:
+                for d in detector_seeds(p, m, bb):
+                    path = paths.model_metrics(run_name(p, f.index, bb, d), m)
+                    if path.exists():
+                        metrics.append(pd.read_csv(path, keep_default_na=False).assign(fold=f.index, backbone=bb, seed=d))
+    out["metrics"] = pd.concat(metrics, ignore_index=True)
+    out["pooled"] = pooled(scores, p)
+    out["by_kind"] = by_kind(scores, p)
+    out["claims"] = claims(scores, p)
+    out["curve"] = curve(scores, p)
+    folder = paths.run_dir(p["name"])
+    with paths.atomic_write(folder / "scores.parquet") as tmp:
+        scores.to_parquet(tmp, index=False)
+    for k in ("metrics", "pooled", "by_kind", "claims", "curve"):
+        with paths.atomic_write(folder / f"{k}.csv") as tmp:
+            out[k].to_csv(tmp, index=False)
+    if log:
+        for _, r in out["pooled"].iterrows():
+            tracking.log_metrics({f"pooled/{modalities.metric_name(r.model)}/{k}": float(r[k])
+                                  for k in ("auroc_index", "auroc_index_lo", "auroc_index_hi", "auroc_phase",
+                                            "detection_rate", "false_events_per_min") if np.isfinite(r[k])})
+        for f in ("claims", "pooled", "by_kind"):
+            tracking.log_artifact(folder / f"{f}.csv")
+    return out
+
+
+def format_claims(c: pd.DataFrame) -> str:
+    """The overall claims as a printed table."""
+    c = c[c.kind == "all"]
+    lines = [f"{'claim':48s} {'paper':>6s}  {'ours: matched AUROC a - b [95 % CI]':38s} verdict"]
+    for _, r in c.iterrows():
+        lines.append(f"{r.claim:48s} {r.paper or '-':>6s}  {float(r['diff']):+.3f} [{float(r.lo):+.3f}, {float(r.hi):+.3f}]"
+                     f" ({float(r.auroc_a):.2f} vs {float(r.auroc_b):.2f})    {r.verdict}")
+    return "\n".join(lines)
