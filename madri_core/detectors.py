@@ -292,6 +292,8 @@ class RuleScorer(Detector):
         phase, V = X[:, 0].astype(int), X[:, 1:].astype(np.float64)
         self.global_ = (V.mean(0), V.std(0))
         self.stats_ = {int(ph): (V[phase == ph].mean(0), V[phase == ph].std(0)) for ph in np.unique(phase)}
+        # a column (nearly) constant within a phase: a tenth of its typical within-phase spread sets its unit
+        self.floor_ = 0.1 * np.median(np.stack([sd for _, sd in self.stats_.values()]), axis=0) + 1e-9
 
     def decision_function(self, X):
         X = _finite(X)
@@ -302,8 +304,7 @@ class RuleScorer(Detector):
         if self.kind == "gripper_rule":
             return np.abs(V - mu).max(1)
         sd = np.stack([self.stats_.get(int(ph), self.global_)[1] for ph in phase])
-        floor = 0.1 * self.global_[1] + 1e-6  # a column constant within a phase: the overall spread sets its unit
-        return (np.abs(V - mu) / np.maximum(sd, floor)).max(1)
+        return (np.abs(V - mu) / np.maximum(sd, self.floor_)).max(1)
 
 
 class PixelAEDetector(Detector):

@@ -204,7 +204,8 @@ def kind_heatmap(by_kind: pd.DataFrame):
     lo = by_kind.pivot_table(index="model", columns="kind", values="lo", sort=False).reindex_like(grid)
     hi = by_kind.pivot_table(index="model", columns="kind", values="hi", sort=False).reindex_like(grid)
     videos = by_kind.groupby("kind").videos.max().reindex(grid.columns)
-    text = np.vectorize(lambda a, l_, h: f"{a:.2f}\n[{l_:.2f}, {h:.2f}]" if np.isfinite(a) else "")(grid, lo, hi)
+    text = np.vectorize(lambda a, l_, h: "" if not np.isfinite(a) else
+                        f"{a:.2f}\n[{l_:.2f}, {h:.2f}]" if np.isfinite(l_) else f"{a:.2f}\n(1 video)")(grid, lo, hi)
     fig, ax = plt.subplots(figsize=(1.6 * grid.shape[1] + 2.5, 0.55 * grid.shape[0] + 1.8))
     sns.heatmap(grid, annot=text, fmt="", cmap="RdBu_r", center=0.5, vmin=0.0, vmax=1.0, ax=ax,
                 annot_kws={"fontsize": 7}, cbar_kws={"label": "matched AUROC (0.5 = chance)"})

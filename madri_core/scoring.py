@@ -125,47 +125,79 @@ def matched_aupr(scores, labels, videos, key) -> float:
 
 
 # ---------------------------------------------------------------- events at a deployable threshold
+class Events:
+    """Video-level events of one clip table at any threshold, vectorised (the threshold curve calls it
+    hundreds of times). Consecutive alarmed clips of a video form one event (an operator is alerted once);
+    an event is true when it reaches past its video's anomaly onset (the recorded onset, else the end of the
+    first anomalous clip, as `detection_delays`)."""
+
+    def __init__(self, clips: pd.DataFrame):
+        ep, self.episodes = pd.factorize(clips.episode.to_numpy())
+        self.order = np.lexsort((clips["clip"].to_numpy(), ep))
+        self.ep = ep[self.order]
+        self.clip = clips["clip"].to_numpy()[self.order]
+        self.end = clips.end_s.to_numpy(float)[self.order]
+        self.start = clips.start_s.to_numpy(float)[self.order]
+        y = clips.anomaly.to_numpy(bool)[self.order]
+        g = len(self.episodes)
+        self.anomalous = np.zeros(g, bool)
+        np.logical_or.at(self.anomalous, self.ep, y)
+        onset = pd.Series(clips.onset_s.to_numpy(float)[self.order]).groupby(self.ep).first().reindex(range(g)).to_numpy()
+        first_end = np.full(g, np.inf)
+        np.minimum.at(first_end, self.ep[y], self.end[y])
+        self.onset = np.where(self.anomalous, np.where(np.isfinite(onset), onset, first_end), np.nan)
+        normal = ~self.anomalous[self.ep]
+        self.normal_min = float((self.end - self.start)[normal].sum() / 60.0)
+        self.new_run = np.r_[True, (self.ep[1:] != self.ep[:-1]) | (np.diff(self.clip) != 1)]
+
+    def table(self, alarms) -> pd.DataFrame:
+        """One row per event: episode, start_s, end_s, clips, true."""
+        a = np.asarray(alarms, bool)[self.order]
+        starts = a & (self.new_run | ~np.r_[False, a[:-1]])
+        eid = np.cumsum(starts) - 1
+        idx = np.flatnonzero(a)
+        if not len(idx):
+            return pd.DataFrame(columns=["episode", "start_s", "end_s", "clips", "true"])
+        ev = pd.DataFrame({"e": eid[idx], "ep": self.ep[idx], "start": self.start[idx], "end": self.end[idx]})
+        ev = ev.groupby("e").agg(ep=("ep", "first"), start_s=("start", "min"), end_s=("end", "max"), clips=("ep", "size"))
+        onset = self.onset[ev.ep.to_numpy()]
+        return pd.DataFrame({"episode": self.episodes[ev.ep.to_numpy()], "start_s": ev.start_s.to_numpy(),
+                             "end_s": ev.end_s.to_numpy(), "clips": ev.clips.to_numpy(),
+                             "true": np.isfinite(onset) & (ev.end_s.to_numpy() > np.nan_to_num(onset, nan=np.inf))})
+
+    def metrics(self, alarms) -> dict:
+        a = np.asarray(alarms, bool)[self.order]
+        starts = a & (self.new_run | ~np.r_[False, a[:-1]])
+        eid = np.cumsum(starts) - 1
+        n_ev = int(starts.sum())
+        onset = self.onset[self.ep]
+        past = a & np.isfinite(onset) & (self.end > np.nan_to_num(onset, nan=np.inf))
+        true_ev = np.zeros(max(n_ev, 1), bool)
+        true_ev[eid[past]] = True  # an event is true when any of its clips reaches past the onset
+        first = np.full(len(self.episodes), np.inf)
+        np.minimum.at(first, self.ep[past], self.end[past])
+        delays = (first - self.onset)[self.anomalous]
+        detected = np.isfinite(delays)
+        n_anom = int(self.anomalous.sum())
+        false_normal = int((starts & ~self.anomalous[self.ep]).sum())
+        return {"anomalous_videos": n_anom, "videos_detected": int(detected.sum()),
+                "detection_rate": float(detected.mean()) if n_anom else np.nan,
+                "median_delay_s": float(np.median(delays[detected])) if detected.any() else np.nan,
+                "false_events_per_min": false_normal / self.normal_min if self.normal_min > 0 else np.nan,
+                "event_precision": float(true_ev[:n_ev].mean()) if n_ev else np.nan,
+                "event_recall": float(detected.mean()) if n_anom else np.nan, "events": n_ev}
+
+
 def alarm_events(alarms, clips: pd.DataFrame) -> pd.DataFrame:
-    """Consecutive alarmed clips of a video form one event (an operator is alerted once). One row per
-    event: episode, start_s, end_s, clips, true (it reaches past the video's anomaly onset)."""
-    df = clips[["episode", "clip", "start_s", "end_s", "onset_s", "anomaly"]].copy()
-    df["a"] = np.asarray(alarms, bool)
-    df = df.sort_values(["episode", "clip"], kind="stable")
-    rows = []
-    for ep, g in df.groupby("episode", sort=False):
-        a = g.a.to_numpy()
-        run = np.cumsum(np.r_[True, (a[1:] != a[:-1]) | (np.diff(g["clip"].to_numpy()) != 1)])
-        onset = _onset(g)
-        for _, e in g[a].groupby(run[a]):
-            rows.append({"episode": ep, "start_s": float(e.start_s.min()), "end_s": float(e.end_s.max()),
-                         "clips": len(e), "true": bool(np.isfinite(onset) and e.end_s.max() > onset)})
-    return pd.DataFrame(rows, columns=["episode", "start_s", "end_s", "clips", "true"])
-
-
-def _onset(g: pd.DataFrame) -> float:
-    """A video's anomaly onset: its recorded onset, else the start of its first anomalous clip; NaN if normal."""
-    if not g.anomaly.any():
-        return np.nan
-    o = float(g.onset_s.iloc[0])
-    return o if np.isfinite(o) else float(g.start_s[g.anomaly].min())
+    """The alarm events of a clip table (see `Events`)."""
+    return Events(clips).table(alarms)
 
 
 def event_metrics(alarms, clips: pd.DataFrame) -> dict:
     """Video-level detection at one threshold: anomalous videos detected (an alarm that reaches past the
-    onset), the median delay from the onset to the first such alarm's clip end, false alarm events per
+    onset), the median delay from the onset to the end of the first such alarmed clip, false alarm events per
     minute of normal video, event precision (true events / events) and recall (detected / anomalous videos)."""
-    ev = alarm_events(alarms, clips)
-    anomalous = clips.groupby("episode").anomaly.any()
-    normal_min = float((clips.end_s - clips.start_s)[~clips.episode.map(anomalous).to_numpy(bool)].sum() / 60.0)
-    delays = detection_delays(alarms, clips.anomaly, clips.episode, clips.end_s, clips.onset_s)
-    n_anom = int(anomalous.sum())
-    false_normal = int((~ev.true & ~ev.episode.map(anomalous).astype(bool)).sum()) if len(ev) else 0
-    return {"anomalous_videos": n_anom, "videos_detected": int(delays.notna().sum()),
-            "detection_rate": float(delays.notna().mean()) if n_anom else np.nan,
-            "median_delay_s": float(delays.median()) if delays.notna().any() else np.nan,
-            "false_events_per_min": false_normal / normal_min if normal_min > 0 else np.nan,
-            "event_precision": float(ev.true.mean()) if len(ev) else np.nan,
-            "event_recall": float(delays.notna().mean()) if n_anom else np.nan, "events": int(len(ev))}
+    return Events(clips).metrics(alarms)
 
 
 def event_curve(scores, clips: pd.DataFrame, thresholds=None, n: int = 40) -> pd.DataFrame:
@@ -176,8 +208,8 @@ def event_curve(scores, clips: pd.DataFrame, thresholds=None, n: int = 40) -> pd
         anomalous = clips.groupby("episode").anomaly.transform("any").to_numpy(bool)
         ref = s[~anomalous] if (~anomalous).any() else s
         thresholds = np.unique(np.r_[np.quantile(ref, np.linspace(0.5, 1.0, n)), s.max() + 1e-9])
-    rows = [{"threshold": float(t), **event_metrics(s > t, clips)} for t in thresholds]
-    return pd.DataFrame(rows)
+    ev = Events(clips)
+    return pd.DataFrame([{"threshold": float(t), **ev.metrics(s > t)} for t in thresholds])
 
 
 # ---------------------------------------------------------------- paired comparisons

@@ -62,8 +62,8 @@ def backbone_seeds(p: dict, fold: int) -> list[int]:
 def detector_seeds(p: dict, model: str, bb: int) -> list[int]:
     if model in modalities.RULES:
         return [p["seed"]] if bb == p["seed"] else []
-    if model == modalities.PIXEL and bb != p["seed"]:
-        return []
+    if model == modalities.PIXEL:
+        return [p["seed"] + d for d in range(min(p["study_pixel_seeds"], p["study_detector_seeds"]))] if bb == p["seed"] else []
     return [p["seed"] + d for d in range(p["study_detector_seeds"])]
 
 
@@ -155,7 +155,7 @@ def run(params_file: str, data_dir: str | None = None, progress: bool = True) ->
     sweep.end(sweep.parent, failed=bool(failed))
     claims = paths.run_dir(p["name"]) / "claims.csv"
     if claims.exists():
-        print("\n" + format_claims(pd.read_csv(claims, keep_default_na=False)))
+        print("\n" + format_claims(read_claims(claims)))
     print(f"\nstudy: {total / 60:.1f} min ({time.perf_counter() - t0:.0f} s analysis); {len(failed)} failed"
           + (f": {', '.join(failed)}" if failed else ""))
     return 1 if failed else 0
@@ -345,25 +345,25 @@ def curve(scores: pd.DataFrame, p: dict, quantiles=None) -> pd.DataFrame:
     """Per model: the threshold at each quantile of its run's normal validation scores (deployable), the
     test clips' events, pooled over folds and averaged over runs."""
     quantiles = np.linspace(0.5, 1.0, 26) if quantiles is None else quantiles
+    keys = ("detection_rate", "median_delay_s", "false_events_per_min", "event_precision")
     rows = []
     for m in [m for m in p["models"] if (scores.model == m).any()]:
-        s = scores[scores.model == m]
-        for qv in quantiles:
-            runs = []
-            for (bb, d), g in s.groupby(["backbone", "seed"]):
-                test = g[g.split == "test"]
-                alarms = np.zeros(len(test), bool)
-                for f, gf in g.groupby("fold"):
-                    val = gf[(gf.split == "val") & (gf.anomaly_type == "") & np.isfinite(gf.score)].score
-                    if not len(val):
-                        continue
-                    thr = float(np.quantile(val, qv)) if qv < 1 else float(val.max())
-                    sel = (test.fold == f).to_numpy()
-                    alarms[sel] = (test.score[sel] > thr).to_numpy()
-                runs.append(scoring.event_metrics(alarms, test))
-            rows.append({"model": m, "quantile": float(qv),
-                         **{k: _mean([r[k] for r in runs]) for k in
-                            ("detection_rate", "median_delay_s", "false_events_per_min", "event_precision")}})
+        per_run = []
+        for _, g in scores[scores.model == m].groupby(["backbone", "seed"]):
+            test = g[g.split == "test"]
+            ev, folds = scoring.Events(test), test.fold.to_numpy()
+            vals = {f: np.sort(gf[(gf.split == "val") & (gf.anomaly_type == "") & np.isfinite(gf.score)].score.to_numpy())
+                    for f, gf in g.groupby("fold")}
+            out = []
+            for qv in quantiles:
+                thr = np.full(len(test), np.inf)  # a fold without normal validation scores raises no alarm
+                for f, v in vals.items():
+                    if len(v):
+                        thr[folds == f] = np.quantile(v, qv)
+                out.append(ev.metrics(test.score.to_numpy() > thr))
+            per_run.append(out)
+        for i, qv in enumerate(quantiles):
+            rows.append({"model": m, "quantile": float(qv), **{k: _mean([r[i][k] for r in per_run]) for k in keys}})
     return pd.DataFrame(rows)
 
 
@@ -398,6 +398,13 @@ def analyse(p: dict, log: bool = False) -> dict:
         for f in ("claims", "pooled", "by_kind"):
             tracking.log_artifact(folder / f"{f}.csv")
     return out
+
+
+def read_claims(path: Path) -> pd.DataFrame:
+    """claims.csv as written (`paper` stays text: empty where the paper reports no number)."""
+    c = pd.read_csv(path, dtype={"paper": str})
+    c["paper"] = c.paper.fillna("")
+    return c
 
 
 def format_claims(c: pd.DataFrame) -> str:

@@ -42,7 +42,7 @@ folder = paths.run_dir(p["name"])
 for f in study.plan(p):
     print(f"fold {f.index}: train {', '.join(f.train)} | val {', '.join(f.val)} | test {', '.join(f.test)}")
 pooled = pd.read_csv(folder / "pooled.csv")
-claims = pd.read_csv(folder / "claims.csv", keep_default_na=False)
+claims = study.read_claims(folder / "claims.csv")
 kinds = pd.read_csv(folder / "by_kind.csv")
 curve = pd.read_csv(folder / "curve.csv")
 scores = pd.read_parquet(folder / "scores.parquet")

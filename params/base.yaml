@@ -99,5 +99,6 @@ study_folds: 2                # folds; every participant is a test participant i
 study_backbone_seeds: 1       # fine-tuning seeds (seed, seed+1, ...) on the folds in study_backbone_folds
 study_backbone_folds: [0]
 study_detector_seeds: 1       # detector seeds per fold and backbone (the rule scorers are deterministic: one)
+study_pixel_seeds: 1          # the pixel baseline's seeds per fold (at most study_detector_seeds; backbone seed 0 only)
 study_bootstrap: 2000         # video resamples of the paired bootstrap
 study_share: ""               # a single-split run whose fine-tuning fold 0 takes when its configuration is the same

@@ -6,5 +6,7 @@ study_folds: 3
 study_backbone_seeds: 2
 study_backbone_folds: [0]
 study_detector_seeds: 2
+study_pixel_seeds: 1
+pixel_epochs: 2
 study_bootstrap: 200
 study_share: smoke

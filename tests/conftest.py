@@ -1,6 +1,8 @@
 """One smoke dataset for the whole session: the real generator, shrunk (9 short episodes, 96x72)."""
 import json
 import os
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -21,6 +23,13 @@ def smoke(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("data") / "smoke"
     generate_dataset(root, Options(profile="smoke", seed=0), progress=False)
     return root
+
+
+@pytest.fixture(scope="session")
+def sweep(smoke):
+    """The smoke ablation (`python -m madri_core ablate`), once: its fine-tuning is the study's fold 0."""
+    return subprocess.run([sys.executable, "-m", "madri_core", "ablate", "--params", "smoke.yaml", "--data", str(smoke)],
+                          capture_output=True, text=True)
 
 
 @pytest.fixture(scope="session")

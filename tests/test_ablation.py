@@ -32,12 +32,6 @@ def runs_of(parent_name):
     return client, parent, {c.data.tags["model"]: c for c in children}
 
 
-@pytest.fixture(scope="module")
-def sweep(smoke):
-    r = subprocess.run(CLI + ["ablate", "--params", "smoke.yaml", "--data", str(smoke)], capture_output=True, text=True)
-    return r
-
-
 def test_the_smoke_sweep_writes_every_output_and_prints_the_table(sweep):
     assert sweep.returncode == 0, sweep.stdout[-3000:] + sweep.stderr[-3000:]
     run = paths.run_dir("smoke")

@@ -120,3 +120,28 @@ def test_the_pixel_baseline_follows_the_same_contract(tmp_path):
     np.testing.assert_array_equal(back.predict(X), (s > det.threshold_).astype(int))
     with pytest.raises(ValueError, match="trained on"):
         det.decision_function(X[:, :, :, :16, :16])
+
+
+def test_the_rule_scorers_measure_distance_from_the_normal_value_of_the_phase():
+    from madri_core.detectors import RuleScorer
+    rng = np.random.default_rng(0)
+    phase = np.repeat([0, 1], 50).astype(float)
+    normal = np.where(phase[:, None] == 0, 1.0, 5.0) + rng.normal(0, 0.1, (100, 3))  # phase 1's normal is 5, not 1
+    X = np.hstack([phase[:, None], normal])
+    torque = RuleScorer("torque_rule").fit(X[::2], X_val=X[1::2])
+    # a value normal in phase 1 is far off in phase 0: phase decides, in units of the normal spread
+    probe = np.array([[0, 5.0, 1.0, 1.0], [1, 5.0, 5.0, 5.0], [0, 1.0, 1.0, 1.0]])
+    s = torque.decision_function(probe)
+    assert s[0] > 25 and s[1] < 4 and s[2] < 4  # (5 - 1) / 0.1 = 40 normal spreads
+    assert torque.predict(probe).tolist() == [1, 0, 0]
+    grip = RuleScorer("gripper_rule").fit(X[::2])
+    g = grip.decision_function(np.array([[0, 1.3, 1.0, 1.0], [1, 5.0, 5.0, 4.0]]))
+    assert g[0] == pytest.approx(0.3, abs=0.05) and g[1] == pytest.approx(1.0, abs=0.05)  # metres from the normal
+    unseen = torque.decision_function(np.array([[6, 3.0, 3.0, 3.0]]))  # a phase never seen: all phases' statistics
+    assert np.isfinite(unseen).all()
+    t = RuleScorer("clip_time").fit(np.array([[0.0], [2.0]]), X_val=np.array([[1.0], [3.0]]))
+    np.testing.assert_array_equal(t.decision_function(np.array([[4.0], [0.5]])), [4.0, 0.5])
+    with pytest.raises(ValueError, match="unknown rule"):
+        RuleScorer("elbow_rule")
+    with pytest.raises(ValueError, match="phase"):
+        RuleScorer("torque_rule").fit(np.zeros((5, 1)))

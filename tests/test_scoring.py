@@ -145,3 +145,113 @@ def test_time_matched_auroc_by_hand_and_the_chance_references():
     assert m["prevalence"] == pytest.approx(2 / 6) and m["f1_flag_all"] == pytest.approx(2 * (1 / 3) / (1 + 1 / 3))
     assert m["auroc_matched"] == pytest.approx(0.75) and m["auroc_matched_clip_time"] == 0.5
     assert np.isnan(scoring.matched_auroc(s[:3], y[:3], list("aaa"), [0, 1, 2])[0])  # no normal video: undefined
+
+
+def test_matched_aupr_is_half_for_time_and_chance_and_high_for_a_scorer_that_sees_the_failure():
+    df = _episodes(n_anom=20, n_norm=20)
+    y, v, k = df.anomaly.to_numpy(), df.episode.to_numpy(), df["clip"].to_numpy()
+    assert scoring.matched_aupr(df.start_s, y, v, k) == pytest.approx(0.5)  # constant within an index: a tie
+    rng = np.random.default_rng(1)
+    noise = rng.normal(0, 1, len(df))
+    assert abs(scoring.matched_aupr(noise, y, v, k) - 0.5) < 0.08
+    assert scoring.matched_aupr(noise + 4 * y, y, v, k) > 0.95
+
+
+def _event_case():
+    # video a (normal, 5 clips of 2 s): alarms at clips 1, 2 (one event) and 4 (another): 2 false events in 10 s
+    # video b (anomalous from 5.0 s, clips 0-4): alarms at clip 0 (before the onset: false) and clips 3, 4 (one
+    # true event; the first alarmed clip past the onset is clip 3, ending at 8 s: delay 3 s)
+    # video c (anomalous from 1.0 s): no alarm: missed
+    rows = []
+    for ep, onset, alarms in (("a", np.nan, [0, 1, 1, 0, 1]), ("b", 5.0, [1, 0, 0, 1, 1]), ("c", 1.0, [0, 0, 0, 0, 0])):
+        for i, a in enumerate(alarms):
+            rows.append({"episode": ep, "clip": i, "start_s": 2.0 * i, "end_s": 2.0 * i + 2, "onset_s": onset,
+                         "anomaly": bool(np.isfinite(onset) and 2.0 * i + 2 > onset), "a": bool(a)})
+    return pd.DataFrame(rows)
+
+
+def test_event_metrics_on_a_hand_computed_case():
+    df = _event_case()
+    ev = scoring.alarm_events(df.a, df)
+    assert len(ev) == 4 and ev.true.tolist() == [False, False, False, True]  # a: 2 events, b: 1 false + 1 true
+    m = scoring.event_metrics(df.a.to_numpy(), df)
+    assert m["anomalous_videos"] == 2 and m["videos_detected"] == 1 and m["detection_rate"] == 0.5
+    assert m["median_delay_s"] == pytest.approx(3.0)
+    assert m["false_events_per_min"] == pytest.approx(2 / (10 / 60))  # the false events of normal video a
+    assert m["event_precision"] == pytest.approx(1 / 4) and m["event_recall"] == 0.5 and m["events"] == 4
+
+
+def test_the_event_curve_trades_false_alarms_for_detection():
+    df = _episodes(n_anom=10, n_norm=10)
+    rng = np.random.default_rng(2)
+    s = rng.normal(0, 1, len(df)) + 2.0 * df.anomaly.to_numpy()
+    c = scoring.event_curve(s, df)
+    assert (np.diff(c.threshold) > 0).all()
+    assert (np.diff(c.detection_rate) <= 1e-12).all() and (np.diff(c.false_events_per_min) <= 1e-12).all()
+    assert c.detection_rate.iloc[-1] == 0 and c.false_events_per_min.iloc[-1] == 0  # above every score: silence
+
+
+def paired_bootstrap_loop(a, b, labels, videos, key, fold, n, seed):
+    """The paired interval by its definition: each resample builds the resampled clip set (a video drawn twice
+    counts twice) and takes both models' matched AUROC on it; pairs within a key and fold."""
+    a, b, labels, videos = np.asarray(a, float), np.asarray(b, float), np.asarray(labels, bool), np.asarray(videos)
+    order = pd.unique(videos)
+    groups = [np.flatnonzero(videos == v) for v in order]
+    w = scoring.resample_weights(len(order), n, seed)  # the same draws, as counts per video
+    k = np.array([f"{f}/{x}" for f, x in zip(fold, key)])
+    vals = []
+    for r in range(n):
+        idx, vid = [], []
+        for g, c in enumerate(w[r].astype(int)):
+            for copy in range(c):
+                idx.append(groups[g])
+                vid += [f"{order[g]}#{copy}"] * len(groups[g])
+        if not idx:
+            continue
+        idx = np.concatenate(idx)
+        ra, na = scoring.matched_auroc(a[idx], labels[idx], np.array(vid), k[idx])
+        rb, _ = scoring.matched_auroc(b[idx], labels[idx], np.array(vid), k[idx])
+        if na and np.isfinite(ra):
+            vals.append(ra - rb)
+    return np.percentile(vals, [2.5, 97.5])
+
+
+def test_the_paired_bootstrap_matches_brute_force_resampling():
+    df = _episodes(n_anom=3, n_norm=3, clips=4, onset=2)
+    rng = np.random.default_rng(3)
+    y = df.anomaly.to_numpy()
+    a = rng.normal(0, 1, len(df)) + 1.0 * y
+    b = rng.normal(0, 1, len(df)) + 0.3 * y
+    fold = np.where(df.episode.isin(["e0", "e3", "e4"]), 0, 1)
+    r = scoring.paired_bootstrap(a, b, y, df.episode.to_numpy(), df["clip"].to_numpy(), fold, n=300, seed=5)
+    lo, hi = paired_bootstrap_loop(a, b, y, df.episode.to_numpy(), df["clip"].to_numpy(), fold, 300, 5)
+    assert r["lo"] == pytest.approx(lo) and r["hi"] == pytest.approx(hi)
+    k = np.array([f"{f}/{x}" for f, x in zip(fold, df["clip"])])
+    assert r["auroc_a"] == pytest.approx(scoring.matched_auroc(a, y, df.episode, k)[0])
+    assert r["diff"] == pytest.approx(r["auroc_a"] - r["auroc_b"]) and r["lo"] <= r["diff"] <= r["hi"]
+
+
+def test_paired_runs_average_like_their_aurocs_and_nan_runs_skip_other_folds():
+    df = _episodes(n_anom=4, n_norm=4, clips=4, onset=2)
+    rng = np.random.default_rng(4)
+    y, v, k = df.anomaly.to_numpy(), df.episode.to_numpy(), df["clip"].to_numpy()
+    S = rng.normal(0, 1, (3, len(df))) + y
+    r = scoring.paired_bootstrap(S, np.zeros(len(df)), y, v, k, n=50)
+    assert r["auroc_a"] == pytest.approx(np.mean([scoring.matched_auroc(s, y, v, k)[0] for s in S]))
+    fold = np.where(df.episode.isin(["e0", "e1", "e4", "e5"]), 0, 1)
+    S2 = S.copy()
+    S2[2, fold == 1] = np.nan  # run 2 belongs to fold 0 only
+    r2 = scoring.paired_bootstrap(S2, np.zeros(len(df)), y, v, k, fold, n=50)
+    kk = np.array([f"{f}/{x}" for f, x in zip(fold, k)])
+    f0, f1 = fold == 0, fold == 1
+    C0 = np.mean([scoring.matched_auroc(s[f0], y[f0], v[f0], kk[f0])[0] for s in S2])
+    C1 = np.mean([scoring.matched_auroc(s[f1], y[f1], v[f1], kk[f1])[0] for s in S2[:2]])
+    pairs0, pairs1 = 2 * 2 * 2, 2 * 2 * 2  # clip indices 2 and 3: 2 anomalous x 2 normal clips each, per fold
+    assert r2["auroc_a"] == pytest.approx((C0 * pairs0 + C1 * pairs1) / (pairs0 + pairs1))
+
+
+@pytest.mark.parametrize("lo,hi,expected,v", [(0.01, 0.2, 0.06, "holds"), (-0.2, -0.01, 0.06, "reversed"),
+                                              (-0.1, 0.1, 0.06, "not shown"), (-0.3, -0.1, -0.10, "holds"),
+                                              (np.nan, np.nan, 0.1, "not shown")])
+def test_verdicts(lo, hi, expected, v):
+    assert scoring.verdict(lo, hi, expected) == v
