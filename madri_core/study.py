@@ -162,26 +162,28 @@ def run(params_file: str, data_dir: str | None = None, progress: bool = True) ->
 
 
 def _detect_all(p: dict, q: dict, fold: int, bb: int, progress: bool, log=None) -> None:
-    """Every model x detector seed of one fold and backbone; a finished one (its metrics file) is reused."""
+    """Every model x detector seed of one fold and backbone; a finished one (its metrics file) is reused.
+    Each run's main metrics go to the stage's MLflow child (reused ones too, read from their files)."""
     from tqdm.auto import tqdm
 
     from .pipeline import detect, extract, pixel
-    todo = [(m, d) for m in p["models"] for d in detector_seeds(p, m, bb)
-            if not paths.model_metrics(run_name(p, fold, bb, d), m).exists()]
-    if not todo:
-        return
+    runs = [(m, d) for m in p["models"] for d in detector_seeds(p, m, bb)]
+    todo = [(m, d) for m, d in runs if not paths.model_metrics(run_name(p, fold, bb, d), m).exists()]
     t = extract.feature_table(q) if any(m != modalities.PIXEL for m, _ in todo) else None
     for m, d in tqdm(todo, desc=f"fold {fold} backbone {bb}: detectors", disable=not progress):
         r = {**q, "seed": d, "name": run_name(p, fold, bb, d)}
         if m == modalities.PIXEL:
-            res = pixel.run(r, progress=False)
+            pixel.run(r, progress=False)
         else:
-            res = detect.run(r, m, progress=False, table=t)
-        main = res.metrics[(res.metrics.kind == "all") & (res.metrics.eval_set == "full")].iloc[0]
-        if log is not None:
-            log({f"fold{fold}/bb{bb}/seed{d}/{modalities.metric_name(m)}/{k}": float(main[k])
-                 for k in ("auroc_matched", "auroc_phase", "auroc", "detection_rate", "false_events_per_min")
-                 if np.isfinite(main[k])})
+            detect.run(r, m, progress=False, table=t)
+    if log is None:
+        return
+    for m, d in runs:
+        mm = pd.read_csv(paths.model_metrics(run_name(p, fold, bb, d), m))
+        main = mm[(mm.kind == "all") & (mm.eval_set == "full")].iloc[0]
+        log({f"fold{fold}/bb{bb}/seed{d}/{modalities.metric_name(m)}/{k}": float(main[k])
+             for k in ("auroc_matched", "auroc_phase", "auroc", "detection_rate", "false_events_per_min")
+             if np.isfinite(main[k])})
 
 
 # ---------------------------------------------------------------- analysis
