@@ -21,3 +21,6 @@ pixel_frames: 8
 pixel_size: 32
 pixel_epochs: 2
 bootstrap: 50
+# every model but two of the three rule scorers (the smoke study runs those in-process; torque_rule keeps
+# the rules' notebook path tested)
+models: [vision, vision+sensor, vision+scene_graph, vision+scene_graph_clean, all, sensor, scene_graph, iforest, ocsvm, pca, torque_rule, pixel_baseline]

@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 
-from madri_core import modalities, paths, tracking
+from madri_core import params, paths, tracking
 from madri_core.notebook import recorded as read_recorded
 
 pytestmark = pytest.mark.e2e
@@ -37,7 +37,7 @@ def test_the_smoke_sweep_writes_every_output_and_prints_the_table(sweep):
     run = paths.run_dir("smoke")
     m = pd.read_csv(run / "metrics.csv")
     assert set(REQUIRED) <= set(m.columns)
-    assert set(m.model) == set(modalities.MODEL_NAMES) and set(m.eval_set) == {"paper", "full"}
+    assert set(m.model) == set(params.load("smoke.yaml")["models"]) and set(m.eval_set) == {"paper", "full"}
     main = m[m.kind == "all"]
     assert main.auroc.between(0, 1).all() and (main.auroc_lo <= main.auroc + 1e-9).all()
     full = main[main.eval_set == "full"]
@@ -64,7 +64,7 @@ def test_mlflow_holds_the_parent_its_children_their_metrics_and_artifacts(sweep)
     assert sweep.returncode == 0
     client, parent, kids = runs_of("ablation smoke")
     assert parent.info.status == "FINISHED" and parent.data.params["crop"] == "56"
-    assert set(kids) == {"finetune", "extract", "compare", *modalities.MODEL_NAMES}
+    assert set(kids) == {"finetune", "extract", "compare", *params.load("smoke.yaml")["models"]}
     assert all(k.info.status == "FINISHED" for k in kids.values())
     assert "val_macro_f1" in kids["finetune"].data.metrics
     assert len(client.get_metric_history(kids["finetune"].info.run_id, "train_loss")) >= 1

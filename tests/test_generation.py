@@ -95,7 +95,8 @@ def test_interrupted_generation_resumes(tmp_path, monkeypatch):
     stamp = (done / "info.json").stat().st_mtime_ns
     (done.parent / ".p9_t01.tmp4242").mkdir()  # what a kill -9 in the middle of an episode leaves
     monkeypatch.setattr(ds, "generate_episode", real)
-    stats = generate_dataset(out, opts, progress=False)
+    # workers do not decide the content: the resume goes on in a process pool
+    stats = generate_dataset(out, Options(profile="smoke", workers=2, width=64, height=48), progress=False)
     n = PROFILES["smoke"]["participants"] * PROFILES["smoke"]["trials"]
     assert stats["generated"] == n - 1 and (out / "manifest.csv").exists()
     assert (out / "episodes" / calls[0] / "info.json").stat().st_mtime_ns == stamp
