@@ -187,17 +187,22 @@ def _detect_all(p: dict, q: dict, fold: int, bb: int, progress: bool, log=None) 
 
 
 # ---------------------------------------------------------------- analysis
-def collect(p: dict) -> pd.DataFrame:
-    """Every finished run's clip scores (validation and test), with fold, backbone, seed and model."""
-    parts = []
+def detector_runs(p: dict):
+    """(fold, backbone seed, model, detector seed) of every detector run the study plans."""
     for f in plan(p):
         for bb in backbone_seeds(p, f.index):
             for m in p["models"]:
                 for d in detector_seeds(p, m, bb):
-                    path = paths.scores_file(run_name(p, f.index, bb, d), m)
-                    if path.exists():
-                        df = pd.read_parquet(path)[KEEP]
-                        parts.append(df.assign(fold=f.index, backbone=bb, seed=d, model=m))
+                    yield f.index, bb, m, d
+
+
+def collect(p: dict) -> pd.DataFrame:
+    """Every finished run's clip scores (validation and test), with fold, backbone, seed and model."""
+    parts = []
+    for f, bb, m, d in detector_runs(p):
+        path = paths.scores_file(run_name(p, f, bb, d), m)
+        if path.exists():
+            parts.append(pd.read_parquet(path)[KEEP].assign(fold=f, backbone=bb, seed=d, model=m))
     if not parts:
         raise FileNotFoundError(f"{paths.run_dir(p['name'])}: no finished detector run to analyse")
     return pd.concat(parts, ignore_index=True)
@@ -373,14 +378,8 @@ def analyse(p: dict, log: bool = False) -> dict:
     """Everything the notebook presents, into results/<name>/ (atomically)."""
     scores = collect(p)
     out = {"scores": scores}
-    metrics = []
-    for f in plan(p):
-        for bb in backbone_seeds(p, f.index):
-            for m in p["models"]:
-                for d in detector_seeds(p, m, bb):
-                    path = paths.model_metrics(run_name(p, f.index, bb, d), m)
-                    if path.exists():
-                        metrics.append(pd.read_csv(path, keep_default_na=False).assign(fold=f.index, backbone=bb, seed=d))
+    metrics = [pd.read_csv(path, keep_default_na=False).assign(fold=f, backbone=bb, seed=d)
+               for f, bb, m, d in detector_runs(p) if (path := paths.model_metrics(run_name(p, f, bb, d), m)).exists()]
     out["metrics"] = pd.concat(metrics, ignore_index=True)
     out["pooled"] = pooled(scores, p)
     out["by_kind"] = by_kind(scores, p)
