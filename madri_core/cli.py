@@ -11,11 +11,18 @@ from . import paths
 def _simulate(args) -> int:
     from .sim.dataset import Options, generate_dataset
 
-    opts = Options(profile=args.profile, seed=args.seed, bag_format=args.bag_format, width=args.width,
-                   height=args.height, sg_miss_rate=args.sg_miss_rate, sg_false_rate=args.sg_false_rate,
-                   sg_score_jitter=args.sg_score_jitter, workers=args.workers)
+    from .sim.config import load_scene
+
     out = Path(args.out) if args.out else paths.sim_dataset(args.profile, args.seed)
     try:
+        scene = load_scene(args.scene).with_overrides(
+            sg_miss_rate=args.sg_miss_rate, sg_false_rate=args.sg_false_rate, sg_score_jitter=args.sg_score_jitter,
+            robot_speed=args.robot_speed, fault_video_tail_s=args.fault_video_tail_s)
+        if args.torque_noise_scale is not None:
+            scene = scene.with_overrides(torque_noise=tuple(args.torque_noise_scale * x for x in scene.torque_noise),
+                                         torque_bias=tuple(args.torque_noise_scale * x for x in scene.torque_bias))
+        opts = Options(profile=args.profile, seed=args.seed, bag_format=args.bag_format, width=args.width,
+                       height=args.height, scene=scene, workers=args.workers)
         stats = generate_dataset(out, opts, force=args.force, progress=not args.quiet)
     except (ValueError, FileExistsError) as e:
         print(f"madri simulate: error: {e}", file=sys.stderr)
@@ -145,16 +152,22 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True, metavar="SUBCOMMAND")
     s = sub.add_parser("simulate", help="generate the simulated handover dataset (PyBullet, Franka Panda)",
                        description="Generate the simulated handover dataset in the layout of real recordings.")
-    s.add_argument("--profile", default="default", choices=["default", "smoke"],
-                   help="default: 6 participants x 12 trials, 17 failures; smoke: 3 participants x 3 trials, 9 short episodes (6 failures) for tests")
+    s.add_argument("--profile", default="default", choices=["default", "study", "smoke"],
+                   help="default: 6 participants x 12 trials, 21 failures (3 per kind); study: 10 x 12, 42 failures "
+                        "(6 per kind); smoke: 3 x 4, 12 small episodes (7 failures) for tests")
     s.add_argument("--out", help="dataset folder (default: data/sim_<profile>_seed<seed>)")
     s.add_argument("--seed", type=int, default=0, help="the same seed gives the same dataset")
     s.add_argument("--bag-format", default="ros2", choices=["ros2", "ros1"], help="ROS 2 (sqlite3) or ROS 1 .bag")
     s.add_argument("--width", type=int, help="video width in pixels (profile default: 192, smoke 96)")
     s.add_argument("--height", type=int, help="video height in pixels (profile default: 144, smoke 72)")
-    s.add_argument("--sg-miss-rate", type=float, default=0.15, help="noisy scene graph: P(true relation missed)")
-    s.add_argument("--sg-false-rate", type=float, default=0.5, help="noisy scene graph: false relations per frame")
-    s.add_argument("--sg-score-jitter", type=float, default=0.1, help="noisy scene graph: score std around 0.8")
+    s.add_argument("--scene", help="a YAML scene file: camera, lighting, layout, people, robot speed, noise "
+                                   "(fields: madri_core/sim/config.py; recorded in dataset.json, info.json, the manifest)")
+    s.add_argument("--sg-miss-rate", type=float, help="noisy scene graph: stationary share of true relations missed (0.2)")
+    s.add_argument("--sg-false-rate", type=float, help="noisy scene graph: false relations alive at once, on average (1.0)")
+    s.add_argument("--sg-score-jitter", type=float, help="noisy scene graph: score std (0.12)")
+    s.add_argument("--torque-noise-scale", type=float, help="scales the torque sensor's noise and bias (1: a real Panda's)")
+    s.add_argument("--robot-speed", type=float, help="scales the robot's speed (1.0)")
+    s.add_argument("--fault-video-tail-s", type=float, help="video after a joint fault's safety stop, s (5.0)")
     s.add_argument("--workers", type=int, help="processes (default: one per core)")
     s.add_argument("--force", action="store_true", help="replace an existing dataset")
     s.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -19,9 +19,10 @@ class AnomalyKind(str, Enum):
     DROP_CUP = "drop_cup"  # the robot loses the cup while carrying it
     COLLISION = "collision"  # the arm hits a surrounding object
     EXTRA_PERSON = "extra_person"  # a second person walks into the scene
-    JOINT_FAULT = "joint_fault"  # a joint loses torque; the robot brakes, the recording ends early
+    JOINT_FAULT = "joint_fault"  # a joint loses torque; the robot brakes and its data stop, the video goes on
     FAILED_GRASP = "failed_grasp"  # the person places the cup badly; the fingers close on nothing
     PERSON_DISAPPEARS = "person_disappears"  # the person walks out of view before taking the cup back
+    FAILED_HANDOVER = "failed_handover"  # the robot lets go of the cup before the person holds it; it falls
 
 
 ANOMALY_KINDS = tuple(k.value for k in AnomalyKind)

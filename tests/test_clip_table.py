@@ -24,10 +24,17 @@ CLI = [sys.executable, "-m", "madri_core"]
 def test_table_of_the_smoke_dataset(smoke, manifest):
     t = tables.load(smoke, PARAMS, progress=False)
     c = t.clips
-    assert set(c.episode) == set(manifest.episode) and not len(t.issues)
+    assert set(c.episode) == set(manifest.episode)
     assert t.blocks["sensor"].shape == (len(c), 72) and t.blocks["scene_graph"].shape == (len(c), 37 * 26)
     assert t.blocks["frames"].shape == (len(c), 32)
-    assert np.isfinite(t.blocks["sensor"]).all() and c.sensor_ok.all()
+    # after the joint fault's safety stop the video goes on and the arm's topics stop: those clips, and only
+    # those, are sensor-missing (a note, not an exclusion: vision-only runs keep them)
+    jf = manifest[manifest.anomaly_type == "joint_fault"].iloc[0]
+    end = json.loads((smoke / jf["video"]).with_name("info.json").read_text())["sensor_end_s"]
+    gone = (c.episode == jf.episode) & (c.end_s > end + PARAMS["sensor_max_gap_s"])
+    assert gone.sum() >= 2 and (~c.sensor_ok[gone]).all() and c.sensor_ok[~gone].all()
+    assert np.isfinite(t.blocks["sensor"][~gone.to_numpy()]).all() and np.isnan(t.blocks["sensor"][gone.to_numpy()]).any(1).all()
+    assert list(t.issues.episode) == [jf.episode] and (t.issues.kind == "note").all()
     for ep, g in c.groupby("episode"):
         row = manifest[manifest.episode == ep].iloc[0]
         lab = pd.read_csv(smoke / row["labels"], keep_default_na=False)

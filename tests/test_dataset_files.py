@@ -1,4 +1,5 @@
 """The files a simulated dataset is made of read back as real recordings would."""
+import json
 from pathlib import Path
 
 import numpy as np
@@ -7,7 +8,7 @@ import pytest
 from rosbags.highlevel import AnyReader
 
 from madri_core.ingest.clips import frame_times
-from madri_core.ingest.contract import ARM_TOPIC, GRIPPER_TOPIC, JOINT_STATE, MANIFEST_COLUMNS, bag_path
+from madri_core.ingest.contract import ARM_TOPIC, FRANKA_STATE_TOPIC, GRIPPER_TOPIC, JOINT_STATE, MANIFEST_COLUMNS, bag_path
 from madri_core.ingest.graphs import frame_matrices, graph_block
 from madri_core.sim.dataset import Options, generate_episode
 from madri_core.sim.participants import PROFILES, plan_episodes
@@ -41,24 +42,34 @@ def test_videos_decode_at_15_fps_with_manifest_duration(smoke, manifest):
         assert len(labels) == len(times)
 
 
-def _check_bag(path: Path, video_start: float, duration: float):
+def _check_bag(path: Path, video_start: float, duration: float, sensor_end: float):
+    """The arm on JointState and on franka_msgs/FrankaState (its full real definition), the gripper on JointState;
+    franka_ros publishes the measured torque tau_J as the JointState effort."""
     with AnyReader([path]) as reader:
         topics = {c.topic: c.msgtype for c in reader.connections}
-    assert topics == {ARM_TOPIC: JOINT_STATE, GRIPPER_TOPIC: JOINT_STATE}
+        definition = next(c.msgdef for c in reader.connections if c.topic == FRANKA_STATE_TOPIC)
+    assert topics == {ARM_TOPIC: JOINT_STATE, GRIPPER_TOPIC: JOINT_STATE, FRANKA_STATE_TOPIC: "franka_msgs/msg/FrankaState"}
+    assert all(f in definition.data for f in ("float64[7] tau_J", "float64[6] O_F_ext_hat_K", "uint8 robot_mode",
+                                              "float64[16] O_T_EE", "bool joint_reflex"))
     t, tau = read_joint_states(path, ARM_TOPIC, "effort")
+    tf, tau_j = read_joint_states(path, FRANKA_STATE_TOPIC, "tau_J")
+    _, q = read_joint_states(path, FRANKA_STATE_TOPIC, "q")
+    _, q_js = read_joint_states(path, ARM_TOPIC, "position")
+    assert np.array_equal(t, tf) and np.array_equal(tau, tau_j) and np.array_equal(q, q_js)
     tg, fingers = read_joint_states(path, GRIPPER_TOPIC, "position")
     assert tau.shape[1] == 7 and fingers.shape[1] == 2
     assert np.allclose(t, tg)
     assert np.median(np.diff(t)) == pytest.approx(1 / 30, rel=1e-3)
     assert t.min() >= video_start - 1e-6 and t.max() < video_start + duration
-    assert len(t) == pytest.approx(duration * 30, abs=2)
+    assert len(t) == pytest.approx(sensor_end * 30, abs=2)
     assert np.all(np.isfinite(tau)) and np.all((fingers >= -1e-3) & (fingers <= 0.045))
 
 
 def test_ros2_bags_read_back(smoke, manifest):
     for _, row in manifest.iterrows():
         assert (smoke / row["bag"]).is_dir() and list((smoke / row["bag"]).glob("*.db3"))
-        _check_bag(smoke / row["bag"], float(row["video_start_s"]), float(row["duration_s"]))
+        info = episode_info(smoke, row)
+        _check_bag(smoke / row["bag"], float(row["video_start_s"]), float(row["duration_s"]), info["sensor_end_s"])
 
 
 def test_ros1_bag_reads_back(tmp_path):
@@ -67,7 +78,8 @@ def test_ros1_bag_reads_back(tmp_path):
     bag = tmp_path / Path(row["bag"]).relative_to("episodes")
     assert bag.suffix == ".bag" and bag.is_file()
     assert bag == bag_path(tmp_path / spec.episode, "ros1")
-    _check_bag(bag, float(row["video_start_s"]), float(row["duration_s"]))
+    info = json.loads((tmp_path / spec.episode / "info.json").read_text())
+    _check_bag(bag, float(row["video_start_s"]), float(row["duration_s"]), info["sensor_end_s"])
 
 
 def test_labels_cover_the_paper_classes(smoke, manifest):
@@ -116,7 +128,7 @@ def test_torques_look_like_a_real_panda(smoke, manifest):
         _, tau = read_joint_states(smoke / row["bag"], ARM_TOPIC, "effort")
         assert -50 < tau[:, 1].mean() < -10  # joint 2 carries the arm: real mean -39 Nm
         assert 10 < tau[:, 3].mean() < 30  # joint 4: real mean 22.8 Nm
-        assert np.abs(tau[:, 4:]).max() <= 12.0 + 1e-6  # wrist joints stay under their 12 Nm limit
+        assert np.abs(tau[:, 4:]).max() <= 12.5  # wrist joints stay under their 12 Nm limit (+ sensor noise)
         assert tau.std(0).min() > 0.01  # every joint's torque moves: physics, not a constant
         info = episode_info(smoke, row)
         assert info["sensor_samples"] == len(tau)

@@ -1,4 +1,5 @@
 """Determinism, the CLI, atomic and resumable generation, the overview notebook."""
+from collections import Counter
 import filecmp
 import json
 import subprocess
@@ -9,10 +10,11 @@ import numpy as np
 import pytest
 
 from madri_core import paths
-from madri_core.ingest.contract import ARM_TOPIC, GRIPPER_TOPIC
+from madri_core.ingest.contract import ARM_TOPIC, FRANKA_STATE_TOPIC, GRIPPER_TOPIC
 from madri_core.sim import dataset as ds
 from madri_core.sim.dataset import CLOCK_ORIGIN_S, Options, generate_dataset, generate_episode
 from madri_core.sim.participants import PROFILES, plan_episodes
+from madri_core.vocab import ANOMALY_KINDS
 
 from .bags import read_field as read_joint_states
 
@@ -22,14 +24,26 @@ CLI = [sys.executable, "-m", "madri_core"]
 def test_plan_is_deterministic_and_spreads_failures():
     a, b = plan_episodes("default", 7), plan_episodes("default", 7)
     assert a == b and plan_episodes("default", 8) != a
-    assert len(a) == 72 and sum(s.anomaly is not None for s in a) == 17
+    assert len(a) == 72 and sum(s.anomaly is not None for s in a) == 21
     per = {}
     for s in a:
         per.setdefault(s.participant.pid, 0)
         per[s.participant.pid] += s.anomaly is not None
-    assert len(per) == 6 and min(per.values()) >= 2  # every held-out participant has failures
-    kinds = [s.anomaly for s in a if s.anomaly]
-    assert len(set(kinds)) == 6
+    assert len(per) == 6 and min(per.values()) >= 3  # every held-out participant has failures
+    kinds = Counter(s.anomaly for s in a if s.anomaly)
+    assert set(kinds) == set(ANOMALY_KINDS) and set(kinds.values()) == {3}
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_study_profile_has_enough_failures_of_every_kind_for_every_participant(seed):
+    specs = plan_episodes("study", seed)
+    assert len(specs) == 120 and len({s.participant.pid for s in specs}) == 10
+    kinds = Counter(s.anomaly for s in specs if s.anomaly)
+    assert set(kinds) == set(ANOMALY_KINDS) and min(kinds.values()) >= 6
+    per = Counter(s.participant.pid for s in specs if s.anomaly)
+    assert len(per) == 10 and min(per.values()) >= 3
+    assert all(s.trial > 1 for s in specs if s.anomaly)  # every participant's first trial is normal
+    assert len({s.seed for s in specs}) == 120
 
 
 def test_same_seed_gives_identical_labels_bags_and_manifest_row(smoke, manifest, tmp_path):
@@ -40,11 +54,11 @@ def test_same_seed_gives_identical_labels_bags_and_manifest_row(smoke, manifest,
     here, there = tmp_path / spec.episode, smoke / "episodes" / spec.episode
     for name in ("labels.csv", "scene_graph.json", "scene_graph_clean.json", "sim_state.csv"):
         assert filecmp.cmp(here / name, there / name, shallow=False), name
-    for topic in (ARM_TOPIC, GRIPPER_TOPIC):
-        for field in ("position", "velocity", "effort"):
-            ta, va = read_joint_states(here / "robot_bag", topic, field)
-            tb, vb = read_joint_states(there / "robot_bag", topic, field)
-            assert np.array_equal(ta, tb) and np.array_equal(va, vb)
+    channels = [(t, f) for t in (ARM_TOPIC, GRIPPER_TOPIC) for f in ("position", "velocity", "effort")]
+    for topic, field in channels + [(FRANKA_STATE_TOPIC, f) for f in ("tau_J", "q", "O_F_ext_hat_K")]:
+        ta, va = read_joint_states(here / "robot_bag", topic, field)
+        tb, vb = read_joint_states(there / "robot_bag", topic, field)
+        assert np.array_equal(ta, tb) and np.array_equal(va, vb)
     ia, ib = (json.loads((d / "info.json").read_text()) for d in (here, there))
     ia.pop("generation_s"), ib.pop("generation_s")
     assert ia == ib
@@ -57,7 +71,9 @@ def test_help_lists_the_subcommands():
 
 @pytest.mark.parametrize("args, message", [
     (["--width", "33"], "--width must be an even number"),
-    (["--sg-miss-rate", "1.5"], "--sg-miss-rate must lie in [0, 1]"),
+    (["--sg-miss-rate", "1.5"], "sg_miss_rate: is a probability in [0, 1], got 1.5"),
+    (["--robot-speed", "9"], "robot_speed: must lie in [0.25, 4], got 9.0"),
+    (["--scene", "/nonexistent/lab.yaml"], "/nonexistent/lab.yaml: cannot read the scene file"),
     (["--workers", "0"], "--workers must be >= 1"),
 ])
 def test_invalid_options_fail_before_any_work(tmp_path, args, message):

@@ -3,8 +3,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from madri_core.ingest.contract import ARM_TOPIC, GRIPPER_TOPIC
-from madri_core.sim.episode import simulate
+from madri_core.ingest.contract import ARM_TOPIC, FRANKA_STATE_TOPIC, GRIPPER_TOPIC
+from madri_core.sim.dataset import measured_torques
+from madri_core.sim.episode import SENSOR_TAIL_S, simulate
 from madri_core.sim.participants import plan_episodes, with_anomaly
 from madri_core.sim.world import TABLE_TOP
 
@@ -33,35 +34,69 @@ def test_dropped_cup_ends_below_the_gripper_on_the_table_or_floor(smoke, manifes
 
 
 def test_collision_shows_as_a_torque_spike(smoke, manifest):
-    """Against its twin — the same episode and seed with the lamp out of the way — the torques are the
-    same until the arm touches the lamp, then jump."""
+    """Against its twin — the same episode and seed with the lamp out of the way, through the same sensor
+    model and noise — the measured torques are the same until the arm touches the lamp, then jump."""
     row = row_of(manifest, "collision")
     spec = next(s for s in plan_episodes("smoke", 0) if s.episode == row["episode"])
     twin = simulate(with_anomaly(spec, None), lambda rgb: None)
+    twin_tau, _ = measured_torques(twin, spec)
     t, tau = read_joint_states(smoke / row["bag"], ARM_TOPIC, "effort")
     t = t - float(row["video_start_s"])
-    n = min(len(t), len(twin.tau))
-    diff = np.abs(tau[:n] - np.asarray(twin.tau)[:n]).max(1)
+    n = min(len(t), len(twin_tau))
+    diff = np.abs(tau[:n] - twin_tau[:n]).max(1)
     onset = float(row["anomaly_onset_s"])
     assert diff[t[:n] < onset - 0.1].max() < 0.5
     assert diff[(t[:n] >= onset - 0.05)].max() > 10.0  # Nm
 
 
-def test_joint_fault_stops_the_robot_and_ends_the_recording_early(smoke, manifest):
+def test_joint_fault_stops_the_arm_and_its_data_while_the_video_goes_on(smoke, manifest):
+    """As in the paper's recordings: after the safety stop the robot's topics report the reflex for a moment
+    and stop; the video goes on for the scene's fault_video_tail_s (the person reacting)."""
     row = row_of(manifest, "joint_fault")
     info = episode_info(smoke, row)
-    assert info["truncated"]
-    assert float(row["duration_s"]) < info["planned_end_s"] - 2.0
-    assert 0 < info["reflex_s"] - info["anomaly_onset_s"] < 1.0
+    tail = info["scene"]["fault_video_tail_s"]
+    assert info["truncated"] and 0 < info["reflex_s"] - info["anomaly_onset_s"] < 1.0
+    assert float(row["duration_s"]) == pytest.approx(info["reflex_s"] + tail, abs=0.1)
+    assert info["sensor_end_s"] == pytest.approx(info["reflex_s"] + SENSOR_TAIL_S, abs=0.04)
+    for topic in (ARM_TOPIC, GRIPPER_TOPIC, FRANKA_STATE_TOPIC):
+        field = "tau_J" if topic == FRANKA_STATE_TOPIC else "position"
+        t, _ = read_joint_states(smoke / row["bag"], topic, field)
+        assert t[-1] - float(row["video_start_s"]) == pytest.approx(info["sensor_end_s"], abs=1e-6)
+    t, mode = read_joint_states(smoke / row["bag"], FRANKA_STATE_TOPIC, "robot_mode")
+    t = t - float(row["video_start_s"])
+    assert set(mode[t < info["reflex_s"] - 0.01, 0]) == {2} and set(mode[t > info["reflex_s"] + 0.01, 0]) == {4}
     t, q = read_joint_states(smoke / row["bag"], ARM_TOPIC, "position")
-    _, tau = read_joint_states(smoke / row["bag"], ARM_TOPIC, "effort")
+    _, tau = read_joint_states(smoke / row["bag"], FRANKA_STATE_TOPIC, "tau_J_d")  # the motor torque applied
     t = t - float(row["video_start_s"])
     j = info["fault_joint"] - 1
-    after = t > info["reflex_s"] + 0.3
-    assert np.abs(np.diff(q[after], axis=0)).max() < 1e-3  # braked: the arm stands still
-    # the faulty joint's motor torque collapses between the fault and the brakes
+    # the faulty joint's motor torque collapses to the fault's remaining share between the fault and the brakes
     window = (t > info["anomaly_onset_s"] + 0.01) & (t < info["reflex_s"])
-    assert window.any() and np.abs(tau[window, j]).max() <= 0.06 * (87 if j < 4 else 12)
+    assert window.any() and np.abs(tau[window, j]).max() <= (info["fault_keep"] + 0.01) * (87 if j < 4 else 12)
+    # the video goes on: frames after the stop exist and keep the action the robot stopped in
+    labels = pd.read_csv(smoke / row["labels"], keep_default_na=False)
+    after = labels[labels.t_s > info["reflex_s"] + 0.1]
+    assert len(after) >= 15 * (tail - 0.2) and after.action.nunique() == 1 and after.anomaly.all()
+
+
+def test_failed_handover_opens_the_fingers_before_the_person_holds_the_cup_and_it_falls(smoke, manifest):
+    row = row_of(manifest, "failed_handover")
+    info = episode_info(smoke, row)
+    onset = float(row["anomaly_onset_s"])
+    assert info["handover_failure"] in ("early_release", "not_taken") and "taken_back_s" not in info
+    assert info["released_s"] == pytest.approx(onset) and [g["ok"] for g in info["grasps"]] == [True, True]
+    t, fingers = read_joint_states(smoke / row["bag"], GRIPPER_TOPIC, "position")
+    t = t - float(row["video_start_s"])
+    width = fingers.sum(1)
+    assert width[(t > onset - 0.5) & (t < onset)].max() < 0.07  # closed on the 6 cm cup until the release
+    assert width[(t > onset + 0.6)].min() > 0.075  # then open
+    st = _state(smoke, row)
+    held = st[(st.t_s > onset - 0.5) & (st.t_s < onset)]
+    assert (held.grasp_z - held.cup_z).std() < 0.005  # carried in the fingers up to the onset
+    final = st.iloc[-1]
+    assert final.cup_z < held.cup_z.min() - 0.1 and min(abs(final.cup_z - z) for z in (0.0, TABLE_TOP)) < 0.03
+    # in every normal episode the person takes the cup back before the robot lets go
+    for _, normal in manifest[manifest["anomaly_type"] == ""].iterrows():
+        assert "taken_back_s" in episode_info(smoke, normal)
 
 
 def test_failed_grasp_closes_the_fingers_on_nothing(smoke, manifest):

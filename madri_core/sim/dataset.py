@@ -29,10 +29,13 @@ from .. import __version__
 from .. import paths
 from ..ingest.contract import (BAG_FORMATS, LABEL_COLUMNS, LABELS, MANIFEST, MANIFEST_COLUMNS, SCENE_GRAPH,
                                SCENE_GRAPH_CLEAN, SIM_INFO, SIM_STATE, VIDEO, bag_path)
-from .episode import EpisodeSpec, simulate
+from ..ingest.graphs import frame_matrices
+from . import franka
+from .config import SceneConfig
+from .episode import EpisodeSpec, Recording, simulate
 from .participants import PROFILES, plan_episodes
-from .scene_graph import add_noise
-from .writers import VideoWriter, write_csv, write_joint_states, write_scene_graph
+from .scene_graph import GeneratorNoise, clip_distance
+from .writers import VideoWriter, write_csv, write_robot_bag, write_scene_graph
 
 CLOCK_ORIGIN_S = 1_767_225_600  # 2026-01-01T00:00:00Z: episodes are recorded an hour apart from here
 
@@ -44,9 +47,8 @@ class Options:
     bag_format: str = "ros2"
     width: int | None = None
     height: int | None = None
-    sg_miss_rate: float = 0.15
-    sg_false_rate: float = 0.5
-    sg_score_jitter: float = 0.1
+    scene: SceneConfig = SceneConfig()  # the lab: camera, lighting, layout, people, robot speed, sensor and
+    # scene-graph noise (config.py; `simulate --scene FILE` and the noise flags)
     workers: int | None = None
 
     def validate(self) -> None:
@@ -58,11 +60,7 @@ class Options:
             v = getattr(self, name)
             if v is not None and (v < 32 or v % 2):
                 raise ValueError(f"--{name} must be an even number of pixels >= 32, got {v}")
-        if not 0.0 <= self.sg_miss_rate <= 1.0:
-            raise ValueError(f"--sg-miss-rate must lie in [0, 1], got {self.sg_miss_rate}")
-        for name in ("sg_false_rate", "sg_score_jitter"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(self, name)}")
+        self.scene.validate(f"scene {self.scene.name!r}")
         if self.workers is not None and self.workers < 1:
             raise ValueError(f"--workers must be >= 1, got {self.workers}")
 
@@ -70,6 +68,7 @@ class Options:
         """What decides the dataset's content (workers do not)."""
         d = asdict(self)
         d.pop("workers")
+        d["scene"] = self.scene.as_dict()
         return d
 
 
@@ -103,18 +102,22 @@ def _write_episode(spec: EpisodeSpec, tmp: Path, opts: Options, clock_s: int, t0
     writer.close()
     clock_ns = clock_s * 1_000_000_000
     stamps = [clock_ns + int(round(t * 1e9)) for t in rec.sensor_t]
-    write_joint_states(bag_path(tmp, opts.bag_format), opts.bag_format, stamps,
-                       {"position": rec.q, "velocity": rec.dq, "effort": rec.tau},
-                       {"position": rec.finger_q, "velocity": rec.finger_dq, "effort": rec.finger_tau})
+    tau_j, bias = measured_torques(rec, spec)
+    write_robot_bag(bag_path(tmp, opts.bag_format), opts.bag_format, stamps,
+                    {"position": rec.q, "velocity": rec.dq, "effort": tau_j},  # franka_ros publishes tau_J as effort
+                    {"position": rec.finger_q, "velocity": rec.finger_dq, "effort": rec.finger_tau},
+                    franka_fields(rec, tau_j, clock_s))
     video_start = rec.frame_t[0]
     kind = spec.anomaly or ""
     write_csv(tmp / LABELS, LABEL_COLUMNS,
               [(i, f"{t - video_start:.6f}", a, int(an), kind if an else "")
                for i, (t, a, an) in enumerate(zip(rec.frame_t, rec.actions, rec.anomalous))])
-    noise_rng = np.random.default_rng([spec.seed, 1])
-    noisy = [add_noise(g, noise_rng, opts.sg_miss_rate, opts.sg_false_rate, opts.sg_score_jitter) for g in rec.graphs]
+    noise = GeneratorNoise(spec.scene, np.random.default_rng([spec.seed, 1]))
+    noisy = [noise(g) for g in rec.graphs]
     write_scene_graph(tmp / SCENE_GRAPH, spec.fps, rec.frame_t, video_start, noisy)
     write_scene_graph(tmp / SCENE_GRAPH_CLEAN, spec.fps, rec.frame_t, video_start, rec.graphs)
+    t_g, m_clean = frame_matrices(tmp / SCENE_GRAPH_CLEAN)
+    sg_distance = clip_distance(t_g, m_clean, frame_matrices(tmp / SCENE_GRAPH)[1])
     write_csv(tmp / SIM_STATE, ("frame", "t_s", "cup_x", "cup_y", "cup_z", "grasp_x", "grasp_y", "grasp_z",
                                       "person_x", "person_y", "person_z"),
               [(i, f"{t - video_start:.6f}", *(f"{v:.5f}" for v in p)) for i, (t, p) in enumerate(zip(rec.frame_t, rec.poses))])
@@ -122,6 +125,9 @@ def _write_episode(spec: EpisodeSpec, tmp: Path, opts: Options, clock_s: int, t0
     info = {"episode": spec.episode, "participant": spec.participant.pid, "trial": spec.trial, "seed": spec.seed,
             "anomaly_type": kind or None, "anomaly_onset_s": float(onset) if onset else None,
             "truncated": rec.truncated, "frames": len(rec.frame_t), "sensor_samples": len(rec.sensor_t),
+            "sensor_end_s": round(rec.sensor_t[-1] - video_start, 6), "scene": spec.scene.as_dict(),
+            "scene_graph_clip_distance": sg_distance,
+            "torque_bias_mean_nm": np.round(bias.mean(0), 4).tolist(),
             "sensor_hz": spec.sensor_hz, "fps": spec.fps, "video_start_s": clock_s + video_start,
             "bag_start_s": clock_s + rec.sensor_t[0], "bag_end_s": clock_s + rec.sensor_t[-1],
             "participant_profile": asdict(spec.participant),
@@ -140,7 +146,31 @@ def manifest_row(folder: Path, opts: Options) -> dict:
             "bag": str(bag_path(rel, opts.bag_format)), "scene_graph": str(rel / SCENE_GRAPH),
             "labels": str(rel / LABELS), "anomaly_type": info["anomaly_type"] or "",
             "anomaly_onset_s": "" if onset is None else f"{onset:.6f}",
-            "duration_s": f"{info['frames'] / info['fps']:.6f}", "scene_graph_clean": str(rel / SCENE_GRAPH_CLEAN)}
+            "duration_s": f"{info['frames'] / info['fps']:.6f}", "scene_graph_clean": str(rel / SCENE_GRAPH_CLEAN),
+            "scene": info.get("scene", {}).get("name", "")}
+
+
+def measured_torques(rec: Recording, spec: EpisodeSpec) -> tuple[np.ndarray, np.ndarray]:
+    """(tau_J, its drifting bias): the applied torques through the scene's sensor model, from the episode's
+    own stream (the same trial without its failure gets the same noise on the samples they share)."""
+    S = spec.scene
+    return franka.measure_torques(np.asarray(rec.tau).reshape(-1, 7), np.asarray(rec.sensor_t), S.torque_noise,
+                                  S.torque_bias, S.torque_bias_tau_s, S.torque_quantum,
+                                  np.random.default_rng([spec.seed, 2]))
+
+
+def franka_fields(rec: Recording, tau_j: np.ndarray, clock_s: int) -> dict:
+    """The FrankaState fields the simulator knows, per sample."""
+    q, dq = np.asarray(rec.q), np.asarray(rec.dq)
+    t = np.asarray(rec.sensor_t)
+    dtau = np.vstack([np.zeros((1, 7)), np.diff(tau_j, axis=0) / np.diff(t)[:, None]]) if len(t) > 1 else np.zeros_like(tau_j)
+    wrench = np.asarray(rec.wrench)
+    m = np.full(len(t), franka.HAND_MASS)
+    return {"q": q, "q_d": np.asarray(rec.q_d), "dq": dq, "dq_d": np.asarray(rec.dq_d), "theta": q, "dtheta": dq,
+            "tau_J": tau_j, "dtau_J": dtau, "tau_J_d": np.asarray(rec.tau), "O_F_ext_hat_K": wrench,
+            "K_F_ext_hat_K": wrench, "O_T_EE": np.asarray(rec.ee_pose), "O_T_EE_d": np.asarray(rec.ee_pose),
+            "m_ee": m, "m_total": m, "time": t - t[0] if len(t) else t, "control_command_success_rate": np.ones(len(t)),
+            "robot_mode": np.asarray(rec.robot_mode)}
 
 
 def _work(args):
@@ -170,7 +200,7 @@ def generate_dataset(out: Path, opts: Options, force: bool = False, progress: bo
     for stale in (partial / "episodes").glob(".*.tmp*"):  # an episode killed half-way (kill -9): start it again
         shutil.rmtree(stale, ignore_errors=True)
     cfg_file.write_text(json.dumps(ident, indent=1))
-    specs = plan_episodes(opts.profile, opts.seed, opts.width, opts.height)
+    specs = plan_episodes(opts.profile, opts.seed, opts.width, opts.height, scene=opts.scene)
     rows, todo, times = {}, [], {}
     for i, spec in enumerate(specs):
         folder = partial / "episodes" / spec.episode

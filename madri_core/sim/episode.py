@@ -15,6 +15,7 @@ import numpy as np
 import pybullet as pb
 
 from . import failures
+from .config import SceneConfig
 from .scene_graph import Scene, relations
 from .world import (ARM_JOINTS, CUP_HEIGHT, FINGER_FORCE, FINGER_SPEED, FINGER_JOINTS, GRASP_LINK, GRASP_YAW, HOME,
                     JOINT_LOWER, JOINT_UPPER, MAX_TORQUE, TABLE_TOP, Camera, Person, World)
@@ -29,7 +30,8 @@ KP = 0.03  # position gain of the joint motors: soft enough for Panda-like torqu
 KV = 1.0
 HAND_FORCE = 5.0  # N: a person holds the cup compliantly
 REFLEX_ERROR = 0.03  # rad of tracking error on a joint that triggers the robot's safety stop
-BRAKE_TAIL_S = 1.2  # the recording goes on this long after the safety stop, then ends
+SENSOR_TAIL_S = 0.1  # after a safety stop the arm's topics go on this long (robot_mode REFLEX), then stop;
+# the video goes on for the scene's `fault_video_tail_s`
 GRASP_ORN = pb.getQuaternionFromEuler([math.pi, 0, GRASP_YAW])  # fingers down, closing across the cup
 JOINT_RANGES = [u - l for u, l in zip(JOINT_UPPER, JOINT_LOWER)]
 
@@ -69,6 +71,7 @@ class EpisodeSpec:
     fps: int = 15
     sensor_hz: int = 30
     video_offset_s: float = 1 / 15  # sim time of the first frame; the bag starts with it
+    scene: SceneConfig = SceneConfig()
 
 
 @dataclass
@@ -88,6 +91,11 @@ class Recording:
     q: list = field(default_factory=list)
     dq: list = field(default_factory=list)
     tau: list = field(default_factory=list)
+    q_d: list = field(default_factory=list)  # the controller's targets
+    dq_d: list = field(default_factory=list)
+    wrench: list = field(default_factory=list)  # external force and moment on the hand (base frame)
+    ee_pose: list = field(default_factory=list)  # 4x4 end-effector pose, column-major (franka's O_T_EE)
+    robot_mode: list = field(default_factory=list)
     finger_q: list = field(default_factory=list)
     finger_dq: list = field(default_factory=list)
     finger_tau: list = field(default_factory=list)
@@ -98,6 +106,7 @@ class Recording:
     poses: list = field(default_factory=list)  # per frame: cup xyz, grasp point xyz, person xyz
     anomaly_onset_t: float | None = None
     truncated: bool = False
+    reflex_t: float | None = None  # the safety stop
     info: dict = field(default_factory=dict)
 
 
@@ -110,30 +119,38 @@ class Episode:
     def __init__(self, spec: EpisodeSpec):
         self.spec = spec
         self.rng = np.random.default_rng(spec.seed)
-        rng, P = self.rng, spec.participant
+        rng, P, S = self.rng, spec.participant, spec.scene
         self.dt = 1.0 / PHYSICS_HZ
-        box = np.array([0.52, 0.24]) + rng.uniform(-0.03, 0.03, 2)
+        box = np.array(S.box_xy, float) + rng.uniform(-0.03, 0.03, 2)
         clutter = np.array([rng.uniform(0.78, 0.95), rng.uniform(0.05, 0.4)])
+        if S.lamp_xy is not None:
+            clutter = np.array(S.lamp_xy, float)
         self.world = World(box, clutter, self.dt)
         self.c = self.world.c
+        if S.clutter:  # extra objects on the table's far side, from their own stream (the trial's draws stay the same)
+            self.world.add_clutter(S.clutter, np.random.default_rng([spec.seed, 7]), avoid=[box, clutter])
         # the person and where the cup changes hands
         self.stand = np.array([P.stand[0], P.stand[1], 0.0]) + np.r_[rng.normal(0, 0.03, 2), 0]
         self.entry = self.stand + np.array([rng.uniform(0.4, 0.7), -1.1, 0.0])
         nominal = np.array([0.5, -0.42, TABLE_TOP + 0.3])
         self.hp = nominal + np.array(P.handover) + rng.normal(0, 0.015, 3)
         self.hp2 = self.hp + rng.normal(0, 0.02, 3)
-        self.person = Person(self.c, P.shirt, P.skin, P.height)
+        self.person = Person(self.c, S.shirt or P.shirt, S.skin or P.skin, P.height * S.person_height_scale)
         self.person_yaw = math.pi / 2  # facing +y, towards the robot's side of the table
         self.tremor_phase = rng.uniform(0, 2 * math.pi, 3)
         # the camera: fixed per episode, jittered per trial, a little shake per frame
+        j = S.camera_jitter
+        eye = np.array(S.camera_eye, float) + j * rng.normal(0, 0.03, 3)
+        target = np.array(S.camera_target, float) + j * rng.normal(0, 0.02, 3)
+        fov = S.fov + j * rng.uniform(-2, 2)
+        light = (rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(1.5, 2.5))
+        color = tuple(np.clip(1 - rng.uniform(0, 0.15, 3), 0, 1))
+        ambient, diffuse = rng.uniform(0.5, 0.7), rng.uniform(0.4, 0.6)
         self.camera = Camera(
-            eye=np.array([1.9, 0.7, 1.6]) + rng.normal(0, 0.03, 3),
-            target=np.array([0.35, -0.35, 0.9]) + rng.normal(0, 0.02, 3),
-            fov=58 + rng.uniform(-2, 2), width=spec.width, height=spec.height,
-            light_direction=(rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(1.5, 2.5)),
-            light_color=tuple(np.clip(1 - rng.uniform(0, 0.15, 3), 0, 1)),
-            ambient=rng.uniform(0.5, 0.7), diffuse=rng.uniform(0.4, 0.6))
-        self.pace = rng.uniform(0.92, 1.08)  # the robot's speed scaling this trial
+            eye=eye, target=target, fov=fov, width=spec.width, height=spec.height,
+            light_direction=tuple(S.light_direction or light), light_color=tuple(S.light_color or color),
+            ambient=ambient if S.ambient is None else S.ambient, diffuse=diffuse if S.diffuse is None else S.diffuse)
+        self.pace = rng.uniform(0.92, 1.08) / S.robot_speed  # the robot's duration scaling this trial
         self.cup_hand = None  # constraint that keeps the cup on the person's palm
         self.cup_robot = None  # weld between the gripper and the cup after a successful grasp
         self.rec = Recording()
@@ -321,6 +338,7 @@ class Episode:
         self.q_target = q_target = self._settle()
         self.braked = False
         self.brake_end = None
+        self.sensors_end = None
         k = 0
         while True:
             t = k * self.dt
@@ -352,6 +370,7 @@ class Episode:
                 q_new = self._ik(goal)
                 dq_target = (q_new - q_target) / (IK_EVERY * self.dt) if k > 0 else np.zeros(7)
                 self.q_target = q_target = q_new
+                self.dq_target = dq_target
                 forces = self.failure.motor_forces(self, t, list(MAX_TORQUE))
                 pb.setJointMotorControlArray(w.robot, list(ARM_JOINTS), pb.POSITION_CONTROL,
                                              targetPositions=list(q_target), targetVelocities=list(dq_target),
@@ -373,7 +392,7 @@ class Episode:
             k += 1
             t = k * self.dt
             self.failure.after_step(self, t)
-            if k >= offset and k % sensor_every == 0:
+            if k >= offset and k % sensor_every == 0 and (self.sensors_end is None or t <= self.sensors_end):
                 self._sample_sensors(t)
             if k >= offset and (k - offset) % frame_every == 0:
                 self._sample_frame(t, frame_sink, self._label(idx))
@@ -395,21 +414,29 @@ class Episode:
             pb.stepSimulation(physicsClientId=self.c)
         return q0
 
-    def brake(self, t: float, tail_s: float) -> None:
-        """The safety stop: every joint's brake holds where it is; the recording ends tail_s later."""
+    def brake(self, t: float) -> None:
+        """The safety stop: every joint's brake holds where it is; the arm's topics report the reflex for
+        SENSOR_TAIL_S, then stop (the robot shut down); the video goes on for the scene's `fault_video_tail_s`."""
         pb.setJointMotorControlArray(self.world.robot, list(ARM_JOINTS), pb.VELOCITY_CONTROL,
                                      targetVelocities=[0.0] * 7, forces=[200.0] * 7, physicsClientId=self.c)
+        self.braked_label = self._label(self.idx)
         self.braked = True
-        self.brake_end = t + tail_s
+        self.brake_end = t + max(self.spec.scene.fault_video_tail_s, SENSOR_TAIL_S)
+        self.sensors_end = t + SENSOR_TAIL_S
         self.rec.truncated = True
+        self.rec.reflex_t = t
 
     def _label(self, idx):
+        if self.braked:  # stopped mid-action: the frames keep the action the robot was in
+            return self.braked_label
         m = self.moves[min(idx, len(self.moves) - 1)]
         if m.label in ("Move No Cup", "Move with Cup"):  # what the robot carries, not what it planned
             return "Move with Cup" if self.cup_robot is not None else "Move No Cup"
         return m.label
 
     def _end_move(self, idx, t):
+        if self.braked:  # the arm stands still: its script's grasps and releases do not happen
+            return
         m = self.moves[idx]
         if m.event == "grasp":
             ok = self._grasp()
@@ -439,14 +466,22 @@ class Episode:
             if np.linalg.norm(w.pose(w.cup)[0] - hand) < 0.12:
                 self._attach_cup_to_hand(hand)
                 self.taken_back_t = t
+                self.rec.info["taken_back_t"] = t
 
     def _sample_sensors(self, t):
-        q, dq, tau, fq, fdq, ftau = self.world.arm_state()
+        w = self.world
+        q, dq, tau, fq, fdq, ftau = w.arm_state()
         r = self.rec
         r.sensor_t.append(t)
         r.q.append(q)
         r.dq.append(dq)
         r.tau.append(tau)
+        r.q_d.append(np.array(self.q_target, float))
+        r.dq_d.append(np.zeros(7) if self.braked else np.asarray(getattr(self, "dq_target", np.zeros(7)), float))
+        held = w.cup if self.cup_robot is not None else None
+        r.wrench.append(w.external_wrench(held))
+        r.ee_pose.append(w.ee_matrix())
+        r.robot_mode.append(4 if self.braked else 2)
         r.finger_q.append(fq)
         r.finger_dq.append(fdq)
         r.finger_tau.append(ftau)
@@ -477,6 +512,8 @@ class Episode:
         return {"cup_final": w.pose(w.cup)[0].round(4).tolist(),
                 "grasp_point_final": w.pose(w.robot, GRASP_LINK)[0].round(4).tolist(),
                 "fingers_final": fq.round(5).tolist(),
+                "camera": {"eye": np.round(self.camera.eye, 5).tolist(), "target": np.round(self.camera.target, 5).tolist(),
+                           "fov": round(float(self.camera.fov), 4)},
                 "planned_end_s": round(self.t_end, 4)}
 
 

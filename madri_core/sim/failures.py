@@ -2,6 +2,9 @@
 points; a new kind is one new class here and a name in `vocab.AnomalyKind` (tests/test_simulator_failures.py
 runs one written in the test). Onsets come from the plan or, for contacts and visibility, from the physics.
 
+A kind is a family: severity and timing are drawn per episode from the episode's own random stream and
+recorded in its info.json (`rec.info`).
+
 Hooks (all optional; `ep` is the running `episode.Episode`, `t` seconds of sim time):
     plan(ep)                    after the task plan is built: choose times, place objects, set a planned onset
     person_base(ep, t, base, yaw) -> base, yaw      where the person stands and faces
@@ -76,14 +79,19 @@ def make(kind: str | None) -> Failure:
 
 
 class DropCup(Failure):
-    """The weld to the gripper breaks and the fingers spring open while carrying the cup to the box."""
+    """The weld to the gripper breaks and the fingers spring open while carrying the cup: on the way to the
+    box (two thirds of the episodes) or back to the person, anywhere from early to late in the carry (before
+it would land on the box)."""
 
     kind = AnomalyKind.DROP_CUP.value
 
     def plan(self, ep):
-        a, b = ep.phase_t("carry_to_box")
-        self.drop_t = a + ep.rng.uniform(0.25, 0.75) * (b - a)
+        carry = "carry_to_box" if ep.rng.random() < 2 / 3 else "carry_back"
+        u = ep.rng.uniform(0.05, 0.7 if carry == "carry_to_box" else 0.95)  # later on the way to the box it lands on it
+        a, b = ep.phase_t(carry)
+        self.drop_t = a + u * (b - a)
         self.dropped_in_move = None
+        ep.rec.info.update(drop_carry=carry, drop_fraction=round(float(u), 4))
 
     def step(self, ep, t):
         if ep.cup_robot is not None and t >= self.drop_t and "dropped_t" not in ep.rec.info:
@@ -103,7 +111,8 @@ class Collision(Failure):
     kind = AnomalyKind.COLLISION.value
 
     def plan(self, ep):
-        """Stand the lamp mid-way on the cup's path, where the cup's bottom passes below the lamp's top."""
+        """Stand the lamp mid-way on the cup's path, where the cup's bottom passes below the lamp's top, and
+        off the path's centre line by up to 3 cm: squarely in the way (the arm pushes into it) or a glance."""
         from .episode import GRASP_DEPTH, _minjerk
         w = ep.world
         a = ep.phase_move("lift_from_hand").target
@@ -113,6 +122,10 @@ class Collision(Failure):
         pts = [a + _minjerk(u) * (b - a) for u in us]
         low = [p for p in pts if p[2] - GRASP_DEPTH < top - 0.07]
         p = low[int(ep.rng.integers(0, max(1, min(len(low), 8))))] if low else pts[-1]
+        d = (b - a)[:2] / max(np.linalg.norm((b - a)[:2]), 1e-6)
+        offset = float(ep.rng.uniform(-0.03, 0.03))
+        p = np.r_[p[:2] + offset * np.array([-d[1], d[0]]), p[2]]
+        ep.rec.info["collision_offset_m"] = round(offset, 4)
         pb.resetBasePositionAndOrientation(w.clutter, [p[0], p[1], TABLE_TOP + w.clutter_half[2]],
                                            pb.getQuaternionFromEuler([0, 0, ep.rng.uniform(-0.3, 0.3)]),
                                            physicsClientId=ep.c)
@@ -133,6 +146,8 @@ class ExtraPerson(Failure):
         self.person = Person(ep.c, (0.75, 0.2, 0.2) if P.shirt[0] < 0.5 else (0.2, 0.6, 0.3), (0.8, 0.62, 0.5),
                              rng.uniform(1.6, 1.85))
         self.t = rng.uniform(0.2, 0.65) * ep.t_end
+        self.walk_s = rng.uniform(2.0, 4.5)  # how fast they walk in
+        ep.rec.info["intruder_walk_s"] = round(float(self.walk_s), 3)
         # walks in behind the robot, from outside the camera's view
         self.to = np.array([rng.uniform(-0.45, -0.2), rng.uniform(-0.55, -0.15), 0.0])
         side = np.cross(ep.camera.target - ep.camera.eye, [0, 0, 1.0])
@@ -142,7 +157,7 @@ class ExtraPerson(Failure):
             self.start = self.start + side * 0.25
 
     def frame(self, ep, t):
-        u = min(max((t - self.t) / 3.0, 0.0), 1.0)
+        u = min(max((t - self.t) / self.walk_s, 0.0), 1.0)
         base = self.start + u * (self.to - self.start)
         self.person.place_at_rest(base, 0.0 if u >= 1 else math.atan2(*(self.to - self.start)[1::-1]))
         if ep.rec.anomaly_onset_t is None and ep.camera.in_view(self.person.base + np.array([0, 0, 1.2]), margin=-0.08):
@@ -153,16 +168,18 @@ class ExtraPerson(Failure):
 
 
 class JointFault(Failure):
-    """One joint's motor loses 95 % of its torque; the arm sags, the tracking error trips the safety stop,
-    the brakes hold and the recording ends BRAKE_TAIL_S later."""
+    """One of the loaded joints (2, 4 or 6) loses 80-98 % of its motor torque; the arm sags, the tracking
+    error trips the safety stop, the brakes hold, the arm's topics stop and the video goes on
+    (`SceneConfig.fault_video_tail_s`), as in the paper's recordings."""
 
     kind = AnomalyKind.JOINT_FAULT.value
 
     def plan(self, ep):
         self.joint = int(ep.rng.choice([1, 3, 5]))
         self.t = ep.rng.uniform(0.25, 0.8) * ep.t_end
-        self.keep = 0.05
+        self.keep = float(ep.rng.uniform(0.02, 0.2))
         ep.set_onset(self.t)
+        ep.rec.info.update(fault_joint=self.joint + 1, fault_keep=round(self.keep, 4))
 
     def motor_forces(self, ep, t, forces):
         if t >= self.t:
@@ -170,14 +187,13 @@ class JointFault(Failure):
         return forces
 
     def after_step(self, ep, t):
-        from .episode import REFLEX_ERROR, BRAKE_TAIL_S
+        from .episode import REFLEX_ERROR
         if ep.braked or t < self.t:
             return
         q = ep.world.arm_state()[0]
         if abs(q[self.joint] - ep.q_target[self.joint]) > REFLEX_ERROR:
-            ep.brake(t, BRAKE_TAIL_S)
+            ep.brake(t)
             ep.rec.info["reflex_t"] = t
-            ep.rec.info["fault_joint"] = self.joint + 1
 
 
 class FailedGrasp(Failure):
@@ -187,8 +203,10 @@ class FailedGrasp(Failure):
 
     def plan(self, ep):
         a, b = ep.phase_t("reach_cup")
-        self.drift = (a, a + 0.7 * (b - a), np.array([0.0, -0.03, -0.09]) + ep.rng.normal(0, 0.01, 3))
+        scale = ep.rng.uniform(0.8, 1.5)  # how far the cup drifts away from the closing fingers
+        self.drift = (a, a + 0.7 * (b - a), scale * np.array([0.0, -0.03, -0.09]) + ep.rng.normal(0, 0.01, 3))
         ep.set_onset(a)
+        ep.rec.info["grasp_drift_scale"] = round(float(scale), 4)
 
     def person_hand(self, ep, t, hand):
         from .episode import _minjerk
@@ -221,3 +239,35 @@ class PersonDisappears(Failure):
 
     def person_takes_cup_back(self, ep):
         return False
+
+
+class FailedHandover(Failure):
+    """The robot-to-human handover fails and the cup falls: the robot lets go before the person holds it
+    (`early_release`), or the person never reaches for it and the robot opens its fingers anyway
+    (`not_taken`). The onset is the moment the robot lets go of a cup nobody holds."""
+
+    kind = AnomalyKind.FAILED_HANDOVER.value
+
+    def plan(self, ep):
+        self.variant = "early_release" if ep.rng.random() < 0.5 else "not_taken"
+        a = ep.phase_t("offer")[0]
+        if self.variant == "early_release":  # the person's hand arrives at a + 0.5 s
+            self.release_t = a + ep.rng.uniform(-0.3, 0.35)
+        else:
+            self.release_t = ep.phase_t("release_to_person")[0] + ep.rng.uniform(0.0, 0.3)
+        self.released_in_move = None
+        ep.rec.info["handover_failure"] = self.variant
+
+    def person_takes_cup_back(self, ep):
+        return self.variant != "not_taken"
+
+    def step(self, ep, t):
+        if t >= self.release_t and ep.cup_robot is not None and ep.cup_hand is None and "released_t" not in ep.rec.info:
+            ep.release_from_robot()
+            self.released_in_move = ep.idx
+            ep.rec.info["released_t"] = t
+            ep.set_onset(t)
+
+    def grip(self, ep, move, grip):
+        from .episode import OPEN
+        return OPEN if self.released_in_move is not None and move >= self.released_in_move else grip

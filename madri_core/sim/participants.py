@@ -1,4 +1,4 @@
-"""The six simulated participants, and which trials fail how, per profile."""
+"""The simulated participants, and which trials fail how, per profile."""
 from __future__ import annotations
 
 from dataclasses import replace
@@ -6,6 +6,7 @@ from dataclasses import replace
 import numpy as np
 
 from ..vocab import AnomalyKind
+from .config import SceneConfig
 from .episode import EpisodeSpec, Participant
 
 # Persistent behaviour: where each person stands, how high and far they hand over, how fast they
@@ -17,20 +18,28 @@ PARTICIPANTS = (
     Participant("P4", (0.52, -0.85), 1.70, (0.03, 0.05, 0.00), 0.8, 0.8, 1.3, 5.0, 10.0, (0.8, 0.7, 0.2), (0.45, 0.3, 0.2)),
     Participant("P5", (0.66, -0.93), 1.66, (0.10, -0.03, -0.02), 0.7, 1.4, 1.4, 2.5, 8.5, (0.5, 0.5, 0.5), (0.8, 0.6, 0.45)),
     Participant("P6", (0.42, -0.87), 1.92, (-0.04, 0.04, 0.09), 1.0, 0.5, 1.0, 2.0, 6.5, (0.15, 0.15, 0.15), (0.7, 0.5, 0.38)),
+    # the study profile's four more
+    Participant("P7", (0.55, -0.97), 1.58, (0.05, -0.04, -0.07), 0.65, 1.2, 1.5, 4.0, 9.0, (0.6, 0.3, 0.6), (0.9, 0.72, 0.58)),
+    Participant("P8", (0.45, -0.90), 1.74, (-0.02, 0.02, 0.03), 0.95, 0.7, 1.2, 1.8, 7.5, (0.85, 0.85, 0.8), (0.5, 0.35, 0.25)),
+    Participant("P9", (0.62, -0.84), 1.81, (0.08, 0.06, 0.05), 0.75, 0.9, 1.0, 3.0, 10.5, (0.1, 0.4, 0.45), (0.75, 0.55, 0.4)),
+    Participant("P10", (0.40, -0.93), 1.68, (-0.05, -0.05, 0.0), 1.05, 0.5, 1.3, 2.2, 8.0, (0.55, 0.4, 0.2), (0.85, 0.68, 0.52)),
 )
 
 KINDS = [k.value for k in AnomalyKind]
 
 PROFILES = {
-    # 6 participants x 12 trials = 72 episodes, 17 with one failure (3 of five kinds, 2 of one)
-    "default": {"participants": 6, "trials": 12, "failures": 17, "width": 192, "height": 144},
-    # for tests: 3 participants (train / val / test of the smoke sweep) x 3 trials; one normal trial each
-    # and one episode of each failure kind; small frames
-    "smoke": {"participants": 3, "trials": 3, "failures": 6, "width": 96, "height": 72},
+    # 6 participants x 12 trials = 72 episodes, 21 with one failure (3 of each of the 7 kinds)
+    "default": {"participants": 6, "trials": 12, "failures": 21, "width": 192, "height": 144},
+    # for statistics: 10 participants x 12 trials = 120 episodes, 42 failures (6 of each kind, 4-5 per participant)
+    "study": {"participants": 10, "trials": 12, "failures": 42, "width": 192, "height": 144},
+    # for tests: 3 participants (train / val / test of the smoke sweep) x 4 trials; trial 1 of each is normal,
+    # one episode of each failure kind; small frames
+    "smoke": {"participants": 3, "trials": 4, "failures": 7, "width": 96, "height": 72},
 }
 
 
-def plan_episodes(profile: str, seed: int, width: int | None = None, height: int | None = None) -> list[EpisodeSpec]:
+def plan_episodes(profile: str, seed: int, width: int | None = None, height: int | None = None,
+                  scene: SceneConfig | None = None) -> list[EpisodeSpec]:
     """Every episode of a profile. Failures are spread over participants and kinds, the same for the
     same seed; each episode gets its own seed derived from the dataset seed."""
     if profile not in PROFILES:
@@ -60,7 +69,7 @@ def plan_episodes(profile: str, seed: int, width: int | None = None, height: int
             specs.append(EpisodeSpec(
                 episode=f"{part.pid.lower()}_t{t + 1:02d}", participant=part, trial=t + 1,
                 seed=int(seeds[p * n_t + t].generate_state(1)[0]), anomaly=failure.get((p, t)),
-                width=width or cfg["width"], height=height or cfg["height"]))
+                width=width or cfg["width"], height=height or cfg["height"], scene=scene or SceneConfig()))
     return specs
 
 

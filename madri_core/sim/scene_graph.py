@@ -96,18 +96,90 @@ def relations(scene: Scene) -> list:
     return [(s, p, o, 1.0) for s, p, o in out]
 
 
-def add_noise(triplets: list, rng: np.random.Generator, miss_rate: float, false_rate: float,
-              score_jitter: float) -> list:
-    """What a scene-graph generator would output: each true relation missed with `miss_rate`, the rest
-    scored around 0.8 with `score_jitter`; Poisson(`false_rate`) false relations of the person with
-    random objects and predicates, scored low."""
-    out = []
-    for s, p, o, _ in triplets:
-        if rng.random() < miss_rate:
-            continue
-        out.append((s, p, o, float(np.clip(rng.normal(0.8, score_jitter), 0.05, 1.0))))
-    for _ in range(rng.poisson(false_rate)):
+# classes a generator confuses with each other (Action Genome names): what a detector takes a cup, a box,
+# the lamp or the table for when it is wrong
+SIMILAR = {CUP: ("dish", "food", "phone/camera"), BOX: ("bag", "groceries", "book"), LAMP: ("television", "shelf"),
+           TABLE: ("shelf", "chair"), FLOOR: ("blanket",), PERSON: ()}
+
+
+class _Markov:
+    """A two-state chain (ok / fault) per key with stationary fault rate `rate` and mean fault run `run`
+    frames; a new key starts from the stationary law."""
+
+    def __init__(self, rate: float, run: float):
+        self.rate, self.up = rate, 1.0 / run  # P(fault -> ok) per frame
+        self.down = min(1.0, rate * self.up / (1 - rate)) if rate < 1 else 1.0  # P(ok -> fault)
+        self.state: dict = {}
+
+    def faulty(self, key, rng) -> bool:
+        if self.rate <= 0:
+            return False
+        if key not in self.state:
+            self.state[key] = rng.random() < self.rate
+        else:
+            p = (1 - self.up) if self.state[key] else self.down
+            self.state[key] = rng.random() < p
+        return self.state[key]
+
+
+class GeneratorNoise:
+    """What a scene-graph generator makes of one episode's true triplets, frame after frame. Its errors
+    persist (runs of frames, like a tracker's): a true relation is missed (`sg_miss_*`), an object's track
+    drops out and all its relations with it (`sg_drop_*`), an object is given a similar class
+    (`sg_confuse_*`); false relations of the person live for runs of frames (`sg_false_*`), scored around
+    `sg_false_score`, which overlaps the true relations' 0.8. Rates are stationary per-frame rates, runs
+    mean lengths in frames; all from a `config.SceneConfig`. Because errors persist, they survive the
+    per-clip maximum the detectors see (independent per-frame errors mostly would not)."""
+
+    def __init__(self, cfg, rng: np.random.Generator):
+        self.cfg, self.rng = cfg, rng
+        self.miss = _Markov(cfg.sg_miss_rate, cfg.sg_miss_run)
+        self.drop = _Markov(cfg.sg_drop_rate, cfg.sg_drop_run)
+        self.confuse = _Markov(cfg.sg_confuse_rate, cfg.sg_confuse_run)
+        self.as_class: dict = {}
+        self.false: list = []  # [subject, predicate, object, base score]
+        self.started = False
+
+    def _new_false(self):
+        rng = self.rng
         o = AG_OBJECTS[int(rng.integers(1, len(AG_OBJECTS)))]
         p = AG_PREDICATES[int(rng.integers(0, len(AG_PREDICATES)))]
-        out.append((PERSON, p, o, float(rng.uniform(0.05, 0.5))))
-    return [(s, p, o, round(sc, 4)) for s, p, o, sc in out]
+        return [PERSON, p, o, float(rng.normal(self.cfg.sg_false_score, self.cfg.sg_score_jitter))]
+
+    def __call__(self, triplets: list) -> list:
+        rng, cfg = self.rng, self.cfg
+        out = []
+        for s, p, o, _ in triplets:
+            if self.drop.faulty(("track", o), rng) or self.miss.faulty((s, p, o), rng):
+                continue
+            name = o
+            if SIMILAR.get(o) and self.confuse.faulty(("class", o), rng):
+                name = self.as_class.setdefault(o, SIMILAR[o][int(rng.integers(0, len(SIMILAR[o])))])
+            else:
+                self.as_class.pop(o, None)
+            out.append((s, p, name, float(np.clip(rng.normal(0.8, cfg.sg_score_jitter), 0.05, 1.0))))
+        # false relations: births keep on average sg_false_rate alive; each dies with 1/run per frame
+        if not self.started:
+            self.false = [self._new_false() for _ in range(rng.poisson(cfg.sg_false_rate))]
+            self.started = True
+        else:
+            self.false = [f for f in self.false if rng.random() >= 1.0 / cfg.sg_false_run]
+            self.false += [self._new_false() for _ in range(rng.poisson(cfg.sg_false_rate / cfg.sg_false_run))]
+        for s, p, o, base in self.false:
+            out.append((s, p, o, float(np.clip(base + rng.normal(0, cfg.sg_score_jitter / 2), 0.05, 1.0))))
+        return [(s, p, o, round(sc, 4)) for s, p, o, sc in out]
+
+
+def clip_distance(t: np.ndarray, clean: np.ndarray, noisy: np.ndarray, clip_frames: int = 32) -> dict:
+    """How far the noisy clip matrices lie from the clean ones after the per-clip maximum (consecutive
+    clips of `clip_frames`): the share of the clean matrix's relations missing from the noisy one, the
+    number of noisy relations absent from the clean one per clip, and the mean absolute difference per cell."""
+    n = len(t) // clip_frames
+    if n == 0:
+        return {"clips": 0, "missed_share": float("nan"), "false_per_clip": float("nan"), "mean_abs_diff": float("nan")}
+    c = clean[: n * clip_frames].reshape(n, clip_frames, -1).max(1)
+    z = noisy[: n * clip_frames].reshape(n, clip_frames, -1).max(1)
+    present = c > 0
+    return {"clips": int(n), "missed_share": round(float((present & (z <= 0)).sum() / max(present.sum(), 1)), 5),
+            "false_per_clip": round(float(((z > 0) & ~present).sum() / n), 4),
+            "mean_abs_diff": round(float(np.abs(c - z).mean()), 6)}

@@ -204,6 +204,48 @@ class World:
         pb.changeDynamics(body, -1, lateralFriction=0.6, physicsClientId=c)
         return body
 
+    def add_clutter(self, n: int, rng: np.random.Generator, avoid=()) -> list:
+        """n static cubes of random size and colour on the table's far side, clear of `avoid` (x, y) points."""
+        bodies = []
+        for _ in range(n):
+            for _ in range(50):
+                xy = np.array([rng.uniform(0.72, 1.05), rng.uniform(-0.45, 0.5)])
+                if all(np.linalg.norm(xy - np.asarray(a)[:2]) > 0.12 for a in avoid):
+                    break
+            half = rng.uniform(0.02, 0.05, 3)
+            bodies.append(self._box(xy, half, tuple(rng.uniform(0.1, 0.9, 3)), mass=0.0))
+            avoid = [*avoid, xy]
+        self.extra_clutter = bodies
+        return bodies
+
+    def ee_matrix(self) -> np.ndarray:
+        """The grasp frame's pose as franka's O_T_EE: a 4x4 homogeneous matrix, column-major (16)."""
+        pos, orn = self.pose(self.robot, GRASP_LINK)
+        T = np.eye(4)
+        T[:3, :3] = np.asarray(pb.getMatrixFromQuaternion(orn)).reshape(3, 3)
+        T[:3, 3] = pos
+        return T.reshape(-1, order="F")
+
+    def external_wrench(self, held=None) -> np.ndarray:
+        """Force (N) and moment (Nm, about the grasp point) that the world exerts on the arm, base frame:
+        contact normal forces on its links, and the weight of a body it holds (contacts with that body
+        left out: the grip's squeeze cancels). What franka's O_F_ext_hat_K estimates."""
+        ee = self.pose(self.robot, GRASP_LINK)[0]
+        f, m = np.zeros(3), np.zeros(3)
+        for cp in pb.getContactPoints(bodyA=self.robot, physicsClientId=self.c):
+            other = cp[2]
+            if other == self.robot or other == held:
+                continue
+            force = cp[9] * np.asarray(cp[7])  # normal force along the normal on B, pointing towards A
+            f += force
+            m += np.cross(np.asarray(cp[5]) - ee, force)
+        if held is not None:
+            mass = pb.getDynamicsInfo(held, -1, physicsClientId=self.c)[0]
+            weight = np.array([0.0, 0.0, -9.81 * mass])
+            f += weight
+            m += np.cross(self.pose(held)[0] - ee, weight)
+        return np.r_[f, m]
+
     def close(self):
         pb.disconnect(self.c)
 

@@ -11,7 +11,8 @@ import av
 import numpy as np
 from rosbags.typesys import Stores, get_typestore
 
-from ..ingest.contract import ARM_NAMES, ARM_TOPIC, BAG_FORMATS, FINGER_NAMES, GRIPPER_TOPIC, JOINT_STATE, SIDECAR_FORMAT
+from ..ingest.contract import (ARM_NAMES, ARM_TOPIC, BAG_FORMATS, FINGER_NAMES, FRANKA_STATE_TOPIC, GRIPPER_TOPIC,
+                               JOINT_STATE, SIDECAR_FORMAT)
 
 
 class VideoWriter:
@@ -44,11 +45,13 @@ class VideoWriter:
         self.container.close()
 
 
-def write_joint_states(path: Path, fmt: str, stamps_ns, arm: dict, fingers: dict) -> None:
-    """Write the arm's and the gripper's JointState streams.
+def write_robot_bag(path: Path, fmt: str, stamps_ns, arm: dict, fingers: dict, franka: dict | None = None) -> None:
+    """Write the arm's and the gripper's JointState streams and, given `franka`, the arm state on
+    `/franka_state_controller/franka_states` as franka_msgs/FrankaState (its real definition, carried in the bag).
 
     stamps_ns: int nanoseconds on the recording's clock, one per sample; arm and fingers: dicts of
-    `position`, `velocity`, `effort` arrays shaped (samples, joints)."""
+    `position`, `velocity`, `effort` arrays shaped (samples, joints); franka: FrankaState field -> (samples, width)
+    arrays (or (samples,) for scalars); fields not given are zero."""
     if fmt not in BAG_FORMATS:
         raise ValueError(f"unknown bag format {fmt!r}; choose one of {BAG_FORMATS}")
     if fmt == "ros1":
@@ -62,23 +65,49 @@ def write_joint_states(path: Path, fmt: str, stamps_ns, arm: dict, fingers: dict
     JointState = store.types[JOINT_STATE]
     Header, Time = store.types["std_msgs/msg/Header"], store.types["builtin_interfaces/msg/Time"]
     header_kw = {"seq": 0} if fmt == "ros1" and "seq" in Header.__dataclass_fields__ else {}
+    if franka is not None:
+        from . import franka as fm
+        fm.register(store)
+        State, Errors = store.types[fm.FRANKA_STATE], store.types[fm.ERRORS]
+        no_errors = Errors(**{k: False for k in Errors.__dataclass_fields__})
+        # field -> fixed array length (0: a scalar or a message), from the registered definition
+        shapes = {name: (d[1][1] if d[0].name == "ARRAY" else 0) for name, d in store.fielddefs[fm.FRANKA_STATE][1]}
     with writer:
         conns = {
             ARM_TOPIC: (writer.add_connection(ARM_TOPIC, JOINT_STATE, typestore=store), ARM_NAMES, arm),
             GRIPPER_TOPIC: (writer.add_connection(GRIPPER_TOPIC, JOINT_STATE, typestore=store), FINGER_NAMES, fingers),
         }
+        if franka is not None:
+            fconn = writer.add_connection(FRANKA_STATE_TOPIC, fm.FRANKA_STATE, typestore=store)
         for i, ns in enumerate(stamps_ns):
             ns = int(ns)
             stamp = Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+            if fmt == "ros1" and header_kw:
+                header_kw["seq"] = i
+            header = Header(stamp=stamp, frame_id="", **header_kw)
             for topic, (conn, names, data) in conns.items():
-                if fmt == "ros1" and header_kw:
-                    header_kw["seq"] = i
                 msg = JointState(
-                    header=Header(stamp=stamp, frame_id="", **header_kw), name=list(names),
+                    header=header, name=list(names),
                     position=np.asarray(data["position"][i], dtype=np.float64),
                     velocity=np.asarray(data["velocity"][i], dtype=np.float64),
                     effort=np.asarray(data["effort"][i], dtype=np.float64))
                 writer.write(conn, ns, serialize(msg, JOINT_STATE))
+            if franka is not None:
+                kw = {}
+                for name, width in shapes.items():
+                    if name == "header":
+                        kw[name] = header
+                    elif name in ("current_errors", "last_motion_errors"):
+                        reflex = int(franka["robot_mode"][i]) == fm.ROBOT_MODE_REFLEX
+                        kw[name] = Errors(**{**no_errors.__dict__, "joint_reflex": reflex}) if reflex else no_errors
+                    elif name == "robot_mode":
+                        kw[name] = int(franka["robot_mode"][i])
+                    elif width == 0:
+                        kw[name] = float(franka[name][i]) if name in franka else 0.0
+                    else:
+                        kw[name] = (np.asarray(franka[name][i], np.float64) if name in franka
+                                    else np.zeros(width, np.float64))
+                writer.write(fconn, ns, serialize(State(**kw), fm.FRANKA_STATE))
 
 
 def write_csv(path: Path, header, rows) -> None:
