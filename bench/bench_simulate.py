@@ -1,4 +1,4 @@
-"""Generation time per episode and in total, for both profiles: `make bench` (or python bench/bench_simulate.py).
+"""Generation time per episode and in total, for each profile (smoke, default, study): `make bench` (or python bench/bench_simulate.py).
 Prints a table and writes results/bench/simulate.csv."""
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from madri_core.sim.dataset import Options, generate_dataset
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--profiles", nargs="+", default=["smoke", "default"])
+    ap.add_argument("--profiles", nargs="+", default=["smoke", "default", "study"])
     args = ap.parse_args(argv)
     rows = []
     for profile in args.profiles:

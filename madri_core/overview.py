@@ -138,3 +138,66 @@ def scene_graph_clip(root: Path, episode: str, clip: int, clip_frames: int = BAS
         ax.set_title(f"{k.replace('_', ' ')}: {episode}, clip {clip} ({start:.2f}-{end:.2f} s)", fontsize=9)
     fig.colorbar(im, ax=axes, shrink=0.8, label="max score over the clip")
     return fig, mats
+
+
+def _info(root: Path, row) -> dict:
+    """The simulator's record of one episode (simulated datasets only)."""
+    import json
+    f = Path(root) / Path(row["video"]).parent / "info.json"
+    return json.loads(f.read_text()) if f.exists() else {}
+
+
+FAMILY_FIELDS = ("drop_carry", "drop_fraction", "collision_offset_m", "intruder_walk_s", "fault_joint", "fault_keep",
+                 "reflex_s", "sensor_end_s", "grasp_drift_scale", "handover_failure", "anomaly_onset_s")
+
+
+def failure_families(root: Path) -> pd.DataFrame:
+    """Each failure episode with what was drawn for it: which carry a drop happens in and how far into it,
+    the lamp's offset from the path, which joint faults and what share of its torque it keeps, ..."""
+    m = load_manifest(root)
+    rows = []
+    for _, row in m[m["anomaly_type"] != ""].iterrows():
+        info = _info(root, row)
+        rows.append({"episode": row["episode"], "kind": row["anomaly_type"],
+                     **{k: info[k] for k in FAMILY_FIELDS if k in info}})
+    return pd.DataFrame(rows).set_index("episode").sort_values("kind")
+
+
+def torque_sensor_noise(root: Path, episodes: int = 12) -> pd.DataFrame:
+    """The measured torque's noise per joint, from the bags alone: tau_J (measured) minus tau_J_d (the
+    applied motor torque) of FrankaState, robust sigma of first differences / sqrt(2) (the estimator the
+    anchors used on a real Panda's log), beside the configured value and the real log's."""
+    from .sim.config import REAL_TAU_J_NOISE
+    m = load_manifest(root).head(episodes)
+    sig, conf = [], None
+    for _, row in m.iterrows():
+        try:
+            tau_j, tau_d = read_streams(Path(root) / row["bag"], ["/franka_state_controller/franka_states:tau_J",
+                                                                  "/franka_state_controller/franka_states:tau_J_d"])
+        except ValueError:
+            continue  # a bag without FrankaState
+        d = np.diff(tau_j.values - tau_d.values, axis=0)
+        sig.append(1.4826 * np.median(np.abs(d - np.median(d, 0)), 0) / np.sqrt(2))
+        conf = _info(root, row).get("scene", {}).get("torque_noise", conf)
+    out = pd.DataFrame({"measured (median over episodes)": np.median(sig, 0) if sig else np.nan,
+                        "configured": conf if conf is not None else np.nan, "real Panda log": REAL_TAU_J_NOISE},
+                       index=[f"joint {i}" for i in range(1, 8)])
+    return out.round(4)
+
+
+def scene_graph_distance(root: Path) -> pd.DataFrame:
+    """Per kind of episode: how far the noisy clip matrices lie from the clean ones after the clip
+    maximum (recorded by the simulator per episode: the share of true relations missing, false relations
+    per clip, mean absolute difference per cell)."""
+    m = load_manifest(root)
+    rows = []
+    for _, row in m.iterrows():
+        d = _info(root, row).get("scene_graph_clip_distance")
+        if d:
+            rows.append({"kind": row["anomaly_type"] or "normal", **d})
+    if not rows:
+        return pd.DataFrame()
+    df = pd.DataFrame(rows)
+    out = df.groupby("kind")[["missed_share", "false_per_clip", "mean_abs_diff"]].mean()
+    out.loc["all"] = df[["missed_share", "false_per_clip", "mean_abs_diff"]].mean()
+    return out.round(4)

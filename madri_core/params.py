@@ -103,6 +103,7 @@ def validate(params: dict, path: Path | str = "<params>") -> None:
          "a participant sits in more than one split")
     need(params["ft_schedule"] in ("plateau", "cosine"), f"ft_schedule must be plateau or cosine, got {params['ft_schedule']!r}")
     need(params["ft_label"] in ("majority", "fraction"), f"ft_label must be majority or fraction, got {params['ft_label']!r}")
+    need(params["ft_episodes"] in ("all", "normal"), f"ft_episodes must be all or normal, got {params['ft_episodes']!r}")
     need(0 <= params["ft_warmup_epochs"] < max(params["ft_epochs"], 1), "ft_warmup_epochs must lie in [0, ft_epochs)")
     need(params["grammar_smoothing"] > 0, "grammar_smoothing must be > 0 (a failure may break the task's script)")
     need(0.0 <= params["ft_drop_path"] < 1.0, "ft_drop_path must lie in [0, 1)")

@@ -16,7 +16,8 @@
 #
 # **Input:** a dataset folder in the manifest layout (`python -m madri_core simulate`).  
 # **Output:** this report: episodes per participant, a frame of each action, frames around each failure,
-# torque traces with the onset marked, one clip's scene graph (clean against noisy). Everything is read
+# torque traces with the onset marked, the failure families, the torque sensor's noise, the scene-graph
+# generator's errors after the clip maximum, one clip's scene graph (clean against noisy). Everything is read
 # with the same readers as the pipeline (`madri_core/ingest/`).
 
 # %%
@@ -54,10 +55,38 @@ overview.anomaly_frames(root);
 # ## Joint torques and fingers from the ROS bags
 # Measured torques (`tau_J` of `franka_msgs/FrankaState` where the bag has it, else `effort` of
 # `/franka_state_controller/joint_states`, as the pipeline reads them) and finger positions, the onset in
-# red. The simulator's torques are PyBullet's motor torques: gravity, the cup's load, contacts.
+# red, the video's end dotted (after a joint fault's safety stop the arm's data stop, the video goes on).
+# The simulator's torques are PyBullet's motor torques (gravity, the cup's load, contacts) through a sensor
+# model: noise, drifting bias, resolution.
 
 # %%
 overview.torque_traces(root);
+
+# %% [markdown]
+# ## Failure families
+# A kind is a family: severity and timing are drawn per episode (the simulator's `info.json`).
+
+# %%
+overview.failure_families(root)
+
+# %% [markdown]
+# ## The torque sensor
+# `tau_J` (measured) minus `tau_J_d` (the motor torque the physics applied), per joint: white noise and a
+# slowly drifting bias, as configured — beside a real Panda's log (robust σ of first differences / √2).
+
+# %%
+noise = overview.torque_sensor_noise(root)
+noise
+
+# %% [markdown]
+# ## The scene-graph generator's errors after the clip maximum
+# The detectors see each clip's maximum over its frames; the generator's errors persist over runs of
+# frames, so they survive it. Per kind: the share of the clean matrix's relations missing from the noisy
+# one, false relations per clip, mean absolute difference per cell.
+
+# %%
+sg_distance = overview.scene_graph_distance(root)
+sg_distance
 
 # %% [markdown]
 # ## One clip's scene graph
@@ -71,4 +100,6 @@ fig, mats = overview.scene_graph_clip(root, graph_episode, graph_clip)
 # recorded for tests and later notebooks
 notebook.record({"episodes": len(manifest), "failures": int((manifest.anomaly_type != "").sum()),
                  "graph_relations_clean": int((mats["scene_graph_clean"] > 0).sum()),
-                 "graph_relations_noisy": int((mats["scene_graph"] > 0).sum())}, record_to)
+                 "graph_relations_noisy": int((mats["scene_graph"] > 0).sum()),
+                 "sg_missed_share": float(sg_distance.loc["all", "missed_share"]) if len(sg_distance) else None,
+                 "torque_noise_measured": noise.iloc[:, 0].tolist()}, record_to)

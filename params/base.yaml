@@ -54,6 +54,7 @@ ft_crop_jitter: 0             # pixels of random crop offset during training (0:
 ft_color_jitter: 0.0          # random per-channel gain/offset during training (0: none)
 ft_time_reversal: []          # action pairs that become each other when a clip plays backwards, e.g. [[Place, Robot Picking Object]]: each training clip is reversed with probability 1/2 and relabelled (other actions keep their label); [] = off
 ft_label: majority            # training target: majority (the clip's majority action) | fraction (the share of its frames per action, a soft target)
+ft_episodes: all              # fine-tuning (training and epoch selection) on every episode of its participants | normal: normal episodes only (the backbone never sees a failure)
 ft_warmup_epochs: 0           # linear learning-rate warm-up over this many epochs (cosine schedule only; counted in steps)
 ft_drop_path: 0.1             # stochastic depth of the Swin blocks; custom only (torchvision's swin3d_t/s/b fix 0.1)
 grammar_smoothing: 0.1        # task-script decoding of the clip classifier (madri_core/grammar.py): pseudo-count on every clip-to-clip transition, so a failure that breaks the script stays possible; > 0

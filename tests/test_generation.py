@@ -136,3 +136,6 @@ def test_overview_notebook_runs_on_the_smoke_dataset(smoke, tmp_path, monkeypatc
     cfg = PROFILES["smoke"]
     assert recorded["episodes"] == cfg["participants"] * cfg["trials"] and recorded["failures"] == cfg["failures"]
     assert recorded["graph_relations_clean"] > 0 and recorded["graph_relations_noisy"] > 0
+    assert 0 < recorded["sg_missed_share"] < 0.5  # the generator's persistent misses survive the clip maximum
+    from madri_core.sim.config import REAL_TAU_J_NOISE
+    np.testing.assert_allclose(recorded["torque_noise_measured"], REAL_TAU_J_NOISE, rtol=0.2)

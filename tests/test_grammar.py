@@ -126,3 +126,34 @@ def test_fine_tuning_without_a_normal_training_episode_stops_before_training(smo
     with pytest.raises(ValueError, match=r"train_participants \['P9'\]: the task grammar needs at least one normal"):
         finetune.run(p, progress=False)
     assert not (tmp_path / "smoke" / "finetune" / "last.pt").exists()
+
+
+@pytest.mark.parametrize("episodes", ["normal", "all"])
+def test_fine_tuning_on_normal_episodes_only_is_never_handed_a_failure(smoke, manifest, tmp_path, monkeypatch, episodes):
+    """`ft_episodes: normal`: the clips fine-tuning trains and selects its epoch on come from normal
+    episodes only; `all` (the default) hands it the training participants' failures too."""
+    from madri_core import finetune as ft
+    from madri_core import params
+    from madri_core.pipeline import finetune
+    monkeypatch.setenv("MADRI_RESULTS", str(tmp_path))
+    p = params.with_overrides(params.load("smoke.yaml"), {"data_dir": str(smoke), "ft_episodes": episodes})
+    handed = {}
+
+    class Enough(Exception):
+        pass
+
+    def clip_tensors(table, pre, progress=True, desc=""):
+        handed[desc] = set(table.clips.episode)
+        if len(handed) == 2:  # train and val decoded: that is all this test needs
+            raise Enough
+        return np.zeros((len(table.clips), 1))
+
+    monkeypatch.setattr(ft, "clip_tensors", clip_tensors)
+    with pytest.raises(Enough):
+        finetune.run(p, progress=False)
+    kind = manifest.set_index("episode").anomaly_type
+    people = manifest.set_index("episode").participant
+    train, val = handed["decode train clips"], handed["decode val clips"]
+    assert set(people[list(train)]) == set(p["train_participants"]) and set(people[list(val)]) == set(p["val_participants"])
+    failures = {e for e in train | val if kind[e]}
+    assert (not failures) if episodes == "normal" else failures

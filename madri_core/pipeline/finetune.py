@@ -37,10 +37,13 @@ def run(p: dict, run_id: str = "", progress: bool = True, max_epochs: int | None
     jitter = p["ft_crop_jitter"]
     pre = Preprocess(p["resize"], p["crop"] + 2 * jitter, p["frames_kept"])
     train_t = clip_table(p, progress, clip_stride=p["ft_train_stride"])
-    train_t = train_t.subset(split_of(train_t.clips, p) == "train")
+    normal_only = p["ft_episodes"] == "normal"  # fine-tune (and select the epoch) on normal episodes only
+    train_t = train_t.subset((split_of(train_t.clips, p) == "train")
+                             & ((train_t.clips.anomaly_type == "") | (not normal_only)))
     eval_t = clip_table(p, progress)
     split = split_of(eval_t.clips, p)
-    val_t, test_t = eval_t.subset(split == "val"), eval_t.subset(split == "test")
+    val_t = eval_t.subset((split == "val") & ((eval_t.clips.anomaly_type == "") | (not normal_only)))
+    test_t = eval_t.subset(split == "test")
     # the task's script, learnt from the training participants' clip labels, decodes each episode (fitted
     # first: training participants without a normal episode fail here, before any training)
     try:
