@@ -147,8 +147,8 @@ def _info(root: Path, row) -> dict:
     return json.loads(f.read_text()) if f.exists() else {}
 
 
-FAMILY_FIELDS = ("drop_carry", "drop_fraction", "collision_offset_m", "intruder_walk_s", "fault_joint", "fault_keep",
-                 "reflex_s", "sensor_end_s", "grasp_drift_scale", "handover_failure", "anomaly_onset_s")
+FAMILY_FIELDS = ("anomaly_onset_s", "drop_carry", "drop_fraction", "collision_offset_m", "intruder_walk_s", "fault_joint",
+                 "fault_keep", "reflex_s", "grasp_drift_scale", "handover_failure")
 
 
 def failure_families(root: Path) -> pd.DataFrame:
@@ -160,7 +160,8 @@ def failure_families(root: Path) -> pd.DataFrame:
         info = _info(root, row)
         rows.append({"episode": row["episode"], "kind": row["anomaly_type"],
                      **{k: info[k] for k in FAMILY_FIELDS if k in info}})
-    return pd.DataFrame(rows).set_index("episode").sort_values("kind")
+    df = pd.DataFrame(rows)
+    return df[["episode", "kind", *[c for c in FAMILY_FIELDS if c in df]]].set_index("episode").sort_values("kind")
 
 
 def torque_sensor_noise(root: Path, episodes: int = 12) -> pd.DataFrame:

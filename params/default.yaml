@@ -2,11 +2,12 @@
 # configuration (base.yaml). How these values were chosen, and what else was tried: README, "Results"
 # and "How the CPU default was chosen".
 extends: base.yaml
-# split: the only one that holds out every failure kind of the default dataset (chosen from the manifest)
+# split: training P1, P3 as before; the test participants the ones that hold out all 7 failure kinds of the
+# default dataset (chosen from the manifest, before any score; until v0.2 of the simulator: test P2, P4, P5, val P6)
 train_participants: [P1, P3]
-val_participants: [P6]
-test_participants: [P2, P4, P5]
-partial_clip: pad             # a joint-fault recording ends 1.2 s after the safety stop: pad, or no clip holds the fault
+val_participants: [P2]
+test_participants: [P4, P5, P6]
+partial_clip: pad             # the final short clip of a recording is padded, not dropped: a late onset lands in it
 # input: 16 of each clip's 32 frames at 112x112 (the paper's swin3d_t at 32x224x224 takes ~4 s a clip here)
 resize: 128
 crop: 112

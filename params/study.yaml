@@ -1,5 +1,5 @@
 # The participant-cross-validated study (`make study`): the default configuration (default.yaml) over
-# 2 folds — fold 0 is the default split and shares its fine-tuning; fold 1 tests P1, P3 and P6 — with
+# 2 folds — fold 0 is the default split and shares its fine-tuning; fold 1 tests the other three — with
 # 5 detector seeds per fold (the pixel baseline 1). Fixed before its first test number. A second
 # fine-tuning seed on fold 0 (study_backbone_seeds: 2, as the smoke study runs) costs another ~25-40 min of
 # fine-tuning here and was not run for the README's numbers.
