@@ -18,18 +18,24 @@ class ParamsError(ValueError):
     pass
 
 
-def _read(path: Path) -> dict:
+def read_mapping(path: Path, what: str = "parameter file", error=ValueError) -> dict:
+    """A YAML file holding one mapping (safe loader: no tags that build objects), or `error` naming the file."""
+    path = Path(path)
     try:
         doc = yaml.safe_load(path.read_text())
     except OSError as e:
-        raise ParamsError(f"{path}: cannot read parameter file ({e})") from e
+        raise error(f"{path}: cannot read the {what} ({e.strerror or e})") from e
     except yaml.YAMLError as e:
-        raise ParamsError(f"{path}: not valid YAML ({e})") from e
+        raise error(f"{path}: not valid YAML ({e})") from e
     if doc is None:
         return {}
     if not isinstance(doc, dict):
-        raise ParamsError(f"{path}: a parameter file is a flat mapping of keys to values")
+        raise error(f"{path}: a {what} is a flat mapping of keys to values, got {type(doc).__name__}")
     return doc
+
+
+def _read(path: Path) -> dict:
+    return read_mapping(path, "parameter file", ParamsError)
 
 
 def _check(key, value, default, path: Path):

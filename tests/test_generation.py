@@ -1,10 +1,9 @@
 """Determinism, the CLI, atomic and resumable generation, the overview notebook."""
-from collections import Counter
 import filecmp
 import json
 import subprocess
 import sys
-from pathlib import Path
+from collections import Counter
 
 import numpy as np
 import pytest

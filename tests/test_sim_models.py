@@ -147,7 +147,7 @@ def test_scene_file_changes_the_frames_and_the_camera_and_is_recorded(tmp_path, 
     ("camera_eye: [1, 2]\n", "camera_eye: must be a list of 3 numbers"),
     ("colour: red\n", "unknown scene field(s) ['colour']"),
     ("sg_miss_rate: 2\n", "sg_miss_rate: is a probability in [0, 1]"),
-    ("- just\n- a list\n", "a scene file is a mapping"),
+    ("- just\n- a list\n", "a scene file is a flat mapping"),
     ("fov: [\n", "not valid YAML"),
     ("!!python/object/apply:os.system ['true']\n", "not valid YAML"),
 ])

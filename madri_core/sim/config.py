@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
-import yaml
+from ..params import read_mapping
 
 # Sample-to-sample noise of a real Panda's tau_J (the authors' log, shared/reference/anchors.md), Nm
 REAL_TAU_J_NOISE = (0.13, 0.27, 0.11, 0.18, 0.02, 0.035, 0.027)
@@ -132,16 +132,7 @@ def load_scene(path: Path | str | None) -> SceneConfig:
     if path is None:
         return SceneConfig().validate()
     path = Path(path)
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except OSError as e:
-        raise ValueError(f"{path}: cannot read the scene file ({e.strerror or e})") from e
-    except yaml.YAMLError as e:
-        raise ValueError(f"{path}: not valid YAML ({e})") from e
-    if doc is None:
-        doc = {}
-    if not isinstance(doc, dict):
-        raise ValueError(f"{path}: a scene file is a mapping of fields, got {type(doc).__name__}")
+    doc = read_mapping(path, "scene file")
     known = {f.name for f in fields(SceneConfig)}
     unknown = sorted(set(doc) - known)
     if unknown:
