@@ -37,12 +37,12 @@ def run(p: dict, run_id: str = "", progress: bool = True, max_epochs: int | None
     jitter = p["ft_crop_jitter"]
     pre = Preprocess(p["resize"], p["crop"] + 2 * jitter, p["frames_kept"])
     train_t = clip_table(p, progress, clip_stride=p["ft_train_stride"])
-    normal_only = p["ft_episodes"] == "normal"  # fine-tune (and select the epoch) on normal episodes only
-    train_t = train_t.subset((split_of(train_t.clips, p) == "train")
-                             & ((train_t.clips.anomaly_type == "") | (not normal_only)))
+    # ft_episodes: normal fine-tunes (and selects its epoch) on normal episodes only
+    usable = (lambda c: c.anomaly_type == "") if p["ft_episodes"] == "normal" else (lambda c: True)
+    train_t = train_t.subset((split_of(train_t.clips, p) == "train") & usable(train_t.clips))
     eval_t = clip_table(p, progress)
     split = split_of(eval_t.clips, p)
-    val_t = eval_t.subset((split == "val") & ((eval_t.clips.anomaly_type == "") | (not normal_only)))
+    val_t = eval_t.subset((split == "val") & usable(eval_t.clips))
     test_t = eval_t.subset(split == "test")
     # the task's script, learnt from the training participants' clip labels, decodes each episode (fitted
     # first: training participants without a normal episode fail here, before any training)

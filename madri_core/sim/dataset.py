@@ -106,7 +106,7 @@ def _write_episode(spec: EpisodeSpec, tmp: Path, opts: Options, clock_s: int, t0
     write_robot_bag(bag_path(tmp, opts.bag_format), opts.bag_format, stamps,
                     {"position": rec.q, "velocity": rec.dq, "effort": tau_j},  # franka_ros publishes tau_J as effort
                     {"position": rec.finger_q, "velocity": rec.finger_dq, "effort": rec.finger_tau},
-                    franka_fields(rec, tau_j, clock_s))
+                    franka_fields(rec, tau_j))
     video_start = rec.frame_t[0]
     kind = spec.anomaly or ""
     write_csv(tmp / LABELS, LABEL_COLUMNS,
@@ -159,7 +159,7 @@ def measured_torques(rec: Recording, spec: EpisodeSpec) -> tuple[np.ndarray, np.
                                   np.random.default_rng([spec.seed, 2]))
 
 
-def franka_fields(rec: Recording, tau_j: np.ndarray, clock_s: int) -> dict:
+def franka_fields(rec: Recording, tau_j: np.ndarray) -> dict:
     """The FrankaState fields the simulator knows, per sample."""
     q, dq = np.asarray(rec.q), np.asarray(rec.dq)
     t = np.asarray(rec.sensor_t)

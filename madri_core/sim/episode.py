@@ -16,6 +16,7 @@ import pybullet as pb
 
 from . import failures
 from .config import SceneConfig
+from .franka import ROBOT_MODE_MOVE, ROBOT_MODE_REFLEX
 from .scene_graph import Scene, relations
 from .world import (ARM_JOINTS, CUP_HEIGHT, FINGER_FORCE, FINGER_SPEED, FINGER_JOINTS, GRASP_LINK, GRASP_YAW, HOME,
                     JOINT_LOWER, JOINT_UPPER, MAX_TORQUE, TABLE_TOP, Camera, Person, World)
@@ -106,7 +107,6 @@ class Recording:
     poses: list = field(default_factory=list)  # per frame: cup xyz, grasp point xyz, person xyz
     anomaly_onset_t: float | None = None
     truncated: bool = False
-    reflex_t: float | None = None  # the safety stop
     info: dict = field(default_factory=dict)
 
 
@@ -339,6 +339,7 @@ class Episode:
         self.braked = False
         self.brake_end = None
         self.sensors_end = None
+        self.dq_target = np.zeros(7)
         k = 0
         while True:
             t = k * self.dt
@@ -424,7 +425,6 @@ class Episode:
         self.brake_end = t + max(self.spec.scene.fault_video_tail_s, SENSOR_TAIL_S)
         self.sensors_end = t + SENSOR_TAIL_S
         self.rec.truncated = True
-        self.rec.reflex_t = t
 
     def _label(self, idx):
         if self.braked:  # stopped mid-action: the frames keep the action the robot was in
@@ -477,11 +477,11 @@ class Episode:
         r.dq.append(dq)
         r.tau.append(tau)
         r.q_d.append(np.array(self.q_target, float))
-        r.dq_d.append(np.zeros(7) if self.braked else np.asarray(getattr(self, "dq_target", np.zeros(7)), float))
+        r.dq_d.append(np.zeros(7) if self.braked else np.asarray(self.dq_target, float))
         held = w.cup if self.cup_robot is not None else None
         r.wrench.append(w.external_wrench(held))
         r.ee_pose.append(w.ee_matrix())
-        r.robot_mode.append(4 if self.braked else 2)
+        r.robot_mode.append(ROBOT_MODE_REFLEX if self.braked else ROBOT_MODE_MOVE)
         r.finger_q.append(fq)
         r.finger_dq.append(fdq)
         r.finger_tau.append(ftau)

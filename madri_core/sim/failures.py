@@ -81,7 +81,7 @@ def make(kind: str | None) -> Failure:
 class DropCup(Failure):
     """The weld to the gripper breaks and the fingers spring open while carrying the cup: on the way to the
     box (two thirds of the episodes) or back to the person, anywhere from early to late in the carry (before
-it would land on the box)."""
+    it would land on the box)."""
 
     kind = AnomalyKind.DROP_CUP.value
 
