@@ -147,6 +147,34 @@ def _study(args) -> int:
     return rc
 
 
+def _export(args) -> int:
+    from .live import bundle
+    p = _params_or_exit(args, "export")
+    try:
+        out = bundle.export(p, args.model, Path(args.out) if args.out else None, stride=args.stride,
+                            target_per_min=args.target_fa_per_min, progress=not args.quiet)
+    except (bundle.BundleError, FileNotFoundError, ValueError) as e:
+        print(f"madri export: error: {e}", file=sys.stderr)
+        return 2
+    b = bundle.verify(out)
+    for name, d in b["detectors"].items():
+        c, r = d["calibration"], d["rule"]
+        print(f"  {name:28s} alarm when {r['k']} of {r['n']} clips have p <= {r['alpha']:g}; calibration: "
+              f"{c['calibration_events']} false alarm(s) in {c['calibration_minutes']:.1f} min "
+              f"(95 % bound {c['calibration_upper95_per_min']:.2f}/min; target {c['target_per_min']:g}/min)")
+    print(f"bundle: {out}")
+    if args.register:
+        from .live import pyfunc
+        uri = pyfunc.log_and_register(out, args.register)
+        print(f"registered: {uri}")
+    return 0
+
+
+def _monitor(args) -> int:
+    from .live.replay import main_monitor
+    return main_monitor(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m madri_core", description=__doc__.strip() + " MADRI experiment suite.")
     sub = p.add_subparsers(dest="command", required=True, metavar="SUBCOMMAND")
@@ -206,6 +234,35 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--data", help="dataset folder (overrides data_dir)")
     st.add_argument("--quiet", action="store_true", help="no progress bars")
     st.set_defaults(func=_study)
+    e = sub.add_parser("export", help="a shippable bundle of one detector: safetensors + JSON, calibrated alarms",
+                       description="Write one self-contained folder (backbone and detectors as safetensors; "
+                                   "preprocessing, grammar, calibrated alarm rules, params and versions as JSON) from a "
+                                   "finished run; --register also logs it as an MLflow pyfunc model and registers it.")
+    e.add_argument("--params", default="default.yaml", help="the run's parameter set")
+    e.add_argument("--data", help="dataset folder (overrides data_dir; calibration videos come from it)")
+    e.add_argument("--model", default="all", help="a feature autoencoder (all, vision+sensor, ...; default all)")
+    e.add_argument("--out", help="bundle folder (default results/<name>/bundles/<model>)")
+    e.add_argument("--stride", type=int, default=8, help="the monitor's clip stride in frames (8 = 0.53 s at 15 FPS)")
+    e.add_argument("--target-fa-per-min", type=float, default=0.1,
+                   help="false alarms per minute of normal video the alarm rule aims at (0.1 = one per 10 min)")
+    e.add_argument("--register", metavar="NAME", help="log to MLflow as a pyfunc model and register it under NAME")
+    e.add_argument("--quiet", action="store_true", help="no progress bars")
+    e.set_defaults(func=_export)
+    mo = sub.add_parser("monitor", help="stream a recording through a bundle: one decision per clip, alarms",
+                        description="Replay a video (and its bag, scene graph) as a stream through a bundle; prints one "
+                                    "line per clip and writes decisions.jsonl, frames.csv, timeline.png, summary.json.")
+    mo.add_argument("--bundle", required=True, help="a folder written by `export`")
+    mo.add_argument("--video", required=True, help="the video file")
+    mo.add_argument("--bag", help="the robot's bag (ROS 1 or ROS 2)")
+    mo.add_argument("--scene-graph", help="the scene-graph file (madri-scene-graph/1 or oed/1)")
+    mo.add_argument("--video-start-s", type=float, help="recording-clock time of the first frame (default: from a "
+                                                        "manifest.csv above the video, else the bag's first stamp)")
+    mo.add_argument("--onset-s", type=float, help="the true onset, for the timeline (default: from the manifest)")
+    mo.add_argument("--stride", type=int, help="clip stride in frames (default: the bundle's)")
+    mo.add_argument("--realtime", action="store_true", help="feed the stream at wall-clock pace")
+    mo.add_argument("--out", help="output folder (default results/<name>/monitor/<recording>)")
+    mo.add_argument("--quiet", action="store_true", help="no line per clip")
+    mo.set_defaults(func=_monitor)
     return p
 
 

@@ -114,6 +114,21 @@ class Grammar:
         np.add.at(out.T, self.actions, post[last].T)
         return out
 
+    def filter_step(self, belief: np.ndarray | None, logits_row: np.ndarray) -> np.ndarray:
+        """One step of the forward filter: the state posterior given this clip and the clips before it
+        (`belief`: the previous step's posterior, None at an episode's start). `online` is this, clip by clip."""
+        e = self._emissions(np.atleast_2d(logits_row))[0]
+        prior = self.startprob if belief is None else belief @ self.transmat
+        a = np.log(np.maximum(prior, 1e-300)) + e
+        a = np.exp(a - a.max())
+        return a / a.sum()
+
+    def action_posterior(self, belief: np.ndarray) -> np.ndarray:
+        """(actions,) probabilities from a state posterior."""
+        out = np.zeros(self.n_actions)
+        np.add.at(out, self.actions, belief)
+        return out
+
     def offline(self, logits: np.ndarray) -> np.ndarray:
         """Action per clip on the most likely state path of the whole episode (Viterbi)."""
         e = self._emissions(logits)

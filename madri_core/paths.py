@@ -135,6 +135,17 @@ def model_metrics(name: str, model: str) -> Path:
     return model_dir(name, model) / "metrics.csv"
 
 
+# ---------------------------------------------------------------- live monitoring
+def bundle_dir(name: str, model: str) -> Path:
+    """A shippable detector bundle (`export`): bundle.json + safetensors, nothing else."""
+    return run_dir(name) / "bundles" / model
+
+
+def monitor_dir(name: str, recording: str) -> Path:
+    """One monitored recording: decisions.jsonl, frames.csv, timeline.png."""
+    return run_dir(name) / "monitor" / recording
+
+
 # ---------------------------------------------------------------- caches, benchmarks, MLflow
 def cache_dir(kind: str) -> Path:
     """results/cache/<kind>/: derived data keyed by its inputs (clip tables, features)."""

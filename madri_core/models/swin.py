@@ -164,3 +164,12 @@ def features(model: SwinTransformer3d, x: torch.Tensor) -> torch.Tensor:
     x = model.patch_embed(x)  # B T H W C
     x = model.features(model.pos_drop(x))
     return model.norm(x).mean(dim=(1, 2, 3))
+
+
+def features_and_logits(model: SwinTransformer3d, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """One pass for both: the feature vector (`features`) and the classifier's logits (torchvision's forward)."""
+    x = model.patch_embed(x)
+    x = model.norm(model.features(model.pos_drop(x)))  # B T H W C
+    feats = x.mean(dim=(1, 2, 3))
+    pooled = torch.flatten(model.avgpool(x.permute(0, 4, 1, 2, 3)), 1)
+    return feats, model.head(pooled)

@@ -1,0 +1,288 @@
+"""A detector you can ship: one folder, JSON and safetensors only, so loading someone else's bundle cannot
+run code.
+
+    bundle.json                      format, versions, params, preprocessing, clip and sensor layout, the task
+                                     grammar, and per detector: blocks, architecture, standardisation,
+                                     calibration summary and alarm rule; `files`: sha256 of every other file
+    backbone.safetensors             the fine-tuned backbone (head kept: the monitor decodes the action)
+    detector-<model>.safetensors     the autoencoder's weights, the standardisation (`scaler.mean`,
+                                     `scaler.scale`) and the sorted calibration scores (`calibration.scores`)
+
+A bundle carries its model and every fitted sub-model of its modalities (for `all`: vision+sensor,
+vision+scene_graph, vision, ...), so the monitor can go on when a stream stops. Loading refuses a file
+the manifest does not list, any extension but .json / .safetensors, and a file whose sha256 differs.
+"""
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import platform
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .. import __version__, modalities, paths
+from .calibrate import AlarmRule, choose_rule, pvalues
+
+FORMAT = "madri-bundle/1"
+MANIFEST = "bundle.json"
+ALLOWED = (".json", ".safetensors")
+
+
+class BundleError(ValueError):
+    pass
+
+
+def _sha(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _jsonable(v):
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, (np.floating,)):
+        return float(v)
+    return v
+
+
+def sub_models(model: str, available: list[str]) -> dict[tuple, str]:
+    """blocks -> model name for the model and each of its modality subsets among `available` names."""
+    if model not in modalities.FEATURE_MODELS:
+        raise BundleError(f"{model!r}: only the feature autoencoders can be exported "
+                          f"({', '.join(modalities.FEATURE_MODELS)})")
+    names = modalities.parse(model)
+    by_blocks = {modalities.parse(m): m for m in modalities.FEATURE_MODELS if m in available}
+    out = {}
+    for r in range(len(names), 0, -1):
+        for sub in itertools.combinations(names, r):
+            if sub in by_blocks:
+                out[sub] = by_blocks[sub]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- export
+def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target_per_min: float = 0.1,
+           progress: bool = True) -> Path:
+    """Write the bundle of `model` from the run `p` (fine-tuning, grammar and detectors must exist).
+    Calibration: every bundled detector scores the normal videos of the validation participants (held out
+    from the detectors' training) cut at the monitor's `stride`; the alarm rule is chosen on them for
+    `target_per_min` false alarms per minute."""
+    import torch
+    from safetensors.torch import save_file
+
+    from .. import features as fx
+    from .. import finetune as ft
+    from ..detectors import Detector, FeatureAEDetector
+    from ..grammar import Grammar
+    from ..pipeline.data import clip_table, split_of
+    from ..vocab import AG_OBJECTS, AG_PREDICATES
+
+    out = Path(out) if out else paths.bundle_dir(p["name"], model)
+    ckpt = paths.checkpoint(p["name"])
+    ck = ft.load_checkpoint(ckpt)
+    pre = fx.preprocess_of(ck, p, ckpt)
+    backbone = ft.model_from_checkpoint(ck)
+    gpath = paths.grammar_file(p["name"])
+    if not gpath.exists():
+        raise FileNotFoundError(f"{gpath}: no task grammar (run the fine-tuning stage first)")
+    grammar = Grammar.load(gpath)
+    trained = [m for m in modalities.FEATURE_MODELS if paths.detector_file(p["name"], m).exists()]
+    if model not in trained:
+        raise FileNotFoundError(f"{paths.detector_file(p['name'], model)}: no fitted {model!r} detector in the run "
+                                f"{p['name']!r} (run `python -m madri_core ablate` first)")
+    subs = sub_models(model, trained)
+    if stride < 1 or stride > p["clip_frames"]:
+        raise BundleError(f"stride must be 1..{p['clip_frames']} frames, got {stride}")
+    # calibration clips: normal videos of the validation participants, cut at the monitor's stride
+    t = clip_table({**p, "clip_stride": stride}, progress)
+    split = split_of(t.clips, p)
+    rows = np.flatnonzero((split == "val") & (t.clips.anomaly_type == "").to_numpy())
+    if len(rows) == 0:
+        raise BundleError(f"no normal clips of the validation participants {p['val_participants']} to calibrate on")
+    mode = "fp32" if p["extract_mode"] == "auto" else p["extract_mode"]
+    feats, _ = fx.extract(backbone, t, pre, p["extract_batch"], mode, rows, progress)
+    blocks_all = {"vision": feats, **{b: t.blocks[b][rows] for b in modalities.BLOCKS if b in t.blocks and b != "vision"}}
+    cal = t.clips.iloc[rows].reset_index(drop=True)
+    minutes = float(cal.groupby("episode").end_s.max().sum() / 60.0)
+    tmp_files: dict[str, dict] = {}
+    dets = {}
+    for blocks, name in subs.items():
+        det = Detector.load(paths.detector_file(p["name"], name))  # our own run's file
+        if not isinstance(det, FeatureAEDetector):
+            raise BundleError(f"{name}: a {type(det).__name__} cannot be exported")
+        X = np.hstack([blocks_all[b] for b in blocks])
+        ok = np.isfinite(X).all(1)
+        s = det.decision_function(X[ok])
+        c = cal[ok]
+        order = c["clip"].to_numpy()
+        streams = [s[idx[np.argsort(order[idx])]] for idx in c.groupby("episode", sort=True).indices.values()]
+        mins = float(c.groupby("episode").end_s.max().sum() / 60.0)
+        rule, summary = choose_rule(streams, mins, target_per_min)
+        fname = f"detector-{name.replace('+', '-')}.safetensors"
+        tensors = {f"net.{k}": v.detach().contiguous() for k, v in det.net_.state_dict().items()}
+        tensors["scaler.mean"] = torch.from_numpy(np.asarray(det.scaler_.mean_, np.float32))
+        tensors["scaler.scale"] = torch.from_numpy(np.asarray(det.scaler_.scale_, np.float32))
+        tensors["calibration.scores"] = torch.from_numpy(np.sort(s).astype(np.float64))
+        tmp_files[fname] = tensors
+        dets[name] = {"blocks": {b: int(blocks_all[b].shape[1]) for b in blocks}, "file": fname,
+                      "config": det.config, "input_dim": int(X.shape[1]), "threshold_": float(det.threshold_),
+                      "rule": rule.to_dict(), "calibration": summary,
+                      "calibration_score_quantiles": {q: float(np.quantile(s, float(q))) for q in
+                                                      ("0.5", "0.9", "0.95", "0.99")}}
+    tmp_files["backbone.safetensors"] = {k: v.detach().contiguous().clone() for k, v in backbone.state_dict().items()}
+    meta = {
+        "format": FORMAT, "model": model, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "versions": {"madri": __version__, "torch": torch.__version__, "numpy": np.__version__,
+                     "python": platform.python_version()},
+        "backbone": {"config": ck["meta"]["config"], "classes": ck["meta"]["classes"], "file": "backbone.safetensors",
+                     "feature_dim": int(ck["meta"]["feature_dim"]), "inference_mode": mode},
+        "preprocess": {"fps": float(p["fps"]), "clip_frames": int(p["clip_frames"]), "partial_clip": p["partial_clip"],
+                       "trained_clip_stride": int(p["clip_stride"]), "stride": int(stride), **pre.describe()},
+        "sensor": {"channels": list(p["sensor_channels"]), "bins": int(p["sensor_bins"]),
+                   "max_gap_s": float(p["sensor_max_gap_s"])},
+        "scene_graph": {"objects": list(AG_OBJECTS), "predicates": list(AG_PREDICATES)},
+        "grammar": grammar.to_dict(),
+        "detectors": dets,
+        "calibration": {"participants": list(p["val_participants"]), "videos": int(cal.episode.nunique()),
+                        "clips": int(len(cal)), "minutes": minutes, "stride": int(stride),
+                        "target_false_alarms_per_min": float(target_per_min)},
+        "params": _jsonable({k: v for k, v in p.items()}),
+    }
+    with paths.atomic_write(out) as tmp:
+        tmp.mkdir(parents=True)
+        files = {}
+        for fname, tensors in tmp_files.items():
+            save_file(tensors, str(tmp / fname))
+            files[fname] = _sha(tmp / fname)
+        meta["files"] = files
+        (tmp / MANIFEST).write_text(json.dumps(_jsonable(meta), indent=1))
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ load
+@dataclass
+class BundledDetector:
+    name: str
+    blocks: dict          # block -> width, in column order
+    detector: object      # a FeatureAEDetector (the batch pipeline's scoring code)
+    calibration: np.ndarray
+    rule: AlarmRule
+    info: dict
+
+    def score(self, X: np.ndarray) -> np.ndarray:
+        return self.detector.decision_function(X)
+
+    def pvalue(self, scores) -> np.ndarray:
+        return pvalues(self.calibration, scores)
+
+
+@dataclass
+class Bundle:
+    path: Path
+    meta: dict
+    backbone: object
+    detectors: dict       # model name -> BundledDetector
+    grammar: object
+
+    @property
+    def model(self) -> str:
+        return self.meta["model"]
+
+    def detector_for(self, have: set) -> BundledDetector | None:
+        """The bundled detector with the most modalities among those `have` (the main model first)."""
+        best = None
+        for d in self.detectors.values():
+            if set(d.blocks) <= set(have) and (best is None or len(d.blocks) > len(best.blocks)):
+                best = d
+        return best
+
+
+def _read_tensors(path: Path) -> dict:
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise BundleError(f"{path}: not a readable safetensors file ({e})") from e
+
+
+def verify(path: Path) -> dict:
+    """The manifest of a bundle folder, after checking that it lists every file, holds nothing but JSON
+    and safetensors, and that every file's sha256 matches."""
+    path = Path(path)
+    mpath = path / MANIFEST
+    if not mpath.is_file():
+        raise BundleError(f"{path}: no {MANIFEST} (not a MADRI bundle; write one with `python -m madri_core export`)")
+    try:
+        meta = json.loads(mpath.read_text())
+    except ValueError as e:
+        raise BundleError(f"{mpath}: not valid JSON ({e})") from e
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise BundleError(f"{mpath}: format {meta.get('format') if isinstance(meta, dict) else None!r}, expected {FORMAT!r}")
+    files = meta.get("files", {})
+    for f in sorted(x for x in path.rglob("*") if x.is_file() or x.is_symlink()):
+        rel = f.relative_to(path).as_posix()
+        if rel == MANIFEST:
+            continue
+        if f.suffix not in ALLOWED:
+            raise BundleError(f"{f}: a bundle holds only {' and '.join(ALLOWED)} files; refusing to load "
+                              f"{f.suffix or 'an extension-less file'} (a pickle could run code)")
+        if rel not in files:
+            raise BundleError(f"{f}: not listed in {MANIFEST}; refusing a bundle with unlisted files")
+        if f.is_symlink():
+            raise BundleError(f"{f}: a symbolic link; a bundle holds its files itself")
+    for rel, sha in files.items():
+        f = path / rel
+        if Path(rel).suffix not in ALLOWED or ".." in Path(rel).parts:
+            raise BundleError(f"{mpath}: lists {rel!r}, not a .json / .safetensors file inside the bundle")
+        if not f.is_file():
+            raise BundleError(f"{f}: listed in {MANIFEST} but missing")
+        if _sha(f) != sha:
+            raise BundleError(f"{f}: sha256 differs from {MANIFEST} (tampered with or corrupt); re-export the bundle")
+    return meta
+
+
+def load(path: Path) -> Bundle:
+    """A verified bundle, ready to score (backbone in eval mode on the CPU)."""
+    from ..detectors import FeatureAEDetector, Standardize
+    from ..grammar import Grammar
+    from ..models.autoencoder import FeatureAutoencoder
+    from ..models.swin import build_backbone
+
+    path = Path(path)
+    meta = verify(path)
+    bb = meta["backbone"]
+    backbone, _ = build_backbone(dict(bb["config"], weights=""), len(bb["classes"]))
+    sd = _read_tensors(path / bb["file"])
+    try:
+        backbone.load_state_dict(sd)
+    except RuntimeError as e:
+        raise BundleError(f"{path / bb['file']}: does not fit the backbone configuration in {MANIFEST} ({e})") from e
+    backbone.eval()
+    dets = {}
+    for name, d in meta["detectors"].items():
+        tens = _read_tensors(path / d["file"])
+        det = FeatureAEDetector(**d["config"], blocks=d["blocks"], progress=False)
+        net = FeatureAutoencoder(d["input_dim"], **d["config"])
+        try:
+            net.load_state_dict({k[4:]: v for k, v in tens.items() if k.startswith("net.")})
+        except RuntimeError as e:
+            raise BundleError(f"{path / d['file']}: does not fit the {name} autoencoder in {MANIFEST} ({e})") from e
+        det.net_ = net.eval()
+        sc = Standardize()
+        sc.mean_, sc.scale_ = tens["scaler.mean"].numpy(), tens["scaler.scale"].numpy()
+        det.scaler_, det.threshold_ = sc, d["threshold_"]
+        dets[name] = BundledDetector(name, d["blocks"], det, tens["calibration.scores"].numpy(),
+                                     AlarmRule(**d["rule"]), d)
+    return Bundle(path, meta, backbone, dets, Grammar.from_dict(meta["grammar"]))

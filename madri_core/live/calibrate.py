@@ -1,0 +1,119 @@
+"""Thresholds with a stated false-alarm rate: split-conformal p-values and a k-of-n alarm rule.
+
+- p-value of a score s against the calibration scores C of normal clips (held out from training):
+  p = (1 + #{c in C : c >= s}) / (|C| + 1). For a normal clip exchangeable with C, P(p <= a) <= a.
+- alarm: at least k of the last n clips have p <= alpha. One alarm *event* is a run of consecutive
+  alarmed decisions; the false-alarm rate is events per minute of normal video.
+- the rule (alpha, k, n) is chosen on the calibration videos themselves, each video's p-values taken
+  against the other videos' scores (leave one video out), so the rule is never judged on the scores that
+  define its p-values. Among the rules whose rate stays within the target, the one that decides fastest
+  (smallest k), then the most sensitive (largest alpha), then the shortest window. Only levels alpha a
+  p-value can reach leaving one video out count (a rule that cannot fire on calibration proves nothing).
+The calibration holds a few minutes of video: a rate of 0 events in T minutes has a 95 % upper bound of
+3/T per minute (`upper_rate`), far above a target of 1 per 10 minutes. Test participants measure it."""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+ALPHAS = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2)
+WINDOWS = ((1, 1), (2, 2), (2, 3), (3, 3), (3, 4), (4, 4), (4, 6), (5, 6), (6, 6), (6, 8), (8, 8))
+
+
+def pvalues(calibration: np.ndarray, scores: np.ndarray) -> np.ndarray:
+    """Conformal p-value of each score against the calibration scores (higher score = more anomalous)."""
+    cal = np.sort(np.asarray(calibration, np.float64))
+    if cal.size == 0:
+        raise ValueError("conformal p-values need at least one calibration score")
+    s = np.asarray(scores, np.float64)
+    at_least = cal.size - np.searchsorted(cal, s, side="left")
+    return (1.0 + at_least) / (cal.size + 1.0)
+
+
+@dataclass(frozen=True)
+class AlarmRule:
+    alpha: float  # a clip is suspicious when its p-value <= alpha
+    k: int        # alarm when at least k of
+    n: int        # the last n clips are suspicious
+
+    def alarms(self, p: np.ndarray) -> np.ndarray:
+        """Alarm per decision of one stream of p-values (in time order)."""
+        s = (np.asarray(p) <= self.alpha).astype(int)
+        c = np.concatenate([[0], np.cumsum(s)])
+        i = np.arange(1, len(s) + 1)
+        return (c[i] - c[np.maximum(i - self.n, 0)]) >= self.k
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class AlarmState:
+    """The rule applied one decision at a time (what the live monitor keeps)."""
+
+    def __init__(self, rule: AlarmRule):
+        self.rule, self.recent = rule, []
+
+    def step(self, p: float) -> bool:
+        self.recent = (self.recent + [p <= self.rule.alpha])[-self.rule.n:]
+        return sum(self.recent) >= self.rule.k
+
+
+def events(alarms: np.ndarray) -> int:
+    """Alarm events: runs of consecutive alarmed decisions."""
+    a = np.asarray(alarms, bool)
+    return int(a[0]) + int((a[1:] & ~a[:-1]).sum()) if len(a) else 0
+
+
+def upper_rate(n_events: int, minutes: float) -> float:
+    """One-sided 95 % upper bound on a Poisson rate per minute (exact, chi-square)."""
+    from scipy.stats import chi2
+    return float(chi2.ppf(0.95, 2 * (n_events + 1)) / 2 / minutes) if minutes > 0 else float("inf")
+
+
+def leave_one_out_pvalues(streams: list[np.ndarray]) -> list[np.ndarray]:
+    """Each stream's p-values against the scores of every other stream."""
+    if len(streams) < 2:
+        raise ValueError("choosing the alarm rule needs at least 2 calibration videos")
+    out = []
+    for i, s in enumerate(streams):
+        rest = np.concatenate([x for j, x in enumerate(streams) if j != i])
+        out.append(pvalues(rest, s))
+    return out
+
+
+def rule_rates(pstreams: list[np.ndarray], minutes: float, alphas=ALPHAS, windows=WINDOWS) -> list[dict]:
+    """Every candidate rule's false-alarm events and rate on the streams."""
+    rows = []
+    for a in alphas:
+        for k, n in windows:
+            r = AlarmRule(float(a), k, n)
+            ev = sum(events(r.alarms(p)) for p in pstreams)
+            clips = sum(int(r.alarms(p).sum()) for p in pstreams)
+            rows.append({**r.to_dict(), "events": ev, "per_min": ev / minutes if minutes else float("nan"),
+                         "alarmed_clips": clips})
+    return rows
+
+
+def choose_rule(streams: list[np.ndarray], minutes: float, target_per_min: float,
+                alphas=ALPHAS, windows=WINDOWS) -> tuple[AlarmRule, dict]:
+    """(rule, summary): the fastest, then most sensitive rule whose leave-one-video-out false-alarm rate on
+    the calibration streams (scores of normal videos, in time order) is at most `target_per_min`."""
+    if target_per_min <= 0:
+        raise ValueError(f"the target false-alarm rate must be > 0 per minute, got {target_per_min}")
+    total = sum(len(s) for s in streams)
+    smallest = 1.0 / (total - max(len(s) for s in streams) + 1)  # the smallest p-value leaving one video out
+    alphas = [a for a in alphas if a >= smallest] or [smallest]  # a rule that can never fire says nothing
+    rows = rule_rates(leave_one_out_pvalues(streams), minutes, alphas, windows)
+    ok = [r for r in rows if r["per_min"] <= target_per_min]
+    if not ok:  # nothing meets it: the strictest rule, said so
+        best, met = min(rows, key=lambda r: (r["per_min"], r["alpha"], -r["k"])), False
+    else:
+        best, met = min(ok, key=lambda r: (r["k"], -r["alpha"], r["n"])), True
+    rule = AlarmRule(best["alpha"], best["k"], best["n"])
+    summary = {"target_per_min": target_per_min, "met_on_calibration": met, "calibration_events": best["events"],
+               "calibration_minutes": minutes, "calibration_per_min": best["per_min"],
+               "calibration_upper95_per_min": upper_rate(best["events"], minutes),
+               "calibration_videos": len(streams), "calibration_clips": int(sum(len(s) for s in streams)),
+               "candidates": len(rows)}
+    return rule, summary

@@ -1,0 +1,259 @@
+"""Live monitoring: frames, robot state and scene graphs in, one decision per clip out.
+
+    m = Monitor(bundle.load(DIR), video_start_s=...)
+    m.push_joint_state(t, position, effort, topic=...)   # or push_sensor(topic, t, {field: values})
+    m.push_scene_graph(t_video, triplets)                # [(subject, predicate, object, score)]
+    for d in m.push_frame(t_video, rgb):                 # every clip this frame completes
+        print(d)
+    m.close()                                            # the end of the stream: the final clips
+
+Clips are cut causally (ingest.clips.ClipCutter) with the bundle's stride: a clip is decided as soon as
+the frame after its last tick arrives (one frame period later). Each decision scores the clip with the
+bundled detector of the modalities it has: the arm's streams count when every sensor bin of the clip has
+a sample (the batch rule, ingest.sensors.sensor_block), the scene graph when a frame of it falls in the
+clip. Its features are computed by the same code as the batch pipeline, so a recording monitored at
+stride S gives the clip scores of the batch pipeline on a clip table cut at stride S.
+
+Times: frames and scene graphs on the video's clock (seconds since its first frame), sensor messages on
+the recording clock; `video_start_s` is the recording-clock time of the first frame (the manifest's
+`video_start_s`)."""
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..ingest.clips import ClipCutter, ClipSpec
+from ..ingest.sensors import Stream, _clean, parse_channels, sensor_block
+
+SILENT_S = 0.5  # a stream with no message for this long (recording clock) is reported silent
+
+
+@dataclass
+class Decision:
+    clip: int                 # index of the clip in the stream
+    start_s: float            # video clock
+    end_s: float
+    score: float
+    p_value: float
+    alarm: bool
+    detector: str             # the bundled detector that scored it (its modalities)
+    missing: list             # the bundle's modalities this clip lacked
+    fired: str                # the modality with the largest share of the reconstruction error
+    shares: dict              # modality -> share of the error
+    action: str               # the online-decoded action
+    latency_s: float          # wall time from the frame that completed the clip to the decision
+    rule: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {"type": "clip", **self.__dict__}
+
+    def line(self) -> str:
+        flag = "ALARM" if self.alarm else "     "
+        miss = f"  (without {', '.join(self.missing)})" if self.missing else ""
+        return (f"{self.end_s:8.2f} s  {flag}  score {self.score:8.4f}  p {self.p_value:.4f}  {self.detector:32s} "
+                f"fired: {self.fired} {100 * self.shares.get(self.fired, 0):3.0f} %  action: {self.action:14s} "
+                f"{1000 * self.latency_s:6.1f} ms{miss}")
+
+
+class _Buffer:
+    """Recent samples of one sensor channel group (recording clock), trimmed to what a clip needs."""
+
+    def __init__(self, keep_s: float):
+        self.stamps, self.values, self.keep_s = deque(), deque(), keep_s
+
+    def add(self, t: float, v) -> None:
+        self.stamps.append(float(t))
+        self.values.append(np.atleast_1d(np.asarray(v, np.float64)))
+
+    def trim(self, now: float) -> None:
+        while self.stamps and self.stamps[0] < now - self.keep_s:
+            self.stamps.popleft()
+            self.values.popleft()
+
+    def stream(self, name: str) -> Stream | None:
+        if not self.stamps:
+            return None
+        s, v = _clean(np.asarray(self.stamps), np.stack(self.values))
+        return Stream(name, "", s, v)
+
+
+class Monitor:
+    def __init__(self, bundle, stride: int | None = None, video_start_s: float = 0.0, topics=None,
+                 silent_s: float = SILENT_S):
+        from ..ingest.preprocess import Preprocess
+        self.bundle = bundle
+        pre = bundle.meta["preprocess"]
+        self.stride = int(stride or pre["stride"])
+        self.spec = ClipSpec(pre["clip_frames"], self.stride, pre["fps"], pre["partial_clip"])
+        self.pre = Preprocess(pre["resize"], pre["crop"], pre["frames_kept"], pre.get("grayscale", False),
+                              pre.get("normalize", True))
+        mode = bundle.meta["backbone"]["inference_mode"]
+        self.bf16 = mode.startswith("bf16")  # sdpa / compile: the plain attention (the same numbers to ~1e-5)
+        self.video_start_s = float(video_start_s)
+        sens = bundle.meta["sensor"]
+        self.groups = parse_channels(sens["channels"])
+        self.bins, self.max_gap = sens["bins"], sens["max_gap_s"]
+        keep = pre["clip_frames"] / pre["fps"] + self.max_gap + 1.0
+        self.buffers = [_Buffer(keep) for _ in self.groups]
+        self.chosen: list = [None] * len(self.groups)  # (topic, field) per group, fixed by the first message
+        if topics is not None:
+            self.select_topics(topics)
+        objs, preds = bundle.meta["scene_graph"]["objects"], bundle.meta["scene_graph"]["predicates"]
+        self.oi, self.pi = {o: i for i, o in enumerate(objs)}, {p: i for i, p in enumerate(preds)}
+        self.sg_t, self.sg_m = deque(), deque()
+        self.sg_keep = pre["clip_frames"] / pre["fps"] + 1.0
+        self.cutter = ClipCutter(self.spec)
+        self.n_clips = 0
+        self.p_history: deque = deque(maxlen=max(d.rule.n for d in bundle.detectors.values()))
+        # online action: one forward filter per clip phase (start mod the trained stride), so each filter
+        # sees the non-overlapping clip sequence the grammar was fitted on
+        self.phases = max(1, pre["trained_clip_stride"] // self.stride)
+        self.beliefs: dict = {}
+        self.classes = bundle.meta["backbone"]["classes"]
+        self.last_seen = {"arm": None, "scene_graph": None}
+        self.silent = {"arm": False, "scene_graph": False}
+        self.silent_s = silent_s
+        self.events: list = []
+        self._t_push = time.perf_counter()
+        self.main_blocks = set(bundle.detectors[bundle.model].blocks)
+
+    # ------------------------------------------------------------------------------------- inputs
+    def select_topics(self, topics) -> None:
+        """Fix each channel group's alternative as batch ingestion does: the first one among `topics`."""
+        topics = set(topics)
+        for g, alts in enumerate(self.groups):
+            self.chosen[g] = next(((t, f) for t, f in alts if t in topics), None)
+
+    def push_sensor(self, topic: str, t: float, fields) -> None:
+        """A robot-state message (recording clock): `fields` maps field names to values (a dict or an object
+        with attributes, e.g. a deserialised ROS message)."""
+        get = fields.get if isinstance(fields, dict) else lambda k, d=None: getattr(fields, k, d)
+        used = False
+        for g, alts in enumerate(self.groups):
+            pick = self.chosen[g]
+            if pick is None:
+                pick = next(((tp, f) for tp, f in alts if tp == topic and get(f) is not None), None)
+                if pick is None:
+                    continue
+                self.chosen[g] = pick
+            if pick[0] == topic:
+                v = get(pick[1])
+                if v is not None:
+                    self.buffers[g].add(t, v)
+                    used = True
+        if used:
+            self.last_seen["arm"] = float(t)
+
+    def push_joint_state(self, t: float, position=None, effort=None, topic: str = "/franka_state_controller/joint_states"):
+        fields = {k: v for k, v in (("position", position), ("effort", effort)) if v is not None}
+        self.push_sensor(topic, t, fields)
+
+    def push_scene_graph(self, t: float, triplets, subject: str = "person") -> None:
+        """One scene-graph frame (video clock): (subject, predicate, object, score) triplets."""
+        m = np.zeros((len(self.oi), len(self.pi)), np.float32)
+        for s, p, o, score in triplets:
+            if s == subject and o in self.oi and p in self.pi:
+                m[self.oi[o], self.pi[p]] = max(m[self.oi[o], self.pi[p]], float(score))
+        self.push_scene_graph_matrix(t, m)
+
+    def push_scene_graph_matrix(self, t: float, m: np.ndarray) -> None:
+        self.sg_t.append(float(t))
+        self.sg_m.append(np.asarray(m, np.float32))
+        self.last_seen["scene_graph"] = self.video_start_s + float(t)
+
+    def push_frame(self, t: float, frame) -> list:
+        """One video frame (video clock; RGB uint8 (H, W, 3) or a PyAV frame): the decisions and stream
+        events it completes."""
+        if not isinstance(frame, np.ndarray):
+            frame = frame.to_ndarray(format="rgb24")
+        self._t_push = time.perf_counter()
+        out = self._watch(self.video_start_s + float(t))
+        for start, frames in self.cutter.push(float(t), frame):
+            out.append(self._decide(start, frames))
+        return out
+
+    def close(self) -> list:
+        """The end of the stream: the clips its last frames complete (a padded final one if the bundle's
+        `partial_clip` is pad)."""
+        self._t_push = time.perf_counter()
+        out = []
+        for s, f in self.cutter.flush():
+            out.append(self._decide(s, f, real=min(self.spec.length, self.cutter.k - s)))
+        return out
+
+    # ------------------------------------------------------------------------------------- decisions
+    def _watch(self, now: float) -> list:
+        """Events for streams that fell silent or came back (recording clock)."""
+        out = []
+        for name, last in self.last_seen.items():
+            if last is None:
+                continue
+            gap = now - last
+            if gap > self.silent_s and not self.silent[name]:
+                self.silent[name] = True
+                out.append({"type": "event", "event": "silent", "stream": name, "t": now - self.video_start_s,
+                            "last_message_s": last - self.video_start_s,
+                            "message": f"{name} silent for {gap:.1f} s"})
+            elif gap <= self.silent_s and self.silent[name]:
+                self.silent[name] = False
+                out.append({"type": "event", "event": "resumed", "stream": name, "t": now - self.video_start_s,
+                            "message": f"{name} back"})
+        self.events += out
+        return out
+
+    def _blocks(self, start_s: float, end_s: float) -> dict:
+        t0, t1 = self.video_start_s + start_s, self.video_start_s + end_s
+        for b in self.buffers:
+            b.trim(t0)
+        while self.sg_t and self.sg_t[0] < start_s - self.sg_keep:
+            self.sg_t.popleft()
+            self.sg_m.popleft()
+        have = {}
+        streams = [b.stream(str(g)) for g, b in enumerate(self.buffers)]
+        if all(s is not None for s in streams):
+            v, ok = sensor_block(streams, t0, t1, self.bins, self.max_gap)
+            if ok:
+                have["sensor"] = v
+        if self.sg_t:
+            from ..ingest.graphs import graph_block
+            g, ok = graph_block(np.asarray(self.sg_t), np.stack(self.sg_m), start_s, end_s)
+            if ok:
+                have["scene_graph"] = g
+        return have
+
+    def _features(self, frames: list) -> tuple[np.ndarray, np.ndarray]:
+        """(features, logits) of one clip: the batch pipeline's preprocessing and feature vector."""
+        import torch
+
+        from ..models.swin import features_and_logits
+        x = self.pre(np.stack(frames))[None]
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
+            feats, logits = features_and_logits(self.bundle.backbone, x)
+        return feats.float().numpy()[0], logits.float().numpy()
+
+    def _decide(self, start_tick: int, frames: list, real: int | None = None) -> Decision:
+        fps = self.spec.fps
+        start_s = start_tick / fps
+        end_s = (start_tick + (real or self.spec.length)) / fps
+        feats, logits = self._features(frames)
+        have = {"vision": feats, **self._blocks(start_s, end_s)}
+        det = self.bundle.detector_for(set(have))
+        X = np.concatenate([have[b] for b in det.blocks])[None].astype(np.float32)
+        score = float(det.score(X)[0])
+        p = float(det.pvalue([score])[0])
+        self.p_history.append(p)
+        alarm = bool(det.rule.alarms(np.asarray(self.p_history))[-1])
+        errs = det.detector.block_errors(X)
+        tot = sum(float(errs[b][0]) * w for b, w in det.blocks.items()) or 1.0
+        shares = {b: float(errs[b][0]) * w / tot for b, w in det.blocks.items()}
+        fired = max(shares, key=shares.get)
+        phase = self.n_clips % self.phases
+        self.beliefs[phase] = self.bundle.grammar.filter_step(self.beliefs.get(phase), logits)
+        action = self.classes[int(self.bundle.grammar.action_posterior(self.beliefs[phase]).argmax())]
+        d = Decision(self.n_clips, start_s, end_s, score, p, alarm, det.name, sorted(self.main_blocks - set(det.blocks)),
+                     fired, shares, action, time.perf_counter() - self._t_push, det.rule.to_dict())
+        self.n_clips += 1
+        return d
