@@ -175,6 +175,11 @@ def _monitor(args) -> int:
     return main_monitor(args)
 
 
+def _monitor_eval(args) -> int:
+    from .live.evaluate import main_eval
+    return main_eval(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m madri_core", description=__doc__.strip() + " MADRI experiment suite.")
     sub = p.add_subparsers(dest="command", required=True, metavar="SUBCOMMAND")
@@ -252,7 +257,9 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Replay a video (and its bag, scene graph) as a stream through a bundle; prints one "
                                     "line per clip and writes decisions.jsonl, frames.csv, timeline.png, summary.json.")
     mo.add_argument("--bundle", required=True, help="a folder written by `export`")
-    mo.add_argument("--video", required=True, help="the video file")
+    mo.add_argument("--video", help="the video file")
+    mo.add_argument("--data", default=str(paths.sim_dataset("default")), help="with --episode: the dataset folder")
+    mo.add_argument("--episode", help="a recording of the dataset's manifest (its video, bag and scene graph)")
     mo.add_argument("--bag", help="the robot's bag (ROS 1 or ROS 2)")
     mo.add_argument("--scene-graph", help="the scene-graph file (madri-scene-graph/1 or oed/1)")
     mo.add_argument("--video-start-s", type=float, help="recording-clock time of the first frame (default: from a "
@@ -263,6 +270,17 @@ def build_parser() -> argparse.ArgumentParser:
     mo.add_argument("--out", help="output folder (default results/<name>/monitor/<recording>)")
     mo.add_argument("--quiet", action="store_true", help="no line per clip")
     mo.set_defaults(func=_monitor)
+    me = sub.add_parser("monitor-eval", help="replay held-out recordings through a bundle: false alarms per minute, "
+                                            "detection and delay per failure kind",
+                        description="Stream every recording of the given participants (default: the bundle's test "
+                                    "participants) through the monitor and report the alarm trade-off.")
+    me.add_argument("--bundle", required=True, help="a folder written by `export`")
+    me.add_argument("--data", default=str(paths.sim_dataset("default")), help="the dataset folder")
+    me.add_argument("--participants", nargs="+", help="default: the run's test participants")
+    me.add_argument("--stride", type=int, help="clip stride in frames (default: the bundle's)")
+    me.add_argument("--out", help="output folder (default results/<name>/monitor/eval_<model>)")
+    me.add_argument("--quiet", action="store_true", help="no progress bar")
+    me.set_defaults(func=_monitor_eval)
     return p
 
 

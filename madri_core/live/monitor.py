@@ -43,6 +43,7 @@ class Decision:
     missing: list             # the bundle's modalities this clip lacked
     fired: str                # the modality with the largest share of the reconstruction error
     shares: dict              # modality -> share of the error
+    errors: dict              # modality -> mean absolute reconstruction error of its block
     action: str               # the online-decoded action
     latency_s: float          # wall time from the frame that completed the clip to the decision
     rule: dict = field(default_factory=dict)
@@ -254,6 +255,7 @@ class Monitor:
         self.beliefs[phase] = self.bundle.grammar.filter_step(self.beliefs.get(phase), logits)
         action = self.classes[int(self.bundle.grammar.action_posterior(self.beliefs[phase]).argmax())]
         d = Decision(self.n_clips, start_s, end_s, score, p, alarm, det.name, sorted(self.main_blocks - set(det.blocks)),
-                     fired, shares, action, time.perf_counter() - self._t_push, det.rule.to_dict())
+                     fired, shares, {b: float(errs[b][0]) for b in det.blocks}, action,
+                     time.perf_counter() - self._t_push, det.rule.to_dict())
         self.n_clips += 1
         return d

@@ -77,6 +77,17 @@ def find_video_start(video: Path) -> tuple[float, dict] | None:
     return None
 
 
+def episode_paths(data: Path, episode: str) -> dict:
+    """video, bag, scene_graph (paths or None) of one recording of a dataset's manifest."""
+    from ..ingest.table import read_manifest
+    m = read_manifest(data)
+    row = m[m.episode == episode]
+    if not len(row):
+        raise ValueError(f"{data / 'manifest.csv'}: no episode {episode!r} (e.g. {', '.join(m.episode.head(3))})")
+    r = row.iloc[0]
+    return {k: (str(Path(data) / r[k]) if r[k] else None) for k in ("video", "bag", "scene_graph")}
+
+
 def replay(monitor: Monitor, video: Path, bag: Path | None = None, scene_graph: Path | None = None,
            realtime: bool = False, on_output=None) -> dict:
     """Stream one recording through `monitor`; every decision and event goes to `on_output` (and is returned)."""
@@ -216,6 +227,16 @@ def main_monitor(args) -> int:
     except (B.BundleError, FileNotFoundError) as e:
         print(f"madri monitor: error: {e}", file=sys.stderr)
         return 2
+    if args.episode:
+        try:
+            ep = episode_paths(Path(args.data), args.episode)
+        except (FileNotFoundError, ValueError) as e:
+            print(f"madri monitor: error: {e}", file=sys.stderr)
+            return 2
+        args.video, args.bag, args.scene_graph = ep["video"], args.bag or ep["bag"], args.scene_graph or ep["scene_graph"]
+    if not args.video:
+        print("madri monitor: error: give --video FILE (or --data DIR --episode NAME)", file=sys.stderr)
+        return 2
     video = Path(args.video)
     found = find_video_start(video)
     if args.video_start_s is not None:
@@ -254,7 +275,8 @@ def main_monitor(args) -> int:
     for p in s["problems"]:
         print(f"note: {p}", file=sys.stderr)
     d = "" if s["delay_s"] is None else f", delay {s['delay_s']:.2f} s after the onset"
-    print(f"{s['clips']} clips, {s['alarm_events']} alarm event(s) (first at {s['first_alarm_s']} s{d}); latency "
+    first = "none" if s["first_alarm_s"] is None else f"first at {s['first_alarm_s']:.2f} s{d}"
+    print(f"{s['clips']} clips, {s['alarm_events']} alarm event(s) ({first}); latency "
           f"p50 {1000 * (s['latency_p50_s'] or 0):.0f} ms, p95 {1000 * (s['latency_p95_s'] or 0):.0f} ms"
           + (f"; max lag behind real time {s['max_lag_s']:.2f} s" if s["max_lag_s"] is not None else "") + f" -> {out}")
     with paths.atomic_write(out / "summary.json") as tmp:

@@ -1,0 +1,95 @@
+"""The monitor's trade-off on held-out participants: every recording replayed as a stream through a bundle.
+
+Per recording: alarm events before the onset (or in the whole normal video) are false alarms; a failure is
+detected when an alarm's clip reaches past the onset (its end after the onset), with delay = the first
+such clip's end - onset (the decision comes one frame period later). Reported beside each detection rate:
+the chance a detector raising false alarms at the same rate at random would "detect" the failure
+(1 - exp(-rate x the minutes after the onset)), which is what a rate without evidence looks like."""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+from tqdm.auto import tqdm
+
+
+def evaluate(bundle_dir, data, participants=None, stride=None, progress=True) -> tuple[pd.DataFrame, pd.DataFrame]:
+    from ..ingest.table import read_manifest
+    from . import bundle as B
+    from .calibrate import events, upper_rate
+    from .monitor import Decision, Monitor
+    from .replay import replay
+    b = B.load(bundle_dir)
+    participants = list(participants or b.meta["params"]["test_participants"])
+    m = read_manifest(data)
+    m = m[m.participant.isin(participants)]
+    if not len(m):
+        raise ValueError(f"{data}: no recording of the participants {participants}")
+    rows = []
+    for _, r in tqdm(list(m.iterrows()), desc="monitor", unit="recording", disable=not progress):
+        mon = Monitor(b, stride=stride, video_start_s=float(r.video_start_s))
+        res = replay(mon, data / r.video, data / r.bag if r.bag else None, data / r.scene_graph if r.scene_graph else None)
+        dec = [d for d in res["outputs"] if isinstance(d, Decision)]
+        onset = float(r.anomaly_onset_s) if r.anomaly_onset_s else np.nan
+        end = max((d.end_s for d in dec), default=0.0)
+        a = np.array([d.alarm for d in dec], bool)
+        t_end = np.array([d.end_s for d in dec])
+        pre = t_end <= onset if np.isfinite(onset) else np.ones(len(dec), bool)
+        hits = a & (t_end > onset) if np.isfinite(onset) else np.zeros(len(dec), bool)
+        lat = [d.latency_s for d in dec]
+        rows.append({"episode": r.episode, "participant": r.participant, "kind": r.anomaly_type or "normal",
+                     "onset_s": onset, "duration_s": end, "clips": len(dec),
+                     "normal_min": (min(onset, end) if np.isfinite(onset) else end) / 60.0,
+                     "after_onset_min": max(0.0, end - onset) / 60.0 if np.isfinite(onset) else 0.0,
+                     "false_alarms": events(a[pre]), "detected": bool(hits.any()),
+                     "delay_s": float(t_end[hits][0] - onset) if hits.any() else np.nan,
+                     "missing_share": float(np.mean([bool(d.missing) for d in dec])) if dec else np.nan,
+                     "latency_p95_s": float(np.quantile(lat, 0.95)) if lat else np.nan,
+                     "problems": "; ".join(res["problems"])})
+    per = pd.DataFrame(rows)
+    fa, minutes = int(per.false_alarms.sum()), float(per.normal_min.sum())
+    rate = fa / minutes if minutes else np.nan
+    out = [{"kind": "false alarms", "videos": len(per), "value": rate, "detail": f"{fa} events in {minutes:.1f} min of "
+            f"normal video (95 % upper bound {upper_rate(fa, minutes):.2f}/min)"}]
+    for kind, g in per[per.kind != "normal"].groupby("kind"):
+        chance = float(np.mean(1 - np.exp(-rate * g.after_onset_min))) if np.isfinite(rate) else np.nan
+        out.append({"kind": kind, "videos": len(g), "value": float(g.detected.mean()),
+                    "detail": f"detected {int(g.detected.sum())}/{len(g)}, median delay "
+                              f"{np.nanmedian(g.delay_s) if g.detected.any() else float('nan'):.2f} s; chance at this "
+                              f"false-alarm rate {chance:.2f}", "median_delay_s": float(np.nanmedian(g.delay_s))
+                    if g.detected.any() else np.nan, "chance": chance})
+    f = per[per.kind != "normal"]
+    if len(f):
+        chance = float(np.mean(1 - np.exp(-rate * f.after_onset_min)))
+        out.append({"kind": "all failures", "videos": len(f), "value": float(f.detected.mean()),
+                    "detail": f"detected {int(f.detected.sum())}/{len(f)}, median delay "
+                              f"{np.nanmedian(f.delay_s) if f.detected.any() else float('nan'):.2f} s; chance {chance:.2f}",
+                    "median_delay_s": float(np.nanmedian(f.delay_s)) if f.detected.any() else np.nan, "chance": chance})
+    summary = pd.DataFrame(out)
+    summary["latency_p95_s"] = float(per.latency_p95_s.max())
+    return per, summary
+
+
+def main_eval(args) -> int:
+    import sys
+    from pathlib import Path
+
+    from .. import paths
+    from . import bundle as B
+    try:
+        per, summary = evaluate(Path(args.bundle), Path(args.data), args.participants, args.stride, not args.quiet)
+    except (B.BundleError, ValueError, FileNotFoundError) as e:
+        print(f"madri monitor-eval: error: {e}", file=sys.stderr)
+        return 2
+    meta = B.verify(args.bundle)
+    out = Path(args.out) if args.out else paths.monitor_dir(meta["params"]["name"], f"eval_{meta['model']}")
+    out.mkdir(parents=True, exist_ok=True)
+    for name, df in (("recordings.csv", per), ("summary.csv", summary)):
+        with paths.atomic_write(out / name) as tmp:
+            df.to_csv(tmp, index=False)
+    print(f"{meta['model']} bundle, stride {args.stride or meta['preprocess']['stride']} frames, participants "
+          f"{', '.join(sorted(per.participant.unique()))}:")
+    for r in summary.itertuples():
+        val = f"{r.value:.2f}/min" if r.kind == "false alarms" else f"{r.value:.2f}"
+        print(f"  {r.kind:20s} {r.videos:3d} videos  {val:>9s}  {r.detail}")
+    print(f"  decision latency p95 (worst recording): {1000 * summary.latency_p95_s.iloc[0]:.0f} ms -> {out}")
+    return 0

@@ -1,0 +1,110 @@
+"""Calibrated alarms: conformal p-values hold their rate, the k-of-n rule counts as stated, the chosen rule
+keeps its false-alarm rate on fresh normal streams; the online action filter and the one-pass features
+agree with the batch code."""
+import numpy as np
+import pytest
+import torch
+
+from madri_core.live.calibrate import AlarmRule, AlarmState, choose_rule, events, pvalues, upper_rate
+
+CLIP_S = 8 / 15  # stride 8 at 15 FPS
+
+
+def test_conformal_pvalues_hold_their_false_alarm_rate_on_exchangeable_normal_scores():
+    rng = np.random.default_rng(0)
+    cal = rng.gamma(2.0, 1.0, 2000)
+    fresh = rng.gamma(2.0, 1.0, 200_000)
+    p = pvalues(cal, fresh)
+    for a in (0.005, 0.01, 0.05, 0.1):
+        rate = (p <= a).mean()
+        assert rate <= a + 0.003 and rate >= a - 0.006, (a, rate)
+
+
+def test_pvalue_by_hand():
+    cal = np.array([1.0, 2.0, 3.0, 4.0])
+    np.testing.assert_allclose(pvalues(cal, [0.5, 2.0, 3.5, 9.0]), [5 / 5, 4 / 5, 2 / 5, 1 / 5])
+    with pytest.raises(ValueError, match="at least one calibration score"):
+        pvalues([], [1.0])
+
+
+def test_k_of_n_alarms_and_events_by_hand():
+    p = np.array([0.5, 0.01, 0.5, 0.01, 0.01, 0.5, 0.5, 0.5, 0.01])
+    r = AlarmRule(alpha=0.02, k=2, n=3)
+    #           suspicious: 0 1 0 1 1 0 0 0 1 ; windows of 3: sums 0 1 1 2 2 2 1 0 1
+    np.testing.assert_array_equal(r.alarms(p), [0, 0, 0, 1, 1, 1, 0, 0, 0])
+    assert events(r.alarms(p)) == 1
+    assert events(np.array([1, 1, 0, 1, 0, 0, 1], bool)) == 3
+    live = AlarmState(r)
+    np.testing.assert_array_equal([live.step(x) for x in p], r.alarms(p))
+
+
+def _ar1_streams(rng, n, length, phi=0.8):
+    out = []
+    for _ in range(n):
+        e = rng.normal(size=length)
+        x = np.zeros(length)
+        for i in range(length):
+            x[i] = phi * (x[i - 1] if i else 0.0) + e[i]
+        out.append(np.exp(0.3 * x))  # positive, skewed, autocorrelated: like overlapping clips' errors
+    return out
+
+
+def test_the_chosen_rule_keeps_its_false_alarm_rate_on_fresh_normal_streams():
+    rng = np.random.default_rng(1)
+    cal = _ar1_streams(rng, 40, 120)
+    minutes = sum(len(s) for s in cal) * CLIP_S / 60
+    target = 0.5
+    rule, summary = choose_rule(cal, minutes, target)
+    assert summary["met_on_calibration"] and summary["calibration_per_min"] <= target
+    fresh = _ar1_streams(rng, 300, 120)
+    allcal = np.concatenate(cal)
+    ev = sum(events(rule.alarms(pvalues(allcal, s))) for s in fresh)
+    rate = ev / (sum(len(s) for s in fresh) * CLIP_S / 60)
+    assert rate <= 1.5 * target, (rule, rate)
+    # and it is not a rule that never fires: a shifted (anomalous) stream alarms
+    shifted = [s * 3.0 for s in _ar1_streams(rng, 20, 60)]
+    assert all(rule.alarms(pvalues(allcal, s)).any() for s in shifted)
+
+
+def test_a_rule_that_cannot_fire_on_calibration_is_never_chosen():
+    rng = np.random.default_rng(2)
+    cal = _ar1_streams(rng, 3, 40)  # 80 scores leaving a video out: no p-value below 1/81
+    rule, _ = choose_rule(cal, 120 * CLIP_S / 60, 0.1)
+    assert rule.alpha >= 1 / 81
+
+
+def test_rule_choice_refuses_bad_input():
+    with pytest.raises(ValueError, match="at least 2 calibration videos"):
+        choose_rule([np.ones(10)], 1.0, 0.1)
+    with pytest.raises(ValueError, match="must be > 0"):
+        choose_rule([np.ones(10), np.ones(10)], 1.0, 0.0)
+
+
+def test_poisson_upper_bound():
+    assert upper_rate(0, 1.0) == pytest.approx(2.9957, abs=1e-3)  # -ln(0.05)
+    assert upper_rate(0, 10.0) == pytest.approx(0.29957, abs=1e-4)
+
+
+def test_the_online_filter_step_by_step_equals_the_grammars_online_decoding():
+    from madri_core.grammar import Grammar
+    g = Grammar.fit([[0, 1, 2, 3], [0, 1, 1, 2, 3], [0, 2, 3]], n_actions=5)
+    logits = np.random.default_rng(3).normal(size=(9, 5)) * 2
+    want = g.online(logits)
+    b = None
+    for i, row in enumerate(logits):
+        b = g.filter_step(b, row)
+        np.testing.assert_allclose(g.action_posterior(b), want[i], atol=1e-9)
+
+
+def test_one_pass_features_and_logits_equal_the_separate_ones():
+    from madri_core.models.swin import build_backbone, features, features_and_logits
+    cfg = dict(backbone="custom", stem="conv", pos_embed=True, frames_kept=8, crop=32, patch_size=[4, 4, 4],
+               embed_dim=8, depths=[1, 1], num_heads=[1, 2], window_size=[2, 4, 4], time_bins=2, weights="")
+    torch.manual_seed(0)
+    model, _ = build_backbone(cfg, 7)
+    model.eval()
+    x = torch.randn(2, 3, 8, 32, 32)
+    with torch.inference_mode():
+        f, lg = features_and_logits(model, x)
+        torch.testing.assert_close(f, features(model, x))
+        torch.testing.assert_close(lg, model(x))

@@ -1,0 +1,269 @@
+"""Live monitoring on the smoke sweep's run: export -> load -> monitor, as a user runs it.
+
+The bundle round trip gives the detectors' own scores; a bundle holding a pickle or a tampered file is
+refused before anything is deserialised; streaming a recording gives the batch pipeline's scores on a
+clip table cut at the same stride; an arm stream that stops switches to the detector without it and back;
+--realtime keeps pace; a truncated video or a bag that ends early ends the monitor cleanly; the MLflow
+registered model predicts the same scores."""
+import json
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from madri_core.live import bundle as B
+
+pytestmark = pytest.mark.e2e
+STRIDE = 8
+
+
+def _cli(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "madri_core", *args], capture_output=True, text=True, **kw)
+
+
+@pytest.fixture(scope="module")
+def bundle_dir(sweep, smoke, tmp_path_factory):
+    assert sweep.returncode == 0, sweep.stderr[-2000:]
+    out = tmp_path_factory.mktemp("bundle") / "all"
+    r = _cli("export", "--params", "smoke.yaml", "--data", str(smoke), "--model", "all", "--out", str(out),
+             "--stride", str(STRIDE), "--quiet")
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    assert "alarm when" in r.stdout
+    return out
+
+
+@pytest.fixture(scope="module")
+def run_params(smoke):
+    from madri_core import params as P
+    return P.with_overrides(P.load("smoke.yaml"), {"data_dir": str(smoke)})
+
+
+def _episode(smoke, kind):
+    m = pd.read_csv(smoke / "manifest.csv", keep_default_na=False, dtype=str)
+    r = m[(m.participant == "P3") & (m.anomaly_type == kind)].iloc[0]
+    return {"episode": r.episode, "video": smoke / r.video, "bag": smoke / r.bag, "scene_graph": smoke / r.scene_graph,
+            "video_start_s": float(r.video_start_s)}
+
+
+def test_the_bundle_is_json_and_safetensors_and_scores_as_the_detectors_do(bundle_dir, run_params):
+    from madri_core import paths
+    from madri_core.detectors import Detector
+    from madri_core.pipeline.extract import feature_table
+    files = sorted(p.name for p in bundle_dir.iterdir())
+    assert all(f.endswith((".json", ".safetensors")) for f in files), files
+    meta = json.loads((bundle_dir / "bundle.json").read_text())
+    # the model and every fitted sub-model of its modalities
+    assert set(meta["detectors"]) == {"all", "vision+sensor", "vision+scene_graph", "vision", "sensor", "scene_graph"}
+    assert meta["preprocess"]["stride"] == STRIDE and meta["calibration"]["participants"] == ["P2"]
+    b = B.load(bundle_dir)
+    t = feature_table(run_params, progress=False)
+    for name, d in b.detectors.items():
+        X = np.hstack([t.blocks[k] for k in d.blocks])
+        X = X[np.isfinite(X).all(1)]
+        want = Detector.load(paths.detector_file(run_params["name"], name)).decision_function(X)
+        np.testing.assert_array_equal(d.score(X), want)
+        assert d.rule.k >= 1 and 0 < d.rule.alpha < 1
+        assert np.all(np.diff(d.calibration) >= 0) and len(d.calibration) == d.info["calibration"]["calibration_clips"]
+
+
+class _Boom:
+    def __reduce__(self):
+        return (os.system, (f"touch {os.environ.get('BOOM_MARK', '/tmp/madri-boom')}",))
+
+
+def test_a_bundle_holding_a_pickle_or_a_tampered_file_is_refused_without_running_it(bundle_dir, tmp_path, monkeypatch):
+    mark = tmp_path / "ran"
+    monkeypatch.setenv("BOOM_MARK", str(mark))
+    evil = pickle.dumps(_Boom())
+    # 1. an extra pickle file
+    a = tmp_path / "a"
+    shutil.copytree(bundle_dir, a)
+    (a / "detector.joblib").write_bytes(evil)
+    with pytest.raises(B.BundleError, match=r"detector\.joblib.*refusing"):
+        B.load(a)
+    # 2. a weights file tampered with (one byte)
+    b = tmp_path / "b"
+    shutil.copytree(bundle_dir, b)
+    f = b / "detector-all.safetensors"
+    raw = bytearray(f.read_bytes())
+    raw[-5] ^= 0xFF
+    f.write_bytes(bytes(raw))
+    with pytest.raises(B.BundleError, match="sha256 differs"):
+        B.load(b)
+    # 3. a pickle under a weights file's name, with its sha256 put into the manifest
+    c = tmp_path / "c"
+    shutil.copytree(bundle_dir, c)
+    (c / "backbone.safetensors").write_bytes(evil)
+    meta = json.loads((c / "bundle.json").read_text())
+    meta["files"]["backbone.safetensors"] = B._sha(c / "backbone.safetensors")
+    (c / "bundle.json").write_text(json.dumps(meta))
+    with pytest.raises(B.BundleError, match="not a readable safetensors file"):
+        B.load(c)
+    # 4. a manifest listing a file outside the bundle
+    meta["files"]["../../x.safetensors"] = "0"
+    (c / "bundle.json").write_text(json.dumps(meta))
+    with pytest.raises(B.BundleError, match="inside the bundle"):
+        B.verify(c)
+    assert not mark.exists()
+
+
+def _batch_scores(b, run_params, episode):
+    """The batch pipeline on a clip table cut at the monitor's stride: the same clips, their scores."""
+    import torch
+
+    from madri_core import features as fx
+    from madri_core.ingest import table as tables
+    from madri_core.ingest.preprocess import Preprocess
+    q = {**run_params, "clip_stride": STRIDE}
+    t = tables.build(Path(q["data_dir"]), q, progress=False)
+    rows = np.flatnonzero((t.clips.episode == episode).to_numpy())
+    pre = b.meta["preprocess"]
+    feats, _ = fx.extract(b.backbone, t, Preprocess(pre["resize"], pre["crop"], pre["frames_kept"]), 8, "fp32",
+                          rows, progress=False)
+    out = []
+    for i, r in enumerate(rows):
+        have = {"vision": feats[i]}
+        for k in ("sensor", "scene_graph"):
+            if np.isfinite(t.blocks[k][r]).all():
+                have[k] = t.blocks[k][r]
+        d = b.detector_for(set(have))
+        x = np.concatenate([have[k] for k in d.blocks])[None]
+        out.append({"start_s": t.clips.start_s.iloc[r], "detector": d.name, "score": float(d.score(x)[0])})
+    del torch
+    return pd.DataFrame(out)
+
+
+@pytest.mark.parametrize("kind", ["drop_cup", "joint_fault"])
+def test_streaming_a_recording_gives_the_batch_scores_clip_for_clip(bundle_dir, run_params, smoke, kind):
+    from madri_core.live.monitor import Decision, Monitor
+    from madri_core.live.replay import replay
+    ep = _episode(smoke, kind)
+    b = B.load(bundle_dir)
+    m = Monitor(b, video_start_s=ep["video_start_s"])
+    res = replay(m, ep["video"], ep["bag"], ep["scene_graph"])
+    live = pd.DataFrame([{"start_s": d.start_s, "detector": d.detector, "score": d.score}
+                         for d in res["outputs"] if isinstance(d, Decision)])
+    batch = _batch_scores(b, run_params, ep["episode"])
+    assert len(live) == len(batch) > 5
+    np.testing.assert_allclose(live.start_s, batch.start_s, atol=1e-9)
+    assert list(live.detector) == list(batch.detector)
+    np.testing.assert_allclose(live.score, batch.score, rtol=1e-4, atol=1e-6)
+    if kind == "joint_fault":  # the arm's bag ends after the safety stop: the rest is scored without it
+        assert live.detector.iloc[0] == "all" and live.detector.iloc[-1] == "vision+scene_graph"
+        assert any(o.get("event") == "silent" and o["stream"] == "arm" for o in res["outputs"] if isinstance(o, dict))
+
+
+def test_an_arm_stream_that_stops_switches_to_the_remaining_modalities_and_back(bundle_dir, smoke):
+    import heapq
+
+    from madri_core.live.monitor import Decision, Monitor
+    from madri_core.live.replay import SENSOR, bag_messages, bag_topics, scene_frames, video_frames
+    ep = _episode(smoke, "drop_cup")
+    b = B.load(bundle_dir)
+    m = Monitor(b, video_start_s=ep["video_start_s"])
+    topics = bag_topics(ep["bag"])
+    m.select_topics(topics)
+    gap = (ep["video_start_s"] + 4.0, ep["video_start_s"] + 8.0)  # the arm's topics silent for 4 s
+    sensors = ((t, k, it) for t, k, it in bag_messages(ep["bag"], topics, []) if not gap[0] <= t < gap[1])
+    out = []
+    for clock, kind, item in heapq.merge(video_frames(ep["video"], ep["video_start_s"], []), sensors,
+                                         scene_frames(ep["scene_graph"], ep["video_start_s"]), key=lambda x: x[:2]):
+        if kind == SENSOR:
+            m.push_sensor(item[0], clock, item[1])
+        elif kind == 1:
+            m.push_scene_graph_matrix(*item)
+        else:
+            out += m.push_frame(*item)
+    out += m.close()
+    dec = [o for o in out if isinstance(o, Decision)]
+    ev = [o for o in out if isinstance(o, dict)]
+    inside = [d for d in dec if d.start_s >= 4.0 and d.end_s <= 8.0]  # (a clip reaching into the gap by less than
+    after = [d for d in dec if d.start_s >= 8.0]                       # sensor_max_gap_s keeps its sensors)
+    before = [d for d in dec if d.end_s <= 4.0]
+    assert before and all(d.detector == "all" for d in before)
+    assert inside and all(d.detector == "vision+scene_graph" and d.missing == ["sensor"] for d in inside)
+    assert after and all(d.detector == "all" for d in after)
+    kinds = [(e["event"], e["stream"]) for e in ev]
+    assert ("silent", "arm") in kinds and ("resumed", "arm") in kinds
+    silent = next(e for e in ev if e["event"] == "silent")
+    assert 4.0 <= silent["t"] <= 4.0 + 0.5 + 0.2
+
+
+def test_the_cli_monitors_a_recording_writes_its_outputs_and_keeps_real_time(bundle_dir, smoke, tmp_path):
+    ep = _episode(smoke, "drop_cup")
+    out = tmp_path / "mon"
+    t0 = time.perf_counter()
+    r = _cli("monitor", "--bundle", str(bundle_dir), "--data", str(smoke), "--episode", ep["episode"], "--realtime",
+             "--out", str(out))
+    wall = time.perf_counter() - t0
+    assert r.returncode == 0, r.stderr[-3000:]
+    lines = [json.loads(x) for x in (out / "decisions.jsonl").read_text().splitlines()]
+    clips = [x for x in lines if x["type"] == "clip"]
+    assert len(clips) > 5 and all({"score", "p_value", "alarm", "fired", "shares", "action", "latency_s"} <= set(c)
+                                  for c in clips)
+    assert sum(" s " in x and "score" in x for x in r.stdout.splitlines()) == len(clips)  # one line per clip
+    s = json.loads((out / "summary.json").read_text())
+    duration = max(c["end_s"] for c in clips)
+    assert wall >= duration - 1.0  # fed at wall-clock pace, not faster
+    assert s["max_lag_s"] < 1.0, s  # and it kept up
+    frames = pd.read_csv(out / "frames.csv")
+    assert len(frames) == round(duration * 15) and frames.score_max.notna().all()
+    assert (out / "timeline.png").stat().st_size > 10_000
+
+
+def test_a_truncated_video_ends_the_monitor_cleanly_with_what_it_saw(bundle_dir, smoke, tmp_path):
+    import av
+    ep = _episode(smoke, "drop_cup")
+    # a recording cut off mid-write: the video remuxed to Matroska (readable while it grows), then truncated
+    mkv = tmp_path / "cut.mkv"
+    with av.open(str(ep["video"])) as src, av.open(str(mkv), "w", format="matroska") as dst:
+        s = dst.add_stream_from_template(src.streams.video[0])
+        for pkt in src.demux(src.streams.video[0]):
+            if pkt.dts is None:
+                continue
+            pkt.stream = s
+            dst.mux(pkt)
+    raw = mkv.read_bytes()
+    mkv.write_bytes(raw[: len(raw) // 2])
+    out = tmp_path / "mon"
+    r = _cli("monitor", "--bundle", str(bundle_dir), "--video", str(mkv), "--bag", str(ep["bag"]),
+             "--video-start-s", str(ep["video_start_s"]), "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr[-3000:]
+    full = _cli("monitor", "--bundle", str(bundle_dir), "--data", str(smoke), "--episode", ep["episode"], "--out",
+                str(tmp_path / "full"), "--quiet")
+    n_cut = len((out / "decisions.jsonl").read_text().splitlines())
+    n_full = len((tmp_path / "full" / "decisions.jsonl").read_text().splitlines())
+    assert 0 < n_cut < n_full, (n_cut, n_full, full.stderr[-500:])
+    # a bag that is not a bag: a clear error naming it, not a traceback
+    junk = tmp_path / "junk.bag"
+    junk.write_bytes(b"not a bag")
+    r = _cli("monitor", "--bundle", str(bundle_dir), "--video", str(ep["video"]), "--bag", str(junk), "--quiet",
+             "--video-start-s", "0", "--out", str(tmp_path / "j"))
+    assert r.returncode == 2 and "junk.bag" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_the_registered_mlflow_model_predicts_the_monitors_scores(bundle_dir, smoke, tmp_path):
+    import mlflow
+
+    from madri_core import tracking
+    from madri_core.live import pyfunc
+    ep = _episode(smoke, "drop_cup")
+    tracking.setup()
+    uri = pyfunc.log_and_register(bundle_dir, "madri-test-all")
+    assert uri.startswith("models:/madri-test-all/")
+    model = mlflow.pyfunc.load_model(uri)
+    got = model.predict(pd.DataFrame({"video": [str(ep["video"])], "bag": [str(ep["bag"])],
+                                      "scene_graph": [str(ep["scene_graph"])]}))
+    from madri_core.live.monitor import Decision, Monitor
+    from madri_core.live.replay import replay
+    res = replay(Monitor(B.load(bundle_dir), video_start_s=ep["video_start_s"]), ep["video"], ep["bag"], ep["scene_graph"])
+    want = [d.score for d in res["outputs"] if isinstance(d, Decision)]
+    np.testing.assert_allclose(got.score.to_numpy(), want, rtol=1e-6)
+    assert {"p_value", "alarm", "err_vision", "err_sensor", "err_scene_graph"} <= set(got.columns)
