@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DATA ?= data/sim_default_seed0
 
-.PHONY: ablation study test test-fast lab dataset bench mlflow-ui clean-venv
+.PHONY: ablation study monitor test test-fast lab dataset bench mlflow-ui clean-venv
 
 $(STAMP): environment.txt pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -27,6 +27,15 @@ study: $(STAMP)
 	test -f $(DATA)/manifest.csv || $(PY) -m madri_core simulate --profile default --out $(DATA)
 	$(PY) -m madri_core study --params params/study.yaml --data $(DATA)
 
+# Live monitoring after `make ablation`: export the `all` detector as a bundle (registered in MLflow as
+# madri-default-all), replay a collision and a normal recording of test participant P4 at real time,
+# then every test recording as a stream: false alarms per minute, detection and delay per failure kind.
+monitor: $(STAMP)
+	$(PY) -m madri_core export --params params/default.yaml --data $(DATA) --model all --register madri-default-all
+	$(PY) -m madri_core monitor --bundle results/default/bundles/all --data $(DATA) --episode p4_t12 --realtime
+	$(PY) -m madri_core monitor --bundle results/default/bundles/all --data $(DATA) --episode p4_t01 --realtime
+	$(PY) -m madri_core monitor-eval --bundle results/default/bundles/all --data $(DATA)
+
 dataset: $(STAMP)
 	$(PY) -m madri_core simulate --profile default --out $(DATA)
 
@@ -43,6 +52,7 @@ bench: $(STAMP)
 	$(PY) bench/bench_ingest.py
 	$(PY) bench/bench_extract.py
 	$(PY) bench/bench_pixel_vs_feature.py
+	$(PY) bench/bench_monitor.py
 
 # The MLflow UI on the project's store (or on MLFLOW_TRACKING_URI when set).
 mlflow-ui: $(STAMP)

@@ -69,7 +69,7 @@ def log_and_register(bundle_dir: Path, registered_name: str) -> str:
     from madri_core import tracking
     from madri_core.live import bundle as B
     meta = B.verify(bundle_dir)
-    with tracking.run(name=f"export {meta['model']}") as r:
+    with tracking.run(name=f"export {meta['model']}"):
         tracking.log_params({"bundle_model": meta["model"], "bundle_stride": meta["preprocess"]["stride"],
                              "bundle_format": meta["format"]})
         info = mlflow.pyfunc.log_model(name="bundle", python_model=str(Path(__file__).resolve()),

@@ -1,0 +1,114 @@
+"""The live monitor's speed and memory: decision latency, real-time factor and resident memory over a long
+stream, at strides 8 and 16, on an exported bundle (default: `make ablation` then `make monitor`'s
+bundle); and the paper-size backbone's (swin3d_t, 32x224x224) forward time with the stride it sustains.
+
+The long stream loops one recording (frames decoded once, bag messages and scene-graph frames read once)
+with its clock shifted each pass, fed as fast as the monitor takes it; real time is sustained when the
+monitor's processing time stays below the stream's duration (real-time factor < 1).
+`python bench/bench_monitor.py [--bundle DIR] [--data DIR] [--episode p4_t01] [--minutes 30]`;
+writes results/bench/monitor.csv."""
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import psutil
+import torch
+from common import machine, write_table
+
+from madri_core import paths
+from madri_core.live import bundle as B
+from madri_core.live.monitor import Decision, Monitor
+from madri_core.live.replay import bag_messages, bag_topics, episode_paths, find_video_start
+
+
+def _recording(data: Path, episode: str):
+    from madri_core.ingest.clips import iter_frames
+    from madri_core.ingest.graphs import frame_matrices
+    ep = episode_paths(data, episode)
+    start = find_video_start(Path(ep["video"]))[0]
+    frames, t0 = [], None
+    for t, f in iter_frames(Path(ep["video"])):
+        t0 = t if t0 is None else t0
+        frames.append((t - t0, f.to_ndarray(format="rgb24")))
+    topics = bag_topics(Path(ep["bag"]))
+    msgs = [(t - start, it) for t, _, it in bag_messages(Path(ep["bag"]), topics, [])]
+    sg_t, sg_m = frame_matrices(Path(ep["scene_graph"]))
+    return frames, msgs, list(zip(sg_t, sg_m)), topics
+
+
+def stream(b, rec, stride: int, minutes: float) -> dict:
+    frames, msgs, graphs, topics = rec
+    period = frames[-1][0] + 1 / 15
+    start = 1.0e9
+    m = Monitor(b, stride=stride, video_start_s=start, topics=topics)
+    proc = psutil.Process(os.getpid())
+    lat, rss, work = [], [], 0.0
+    passes = max(1, math.ceil(minutes * 60 / period))
+    for k in range(passes):
+        off = k * period
+        events = [(t + off, 0, it) for t, it in msgs] + [(t + off, 1, (t + off, mm)) for t, mm in graphs] + \
+                 [(t + off, 2, (t + off, f)) for t, f in frames]
+        events.sort(key=lambda e: (e[0], e[1]))
+        t0 = time.perf_counter()
+        for t, kind, it in events:
+            if kind == 0:
+                m.push_sensor(it[0], start + t, it[1])
+            elif kind == 1:
+                m.push_scene_graph_matrix(*it)
+            else:
+                lat += [d.latency_s for d in m.push_frame(*it) if isinstance(d, Decision)]
+        work += time.perf_counter() - t0
+        rss.append(proc.memory_info().rss / 2**20)
+    video_s = passes * period
+    half = len(rss) // 2
+    return {"stride": stride, "stream_min": video_s / 60, "clips": len(lat), "latency_p50_ms": 1000 * np.median(lat),
+            "latency_p95_ms": 1000 * np.quantile(lat, 0.95), "latency_max_ms": 1000 * max(lat),
+            "realtime_factor": work / video_s, "rss_first_mib": rss[0], "rss_last_mib": rss[-1],
+            "rss_growth_second_half_mib": rss[-1] - rss[half] if half else 0.0}
+
+
+def paper_backbone() -> dict:
+    """swin3d_t at 32x224x224 (random weights: the speed does not depend on them): s per clip, fp32 and bf16."""
+    from madri_core import params as P
+    from madri_core.models.swin import build_backbone, features_and_logits
+    p = P.load("base.yaml")
+    model, _ = build_backbone({**p, "weights": ""}, 7)
+    model.eval()
+    x = torch.randn(1, 3, 32, 224, 224)
+    out = {}
+    for mode in ("fp32", "bf16"):
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode == "bf16"):
+            features_and_logits(model, x)
+            t0 = time.perf_counter()
+            for _ in range(2):
+                features_and_logits(model, x)
+        out[mode] = (time.perf_counter() - t0) / 2
+    best = min(out.values())
+    return {"stride": f"paper swin3d_t 32x224x224: fp32 {out['fp32']:.2f} s/clip, bf16 {out['bf16']:.2f} s/clip",
+            "sustained_stride_frames": math.ceil(best * 15), "realtime_factor_at_16": best / (16 / 15)}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--bundle", default=str(paths.bundle_dir("default", "all")))
+    ap.add_argument("--data", default="data/sim_default_seed0")
+    ap.add_argument("--episode", default="p4_t01", help="a normal recording of a test participant")
+    ap.add_argument("--minutes", type=float, default=30.0)
+    ap.add_argument("--strides", type=int, nargs="+", default=[8, 16])
+    ap.add_argument("--no-paper", action="store_true", help="skip the paper-size backbone")
+    args = ap.parse_args(argv)
+    b = B.load(args.bundle)
+    rec = _recording(Path(args.data), args.episode)
+    rows = [{**stream(b, rec, s, args.minutes), "bundle": b.model, **machine()} for s in args.strides]
+    if not args.no_paper:
+        rows.append({**paper_backbone(), **machine()})
+    write_table("monitor", rows)
+
+
+if __name__ == "__main__":
+    main()
