@@ -267,3 +267,19 @@ def test_the_registered_mlflow_model_predicts_the_monitors_scores(bundle_dir, sm
     want = [d.score for d in res["outputs"] if isinstance(d, Decision)]
     np.testing.assert_allclose(got.score.to_numpy(), want, rtol=1e-6)
     assert {"p_value", "alarm", "err_vision", "err_sensor", "err_scene_graph"} <= set(got.columns)
+
+
+def test_a_sensor_only_bundle_says_which_clips_it_could_not_score(sweep, smoke, tmp_path):
+    from madri_core.live.monitor import Decision, Monitor
+    from madri_core.live.replay import replay
+    out = tmp_path / "sensor"
+    r = _cli("export", "--params", "smoke.yaml", "--data", str(smoke), "--model", "sensor", "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert set(json.loads((out / "bundle.json").read_text())["detectors"]) == {"sensor"}
+    ep = _episode(smoke, "joint_fault")  # the arm's bag ends after the safety stop
+    res = replay(Monitor(B.load(out), video_start_s=ep["video_start_s"]), ep["video"], ep["bag"], ep["scene_graph"])
+    scored = [o for o in res["outputs"] if isinstance(o, Decision)]
+    unscored = [o for o in res["outputs"] if isinstance(o, dict) and o["event"] == "unscored"]
+    assert scored and unscored and min(u["end_s"] for u in unscored) > max(d.start_s for d in scored)
+    r = _cli("export", "--params", "smoke.yaml", "--data", str(smoke), "--model", "iforest", "--out", str(tmp_path / "x"))
+    assert r.returncode == 2 and "only the feature autoencoders" in r.stderr

@@ -88,6 +88,7 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
     from ..pipeline.data import clip_table, split_of
     from ..vocab import AG_OBJECTS, AG_PREDICATES
 
+    sub_models(model, [])  # only the feature autoencoders: says so before anything is loaded
     out = Path(out) if out else paths.bundle_dir(p["name"], model)
     ckpt = paths.checkpoint(p["name"])
     ck = ft.load_checkpoint(ckpt)

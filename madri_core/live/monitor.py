@@ -235,13 +235,18 @@ class Monitor:
             feats, logits = features_and_logits(self.bundle.backbone, x)
         return feats.float().numpy()[0], logits.float().numpy()
 
-    def _decide(self, start_tick: int, frames: list, real: int | None = None) -> Decision:
+    def _decide(self, start_tick: int, frames: list, real: int | None = None):
         fps = self.spec.fps
         start_s = start_tick / fps
         end_s = (start_tick + (real or self.spec.length)) / fps
         feats, logits = self._features(frames)
         have = {"vision": feats, **self._blocks(start_s, end_s)}
         det = self.bundle.detector_for(set(have))
+        if det is None:  # e.g. a sensor-only bundle while the arm is silent
+            self.n_clips += 1
+            return {"type": "event", "event": "unscored", "t": end_s, "start_s": start_s, "end_s": end_s,
+                    "message": f"clip {start_s:.2f}-{end_s:.2f} s unscored: no bundled detector for "
+                               f"{'+'.join(sorted(have))}"}
         X = np.concatenate([have[b] for b in det.blocks])[None].astype(np.float32)
         score = float(det.score(X)[0])
         p = float(det.pvalue([score])[0])
