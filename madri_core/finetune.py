@@ -8,6 +8,7 @@ import hashlib
 import json
 import math
 import os
+import pickle
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
@@ -143,8 +144,11 @@ def load_checkpoint(path: Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no checkpoint (run notebook 01 / `python -m madri_core finetune` first)")
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
+    try:  # weights_only: tensors and plain containers only; a pickle that would build objects (run code) is refused
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:
+        raise ValueError(f"{path}: refused: it holds more than tensors and plain values (a pickle that could run "
+                         f"code when opened); only load checkpoints written by MADRI") from e
     except Exception as e:
         raise ValueError(f"{path}: not a readable checkpoint ({type(e).__name__}: {e})") from e
     if not isinstance(ck, dict) or "meta" not in ck or "model" not in ck:
