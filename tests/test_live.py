@@ -196,57 +196,66 @@ def test_an_arm_stream_that_stops_switches_to_the_remaining_modalities_and_back(
     assert 4.0 <= silent["t"] <= 4.0 + 0.5 + 0.2
 
 
-def test_the_cli_monitors_a_recording_writes_its_outputs_and_keeps_real_time(bundle_dir, smoke, tmp_path):
+def _cut_video(src_path: Path, dst: Path, keep: float) -> Path:
+    """A recording cut off mid-write: the video remuxed to Matroska (readable while it grows), truncated."""
+    import av
+    with av.open(str(src_path)) as src, av.open(str(dst), "w", format="matroska") as out:
+        s = out.add_stream_from_template(src.streams.video[0])
+        for pkt in src.demux(src.streams.video[0]):
+            if pkt.dts is None:
+                continue
+            pkt.stream = s
+            out.mux(pkt)
+    raw = dst.read_bytes()
+    dst.write_bytes(raw[: int(len(raw) * keep)])
+    return dst
+
+
+def test_the_cli_monitors_a_recording_and_writes_its_outputs(bundle_dir, smoke, tmp_path):
     ep = _episode(smoke, "drop_cup")
     out = tmp_path / "mon"
-    t0 = time.perf_counter()
-    r = _cli("monitor", "--bundle", str(bundle_dir), "--data", str(smoke), "--episode", ep["episode"], "--realtime",
-             "--out", str(out))
-    wall = time.perf_counter() - t0
+    r = _cli("monitor", "--bundle", str(bundle_dir), "--data", str(smoke), "--episode", ep["episode"], "--out", str(out))
     assert r.returncode == 0, r.stderr[-3000:]
     lines = [json.loads(x) for x in (out / "decisions.jsonl").read_text().splitlines()]
     clips = [x for x in lines if x["type"] == "clip"]
     assert len(clips) > 5 and all({"score", "p_value", "alarm", "fired", "shares", "action", "latency_s"} <= set(c)
                                   for c in clips)
     assert sum(" s " in x and "score" in x for x in r.stdout.splitlines()) == len(clips)  # one line per clip
-    s = json.loads((out / "summary.json").read_text())
     duration = max(c["end_s"] for c in clips)
-    assert wall >= duration - 1.0  # fed at wall-clock pace, not faster
-    assert s["max_lag_s"] < 1.0, s  # and it kept up
     frames = pd.read_csv(out / "frames.csv")
     assert len(frames) == round(duration * 15) and frames.score_max.notna().all()
     assert (out / "timeline.png").stat().st_size > 10_000
+    s = json.loads((out / "summary.json").read_text())
+    assert s["clips"] == len(clips) and s["latency_p95_s"] > 0
 
 
-def test_a_truncated_video_ends_the_monitor_cleanly_with_what_it_saw(bundle_dir, smoke, tmp_path):
-    import av
+def test_a_truncated_video_at_real_time_keeps_pace_and_ends_cleanly_with_what_it_saw(bundle_dir, smoke, tmp_path):
     ep = _episode(smoke, "drop_cup")
-    # a recording cut off mid-write: the video remuxed to Matroska (readable while it grows), then truncated
-    mkv = tmp_path / "cut.mkv"
-    with av.open(str(ep["video"])) as src, av.open(str(mkv), "w", format="matroska") as dst:
-        s = dst.add_stream_from_template(src.streams.video[0])
-        for pkt in src.demux(src.streams.video[0]):
-            if pkt.dts is None:
-                continue
-            pkt.stream = s
-            dst.mux(pkt)
-    raw = mkv.read_bytes()
-    mkv.write_bytes(raw[: len(raw) // 2])
+    cut = _cut_video(ep["video"], tmp_path / "cut.mkv", keep=0.4)
     out = tmp_path / "mon"
-    r = _cli("monitor", "--bundle", str(bundle_dir), "--video", str(mkv), "--bag", str(ep["bag"]),
+    t0 = time.perf_counter()
+    r = _cli("monitor", "--bundle", str(bundle_dir), "--video", str(cut), "--bag", str(ep["bag"]), "--realtime",
              "--video-start-s", str(ep["video_start_s"]), "--out", str(out), "--quiet")
+    wall = time.perf_counter() - t0
     assert r.returncode == 0, r.stderr[-3000:]
-    full = _cli("monitor", "--bundle", str(bundle_dir), "--data", str(smoke), "--episode", ep["episode"], "--out",
-                str(tmp_path / "full"), "--quiet")
-    n_cut = len((out / "decisions.jsonl").read_text().splitlines())
-    n_full = len((tmp_path / "full" / "decisions.jsonl").read_text().splitlines())
-    assert 0 < n_cut < n_full, (n_cut, n_full, full.stderr[-500:])
+    clips = [json.loads(x) for x in (out / "decisions.jsonl").read_text().splitlines()]
+    clips = [c for c in clips if c["type"] == "clip"]
+    s = json.loads((out / "summary.json").read_text())
+    n_full = (ep_duration(smoke, ep["episode"]) * 15 - 32) / STRIDE + 2  # the whole recording's clips (+ padded)
+    assert 0 < len(clips) < 0.6 * n_full
+    assert wall >= max(c["end_s"] for c in clips) - 0.5  # fed at wall-clock pace, not faster
+    assert s["max_lag_s"] < 1.0, s  # and it kept up
     # a bag that is not a bag: a clear error naming it, not a traceback
     junk = tmp_path / "junk.bag"
     junk.write_bytes(b"not a bag")
     r = _cli("monitor", "--bundle", str(bundle_dir), "--video", str(ep["video"]), "--bag", str(junk), "--quiet",
              "--video-start-s", "0", "--out", str(tmp_path / "j"))
     assert r.returncode == 2 and "junk.bag" in r.stderr and "Traceback" not in r.stderr
+
+
+def ep_duration(smoke, episode) -> float:
+    m = pd.read_csv(smoke / "manifest.csv", keep_default_na=False, dtype=str)
+    return float(m[m.episode == episode].duration_s.iloc[0])
 
 
 def test_the_registered_mlflow_model_predicts_the_monitors_scores(bundle_dir, smoke, tmp_path):

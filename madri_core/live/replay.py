@@ -45,15 +45,22 @@ def bag_topics(bag: Path) -> set:
         raise ValueError(f"{bag}: not a readable ROS bag ({type(e).__name__}: {e})") from e
 
 
-def video_frames(video: Path, start: float, problems: list) -> Iterator[tuple[float, int, tuple]]:
+def video_frames(video: Path, start: float, problems: list, done: dict | None = None) -> Iterator[tuple[float, int, tuple]]:
+    """(clock, VIDEO, (video time, frame)); `done["video"]` turns True when the video has ended, `done["last"]`
+    is the last frame's clock."""
     from ..ingest.clips import VideoError, iter_frames
     t0 = None
     try:
         for t, f in iter_frames(video):
             t0 = t if t0 is None else t0
+            if done is not None:
+                done["last"] = start + (t - t0)
             yield start + (t - t0), VIDEO, (t - t0, f)
     except VideoError as e:
         problems.append(f"video ended early: {e}")
+    finally:
+        if done is not None:
+            done["video"] = True
 
 
 def scene_frames(path: Path, start: float) -> Iterator[tuple[float, int, tuple]]:
@@ -92,7 +99,8 @@ def replay(monitor: Monitor, video: Path, bag: Path | None = None, scene_graph: 
            realtime: bool = False, on_output=None) -> dict:
     """Stream one recording through `monitor`; every decision and event goes to `on_output` (and is returned)."""
     problems: list = []
-    sources = [video_frames(video, monitor.video_start_s, problems)]
+    done = {"video": False, "last": float("-inf")}
+    sources = [video_frames(video, monitor.video_start_s, problems, done)]
     if bag is not None:
         topics = bag_topics(bag)
         monitor.select_topics(topics)
@@ -103,6 +111,8 @@ def replay(monitor: Monitor, video: Path, bag: Path | None = None, scene_graph: 
     wall0 = clock0 = None
     emit = on_output or (lambda o: None)
     for clock, kind, item in heapq.merge(*sources, key=lambda x: (x[0], x[1])):
+        if done["video"] and clock > done["last"] + 2.0 / monitor.spec.fps:  # no clip reaches this far
+            break
         if realtime:
             if wall0 is None:
                 wall0, clock0 = time.perf_counter(), clock
