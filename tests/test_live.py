@@ -292,3 +292,22 @@ def test_a_sensor_only_bundle_says_which_clips_it_could_not_score(sweep, smoke, 
     assert scored and unscored and min(u["end_s"] for u in unscored) > max(d.start_s for d in scored)
     r = _cli("export", "--params", "smoke.yaml", "--data", str(smoke), "--model", "iforest", "--out", str(tmp_path / "x"))
     assert r.returncode == 2 and "only the feature autoencoders" in r.stderr
+
+
+def test_monitor_eval_reports_the_trade_off_consistently(bundle_dir, smoke, tmp_path):
+    from madri_core.live.calibrate import ALPHAS, WINDOWS
+    out = tmp_path / "eval"
+    r = _cli("monitor-eval", "--bundle", str(bundle_dir), "--data", str(smoke), "--participants", "P3", "--out",
+             str(out), "--quiet")
+    assert r.returncode == 0, r.stderr[-3000:]
+    per = pd.read_csv(out / "recordings.csv", keep_default_na=False)
+    summ = pd.read_csv(out / "summary.csv")
+    trade = pd.read_csv(out / "tradeoff.csv")
+    assert sorted(per.episode) == ["p3_t01", "p3_t02", "p3_t03", "p3_t04"]
+    assert len(trade) == len(ALPHAS) * len(WINDOWS) and (out / "tradeoff.png").exists()
+    rule = json.loads((bundle_dir / "bundle.json").read_text())["detectors"]["all"]["rule"]
+    row = trade[(trade.alpha == rule["alpha"]) & (trade.k == rule["k"]) & (trade.n == rule["n"])].iloc[0]
+    fa = summ[summ.kind == "false alarms"].value.iloc[0]
+    assert row.false_alarms_per_min == pytest.approx(fa)
+    assert row.detection_rate == pytest.approx(summ[summ.kind == "all failures"].value.iloc[0])
+    assert per.false_alarms.sum() / per.normal_min.sum() == pytest.approx(fa)

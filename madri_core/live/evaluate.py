@@ -24,7 +24,7 @@ def evaluate(bundle_dir, data, participants=None, stride=None, progress=True) ->
     m = m[m.participant.isin(participants)]
     if not len(m):
         raise ValueError(f"{data}: no recording of the participants {participants}")
-    rows = []
+    rows, streams = [], []
     for _, r in tqdm(list(m.iterrows()), desc="monitor", unit="recording", disable=not progress):
         mon = Monitor(b, stride=stride, video_start_s=float(r.video_start_s))
         res = replay(mon, data / r.video, data / r.bag if r.bag else None, data / r.scene_graph if r.scene_graph else None)
@@ -36,6 +36,7 @@ def evaluate(bundle_dir, data, participants=None, stride=None, progress=True) ->
         pre = t_end <= onset if np.isfinite(onset) else np.ones(len(dec), bool)
         hits = a & (t_end > onset) if np.isfinite(onset) else np.zeros(len(dec), bool)
         lat = [d.latency_s for d in dec]
+        streams.append({"p": np.array([d.p_value for d in dec]), "t_end": t_end, "onset": onset})
         rows.append({"episode": r.episode, "participant": r.participant, "kind": r.anomaly_type or "normal",
                      "onset_s": onset, "duration_s": end, "clips": len(dec),
                      "normal_min": (min(onset, end) if np.isfinite(onset) else end) / 60.0,
@@ -66,7 +67,59 @@ def evaluate(bundle_dir, data, participants=None, stride=None, progress=True) ->
                     "median_delay_s": float(np.nanmedian(f.delay_s)) if f.detected.any() else np.nan, "chance": chance})
     summary = pd.DataFrame(out)
     summary["latency_p95_s"] = float(per.latency_p95_s.max())
+    summary.attrs["tradeoff"] = tradeoff(streams)
     return per, summary
+
+
+def tradeoff(streams: list[dict]) -> pd.DataFrame:
+    """Every candidate alarm rule applied to the same streams of p-values: false alarms per minute of
+    normal video, the share of failures detected, the median delay. On the participants it is computed
+    on: a description of the trade-off there, never a way to choose the rule (calibration does that)."""
+    from .calibrate import ALPHAS, WINDOWS, AlarmRule, events
+    minutes = sum((min(s["onset"], s["t_end"].max()) if np.isfinite(s["onset"]) else s["t_end"].max()) / 60
+                  for s in streams if len(s["t_end"]))
+    rows = []
+    for a in ALPHAS:
+        for k, n in WINDOWS:
+            rule = AlarmRule(a, k, n)
+            fa, det, delays, nf = 0, 0, [], 0
+            for s in streams:
+                if not len(s["p"]):
+                    continue
+                al = rule.alarms(s["p"])
+                if np.isfinite(s["onset"]):
+                    nf += 1
+                    fa += events(al[s["t_end"] <= s["onset"]])
+                    hit = al & (s["t_end"] > s["onset"])
+                    if hit.any():
+                        det += 1
+                        delays.append(float(s["t_end"][hit][0] - s["onset"]))
+                else:
+                    fa += events(al)
+            rows.append({"alpha": a, "k": k, "n": n, "false_alarms_per_min": fa / minutes if minutes else np.nan,
+                         "detection_rate": det / nf if nf else np.nan,
+                         "median_delay_s": float(np.median(delays)) if delays else np.nan})
+    return pd.DataFrame(rows)
+
+
+def tradeoff_figure(t: pd.DataFrame, chosen: dict, title: str):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    sc = ax.scatter(t.false_alarms_per_min, t.detection_rate, c=t.k, cmap="viridis", s=18)
+    fig.colorbar(sc, label="k (of n clips)")
+    c = t[(t.alpha == chosen["alpha"]) & (t.k == chosen["k"]) & (t.n == chosen["n"])]
+    ax.scatter(c.false_alarms_per_min, c.detection_rate, s=120, facecolors="none", edgecolors="r",
+               label=f"chosen on calibration: {chosen['k']} of {chosen['n']}, p <= {chosen['alpha']:g}")
+    ax.axvline(0.1, color="k", ls=":", lw=1, label="1 per 10 min")
+    ax.set_xscale("symlog", linthresh=0.1)
+    ax.set_xlabel("false alarms per minute of normal video")
+    ax.set_ylabel("failures detected (share)")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    return fig
 
 
 def main_eval(args) -> int:
@@ -83,13 +136,25 @@ def main_eval(args) -> int:
     meta = B.verify(args.bundle)
     out = Path(args.out) if args.out else paths.monitor_dir(meta["params"]["name"], f"eval_{meta['model']}")
     out.mkdir(parents=True, exist_ok=True)
-    for name, df in (("recordings.csv", per), ("summary.csv", summary)):
+    trade = summary.attrs["tradeoff"]
+    for name, df in (("recordings.csv", per), ("summary.csv", summary), ("tradeoff.csv", trade)):
         with paths.atomic_write(out / name) as tmp:
             df.to_csv(tmp, index=False)
+    from .evaluate import tradeoff_figure
+    fig = tradeoff_figure(trade, meta["detectors"][meta["model"]]["rule"], f"{meta['model']}: every candidate rule on "
+                          f"{', '.join(sorted(per.participant.unique()))} (stride {meta['preprocess']['stride']})")
+    with paths.atomic_write(out / "tradeoff.png") as tmp:
+        fig.savefig(tmp, dpi=110)
     print(f"{meta['model']} bundle, stride {args.stride or meta['preprocess']['stride']} frames, participants "
           f"{', '.join(sorted(per.participant.unique()))}:")
     for r in summary.itertuples():
         val = f"{r.value:.2f}/min" if r.kind == "false alarms" else f"{r.value:.2f}"
         print(f"  {r.kind:20s} {r.videos:3d} videos  {val:>9s}  {r.detail}")
+    low = trade[trade.false_alarms_per_min <= 0.1]
+    best = low.sort_values(["detection_rate", "median_delay_s"], ascending=[False, True]).head(1)
+    if len(best):
+        b = best.iloc[0]
+        print(f"  of every candidate rule on these participants, at <= 0.1 false alarms/min the most detected "
+              f"{b.detection_rate:.2f} ({int(b.k)} of {int(b.n)}, p <= {b.alpha:g}): a description, not a choice")
     print(f"  decision latency p95 (worst recording): {1000 * summary.latency_p95_s.iloc[0]:.0f} ms -> {out}")
     return 0
