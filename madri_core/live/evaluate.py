@@ -114,6 +114,7 @@ def tradeoff_figure(t: pd.DataFrame, chosen: dict, title: str):
                label=f"chosen on calibration: {chosen['k']} of {chosen['n']}, p <= {chosen['alpha']:g}")
     ax.axvline(0.1, color="k", ls=":", lw=1, label="1 per 10 min")
     ax.set_xscale("symlog", linthresh=0.1)
+    ax.set_xlim(left=0)
     ax.set_xlabel("false alarms per minute of normal video")
     ax.set_ylabel("failures detected (share)")
     ax.set_title(title, fontsize=10)
