@@ -72,25 +72,42 @@ def stream(b, rec, stride: int, minutes: float) -> dict:
             "rss_growth_second_half_mib": rss[-1] - rss[half] if half else 0.0}
 
 
-def paper_backbone() -> dict:
-    """swin3d_t at 32x224x224 (random weights: the speed does not depend on them): s per clip, fp32 and bf16."""
+def paper_backbone(data: Path, episode: str) -> dict:
+    """swin3d_t at 32x224x224 (random weights: the speed does not depend on them): s per clip for the
+    forward pass (fp32, bf16, bf16 + SDPA window attention) and for preprocessing one clip of the recording."""
+    import copy
+
     from madri_core import params as P
+    from madri_core.ingest.clips import iter_frames
+    from madri_core.ingest.preprocess import Preprocess
+    from madri_core.models.fast_attention import use_sdpa
     from madri_core.models.swin import build_backbone, features_and_logits
     p = P.load("base.yaml")
     model, _ = build_backbone({**p, "weights": ""}, 7)
     model.eval()
-    x = torch.randn(1, 3, 32, 224, 224)
+    frames = []
+    for _, f in iter_frames(Path(episode_paths(data, episode)["video"])):
+        frames.append(f.to_ndarray(format="rgb24"))
+        if len(frames) == 32:
+            break
+    pre = Preprocess.from_params(p)
+    t0 = time.perf_counter()
+    x = pre(np.stack(frames))[None]
+    t_pre = time.perf_counter() - t0
     out = {}
-    for mode in ("fp32", "bf16"):
-        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode == "bf16"):
-            features_and_logits(model, x)
+    for mode in ("fp32", "bf16", "bf16+sdpa"):
+        net = use_sdpa(copy.deepcopy(model)).eval() if "sdpa" in mode else model
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode.startswith("bf16")):
+            features_and_logits(net, x)
             t0 = time.perf_counter()
             for _ in range(2):
-                features_and_logits(model, x)
+                features_and_logits(net, x)
         out[mode] = (time.perf_counter() - t0) / 2
-    best = min(out.values())
-    return {"stride": f"paper swin3d_t 32x224x224: fp32 {out['fp32']:.2f} s/clip, bf16 {out['bf16']:.2f} s/clip",
-            "sustained_stride_frames": math.ceil(best * 15), "realtime_factor_at_16": best / (16 / 15)}
+    best = min(out, key=out.get)
+    per_clip = out[best] + t_pre
+    return {"stride": "paper " + ", ".join(f"{m} {v:.2f}" for m, v in out.items()) + f" s/clip; preprocess {t_pre:.3f}",
+            "clips": 0, "latency_p50_ms": 1000 * per_clip, "sustained_stride_frames": math.ceil(per_clip * 15),
+            "realtime_factor": per_clip / (16 / 15)}
 
 
 def main(argv=None):
@@ -106,7 +123,7 @@ def main(argv=None):
     rec = _recording(Path(args.data), args.episode)
     rows = [{**stream(b, rec, s, args.minutes), "bundle": b.model, **machine()} for s in args.strides]
     if not args.no_paper:
-        rows.append({**paper_backbone(), **machine()})
+        rows.append({**paper_backbone(Path(args.data), args.episode), **machine()})
     write_table("monitor", rows)
 
 

@@ -4,7 +4,8 @@
                                                from the normal validation rows X_val (`threshold_`)
     det.decision_function(X) -> (n,) scores    higher = more anomalous
     det.predict(X) -> (n,) 0/1                 1 where the score exceeds `threshold_`
-    det.save(path); Detector.load(path)
+    det.save(folder); Detector.load(folder)   detector.json + weights.safetensors (+ pipeline.skops for the
+                                               scikit-learn references): no pickle, loading runs no code
 
 The threshold's method and parameters are constructor arguments (`threshold`, `percentile`, `k`); the
 validation scores behind it stay on the object (`val_scores_`), saved and loaded with it. Learned
@@ -16,7 +17,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import joblib
+import json
+
 import numpy as np
 import torch
 from sklearn.base import BaseEstimator, TransformerMixin
@@ -71,18 +73,78 @@ class Detector:
         """The error per modality block (which modality raised the alarm); detectors without blocks: none."""
         return {}
 
+    # ---- persistence: JSON + safetensors (+ skops for scikit-learn), never pickle
+    def _state(self) -> tuple[dict, dict, object]:
+        """(JSON-able settings, {name: array} of learned arrays, a scikit-learn object or None)."""
+        raise NotImplementedError
+
+    @classmethod
+    def _from_state(cls, meta: dict, arrays: dict, sk) -> "Detector":
+        raise NotImplementedError
+
     def save(self, path: Path) -> Path:
+        """Into the folder `path`: detector.json, weights.safetensors, and pipeline.skops where a scikit-learn
+        estimator is part of it (written whole or not at all)."""
+        from safetensors.numpy import save_file
         path = Path(path)
+        state, arrays, sk = self._state()
+        if getattr(self, "val_scores_", None) is not None:
+            arrays["val_scores"] = np.asarray(self.val_scores_, np.float64)
+        meta = {"format": DETECTOR_FORMAT, "class": type(self).__name__, "threshold": self.threshold,
+                "percentile": self.percentile, "k": self.k, "threshold_": getattr(self, "threshold_", None),
+                "history_": self.history_, "state": state}
         with paths.atomic_write(path) as tmp:
-            joblib.dump(self, tmp)
+            tmp.mkdir(parents=True)
+            save_file({k: np.ascontiguousarray(v) for k, v in arrays.items()}, str(tmp / "weights.safetensors"))
+            if sk is not None:
+                import skops.io as sio
+                sio.dump(sk, tmp / "pipeline.skops")
+            (tmp / "detector.json").write_text(json.dumps(meta, default=float))
         return path
 
     @staticmethod
     def load(path: Path) -> "Detector":
-        det = joblib.load(path)
-        if not isinstance(det, Detector):
-            raise ValueError(f"{path}: holds a {type(det).__name__}, not a MADRI detector")
+        """A detector folder written by `save`. Nothing in it can run code: JSON, safetensors, and a skops
+        file whose types must all be in SKOPS_TRUSTED."""
+        from safetensors import SafetensorError
+        from safetensors.numpy import load_file
+        path = Path(path)
+        try:
+            meta = json.loads((path / "detector.json").read_text())
+        except (OSError, ValueError) as e:
+            raise ValueError(f"{path}: not a MADRI detector folder (detector.json: {e})") from e
+        if meta.get("format") != DETECTOR_FORMAT or meta.get("class") not in DETECTOR_CLASSES:
+            raise ValueError(f"{path / 'detector.json'}: format {meta.get('format')!r} / class {meta.get('class')!r} "
+                             f"is not a MADRI detector ({DETECTOR_FORMAT}: {', '.join(DETECTOR_CLASSES)})")
+        try:
+            arrays = load_file(str(path / "weights.safetensors"))
+        except (SafetensorError, OSError) as e:
+            raise ValueError(f"{path / 'weights.safetensors'}: not a readable safetensors file ({e})") from e
+        sk = None
+        if (path / "pipeline.skops").exists():
+            import skops.io as sio
+            f = path / "pipeline.skops"
+            try:
+                untrusted = sorted(set(sio.get_untrusted_types(file=f)) - set(SKOPS_TRUSTED))
+            except Exception as e:  # not a zip / not a skops file
+                raise ValueError(f"{f}: not a readable skops file ({type(e).__name__}: {e})") from e
+            if untrusted:
+                raise ValueError(f"{f}: refused: holds types outside the trusted list ({', '.join(untrusted)})")
+            sk = sio.load(f, trusted=list(SKOPS_TRUSTED))
+        det = DETECTOR_CLASSES[meta["class"]]._from_state(meta["state"], arrays, sk)
+        det.threshold, det.percentile, det.k = meta["threshold"], meta["percentile"], meta["k"]
+        det.threshold_, det.history_ = meta["threshold_"], meta["history_"]
+        det.val_scores_ = arrays.get("val_scores")
         return det
+
+
+def _net_arrays(net: nn.Module) -> dict:
+    return {f"net.{k}": v.detach().cpu().numpy() for k, v in net.state_dict().items()}
+
+
+def _load_net(net: nn.Module, arrays: dict) -> nn.Module:
+    net.load_state_dict({k[4:]: torch.from_numpy(v) for k, v in arrays.items() if k.startswith("net.")})
+    return net.eval()
 
 
 def _finite(X: np.ndarray, what: str = "X") -> np.ndarray:
@@ -215,6 +277,23 @@ class FeatureAEDetector(Detector):
     def decision_function(self, X):
         return _recon_error(self.net_, self._std(X), 256).numpy().astype(np.float64)
 
+    def _state(self):
+        from dataclasses import asdict
+        return ({"config": self.config, "train": asdict(self.train_cfg), "blocks": self.blocks,
+                 "input_dim": int(self.scaler_.mean_.shape[0])},
+                {**_net_arrays(self.net_), "scaler.mean": self.scaler_.mean_, "scaler.scale": self.scaler_.scale_}, None)
+
+    @classmethod
+    def _from_state(cls, st, arrays, sk):
+        tr = st["train"]
+        det = cls(**st["config"], lr=tr["lr"], weight_decay=tr["weight_decay"], epochs=tr["epochs"],
+                  batch_size=tr["batch_size"], patience=tr["patience"], seed=tr["seed"], blocks=st["blocks"],
+                  progress=False)
+        det.scaler_ = Standardize()
+        det.scaler_.mean_, det.scaler_.scale_ = arrays["scaler.mean"], arrays["scaler.scale"]
+        det.net_ = _load_net(FeatureAutoencoder(st["input_dim"], **st["config"]), arrays)
+        return det
+
     def block_errors(self, X) -> dict[str, np.ndarray]:
         E = _recon_error(self.net_, self._std(X), 256, reduce_dims=False).numpy()
         out, i = {}, 0
@@ -263,6 +342,15 @@ class ReferenceDetector(Detector):
             return np.abs(Z - pca.inverse_transform(pca.transform(Z))).mean(1)
         return -self.pipeline_.score_samples(X)
 
+    def _state(self):
+        return {"kind": self.kind, "seed": self.seed}, {}, self.pipeline_
+
+    @classmethod
+    def _from_state(cls, st, arrays, sk):
+        det = cls(st["kind"], st["seed"])
+        det.pipeline_ = sk
+        return det
+
 
 class RuleScorer(Detector):
     """The trivial references a learned model must beat, fitted on normal training clips only:
@@ -306,6 +394,23 @@ class RuleScorer(Detector):
         sd = np.stack([self.stats_.get(int(ph), self.global_)[1] for ph in phase])
         return (np.abs(V - mu) / np.maximum(sd, self.floor_)).max(1)
 
+    def _state(self):
+        if self.kind == "clip_time":
+            return {"kind": self.kind, "phases": []}, {}, None
+        arrays = {"global.mean": self.global_[0], "global.sd": self.global_[1], "floor": self.floor_}
+        for ph, (mu, sd) in self.stats_.items():
+            arrays[f"phase{ph}.mean"], arrays[f"phase{ph}.sd"] = mu, sd
+        return {"kind": self.kind, "phases": sorted(self.stats_)}, arrays, None
+
+    @classmethod
+    def _from_state(cls, st, arrays, sk):
+        det = cls(st["kind"])
+        if st["kind"] != "clip_time":
+            det.global_ = (arrays["global.mean"], arrays["global.sd"])
+            det.floor_ = arrays["floor"]
+            det.stats_ = {int(ph): (arrays[f"phase{ph}.mean"], arrays[f"phase{ph}.sd"]) for ph in st["phases"]}
+        return det
+
 
 class PixelAEDetector(Detector):
     """The full-video baseline behind the same contract: X is (clips, 1, T, H, W) pixels (uint8, or float
@@ -345,7 +450,28 @@ class PixelAEDetector(Detector):
             raise ValueError(f"clips shaped {tuple(X.shape[1:])}, the detector was trained on {self.input_shape_}")
         return _recon_error(self.net_, X, self.train_cfg.batch_size).numpy().astype(np.float64)
 
+    def _state(self):
+        from dataclasses import asdict
+        return {"channels": list(self.channels), "train": asdict(self.train_cfg),
+                "input_shape_": list(self.input_shape_)}, _net_arrays(self.net_), None
+
+    @classmethod
+    def _from_state(cls, st, arrays, sk):
+        tr = st["train"]
+        det = cls(channels=tuple(st["channels"]), lr=tr["lr"], epochs=tr["epochs"], batch_size=tr["batch_size"],
+                  patience=tr["patience"], seed=tr["seed"], weight_decay=tr["weight_decay"], progress=False)
+        det.input_shape_ = tuple(st["input_shape_"])
+        det.net_ = _load_net(PixelAutoencoder(det.input_shape_[0], det.channels), arrays)
+        return det
+
     @torch.inference_mode()
     def reconstruct(self, X) -> np.ndarray:
         self.net_.eval()
         return self.net_(_as_float(self._tensor(X))).numpy()
+
+
+DETECTOR_FORMAT = "madri-detector/1"
+DETECTOR_CLASSES = {c.__name__: c for c in (FeatureAEDetector, ReferenceDetector, RuleScorer, PixelAEDetector)}
+# the only types a detector's skops file may hold (the references' Pipeline: Standardize, then the estimator;
+# skops trusts scikit-learn's own estimators and numpy by default)
+SKOPS_TRUSTED = ("madri_core.detectors.Standardize", "sklearn.tree._tree.Tree")

@@ -119,12 +119,13 @@ def finetune_figure(name: str, filename: str) -> Path:
 
 
 def model_dir(name: str, model: str) -> Path:
-    """One detector's outputs: detector.joblib, scores.parquet, metrics.csv."""
+    """One detector's outputs: detector/ (detector.json, weights.safetensors[, pipeline.skops]), scores.parquet,
+    metrics.csv."""
     return run_dir(name) / "models" / model
 
 
 def detector_file(name: str, model: str) -> Path:
-    return model_dir(name, model) / "detector.joblib"
+    return model_dir(name, model) / "detector"
 
 
 def scores_file(name: str, model: str) -> Path:

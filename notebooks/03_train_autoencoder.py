@@ -17,7 +17,7 @@
 # **Input:** the clip table and the features of notebook 02; `model` names the modalities
 # (`vision`, `vision+sensor`, `vision+scene_graph`, `vision+scene_graph_clean`, `all`, `sensor`,
 # `scene_graph`) or a reference detector on the `all` features (`iforest`, `ocsvm`, `pca`).  
-# **Output:** `results/<name>/models/<model>/`: `detector.joblib` (with its alarm threshold),
+# **Output:** `results/<name>/models/<model>/`: `detector/` (JSON + safetensors, with its alarm threshold),
 # `scores.parquet` (val and test clips, the error split by modality), `metrics.csv`; metrics in MLflow.
 #
 # Architecture and training come from the parameter set (`ae_single_*` for one modality, `ae_multi_*`

@@ -4,7 +4,7 @@ import pytest
 import torch
 from sklearn.metrics import roc_auc_score
 
-from madri_core.detectors import Detector, FeatureAEDetector, PixelAEDetector, ReferenceDetector
+from madri_core.detectors import Detector, FeatureAEDetector, PixelAEDetector, ReferenceDetector, RuleScorer
 from madri_core.models.autoencoder import FeatureAutoencoder
 
 
@@ -47,7 +47,7 @@ def test_contract_and_planted_anomalies(det, tmp_path):
     assert set(np.unique(pred)) <= {0, 1}
     np.testing.assert_array_equal(pred, (s > det.threshold_).astype(int))  # the threshold learnt at fit time
     assert pred[:100].mean() < 0.2 and pred[100:].mean() > pred[:100].mean()
-    path = det.save(tmp_path / "det.joblib")
+    path = det.save(tmp_path / "det")
     back = Detector.load(path)
     assert back.threshold_ == det.threshold_
     np.testing.assert_array_equal(back.predict(X), pred)
@@ -115,7 +115,7 @@ def test_the_pixel_baseline_follows_the_same_contract(tmp_path):
     assert det.threshold_ == pytest.approx(np.percentile(det.decision_function(X[8:]), 95))
     s = det.decision_function(X)
     assert s.shape == (12,)
-    back = Detector.load(det.save(tmp_path / "px.joblib"))
+    back = Detector.load(det.save(tmp_path / "px"))
     np.testing.assert_allclose(back.decision_function(X), s, rtol=1e-5)
     np.testing.assert_array_equal(back.predict(X), (s > det.threshold_).astype(int))
     with pytest.raises(ValueError, match="trained on"):
@@ -145,3 +145,50 @@ def test_the_rule_scorers_measure_distance_from_the_normal_value_of_the_phase():
         RuleScorer("elbow_rule")
     with pytest.raises(ValueError, match="phase"):
         RuleScorer("torque_rule").fit(np.zeros((5, 1)))
+
+
+class _Payload:
+    def __init__(self, mark):
+        self.mark = mark
+
+    def __reduce__(self):
+        return (open, (str(self.mark), "w"))
+
+
+def test_detectors_save_as_json_safetensors_and_skops_and_refuse_anything_that_could_run_code(tmp_path):
+    import json
+    import pickle
+    import zipfile
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(80, 6)).astype(np.float32)
+    for det in (ReferenceDetector("iforest", seed=0), RuleScorer("torque_rule"),
+                FeatureAEDetector(bottleneck=2, enc_layers=1, dec_layers=1, epochs=2, progress=False)):
+        Xd = np.hstack([rng.integers(0, 3, (80, 1)).astype(np.float32), X]) if det.name == "torque_rule" else X
+        det.fit(Xd[:60], X_val=Xd[60:])
+        path = det.save(tmp_path / det.name)
+        assert sorted(p.suffix for p in path.iterdir()) <= [".json", ".safetensors", ".skops"]
+        back = Detector.load(path)
+        np.testing.assert_array_equal(back.decision_function(Xd), det.decision_function(Xd))
+        assert back.threshold_ == det.threshold_ and np.array_equal(back.val_scores_, det.val_scores_)
+    mark = tmp_path / "ran"
+    # a skops file holding a type outside the trusted list is refused before it is built
+    f = tmp_path / "iforest" / "pipeline.skops"
+    with zipfile.ZipFile(f) as z:
+        members = {n: z.read(n) for n in z.namelist()}
+    schema = json.loads(members["schema.json"])
+    schema["__module__"], schema["__class__"] = "os", "system"
+    members["schema.json"] = json.dumps(schema).encode()
+    with zipfile.ZipFile(f, "w") as z:
+        for n, b in members.items():
+            z.writestr(n, b)
+    with pytest.raises(ValueError, match=r"pipeline\.skops: refused: .*os\.system"):
+        Detector.load(tmp_path / "iforest")
+    # a pickle where the weights should be, and a class the format does not know
+    (tmp_path / "torque_rule" / "weights.safetensors").write_bytes(pickle.dumps(_Payload(mark)))
+    with pytest.raises(ValueError, match="not a readable safetensors file"):
+        Detector.load(tmp_path / "torque_rule")
+    meta = json.loads((tmp_path / "feature_ae" / "detector.json").read_text())
+    (tmp_path / "feature_ae" / "detector.json").write_text(json.dumps({**meta, "class": "Popen"}))
+    with pytest.raises(ValueError, match="is not a MADRI detector"):
+        Detector.load(tmp_path / "feature_ae")
+    assert not mark.exists()

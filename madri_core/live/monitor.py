@@ -92,7 +92,13 @@ class Monitor:
         self.pre = Preprocess(pre["resize"], pre["crop"], pre["frames_kept"], pre.get("grayscale", False),
                               pre.get("normalize", True))
         mode = bundle.meta["backbone"]["inference_mode"]
-        self.bf16 = mode.startswith("bf16")  # sdpa / compile: the plain attention (the same numbers to ~1e-5)
+        self.bf16 = mode.startswith("bf16")
+        self.backbone = bundle.backbone
+        if "sdpa" in mode:  # the fused window attention, as extraction uses it (compile: the eager model)
+            import copy
+
+            from ..models.fast_attention import use_sdpa
+            self.backbone = use_sdpa(copy.deepcopy(bundle.backbone)).eval()
         self.video_start_s = float(video_start_s)
         sens = bundle.meta["sensor"]
         self.groups = parse_channels(sens["channels"])
@@ -232,7 +238,7 @@ class Monitor:
         from ..models.swin import features_and_logits
         x = self.pre(np.stack(frames))[None]
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
-            feats, logits = features_and_logits(self.bundle.backbone, x)
+            feats, logits = features_and_logits(self.backbone, x)
         return feats.float().numpy()[0], logits.float().numpy()
 
     def _decide(self, start_tick: int, frames: list, real: int | None = None):
