@@ -6,11 +6,46 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from pathlib import Path
 
 from . import paths
 
 KERNEL = "madri"  # registered by `make` (python -m ipykernel install --sys-prefix --name madri)
+FALLBACK = "python3"  # ipykernel's own kernel: the interpreter that runs it
+_said: set = set()
+
+
+def _same_env(argv0: str) -> bool:
+    """Whether a kernel's interpreter lives in this interpreter's environment (same bin folder; symlinks not
+    followed: a venv's python links to the system one)."""
+    return Path(argv0).absolute().parent == Path(sys.executable).absolute().parent
+
+
+def kernel_name() -> str:
+    """The kernel notebooks run on: the project's when it runs this interpreter's environment, else this
+    interpreter's own (`python3`), said once; an error naming the fix when neither does."""
+    from jupyter_client.kernelspec import KernelSpecManager, NoSuchKernel
+    ksm = KernelSpecManager()
+    try:
+        spec = ksm.get_kernel_spec(KERNEL)
+        if _same_env(spec.argv[0]):
+            return KERNEL
+        why = f"the {KERNEL!r} kernel runs {spec.argv[0]}, another environment than {sys.executable}"
+    except NoSuchKernel:
+        why = f"no {KERNEL!r} kernel is registered"
+    try:
+        native = ksm.get_kernel_spec(FALLBACK)
+    except NoSuchKernel:
+        native = None
+    argv0 = native.argv[0] if native else ""
+    if native is None or not (argv0 in ("python", "python3", "{python}") or _same_env(argv0)):
+        raise RuntimeError(f"{why}, and no kernel runs {sys.executable}: register one with `{sys.executable} -m "
+                           f"ipykernel install --sys-prefix --name {KERNEL}`")
+    if why not in _said:
+        _said.add(why)
+        print(f"notebooks run on this interpreter's kernel ({FALLBACK}, {sys.executable}): {why}", file=sys.stderr)
+    return FALLBACK
 
 
 def run_notebook(notebook: str, name: str, parameters: dict, out_name: str | None = None,
@@ -24,7 +59,7 @@ def run_notebook(notebook: str, name: str, parameters: dict, out_name: str | Non
     rec = paths.recorded(name, out.name)
     rec.unlink(missing_ok=True)  # a stale record must not outlive a failed re-run
     pm.execute_notebook(str(paths.notebook_source(notebook)), str(out), parameters={**parameters, "record_to": str(rec)},
-                        kernel_name=KERNEL, cwd=str(paths.NOTEBOOKS), progress_bar=progress)
+                        kernel_name=kernel_name(), cwd=str(paths.NOTEBOOKS), progress_bar=progress)
     return out
 
 

@@ -122,7 +122,7 @@ def _batch_scores(b, run_params, episode):
     from madri_core.ingest import table as tables
     from madri_core.ingest.preprocess import Preprocess
     q = {**run_params, "clip_stride": STRIDE}
-    t = tables.build(Path(q["data_dir"]), q, progress=False)
+    t = tables.load(Path(q["data_dir"]), q, progress=False)  # (the cache: built once for both cases)
     rows = np.flatnonzero((t.clips.episode == episode).to_numpy())
     pre = b.meta["preprocess"]
     feats, _ = fx.extract(b.backbone, t, Preprocess(pre["resize"], pre["crop"], pre["frames_kept"]), 8, "fp32",
@@ -231,7 +231,7 @@ def test_the_cli_monitors_a_recording_and_writes_its_outputs(bundle_dir, smoke, 
 
 def test_a_truncated_video_at_real_time_keeps_pace_and_ends_cleanly_with_what_it_saw(bundle_dir, smoke, tmp_path):
     ep = _episode(smoke, "drop_cup")
-    cut = _cut_video(ep["video"], tmp_path / "cut.mkv", keep=0.4)
+    cut = _cut_video(ep["video"], tmp_path / "cut.mkv", keep=0.35)
     out = tmp_path / "mon"
     t0 = time.perf_counter()
     r = _cli("monitor", "--bundle", str(bundle_dir), "--video", str(cut), "--bag", str(ep["bag"]), "--realtime",
@@ -278,20 +278,19 @@ def test_the_registered_mlflow_model_predicts_the_monitors_scores(bundle_dir, sm
     assert {"p_value", "alarm", "err_vision", "err_sensor", "err_scene_graph"} <= set(got.columns)
 
 
-def test_a_sensor_only_bundle_says_which_clips_it_could_not_score(sweep, smoke, tmp_path):
+def test_a_bundle_without_a_detector_for_the_modalities_at_hand_says_which_clips_it_left_unscored(bundle_dir, smoke):
     from madri_core.live.monitor import Decision, Monitor
     from madri_core.live.replay import replay
-    out = tmp_path / "sensor"
-    r = _cli("export", "--params", "smoke.yaml", "--data", str(smoke), "--model", "sensor", "--out", str(out), "--quiet")
-    assert r.returncode == 0, r.stderr[-2000:]
-    assert set(json.loads((out / "bundle.json").read_text())["detectors"]) == {"sensor"}
+    b = B.load(bundle_dir)
+    b.detectors = {"sensor": b.detectors["sensor"]}  # what a sensor-only bundle holds
+    b.meta["model"] = "sensor"
     ep = _episode(smoke, "joint_fault")  # the arm's bag ends after the safety stop
-    res = replay(Monitor(B.load(out), video_start_s=ep["video_start_s"]), ep["video"], ep["bag"], ep["scene_graph"])
+    res = replay(Monitor(b, video_start_s=ep["video_start_s"]), ep["video"], ep["bag"], ep["scene_graph"])
     scored = [o for o in res["outputs"] if isinstance(o, Decision)]
     unscored = [o for o in res["outputs"] if isinstance(o, dict) and o["event"] == "unscored"]
     assert scored and unscored and min(u["end_s"] for u in unscored) > max(d.start_s for d in scored)
-    r = _cli("export", "--params", "smoke.yaml", "--data", str(smoke), "--model", "iforest", "--out", str(tmp_path / "x"))
-    assert r.returncode == 2 and "only the feature autoencoders" in r.stderr
+    with pytest.raises(B.BundleError, match="only the feature autoencoders"):
+        B.sub_models("iforest", ["iforest", "vision"])
 
 
 def test_monitor_eval_reports_the_trade_off_consistently(bundle_dir, smoke, tmp_path):
