@@ -191,3 +191,20 @@ def test_oed_predictions_give_score_times_predicate(tmp_path):
     path.write_text(json.dumps(doc))
     with pytest.raises(ValueError, match="oed.json.*spatial has 1 scores"):
         frame_matrices(path)
+
+
+def test_a_manifest_naming_files_outside_its_folder_is_refused_unless_allowed(tmp_path, monkeypatch):
+    from madri_core.ingest.table import ALLOW_OUTSIDE, read_manifest
+    root = tmp_path / "ds"
+    root.mkdir()
+    row = {"episode": "e1", "participant": "P1", "video": "episodes/e1/video.mp4", "video_start_s": "0",
+           "labels": "episodes/e1/labels.csv", "bag": ""}
+    for col, bad in (("video", "../elsewhere/video.mp4"), ("bag", "/etc"), ("labels", "episodes/../../x.csv")):
+        pd.DataFrame([{**row, col: bad}]).to_csv(root / "manifest.csv", index=False)
+        with pytest.raises(ValueError, match=rf"manifest.csv: episode 'e1': {col} .* leaves the dataset folder"):
+            read_manifest(root)
+    pd.DataFrame([row]).to_csv(root / "manifest.csv", index=False)
+    assert read_manifest(root).bag.iloc[0] == ""  # an empty optional path stays empty (never the folder itself)
+    pd.DataFrame([{**row, "video": "../elsewhere/video.mp4"}]).to_csv(root / "manifest.csv", index=False)
+    monkeypatch.setenv(ALLOW_OUTSIDE, "1")
+    assert read_manifest(root).video.iloc[0] == "../elsewhere/video.mp4"

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,6 +29,8 @@ from .graphs import GraphError, frame_matrices, graph_block
 from .sensors import SensorError, read_streams, sensor_block, time_range
 
 VERSION = "clip-table/2"
+PATH_COLUMNS = ("video", "bag", "labels", "scene_graph", "scene_graph_clean")
+ALLOW_OUTSIDE = "MADRI_ALLOW_PATHS_OUTSIDE_DATA"  # "1": a manifest may name files outside its folder
 TABLE_PARAMS = ("fps", "clip_frames", "clip_stride", "partial_clip", "anomaly_fraction", "sensor_channels",
                 "sensor_bins", "sensor_max_gap_s", "scene_graph_format")
 
@@ -74,6 +77,13 @@ def read_manifest(root: Path) -> pd.DataFrame:
     for c in MANIFEST_OPTIONAL:
         if c not in m.columns:
             m[c] = ""
+    if os.environ.get(ALLOW_OUTSIDE, "") != "1":
+        base = root.resolve()
+        for col in PATH_COLUMNS:
+            for ep, rel in zip(m.episode, m[col]):
+                if rel and not (base / rel).resolve().is_relative_to(base):
+                    raise ValueError(f"{path}: episode {ep!r}: {col} {rel!r} leaves the dataset folder {base}; "
+                                     f"a manifest's files live inside it (set {ALLOW_OUTSIDE}=1 to allow this one)")
     return m
 
 
