@@ -12,6 +12,8 @@ from madri_core import params as P
 from madri_core.models.swin import WeightsError, build_backbone, features, find_weights, weights_filename
 from madri_core.vocab import ACTIONS
 
+from .untrusted import Payload
+
 SMOKE = P.load("smoke.yaml")
 
 
@@ -308,19 +310,11 @@ def test_same_seed_same_gradients_the_relative_position_bias_included(tmp_path):
     assert seen == [True] and not torch.are_deterministic_algorithms_enabled()
 
 
-class _Payload:
-    def __init__(self, mark):
-        self.mark = mark
-
-    def __reduce__(self):
-        return (open, (str(self.mark), "w"))
-
-
 def test_a_weights_file_holding_a_pickle_that_would_run_code_is_refused(tmp_path):
     from madri_core.models.swin import load_state_dict
     mark = tmp_path / "ran"
     bad = tmp_path / "shared.pth"
-    torch.save({"patch_embed.proj.weight": _Payload(mark)}, bad)
+    torch.save({"patch_embed.proj.weight": Payload(mark)}, bad)
     with pytest.raises(WeightsError, match="shared.pth: not a readable PyTorch state dict"):
         load_state_dict(torch.nn.Linear(2, 2), bad)
     assert not mark.exists()

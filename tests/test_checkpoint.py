@@ -10,6 +10,8 @@ from madri_core import paths
 from madri_core.ingest.preprocess import Preprocess
 from madri_core.models.swin import build_backbone
 
+from .untrusted import Payload
+
 SMOKE = P.load("smoke.yaml")
 
 
@@ -51,18 +53,10 @@ def test_the_resume_identity_hashes_every_key_but_the_listed_ones():
     assert ft.config_id({**SMOKE, "some_new_key": 1}) != ref  # a key added later counts unless it is exempted
 
 
-class _Payload:
-    def __init__(self, mark):
-        self.mark = mark
-
-    def __reduce__(self):
-        return (open, (str(self.mark), "w"))  # opening the checkpoint would create this file
-
-
 def test_a_checkpoint_holding_a_pickle_that_would_run_code_is_refused_naming_the_file(tmp_path):
     mark = tmp_path / "ran"
     bad = tmp_path / "shared.pt"
-    torch.save({"model": {}, "meta": _Payload(mark)}, bad)
+    torch.save({"model": {}, "meta": Payload(mark)}, bad)
     with pytest.raises(ValueError, match=r"shared\.pt: refused: .*could run code"):
         ft.load_checkpoint(bad)
     assert not mark.exists()

@@ -7,6 +7,8 @@ from sklearn.metrics import roc_auc_score
 from madri_core.detectors import Detector, FeatureAEDetector, PixelAEDetector, ReferenceDetector, RuleScorer
 from madri_core.models.autoencoder import FeatureAutoencoder
 
+from .untrusted import Payload
+
 
 def normal_data(n, rng, dim=40):
     """Normal rows lie near a 4-d subspace (as features of normal behaviour do), on an offset scale."""
@@ -147,14 +149,6 @@ def test_the_rule_scorers_measure_distance_from_the_normal_value_of_the_phase():
         RuleScorer("torque_rule").fit(np.zeros((5, 1)))
 
 
-class _Payload:
-    def __init__(self, mark):
-        self.mark = mark
-
-    def __reduce__(self):
-        return (open, (str(self.mark), "w"))
-
-
 def test_detectors_save_as_json_safetensors_and_skops_and_refuse_anything_that_could_run_code(tmp_path):
     import json
     import pickle
@@ -184,7 +178,7 @@ def test_detectors_save_as_json_safetensors_and_skops_and_refuse_anything_that_c
     with pytest.raises(ValueError, match=r"pipeline\.skops: refused: .*os\.system"):
         Detector.load(tmp_path / "iforest")
     # a pickle where the weights should be, and a class the format does not know
-    (tmp_path / "torque_rule" / "weights.safetensors").write_bytes(pickle.dumps(_Payload(mark)))
+    (tmp_path / "torque_rule" / "weights.safetensors").write_bytes(pickle.dumps(Payload(mark)))
     with pytest.raises(ValueError, match="not a readable safetensors file"):
         Detector.load(tmp_path / "torque_rule")
     meta = json.loads((tmp_path / "feature_ae" / "detector.json").read_text())

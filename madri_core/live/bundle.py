@@ -14,7 +14,6 @@ the manifest does not list, any extension but .json / .safetensors, and a file w
 """
 from __future__ import annotations
 
-import hashlib
 import itertools
 import json
 import platform
@@ -37,11 +36,8 @@ class BundleError(ValueError):
 
 
 def _sha(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    from ..features import file_sha
+    return file_sha(path)
 
 
 def _jsonable(v):
