@@ -13,8 +13,15 @@ from madri_core import paths  # noqa: E402
 
 
 def machine() -> dict:
+    """The CPU by name and by the vector units torch uses (AVX2, AVX512, AMX...): timings differ by machine."""
     import torch
-    return {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(), "threads": torch.get_num_threads()}
+    name = platform.processor() or platform.machine()
+    try:
+        name = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"cpu": name, "isa": torch.backends.cpu.get_cpu_capability(), "cores": os.cpu_count(),
+            "threads": torch.get_num_threads()}
 
 
 def write_table(name: str, rows: list[dict], keep_others_by: str | None = None) -> Path:
