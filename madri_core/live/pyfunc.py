@@ -60,7 +60,7 @@ class BundleModel(mlflow.pyfunc.PythonModel):
         from madri_core.live import bundle
         self.bundle = bundle.load(context.artifacts["bundle"])
 
-    def predict(self, context, model_input, params=None):
+    def predict(self, context, model_input: pd.DataFrame, params: dict | None = None) -> pd.DataFrame:
         return predict_recordings(self.bundle, pd.DataFrame(model_input))
 
 
