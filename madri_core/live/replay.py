@@ -216,11 +216,12 @@ def write_outputs(out: Path, result: dict, monitor: Monitor, title: str, onset_s
 
 
 def summary(decisions: list, result: dict, onset_s: float | None) -> dict:
+    from .calibrate import events
     lat = np.array([d.latency_s for d in decisions]) if decisions else np.zeros(0)
     alarms = [d for d in decisions if d.alarm]
     first = next((d.end_s for d in alarms if onset_s is None or not np.isfinite(onset_s) or d.end_s >= onset_s), None)
     return {"clips": len(decisions), "alarmed_clips": len(alarms),
-            "alarm_events": int(sum(1 for i, d in enumerate(decisions) if d.alarm and (i == 0 or not decisions[i - 1].alarm))),
+            "alarm_events": events(np.array([d.alarm for d in decisions], bool)),
             "first_alarm_s": first,
             "delay_s": (first - onset_s) if first is not None and onset_s is not None and np.isfinite(onset_s) else None,
             "latency_p50_s": float(np.median(lat)) if lat.size else None,
