@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import sys
 from pathlib import Path
 
@@ -152,7 +153,7 @@ def _export(args) -> int:
     p = _params_or_exit(args, "export")
     try:
         out = bundle.export(p, args.model, Path(args.out) if args.out else None, stride=args.stride,
-                            target_per_min=args.target_fa_per_min, progress=not args.quiet)
+                            target_per_min=args.target_fa_per_min, progress=not args.quiet, per_phase=args.per_phase)
     except (bundle.BundleError, FileNotFoundError, ValueError) as e:
         print(f"madri export: error: {e}", file=sys.stderr)
         return 2
@@ -161,7 +162,9 @@ def _export(args) -> int:
         c, r = d["calibration"], d["rule"]
         print(f"  {name:28s} alarm when {r['k']} of {r['n']} clips have p <= {r['alpha']:g}; calibration: "
               f"{c['calibration_events']} false alarm(s) in {c['calibration_minutes']:.1f} min "
-              f"(95 % bound {c['calibration_upper95_per_min']:.2f}/min; target {c['target_per_min']:g}/min)")
+              f"(95 % bound {c['calibration_upper95_per_min']:.2f}/min; target {c['target_per_min']:g}/min)"
+              + (f"; per phase: {', '.join(f'{a} {n}' for a, n in d['per_phase']['phases'].items()) or 'none with enough clips'}"
+                 if d.get("per_phase") else ""))
     print(f"bundle: {out}")
     if args.register:
         from .live import pyfunc
@@ -250,6 +253,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--stride", type=int, default=8, help="the monitor's clip stride in frames (8 = 0.53 s at 15 FPS)")
     e.add_argument("--target-fa-per-min", type=float, default=0.1,
                    help="false alarms per minute of normal video the alarm rule aims at (0.1 = one per 10 min)")
+    e.add_argument("--per-phase", action="store_true",
+                   help="p-values against the calibration clips of the same online-decoded action (state-based "
+                        "thresholds; a phase with fewer than 20 calibration clips uses the pooled ones)")
     e.add_argument("--register", metavar="NAME", help="log to MLflow as a pyfunc model and register it under NAME")
     e.add_argument("--quiet", action="store_true", help="no progress bars")
     e.set_defaults(func=_export)
@@ -284,6 +290,23 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# a write the machine refused: the disk is full, a quota, a file-size limit, a read-only or foreign folder
+WRITE_ERRORS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM}
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except paths.RunLocked as e:
+        print(f"madri {args.command}: error: {e}", file=sys.stderr)
+        return 4
+    except OSError as e:
+        if e.errno not in WRITE_ERRORS:
+            raise
+        where = e.filename or "an output file"
+        print(f"madri {args.command}: error: cannot write {where}: {e.strerror or e}. Nothing partial was kept "
+              "under a final name (every output is written beside it and renamed when complete); free space, fix "
+              "the folder's permissions or point MADRI_RESULTS elsewhere, and run the same command again: "
+              "finished steps are reused.", file=sys.stderr)
+        return 3

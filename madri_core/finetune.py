@@ -111,7 +111,7 @@ NOT_WEIGHTS = ("name", "test_participants", "grammar_smoothing", "extract_batch"
                "ae_single_layers", "ae_single_bottleneck", "ae_single_lr", "ae_multi_enc_layers", "ae_multi_dec_layers",
                "ae_multi_bottleneck", "ae_multi_lr", "ae_dropout", "ae_weight_decay", "ae_epochs", "ae_batch_size",
                "ae_patience", "pixel_frames", "pixel_size", "pixel_channels", "pixel_epochs", "pixel_batch_size",
-               "pixel_lr", "n_thresholds", "threshold_percentile", "threshold_k", "bootstrap", "models",
+               "pixel_lr", "n_thresholds", "threshold_percentile", "threshold_k", "bootstrap", "models", "sweep_workers",
                "study_folds", "study_backbone_seeds", "study_backbone_folds", "study_detector_seeds", "study_pixel_seeds", "study_bootstrap",
                "study_share")
 

@@ -129,6 +129,7 @@ def validate(params: dict, path: Path | str = "<params>") -> None:
          f"stem {params['stem']!r} is for the custom backbone only (swin3d_t/s/b keep torchvision's patch embedding, "
          "which their Kinetics weights fit)")
     need(not params["pos_embed"] or params["stem"] in ("conv", "motion"), "pos_embed needs stem conv or motion")
+    need(isinstance(params["sweep_workers"], int) and params["sweep_workers"] >= 1, "sweep_workers must be an integer >= 1")
     from .modalities import MODEL_NAMES
     for m in params["models"]:
         need(m in MODEL_NAMES, f"unknown model {m!r} in models (known: {', '.join(MODEL_NAMES)})")

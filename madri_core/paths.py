@@ -22,7 +22,14 @@ def atomic_write(path: Path):
     tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
     _remove(tmp)
     try:
-        yield tmp
+        try:
+            yield tmp
+        except OSError as e:  # a refused write (full disk, read-only folder): name the output it was for
+            if e.filename is None:
+                import re
+                code = e.errno or int((re.search(r"errno (\d+)", str(e)) or [0, 0])[1]) or None
+                raise OSError(code, os.strerror(code) if code else str(e), str(path)) from e
+            raise
         if path.is_dir() and tmp.is_dir():  # a folder cannot be replaced by rename: move the old one aside
             old = path.with_name(f".{path.name}.old{os.getpid()}")
             os.replace(path, old)
@@ -32,6 +39,56 @@ def atomic_write(path: Path):
             os.replace(tmp, path)
     finally:
         _remove(tmp)
+
+
+class RunLocked(RuntimeError):
+    """Another live process holds the run's lock."""
+
+
+@contextmanager
+def run_lock(name: str, what: str = "run"):
+    """One process at a time per results/<name>/: an exclusive flock on results/<name>/.lock, which holds
+    the holder's pid, host and command. The kernel drops a flock when its process dies, so a lock left by a
+    killed run is taken over (and said so); a live holder stops the second run with its pid."""
+    import fcntl
+    import json
+    import socket
+    import sys
+    import time
+    folder = run_dir(name)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / ".lock"
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = _read_lock(path)
+            raise RunLocked(f"{folder} is in use by {holder.get('what', 'a run')} of pid {holder.get('pid', '?')} "
+                            f"on {holder.get('host', '?')} since {holder.get('since', '?')} "
+                            f"({holder.get('command', '?')}); wait for it to finish or stop it") from None
+        old = _read_lock(path)
+        if old.get("pid") and old.get("pid") != os.getpid():
+            print(f"{folder}: took over the lock of pid {old['pid']} ({old.get('what', 'a run')} since "
+                  f"{old.get('since', '?')}), which ended without releasing it (killed?)", file=sys.stderr)
+        info = {"pid": os.getpid(), "host": socket.gethostname(), "what": what,
+                "since": time.strftime("%Y-%m-%d %H:%M:%S"), "command": " ".join(sys.argv)}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, json.dumps(info).encode(), 0)
+        try:
+            yield path
+        finally:
+            os.ftruncate(fd, 0)  # released cleanly: an empty lock file is no one's
+    finally:
+        os.close(fd)  # closing the descriptor drops the flock
+
+
+def _read_lock(path: Path) -> dict:
+    import json
+    try:
+        return json.loads(Path(path).read_text() or "{}")
+    except (OSError, ValueError):
+        return {}
 
 
 def _remove(p: Path) -> None:

@@ -197,6 +197,53 @@ def study_table(pooled: pd.DataFrame) -> pd.DataFrame:
         "videos (anomalous / normal)": [f"{a} / {n}" for a, n in zip(p.anomalous_videos, p.normal_videos)]})
 
 
+def study_markdown(pooled: pd.DataFrame, claims: pd.DataFrame, by_kind: pd.DataFrame) -> str:
+    """The study's four tables as Markdown (written to tables.md; the README's are pasted from it): pooled,
+    overall claims, matched AUROC per kind, paired differences per kind. Reference scorers in italics."""
+    from .modalities import RULES
+
+    def name(m):
+        return f"*{m}*" if m in RULES else m
+
+    def ci(a, lo, hi):
+        return f"{a:.2f} [{lo:.2f}, {hi:.2f}]"
+
+    def sd(v):
+        return "–" if not np.isfinite(v) else f"{v:.3f}"
+
+    out = ["| model | runs | matched AUROC [95 % CI] | detector-seed sd | fine-tuning-seed sd | phase-matched AUROC "
+           "[95 % CI] | detected | median delay (s) | false alarms / min | event precision | paper protocol AUROC |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for _, r in pooled.iterrows():
+        out.append(f"| {name(r.model)} | {int(r.runs)} | **{ci(r.auroc_index, r.auroc_index_lo, r.auroc_index_hi)}** | "
+                   f"{sd(r.auroc_index_seed_sd)} | {sd(r.auroc_index_backbone_sd)} | "
+                   f"{ci(r.auroc_phase, r.auroc_phase_lo, r.auroc_phase_hi)} | {r.detection_rate:.2f} | "
+                   f"{r.median_delay_s:.1f} | {r.false_events_per_min:.1f} | {r.event_precision:.2f} | "
+                   f"{r.auroc_paper_protocol:.2f} |")
+    overall = claims[claims.kind == "all"]
+    out += ["", "| claim | paper | ours: matched AUROC a − b [95 % CI] (a vs b) | verdict |", "|---|---|---|---|"]
+    for _, r in overall.iterrows():
+        out.append(f"| {r.claim} | {r.paper or '–'} | {float(r['diff']):+.3f} [{float(r.lo):+.3f}, {float(r.hi):+.3f}] "
+                   f"({float(r.auroc_a):.2f} vs {float(r.auroc_b):.2f}) | {r.verdict} |")
+    kinds = sorted(by_kind.kind.unique())
+    videos = by_kind.groupby("kind").videos.max()
+    out += ["", "| model | " + " | ".join(f"{k.replace('_', ' ')} ({int(videos[k])})" for k in kinds) + " |",
+            "|---|" + "---|" * len(kinds)]
+    grid = by_kind.pivot_table(index="model", columns="kind", values="auroc_index", sort=False)
+    for m, row in grid.iterrows():
+        out.append(f"| {name(m)} | " + " | ".join("–" if not np.isfinite(row.get(k, np.nan)) else f"{row[k]:.2f}"
+                                                   for k in kinds) + " |")
+    per_kind = claims[(claims.kind != "all") & ~claims.b.isin(RULES)]
+    mark = {"holds": " ✓", "reversed": " ✗", "not shown": ""}
+    out += ["", "| claim | " + " | ".join(k.replace("_", " ") for k in kinds) + " |", "|---|" + "---|" * len(kinds)]
+    for c, g in per_kind.groupby("claim", sort=False):
+        g = g.set_index("kind")
+        cells = ["–" if k not in g.index else f"{float(g.loc[k, 'diff']):+.2f} [{float(g.loc[k, 'lo']):+.2f}, "
+                 f"{float(g.loc[k, 'hi']):+.2f}]{mark[g.loc[k, 'verdict']]}" for k in kinds]
+        out.append(f"| {c} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
+
+
 def kind_heatmap(by_kind: pd.DataFrame):
     """Models x failure kinds: pooled matched AUROC, its 95 % interval written in each cell."""
     import seaborn as sns

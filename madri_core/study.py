@@ -94,11 +94,16 @@ def share_checkpoint(q: dict, other: str) -> bool:
 
 def run(params_file: str, data_dir: str | None = None, progress: bool = True) -> int:
     """The whole study; resumes. Returns 1 when a stage failed (the others still ran)."""
-    from .pipeline import extract, finetune
     p = P.load(params_file)
     if data_dir:
         p = P.with_overrides(p, {"data_dir": str(Path(data_dir).resolve())})
     folds = plan(p)
+    with paths.run_lock(p["name"], "study"):
+        return _run(p, folds, params_file, progress)
+
+
+def _run(p: dict, folds: list[Fold], params_file: str, progress: bool) -> int:
+    from .pipeline import extract, finetune
     sweep = tracking.Sweep(p["name"], p, tags={"madri.params": str(params_file), "madri.kind": "study"}, kind="study")
     print(f"study {p['name']}: {len(folds)} folds; MLflow {tracking.tracking_uri()} (parent run {sweep.parent})")
     for f in folds:
@@ -391,6 +396,10 @@ def analyse(p: dict, log: bool = False) -> dict:
     for k in ("metrics", "pooled", "by_kind", "claims", "curve"):
         with paths.atomic_write(folder / f"{k}.csv") as tmp:
             out[k].to_csv(tmp, index=False)
+    from .report import study_markdown
+    with paths.atomic_write(folder / "tables.md") as tmp:
+        Path(tmp).write_text(study_markdown(out["pooled"], out["claims"].assign(paper=out["claims"].paper.fillna("")),
+                                            out["by_kind"]))
     if log:
         for _, r in out["pooled"].iterrows():
             tracking.log_metrics({f"pooled/{modalities.metric_name(r.model)}/{k}": float(r[k])

@@ -25,7 +25,6 @@ def jobs(p: dict) -> list[tuple[str, str, dict]]:
 
 
 def ablate(params_file: str, data_dir: str | None = None, progress: bool = True) -> int:
-    from . import report
     p = P.load(params_file)
     overrides = {"data_dir": str(Path(data_dir).resolve())} if data_dir else {}
     p = P.with_overrides(p, overrides)
@@ -34,11 +33,17 @@ def ablate(params_file: str, data_dir: str | None = None, progress: bool = True)
         raise FileNotFoundError(f"{root}: no {MANIFEST}; generate it (`python -m madri_core simulate`) or point "
                                 "data_dir at your recordings")
     params_path = str(Path(params_file).resolve() if Path(params_file).exists() else paths.params_file(params_file).resolve())
+    with paths.run_lock(p["name"], "ablate"):
+        return _ablate(p, params_path, overrides)
+
+
+def _ablate(p: dict, params_path: str, overrides: dict) -> int:
+    from . import report
     sweep = tracking.Sweep(p["name"], p, tags={"madri.params": params_path})
-    paths.run_dir(p["name"]).mkdir(parents=True, exist_ok=True)
     print(f"ablation {p['name']}: {len(jobs(p))} notebooks; MLflow {tracking.tracking_uri()} (parent run {sweep.parent})")
     timings, failed = [], []
-    for label, nb, extra in jobs(p):
+
+    def one(label: str, nb: str, extra: dict) -> None:
         cid = sweep.child(label, nb.split("_")[0])
         out_name = nb if not extra else nb.replace(".ipynb", f"_{label}.ipynb")
         t0 = time.perf_counter()
@@ -56,9 +61,28 @@ def ablate(params_file: str, data_dir: str | None = None, progress: bool = True)
         sweep.end(cid, failed=status == "FAILED")
         timings.append({"stage": label, "notebook": out_name, "status": status, "seconds": round(dt, 1)})
         print(f"  {status.lower():8s} {label:28s} {dt:7.1f} s", flush=True)
+
+    todo = jobs(p)
+    t_start = time.perf_counter()
+    first, detectors, last = todo[:2], todo[2:-1], todo[-1:]
+    for job in first:  # fine-tuning, then extraction: everything after needs both
+        one(*job)
+    if p["sweep_workers"] > 1 and len(detectors) > 1:
+        # each notebook is its own kernel process writing only its own outputs: they run side by side
+        from concurrent.futures import ThreadPoolExecutor
+        longest_first = sorted(detectors, key=lambda job: job[0] != modalities.PIXEL)
+        with ThreadPoolExecutor(p["sweep_workers"]) as pool:
+            list(pool.map(lambda job: one(*job), longest_first))
+    else:
+        for job in detectors:
+            one(*job)
+    for job in last:
+        one(*job)
+    order = {label: i for i, (label, _, _) in enumerate(todo)}
+    timings.sort(key=lambda t: order[t["stage"]])
     with paths.atomic_write(paths.timings_csv(p["name"])) as tmp:
         pd.DataFrame(timings).to_csv(tmp, index=False)
-    total = sum(t["seconds"] for t in timings)
+    total = time.perf_counter() - t_start  # wall time (notebooks may overlap)
     sweep.log_metric("sweep_s", total)
     sweep.end(sweep.parent, failed=bool(failed))
     metrics = paths.metrics_csv(p["name"])

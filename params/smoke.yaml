@@ -21,6 +21,7 @@ pixel_frames: 8
 pixel_size: 32
 pixel_epochs: 2
 bootstrap: 50
+sweep_workers: 2              # the tests' sweep runs two detector notebooks at a time (base: 1)
 # every model but two of the three rule scorers (the smoke study runs those in-process; torque_rule keeps
 # the rules' notebook path tested)
 models: [vision, vision+sensor, vision+scene_graph, vision+scene_graph_clean, all, sensor, scene_graph, iforest, ocsvm, pca, torque_rule, pixel_baseline]

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from madri_core.live.calibrate import AlarmRule, AlarmState, choose_rule, events, pvalues, upper_rate
+from madri_core.live.calibrate import (AlarmRule, AlarmState, Calibration, choose_rule, events,
+                                      leave_one_out_pvalues, pvalues, upper_rate)
 
 CLIP_S = 8 / 15  # stride 8 at 15 FPS
 
@@ -25,6 +26,46 @@ def test_pvalue_by_hand():
     np.testing.assert_allclose(pvalues(cal, [0.5, 2.0, 3.5, 9.0]), [5 / 5, 4 / 5, 2 / 5, 1 / 5])
     with pytest.raises(ValueError, match="at least one calibration score"):
         pvalues([], [1.0])
+
+
+def test_per_phase_pvalues_hold_their_rate_in_every_phase_where_pooled_ones_do_not():
+    """Two task phases whose normal scores sit at different levels (a handover is noisier than carrying):
+    pooled p-values flag the noisy phase far beyond alpha, per-phase ones hold alpha in each phase."""
+    rng = np.random.default_rng(1)
+    level = {0: 0.0, 1: 2.0}
+    ph_cal = rng.integers(0, 2, 3000)
+    cal = rng.normal(0, 1, 3000) + np.vectorize(level.get)(ph_cal)
+    ph = rng.integers(0, 2, 100_000)
+    fresh = rng.normal(0, 1, 100_000) + np.vectorize(level.get)(ph)
+    c = Calibration(cal, ph_cal)
+    assert set(c.by_phase) == {0, 1}
+    per, pooled = c.pvalues(fresh, ph), c.pvalues(fresh)
+    for a in (0.01, 0.05):
+        for k in (0, 1):  # valid given the calibration draw, to within its own spread (~1500 clips a phase)
+            assert abs((per[ph == k] <= a).mean() - a) < 3 * np.sqrt(a * (1 - a) / 1500), (a, k)
+        # pooled: the noisy phase takes nearly all the alarms (twice alpha), the quiet one almost none
+        assert (pooled[ph == 1] <= a).mean() > 1.8 * a and (pooled[ph == 0] <= a).mean() < 0.2 * a
+    # a phase with too few calibration clips takes the pooled scores; an unseen one too
+    few = Calibration(cal[:25], np.r_[np.zeros(22, int), np.ones(3, int)], min_per_phase=20)
+    assert set(few.by_phase) == {0}
+    np.testing.assert_array_equal(few.pvalues([0.3, 0.3, 0.3], [1, 7, 0])[:2], pvalues(cal[:25], [0.3, 0.3]))
+    np.testing.assert_array_equal(few.pvalues([0.3], [0]), pvalues(cal[:25][:22], [0.3]))
+    assert few.floor([0]) == 1 / 23 and few.floor([1]) == 1 / 26 and few.floor() == 1 / 26
+    with pytest.raises(ValueError, match="3 phases for 2"):
+        Calibration([1.0, 2.0], [0, 1, 1])
+
+
+def test_leave_one_out_per_phase_uses_only_the_other_videos_of_the_same_phase():
+    a, b, c = np.array([1.0, 5.0]), np.array([2.0, 6.0]), np.array([3.0, 7.0])
+    phases = [np.array([0, 1])] * 3
+    loo, floor = leave_one_out_pvalues([a, b, c], phases, min_per_phase=2)
+    # video a, phase 0: against {2, 3} -> p(1) = 3/3; phase 1: against {6, 7} -> p(5) = 3/3
+    np.testing.assert_allclose(loo[0], [1.0, 1.0])
+    np.testing.assert_allclose(loo[2], [1 / 3, 1 / 3])  # 3 against {1, 2}: none >= 3
+    assert floor == 1 / 3
+    pooled, floor_pooled = leave_one_out_pvalues([a, b, c])
+    np.testing.assert_allclose(pooled[2], [(1 + 2) / 5, 1 / 5])  # 3 against {1, 5, 2, 6}; 7 against the same
+    assert floor_pooled == 1 / 5
 
 
 def test_k_of_n_alarms_and_events_by_hand():

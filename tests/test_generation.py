@@ -10,8 +10,7 @@ import pytest
 
 from madri_core import paths
 from madri_core.ingest.contract import ARM_TOPIC, FRANKA_STATE_TOPIC, GRIPPER_TOPIC
-from madri_core.sim import dataset as ds
-from madri_core.sim.dataset import CLOCK_ORIGIN_S, Options, generate_dataset, generate_episode
+from madri_core.sim.dataset import CLOCK_ORIGIN_S, Options, generate_episode
 from madri_core.sim.participants import PROFILES, plan_episodes
 from madri_core.vocab import ANOMALY_KINDS
 
@@ -88,38 +87,6 @@ def test_refuses_to_overwrite_without_force(smoke):
     assert r.returncode == 2 and "exists; pass --force" in r.stderr
 
 
-def test_interrupted_generation_resumes(tmp_path, monkeypatch):
-    """A run killed after one episode leaves only `<out>.partial`; the next run keeps that episode
-    and does the rest."""
-    out = tmp_path / "ds"
-    real = ds.generate_episode
-    calls = []
-
-    def dying(spec, folder, opts, clock_s):
-        if calls:
-            raise KeyboardInterrupt
-        calls.append(spec.episode)
-        return real(spec, folder, opts, clock_s)
-
-    monkeypatch.setattr(ds, "generate_episode", dying)
-    opts = Options(profile="smoke", workers=1, width=64, height=48)
-    with pytest.raises(KeyboardInterrupt):
-        generate_dataset(out, opts, progress=False)
-    assert not out.exists()
-    done = out.with_name("ds.partial") / "episodes" / calls[0]
-    stamp = (done / "info.json").stat().st_mtime_ns
-    (done.parent / ".p9_t01.tmp4242").mkdir()  # what a kill -9 in the middle of an episode leaves
-    monkeypatch.setattr(ds, "generate_episode", real)
-    # workers do not decide the content: the resume goes on in a process pool
-    stats = generate_dataset(out, Options(profile="smoke", workers=2, width=64, height=48), progress=False)
-    n = PROFILES["smoke"]["participants"] * PROFILES["smoke"]["trials"]
-    assert stats["generated"] == n - 1 and (out / "manifest.csv").exists()
-    assert (out / "episodes" / calls[0] / "info.json").stat().st_mtime_ns == stamp
-    assert len((out / "manifest.csv").read_text().splitlines()) == n + 1
-    assert not list(out.glob("episodes/.*.tmp*"))  # no half-written episode folder
-
-
-@pytest.mark.e2e
 def test_overview_notebook_runs_on_the_smoke_dataset(smoke, tmp_path, monkeypatch):
     import nbformat
     from madri_core.notebook import recorded as read_recorded

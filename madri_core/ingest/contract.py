@@ -7,7 +7,8 @@ from pathlib import Path
 MANIFEST = "manifest.csv"
 MANIFEST_COLUMNS = ("episode", "participant", "trial", "video", "video_start_s", "bag", "scene_graph", "labels",
                     "anomaly_type", "anomaly_onset_s", "duration_s", "scene_graph_clean", "scene")
-MANIFEST_REQUIRED = ("episode", "participant", "video", "video_start_s", "labels")
+MANIFEST_REQUIRED = ("episode", "participant", "video", "video_start_s")  # columns that must hold a value
+MANIFEST_NUMERIC = ("video_start_s", "anomaly_onset_s", "duration_s")
 MANIFEST_OPTIONAL = tuple(c for c in MANIFEST_COLUMNS if c not in MANIFEST_REQUIRED and c != "duration_s")
 LABEL_COLUMNS = ("frame", "t_s", "action", "anomaly", "anomaly_type")
 

@@ -23,12 +23,12 @@ from tqdm.auto import tqdm
 
 from .. import paths
 from ..vocab import ACTIONS
-from .contract import MANIFEST, MANIFEST_OPTIONAL, MANIFEST_REQUIRED
+from .contract import MANIFEST, MANIFEST_NUMERIC, MANIFEST_OPTIONAL, MANIFEST_REQUIRED
 from .clips import ClipSpec, VideoError, clip_windows, frame_times, resample
 from .graphs import GraphError, frame_matrices, graph_block
 from .sensors import SensorError, read_streams, sensor_block, time_range
 
-VERSION = "clip-table/2"
+VERSION = "clip-table/3"
 PATH_COLUMNS = ("video", "bag", "labels", "scene_graph", "scene_graph_clean")
 ALLOW_OUTSIDE = "MADRI_ALLOW_PATHS_OUTSIDE_DATA"  # "1": a manifest may name files outside its folder
 TABLE_PARAMS = ("fps", "clip_frames", "clip_stride", "partial_clip", "anomaly_fraction", "sensor_channels",
@@ -77,6 +77,16 @@ def read_manifest(root: Path) -> pd.DataFrame:
     for c in MANIFEST_OPTIONAL:
         if c not in m.columns:
             m[c] = ""
+    for c in MANIFEST_REQUIRED:  # an empty path must never stand for the dataset folder itself
+        empty = m[c].str.strip() == ""
+        if empty.any():
+            raise ValueError(f"{path}: episode {m.episode[empty].iloc[0] or '(row ' + str(int(empty.idxmax()) + 2) + ')'!r}"
+                             f": empty {c!r} (required: {', '.join(MANIFEST_REQUIRED)})")
+    for c in MANIFEST_NUMERIC:
+        if c in m.columns:
+            bad = m[c].ne("") & pd.to_numeric(m[c], errors="coerce").isna()
+            if bad.any():
+                raise ValueError(f"{path}: episode {m.episode[bad].iloc[0]!r}: {c} {m[c][bad].iloc[0]!r} is not a number")
     if os.environ.get(ALLOW_OUTSIDE, "") != "1":
         base = root.resolve()
         for col in PATH_COLUMNS:
@@ -146,11 +156,16 @@ def _episode(root: Path, row, params: dict, spec: ClipSpec, issues: list) -> tup
         note("exclusion", video, "video", f"{video}: {len(ticks)} frames at {spec.fps:g} FPS, shorter than one "
              f"clip of {spec.length} (partial_clip: drop)")
         return None
-    try:
-        lab = _labels(root / row["labels"])
-    except ValueError as e:
-        note("error", root / row["labels"], "labels", str(e))
-        return None
+    lab = None
+    if not row["labels"]:
+        note("exclusion", row["video"], "labels", "no labels: its clips are extracted and scored, left out of "
+             "fine-tuning, detector training and metrics")
+    else:
+        try:
+            lab = _labels(root / row["labels"])
+        except ValueError as e:
+            note("error", root / row["labels"], "labels", str(e))
+            return None
     t_first = times[0]
     start_clock = float(row["video_start_s"])
     onset = float(row["anomaly_onset_s"]) if row["anomaly_onset_s"] else np.nan
@@ -185,22 +200,25 @@ def _episode(root: Path, row, params: dict, spec: ClipSpec, issues: list) -> tup
         src = ticks[w]
         real = len(np.unique(w))  # ticks that are not padding
         start_s, end_s = w[0] / spec.fps, (w[0] + real) / spec.fps
-        labs = lab.reindex(src[:real])
-        if labs.action.isna().any():
-            note("error", root / row["labels"], "labels", f"{root / row['labels']}: no label for frame "
-                 f"{int(src[:real][labs.action.isna().to_numpy()][0])}")
-            return None
-        actions = labs.action.to_numpy()
-        vals, counts = np.unique(actions, return_counts=True)
-        frac = float(labs.anomaly.astype(int).mean())
+        if lab is not None:
+            labs = lab.reindex(src[:real])
+            if labs.action.isna().any():
+                note("error", root / row["labels"], "labels", f"{root / row['labels']}: no label for frame "
+                     f"{int(src[:real][labs.action.isna().to_numpy()][0])}")
+                return None
+            actions = labs.action.to_numpy()
+            vals, counts = np.unique(actions, return_counts=True)
+            action, frac = vals[np.argmax(counts)], float(labs.anomaly.astype(int).mean())
+        else:  # an unlabelled clip: no action, no anomaly flag (split "unlabelled" keeps it out of fitting and metrics)
+            actions, action, frac = np.array([], object), "", np.nan
         r = {"clip_id": f"{ep}/{i:04d}", "episode": ep, "participant": row["participant"], "trial": row["trial"],
              "anomaly_type": row["anomaly_type"], "onset_s": onset, "clip": i, "start_s": start_s, "end_s": end_s,
              "t0_clock": start_clock + start_s, "t1_clock": start_clock + end_s, "real_frames": real,
-             "action": vals[np.argmax(counts)], "anomaly_frac": frac, "anomaly": frac > params["anomaly_fraction"],
-             "video": str(video)}
-        r["action_idx"] = ACTIONS.index(r["action"])
+             "action": action, "anomaly_frac": frac, "anomaly": bool(frac > params["anomaly_fraction"]),
+             "labelled": lab is not None, "video": str(video)}
+        r["action_idx"] = ACTIONS.index(action) if action else -1
         blocks["frames"].append(src)
-        blocks["actions"].append(np.array([np.mean(actions == a) for a in ACTIONS], np.float32))
+        blocks["actions"].append(np.array([np.mean(actions == a) if len(actions) else 0.0 for a in ACTIONS], np.float32))
         if streams is not None:
             v, ok = sensor_block(streams, r["t0_clock"], r["t1_clock"], params["sensor_bins"], params["sensor_max_gap_s"])
         else:
@@ -285,6 +303,9 @@ def report(t: ClipTable) -> str:
             lines.append(f"    {r.kind:9s} [{r.modality}] {r.reason}")
     n_err = int((t.issues.kind == "error").sum())
     n_exc = int((t.issues.kind == "exclusion").sum())
-    lines.append(f"{len(t)} clips from {t.clips.episode.nunique() if len(t.clips) else 0} recordings; "
-                 f"{n_exc} exclusion(s), {n_err} error(s)")
+    unlabelled = t.clips[~t.clips.labelled] if len(t.clips) else t.clips
+    lines.append(f"{len(t)} clips from {t.clips.episode.nunique() if len(t.clips) else 0} recordings"
+                 + (f" ({len(unlabelled)} clips of {unlabelled.episode.nunique()} unlabelled recordings: scored, "
+                    "not fitted on nor counted in metrics)" if len(unlabelled) else "")
+                 + f"; {n_exc} exclusion(s), {n_err} error(s)")
     return "\n".join(lines)

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__, modalities, paths
-from .calibrate import AlarmRule, choose_rule, pvalues
+from .calibrate import MIN_PER_PHASE, AlarmRule, Calibration, choose_rule
 
 FORMAT = "madri-bundle/1"
 MANIFEST = "bundle.json"
@@ -68,12 +68,24 @@ def sub_models(model: str, available: list[str]) -> dict[tuple, str]:
 
 
 # ---------------------------------------------------------------------------------------------- export
+def online_actions(grammar, logits: np.ndarray, interleave: int) -> np.ndarray:
+    """The monitor's online action of each clip of one stream (clip order): `interleave` forward filters
+    (clip n feeds filter n mod interleave), each over the non-overlapping clip sequence the grammar knows."""
+    beliefs, out = {}, []
+    for n, row in enumerate(np.asarray(logits)):
+        ph = n % interleave
+        beliefs[ph] = grammar.filter_step(beliefs.get(ph), row)
+        out.append(int(grammar.action_posterior(beliefs[ph]).argmax()))
+    return np.asarray(out, int)
+
+
 def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target_per_min: float = 0.1,
-           progress: bool = True) -> Path:
+           progress: bool = True, per_phase: bool = False) -> Path:
     """Write the bundle of `model` from the run `p` (fine-tuning, grammar and detectors must exist).
     Calibration: every bundled detector scores the normal videos of the validation participants (held out
     from the detectors' training) cut at the monitor's `stride`; the alarm rule is chosen on them for
-    `target_per_min` false alarms per minute."""
+    `target_per_min` false alarms per minute. `per_phase`: p-values against the calibration clips of the
+    same online-decoded action (where a phase has MIN_PER_PHASE of them)."""
     import torch
     from safetensors.torch import save_file
 
@@ -112,6 +124,14 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
     blocks_all = {"vision": feats, **{b: t.blocks[b][rows] for b in modalities.BLOCKS if b in t.blocks and b != "vision"}}
     cal = t.clips.iloc[rows].reset_index(drop=True)
     minutes = float(cal.groupby("episode").end_s.max().sum() / 60.0)
+    # the online action of each calibration clip, as the monitor decodes it (the head on the features)
+    with torch.inference_mode():
+        logits = backbone.head(torch.from_numpy(feats)).float().numpy()
+    interleave = max(1, int(p["clip_stride"]) // int(stride))
+    cal["phase"] = -1
+    for idx in cal.groupby("episode", sort=True).indices.values():
+        idx = idx[np.argsort(cal["clip"].to_numpy()[idx])]
+        cal.loc[idx, "phase"] = online_actions(grammar, logits[idx], interleave)
     tmp_files: dict[str, dict] = {}
     dets = {}
     for blocks, name in subs.items():
@@ -123,18 +143,25 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
         s = det.decision_function(X[ok])
         c = cal[ok]
         order = c["clip"].to_numpy()
-        streams = [s[idx[np.argsort(order[idx])]] for idx in c.groupby("episode", sort=True).indices.values()]
+        in_order = [idx[np.argsort(order[idx])] for idx in c.groupby("episode", sort=True).indices.values()]
+        streams = [s[i] for i in in_order]
+        ph = c.phase.to_numpy()
         mins = float(c.groupby("episode").end_s.max().sum() / 60.0)
-        rule, summary = choose_rule(streams, mins, target_per_min)
+        rule, summary = choose_rule(streams, mins, target_per_min, phases=[ph[i] for i in in_order] if per_phase else None)
+        calib = Calibration(s, ph if per_phase else None)
         fname = f"detector-{name.replace('+', '-')}.safetensors"
         tensors = {f"net.{k}": v.detach().contiguous() for k, v in det.net_.state_dict().items()}
         tensors["scaler.mean"] = torch.from_numpy(np.asarray(det.scaler_.mean_, np.float32))
         tensors["scaler.scale"] = torch.from_numpy(np.asarray(det.scaler_.scale_, np.float32))
-        tensors["calibration.scores"] = torch.from_numpy(np.sort(s).astype(np.float64))
+        tensors["calibration.scores"] = torch.from_numpy(calib.pooled)
+        for a, v in calib.by_phase.items():
+            tensors[f"calibration.phase.{int(a)}"] = torch.from_numpy(v)
         tmp_files[fname] = tensors
         dets[name] = {"blocks": {b: int(blocks_all[b].shape[1]) for b in blocks}, "file": fname,
                       "config": det.config, "input_dim": int(X.shape[1]), "threshold_": float(det.threshold_),
                       "rule": rule.to_dict(), "calibration": summary,
+                      "per_phase": {"min_per_phase": MIN_PER_PHASE, "phases": {
+                          ck["meta"]["classes"][int(a)]: int(v.size) for a, v in calib.by_phase.items()}} if per_phase else None,
                       "calibration_score_quantiles": {q: float(np.quantile(s, float(q))) for q in
                                                       ("0.5", "0.9", "0.95", "0.99")}}
     tmp_files["backbone.safetensors"] = {k: v.detach().contiguous().clone() for k, v in backbone.state_dict().items()}
@@ -173,15 +200,21 @@ class BundledDetector:
     name: str
     blocks: dict          # block -> width, in column order
     detector: object      # a FeatureAEDetector (the batch pipeline's scoring code)
-    calibration: np.ndarray
+    calibration: Calibration
     rule: AlarmRule
     info: dict
+
+    @property
+    def per_phase(self) -> bool:
+        return bool(self.calibration.by_phase)
 
     def score(self, X: np.ndarray) -> np.ndarray:
         return self.detector.decision_function(X)
 
-    def pvalue(self, scores) -> np.ndarray:
-        return pvalues(self.calibration, scores)
+    def pvalue(self, scores, phases=None) -> np.ndarray:
+        """Conformal p-values (against the clips of the same phase, the online action's index, when the
+        bundle was calibrated per phase)."""
+        return self.calibration.pvalues(scores, phases)
 
 
 @dataclass
@@ -280,6 +313,7 @@ def load(path: Path) -> Bundle:
         sc = Standardize()
         sc.mean_, sc.scale_ = tens["scaler.mean"].numpy(), tens["scaler.scale"].numpy()
         det.scaler_, det.threshold_ = sc, d["threshold_"]
-        dets[name] = BundledDetector(name, d["blocks"], det, tens["calibration.scores"].numpy(),
-                                     AlarmRule(**d["rule"]), d)
+        calib = Calibration(tens["calibration.scores"].numpy())
+        calib.by_phase = {int(k.rsplit(".", 1)[1]): v.numpy() for k, v in tens.items() if k.startswith("calibration.phase.")}
+        dets[name] = BundledDetector(name, d["blocks"], det, calib, AlarmRule(**d["rule"]), d)
     return Bundle(path, meta, backbone, dets, Grammar.from_dict(meta["grammar"]))

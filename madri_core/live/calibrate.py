@@ -9,6 +9,9 @@
   define its p-values. Among the rules whose rate stays within the target, the one that decides fastest
   (smallest k), then the most sensitive (largest alpha), then the shortest window. Only levels alpha a
   p-value can reach leaving one video out count (a rule that cannot fire on calibration proves nothing).
+- per phase (optional, a state-based threshold as in Park et al. 2018): the p-value of a clip whose online-
+  decoded action is a is taken against the calibration clips decoded as a (Mondrian conformal: valid within
+  each phase), when at least `min_per_phase` of them exist, else against all of them.
 The calibration holds a few minutes of video: a rate of 0 events in T minutes has a 95 % upper bound of
 3/T per minute (`upper_rate`), far above a target of 1 per 10 minutes. Test participants measure it."""
 from __future__ import annotations
@@ -29,6 +32,46 @@ def pvalues(calibration: np.ndarray, scores: np.ndarray) -> np.ndarray:
     s = np.asarray(scores, np.float64)
     at_least = cal.size - np.searchsorted(cal, s, side="left")
     return (1.0 + at_least) / (cal.size + 1.0)
+
+
+MIN_PER_PHASE = 20  # calibration clips a phase needs for a threshold of its own (else the pooled one)
+
+
+class Calibration:
+    """The sorted scores of normal calibration clips, pooled and (with `phases`) per phase."""
+
+    def __init__(self, scores, phases=None, min_per_phase: int = MIN_PER_PHASE):
+        s = np.asarray(scores, np.float64)
+        if s.size == 0:
+            raise ValueError("conformal p-values need at least one calibration score")
+        self.pooled = np.sort(s)
+        self.by_phase: dict = {}
+        if phases is not None:
+            ph = np.asarray(phases)
+            if len(ph) != len(s):
+                raise ValueError(f"{len(ph)} phases for {len(s)} calibration scores")
+            for a in np.unique(ph):
+                if (ph == a).sum() >= min_per_phase:
+                    self.by_phase[a.item() if hasattr(a, "item") else a] = np.sort(s[ph == a])
+
+    def pvalues(self, scores, phases=None) -> np.ndarray:
+        s = np.asarray(scores, np.float64)
+        if phases is None or not self.by_phase:
+            return pvalues(self.pooled, s)
+        ph = np.asarray(phases)
+        out = pvalues(self.pooled, s)
+        for a, cal in self.by_phase.items():
+            m = ph == a
+            if m.any():
+                out[m] = pvalues(cal, s[m])
+        return out
+
+    def floor(self, phases=None) -> float:
+        """The smallest p-value a clip can get (of the phases given, or pooled)."""
+        if phases is None or not self.by_phase:
+            return 1.0 / (self.pooled.size + 1)
+        sizes = [self.by_phase[a].size if a in self.by_phase else self.pooled.size for a in set(np.asarray(phases).tolist())]
+        return 1.0 / (max(sizes) + 1)
 
 
 @dataclass(frozen=True)
@@ -71,15 +114,23 @@ def upper_rate(n_events: int, minutes: float) -> float:
     return float(chi2.ppf(0.95, 2 * (n_events + 1)) / 2 / minutes) if minutes > 0 else float("inf")
 
 
-def leave_one_out_pvalues(streams: list[np.ndarray]) -> list[np.ndarray]:
-    """Each stream's p-values against the scores of every other stream."""
+def leave_one_out_pvalues(streams: list[np.ndarray], phases: list[np.ndarray] | None = None,
+                          min_per_phase: int = MIN_PER_PHASE) -> tuple[list[np.ndarray], float]:
+    """Each stream's p-values against the scores of every other stream (per phase with `phases`), and the
+    level every stream can reach (the largest of their smallest possible p-values)."""
     if len(streams) < 2:
         raise ValueError("choosing the alarm rule needs at least 2 calibration videos")
-    out = []
+    out, floor = [], 0.0
     for i, s in enumerate(streams):
         rest = np.concatenate([x for j, x in enumerate(streams) if j != i])
-        out.append(pvalues(rest, s))
-    return out
+        if phases is None:
+            cal, ph = Calibration(rest), None
+        else:
+            cal = Calibration(rest, np.concatenate([x for j, x in enumerate(phases) if j != i]), min_per_phase)
+            ph = phases[i]
+        out.append(cal.pvalues(s, ph))
+        floor = max(floor, cal.floor(ph))
+    return out, floor
 
 
 def rule_rates(pstreams: list[np.ndarray], minutes: float, alphas=ALPHAS, windows=WINDOWS) -> list[dict]:
@@ -96,15 +147,16 @@ def rule_rates(pstreams: list[np.ndarray], minutes: float, alphas=ALPHAS, window
 
 
 def choose_rule(streams: list[np.ndarray], minutes: float, target_per_min: float,
-                alphas=ALPHAS, windows=WINDOWS) -> tuple[AlarmRule, dict]:
+                alphas=ALPHAS, windows=WINDOWS, phases: list[np.ndarray] | None = None,
+                min_per_phase: int = MIN_PER_PHASE) -> tuple[AlarmRule, dict]:
     """(rule, summary): the fastest, then most sensitive rule whose leave-one-video-out false-alarm rate on
-    the calibration streams (scores of normal videos, in time order) is at most `target_per_min`."""
+    the calibration streams (scores of normal videos, in time order; `phases`: each clip's phase, for
+    per-phase p-values) is at most `target_per_min`."""
     if target_per_min <= 0:
         raise ValueError(f"the target false-alarm rate must be > 0 per minute, got {target_per_min}")
-    total = sum(len(s) for s in streams)
-    smallest = 1.0 / (total - max(len(s) for s in streams) + 1)  # the smallest p-value leaving one video out
+    loo, smallest = leave_one_out_pvalues(streams, phases, min_per_phase)
     alphas = [a for a in alphas if a >= smallest] or [smallest]  # a rule that can never fire says nothing
-    rows = rule_rates(leave_one_out_pvalues(streams), minutes, alphas, windows)
+    rows = rule_rates(loo, minutes, alphas, windows)
     ok = [r for r in rows if r["per_min"] <= target_per_min]
     if not ok:  # nothing meets it: the strictest rule, said so
         best, met = min(rows, key=lambda r: (r["per_min"], r["alpha"], -r["k"])), False
@@ -115,5 +167,5 @@ def choose_rule(streams: list[np.ndarray], minutes: float, target_per_min: float
                "calibration_minutes": minutes, "calibration_per_min": best["per_min"],
                "calibration_upper95_per_min": upper_rate(best["events"], minutes),
                "calibration_videos": len(streams), "calibration_clips": int(sum(len(s) for s in streams)),
-               "candidates": len(rows)}
+               "candidates": len(rows), "per_phase": phases is not None}
     return rule, summary

@@ -22,8 +22,12 @@ def evaluate(bundle_dir, data, participants=None, stride=None, progress=True) ->
     participants = list(participants or b.meta["params"]["test_participants"])
     m = read_manifest(data)
     m = m[m.participant.isin(participants)]
+    unlabelled = m[m.labels == ""]
+    m = m[m.labels != ""]  # without labels a recording is neither normal nor anomalous: it cannot be counted
     if not len(m):
-        raise ValueError(f"{data}: no recording of the participants {participants}")
+        raise ValueError(f"{data}: no labelled recording of the participants {participants}")
+    if len(unlabelled) and progress:
+        print(f"left out, no labels: {', '.join(unlabelled.episode)}")
     rows, streams = [], []
     for _, r in tqdm(list(m.iterrows()), desc="monitor", unit="recording", disable=not progress):
         mon = Monitor(b, stride=stride, video_start_s=float(r.video_start_s))
@@ -66,6 +70,10 @@ def evaluate(bundle_dir, data, participants=None, stride=None, progress=True) ->
                               f"{np.nanmedian(f.delay_s) if f.detected.any() else float('nan'):.2f} s; chance {chance:.2f}",
                     "median_delay_s": float(np.nanmedian(f.delay_s)) if f.detected.any() else np.nan, "chance": chance})
     summary = pd.DataFrame(out)
+    if len(unlabelled):
+        summary = pd.concat([summary, pd.DataFrame([{"kind": "unlabelled, left out", "videos": len(unlabelled),
+                                                     "value": np.nan, "detail": ", ".join(unlabelled.episode)}])],
+                            ignore_index=True)
     summary["latency_p95_s"] = float(per.latency_p95_s.max())
     summary.attrs["tradeoff"] = tradeoff(streams)
     return per, summary

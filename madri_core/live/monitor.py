@@ -255,16 +255,17 @@ class Monitor:
                                f"{'+'.join(sorted(have))}"}
         X = np.concatenate([have[b] for b in det.blocks])[None].astype(np.float32)
         score = float(det.score(X)[0])
-        p = float(det.pvalue([score])[0])
+        phase = self.n_clips % self.phases
+        self.beliefs[phase] = self.bundle.grammar.filter_step(self.beliefs.get(phase), logits)
+        a = int(self.bundle.grammar.action_posterior(self.beliefs[phase]).argmax())
+        action = self.classes[a]
+        p = float(det.pvalue([score], [a])[0])
         self.p_history.append(p)
         alarm = bool(det.rule.alarms(np.asarray(self.p_history))[-1])
         errs = det.detector.block_errors(X)
         tot = sum(float(errs[b][0]) * w for b, w in det.blocks.items()) or 1.0
         shares = {b: float(errs[b][0]) * w / tot for b, w in det.blocks.items()}
         fired = max(shares, key=shares.get)
-        phase = self.n_clips % self.phases
-        self.beliefs[phase] = self.bundle.grammar.filter_step(self.beliefs.get(phase), logits)
-        action = self.classes[int(self.bundle.grammar.action_posterior(self.beliefs[phase]).argmax())]
         d = Decision(self.n_clips, start_s, end_s, score, p, alarm, det.name, sorted(self.main_blocks - set(det.blocks)),
                      fired, shares, {b: float(errs[b][0]) for b in det.blocks}, action,
                      time.perf_counter() - self._t_push, det.rule.to_dict())

@@ -10,6 +10,8 @@ from .. import paths, tracking
 from ..ingest import table as tables
 
 SPLITS = ("train", "val", "test")
+UNLABELLED = "unlabelled"  # clips of recordings without labels: extracted and scored, never fitted on nor in metrics
+SCORED = ("val", "test", UNLABELLED)
 
 
 def data_root(p: dict) -> Path:
@@ -29,10 +31,13 @@ def clip_table(p: dict, progress: bool = True, **override) -> tables.ClipTable:
 
 
 def split_of(clips: pd.DataFrame, p: dict) -> np.ndarray:
-    """'train', 'val', 'test' or '' per clip, by participant."""
+    """'train', 'val', 'test' or '' per clip, by participant; 'unlabelled' for a recording without labels,
+    whoever recorded it."""
     s = np.full(len(clips), "", dtype=object)
     for name in SPLITS:
         s[clips.participant.isin(p[f"{name}_participants"]).to_numpy()] = name
+    if "labelled" in clips:
+        s[~clips.labelled.to_numpy(bool)] = UNLABELLED
     return s
 
 

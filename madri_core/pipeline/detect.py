@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 
 from .. import modalities, paths, tracking
-from .data import SPLITS, split_of
+from .data import SCORED, SPLITS, split_of
 from .extract import feature_table
 
 SCORE_COLUMNS = ["clip_id", "episode", "participant", "anomaly_type", "clip", "start_s", "end_s", "onset_s", "anomaly",
@@ -102,17 +102,19 @@ def run(p: dict, model: str, progress: bool = True, table=None) -> DetectorResul
     split = split_of(t.clips, p)
     normal_video = (t.clips.anomaly_type == "").to_numpy()
     excluded = {s: int(((split == s) & ~ok).sum()) for s in SPLITS}
+    unlabelled = int((split == "unlabelled").sum())
     if sum(excluded.values()) and progress:
         print(f"left out (incomplete {'+'.join(names)}): {excluded}")
     tr = ok & (split == "train") & normal_video
     va = ok & (split == "val") & normal_video
     det = make_detector(p, model, {b: t.blocks[b].shape[1] for b in names}, progress)
     tracking.log_params({"model": model, "input_dim": X.shape[1], "train_clips": int(tr.sum()), "val_clips": int(va.sum()),
-                         **{f"excluded_{s}": v for s, v in excluded.items()}, **det.describe()})
+                         "unlabelled_clips": unlabelled, **{f"excluded_{s}": v for s, v in excluded.items()},
+                         **det.describe()})
     t0 = time.perf_counter()
     det.fit(X[tr], X_val=X[va])
     fit_s = time.perf_counter() - t0
-    keep = ok & np.isin(split, ("val", "test"))
+    keep = ok & np.isin(split, SCORED)
     log_history(det.history_)
     extra = {f"err_{k}": v for k, v in det.block_errors(X[keep]).items()}
     return finish(p, model, det, t.clips[keep], det.decision_function(X[keep]), split[keep], fit_s, extra)

@@ -8,7 +8,7 @@ import numpy as np
 from .. import tracking
 from ..ingest.preprocess import Preprocess
 from ..modalities import PIXEL
-from .data import SPLITS, clip_table, split_of
+from .data import SCORED, SPLITS, UNLABELLED, clip_table, split_of
 from .detect import DetectorResult, finish, log_history
 
 
@@ -22,7 +22,7 @@ def run(p: dict, progress: bool = True) -> DetectorResult:
     pre = Preprocess(p["pixel_size"], p["pixel_size"], p["pixel_frames"], grayscale=True, normalize=False)
     split = split_of(t.clips, p)
     normal_video = (t.clips.anomaly_type == "").to_numpy()
-    use = np.isin(split, SPLITS)
+    use = np.isin(split, SPLITS + (UNLABELLED,))
     X = (clip_tensors(t.subset(use), pre, progress, "decode pixel clips").float() * 255).round().to(torch.uint8)
     split, normal_video, clips = split[use], normal_video[use], t.clips[use].reset_index(drop=True)
     tr, va = (split == "train") & normal_video, (split == "val") & normal_video
@@ -35,7 +35,7 @@ def run(p: dict, progress: bool = True) -> DetectorResult:
     det.fit(X[torch.from_numpy(tr)], X_val=X[torch.from_numpy(va)])
     fit_s = time.perf_counter() - t0
     log_history(det.history_)
-    keep = np.isin(split, ("val", "test"))
+    keep = np.isin(split, SCORED)
     t1 = time.perf_counter()
     scores = det.decision_function(X[torch.from_numpy(keep)])
     score_s = (time.perf_counter() - t1) / max(int(keep.sum()), 1)
