@@ -173,6 +173,25 @@ def _export(args) -> int:
     return 0
 
 
+def _runs(args) -> int:
+    import pandas as pd
+
+    from . import tracking
+    try:
+        table, differ = tracking.recent_sweeps(args.last, args.metric, args.name)
+    except LookupError as e:
+        print(f"madri runs: {e}", file=sys.stderr)
+        return 2
+    with pd.option_context("display.width", 200, "display.max_columns", 20, "display.max_colwidth", 40):
+        print(f"{args.metric} of the last {table.shape[1]} sweep(s), newest first ({tracking.tracking_uri()}):")
+        print(table.to_string(float_format=lambda v: f"{v:.3f}", na_rep="-"))
+        if table.shape[1] > 1:
+            print("\nparameters that differ:" if len(differ) else "\nno parameter differs")
+            if len(differ):
+                print(differ.fillna("-").to_string())
+    return 0
+
+
 def _monitor(args) -> int:
     from .live.replay import main_monitor
     return main_monitor(args)
@@ -259,6 +278,13 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--register", metavar="NAME", help="log to MLflow as a pyfunc model and register it under NAME")
     e.add_argument("--quiet", action="store_true", help="no progress bars")
     e.set_defaults(func=_export)
+    ru = sub.add_parser("runs", help="the metrics of the last sweeps side by side, from MLflow, with the parameters "
+                        "that differ between them", description="Compare recent sweeps without the MLflow UI.")
+    ru.add_argument("--last", type=int, default=3, help="how many sweeps, newest first (default 3)")
+    ru.add_argument("--metric", default="full/auroc_matched",
+                    help="a metric the model runs log (full/auroc_matched, paper/auroc, full/false_alarms_per_min, ...)")
+    ru.add_argument("--name", help="only sweeps of this params name")
+    ru.set_defaults(func=_runs)
     mo = sub.add_parser("monitor", help="stream a recording through a bundle: one decision per clip, alarms",
                         description="Replay a video (and its bag, scene graph) as a stream through a bundle; prints one "
                                     "line per clip and writes decisions.jsonl, frames.csv, timeline.png, summary.json.")

@@ -49,7 +49,8 @@ class RunLocked(RuntimeError):
 def run_lock(name: str, what: str = "run"):
     """One process at a time per results/<name>/: an exclusive flock on results/<name>/.lock, which holds
     the holder's pid, host and command. The kernel drops a flock when its process dies, so a lock left by a
-    killed run is taken over (and said so); a live holder stops the second run with its pid."""
+    killed run is taken over (and said so); a live holder stops the second run with its pid. Yields the
+    dead holder's record when one was taken over, else None."""
     import fcntl
     import json
     import socket
@@ -68,7 +69,8 @@ def run_lock(name: str, what: str = "run"):
                             f"on {holder.get('host', '?')} since {holder.get('since', '?')} "
                             f"({holder.get('command', '?')}); wait for it to finish or stop it") from None
         old = _read_lock(path)
-        if old.get("pid") and old.get("pid") != os.getpid():
+        taken_over = old if old.get("pid") and old.get("pid") != os.getpid() else None
+        if taken_over:
             print(f"{folder}: took over the lock of pid {old['pid']} ({old.get('what', 'a run')} since "
                   f"{old.get('since', '?')}), which ended without releasing it (killed?)", file=sys.stderr)
         info = {"pid": os.getpid(), "host": socket.gethostname(), "what": what,
@@ -76,7 +78,7 @@ def run_lock(name: str, what: str = "run"):
         os.ftruncate(fd, 0)
         os.pwrite(fd, json.dumps(info).encode(), 0)
         try:
-            yield path
+            yield taken_over
         finally:
             os.ftruncate(fd, 0)  # released cleanly: an empty lock file is no one's
     finally:

@@ -98,7 +98,9 @@ def run(params_file: str, data_dir: str | None = None, progress: bool = True) ->
     if data_dir:
         p = P.with_overrides(p, {"data_dir": str(Path(data_dir).resolve())})
     folds = plan(p)
-    with paths.run_lock(p["name"], "study"):
+    with paths.run_lock(p["name"], "study") as killed:
+        if killed:
+            tracking.mark_killed(f"study {p['name']}")
         return _run(p, folds, params_file, progress)
 
 

@@ -33,7 +33,11 @@ def ablate(params_file: str, data_dir: str | None = None, progress: bool = True)
         raise FileNotFoundError(f"{root}: no {MANIFEST}; generate it (`python -m madri_core simulate`) or point "
                                 "data_dir at your recordings")
     params_path = str(Path(params_file).resolve() if Path(params_file).exists() else paths.params_file(params_file).resolve())
-    with paths.run_lock(p["name"], "ablate"):
+    with paths.run_lock(p["name"], "ablate") as killed:
+        if killed:  # the runs the killed sweep left RUNNING in MLflow
+            n = tracking.mark_killed(f"ablation {p['name']}")
+            if n:
+                print(f"marked {n} MLflow run(s) of the killed sweep KILLED")
         return _ablate(p, params_path, overrides)
 
 

@@ -118,3 +118,56 @@ class Sweep:
         from mlflow.entities import Metric
         now = int(time.time() * 1000)
         self.client.log_batch(run_id, metrics=[Metric(k, float(v), now, 0) for k, v in metrics.items()])
+
+
+def mark_killed(parent_name: str) -> int:
+    """Runs a killed sweep (or study) left RUNNING - parents named `parent_name` and their children - marked
+    KILLED; returns how many. Called when the next run takes over the dead holder's lock."""
+    from mlflow.tracking import MlflowClient
+    client = MlflowClient(tracking_uri())
+    exp = client.get_experiment_by_name(EXPERIMENT)
+    if exp is None:
+        return 0
+    n = 0
+    for parent in client.search_runs([exp.experiment_id], f"attributes.run_name = '{parent_name}' and "
+                                     "attributes.status = 'RUNNING'", max_results=1000):
+        kids = client.search_runs([exp.experiment_id], f"tags.mlflow.parentRunId = '{parent.info.run_id}' and "
+                                  "attributes.status = 'RUNNING'", max_results=1000)
+        for r in [*kids, parent]:
+            client.set_terminated(r.info.run_id, "KILLED")
+            n += 1
+    return n
+
+
+# ---------------------------------------------------------------- comparing sweeps without the UI
+def recent_sweeps(last: int = 3, metric: str = "full/auroc_matched", name: str | None = None, kind: str = "ablation"):
+    """(table, differing params) of the `last` sweeps (newest first) in the project's store: one row per
+    model, one column per sweep (`<name> <start time>`), the children's `metric`; and the parameters whose
+    values differ between those sweeps (a DataFrame: parameter x sweep)."""
+    import pandas as pd
+    from mlflow.tracking import MlflowClient
+    client = MlflowClient(tracking_uri())
+    exp = client.get_experiment_by_name(EXPERIMENT)
+    if exp is None:
+        raise LookupError(f"{tracking_uri()}: no {EXPERIMENT!r} experiment (run a sweep first)")
+    where = f"attributes.run_name LIKE '{kind} %'" + (f" and attributes.run_name = '{kind} {name}'" if name else "")
+    parents = [r for r in client.search_runs([exp.experiment_id], where, order_by=["attributes.start_time DESC"],
+                                             max_results=200) if "mlflow.parentRunId" not in r.data.tags][:last]
+    if not parents:
+        raise LookupError(f"{tracking_uri()}: no {kind} run" + (f" named {name!r}" if name else ""))
+    cols, values = [], {}
+    for p in parents:
+        when = pd.Timestamp(p.info.start_time, unit="ms").strftime("%Y-%m-%d %H:%M")
+        col = f"{p.info.run_name.split(' ', 1)[1]} {when}" + (" (failed)" if p.info.status == "FAILED" else "")
+        cols.append(col)
+        kids = client.search_runs([exp.experiment_id], f"tags.mlflow.parentRunId = '{p.info.run_id}'", max_results=500)
+        for k in kids:
+            if metric in k.data.metrics:
+                values.setdefault(k.data.tags.get("model", k.info.run_name), {})[col] = k.data.metrics[metric]
+    from .modalities import MODEL_NAMES
+    rank = {m: i for i, m in enumerate(MODEL_NAMES)}
+    table = pd.DataFrame(values).T.reindex(columns=cols)
+    table = table.loc[sorted(table.index, key=lambda m: (rank.get(m, len(rank)), m))]
+    params = pd.DataFrame({c: p.data.params for c, p in zip(cols, parents)})
+    differ = params[params.nunique(axis=1, dropna=False) > 1] if len(parents) > 1 else params.iloc[0:0]
+    return table, differ

@@ -22,6 +22,6 @@ pixel_size: 32
 pixel_epochs: 2
 bootstrap: 50
 sweep_workers: 2              # the tests' sweep runs two detector notebooks at a time (base: 1)
-# every model but two of the three rule scorers (the smoke study runs those in-process; torque_rule keeps
-# the rules' notebook path tested)
-models: [vision, vision+sensor, vision+scene_graph, vision+scene_graph_clean, all, sensor, scene_graph, iforest, ocsvm, pca, torque_rule, pixel_baseline]
+# every feature model the live bundle of `all` holds, one scikit-learn reference (ocsvm and pca share its
+# class and file format), one rule scorer (the smoke study runs the others in-process), the pixel baseline
+models: [vision, vision+sensor, vision+scene_graph, all, sensor, scene_graph, iforest, torque_rule, pixel_baseline]

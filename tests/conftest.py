@@ -1,4 +1,6 @@
-"""One smoke dataset for the whole session: the real generator, shrunk (9 short episodes, 96x72)."""
+"""One smoke dataset for the whole session: the real generator, shrunk (12 short episodes, 96x72), made
+the hard way - `simulate` SIGKILLed a seeded moment after its first episode is saved, then run again (what
+the kill left is checked in test_kill.py) - and one smoke sweep on it."""
 import json
 import os
 import subprocess
@@ -9,7 +11,6 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from madri_core.sim.dataset import Options, generate_dataset
 
 
 def pytest_configure(config):
@@ -18,11 +19,30 @@ def pytest_configure(config):
     os.environ.pop("MLFLOW_TRACKING_URI", None)
 
 
+KILL_SEEDS = [int(s) for s in os.environ.get("MADRI_KILL_SEEDS", "0").split(",")]
+
+
 @pytest.fixture(scope="session")
-def smoke(tmp_path_factory) -> Path:
+def smoke_generation(tmp_path_factory) -> tuple[Path, dict]:
+    """(dataset, what the kill left): episodes finished before it (with their mtimes), the ones it caught
+    half-written, whether the dataset or its .partial folder existed."""
+    from .killer import kill_after
     root = tmp_path_factory.mktemp("data") / "smoke"
-    generate_dataset(root, Options(profile="smoke", seed=0), progress=False)
-    return root
+    partial = root.with_name("smoke.partial")
+    cmd = [sys.executable, "-m", "madri_core", "simulate", "--profile", "smoke", "--seed", "0", "--out", str(root),
+           "--quiet"]
+    k = kill_after(cmd, when=lambda _: any(partial.glob("episodes/*/info.json")), delay=(0.0, 6.0), seed=KILL_SEEDS[0])
+    state = {"killed": k.killed, "after_s": k.after_s, "out_existed": root.exists(), "partial_existed": partial.exists(),
+             "done": {p.parent.name: p.stat().st_mtime_ns for p in partial.glob("episodes/*/info.json")},
+             "half_written": sorted(p.name[1:].split(".tmp")[0] for p in partial.glob("episodes/.*.tmp*"))}
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return root, state
+
+
+@pytest.fixture(scope="session")
+def smoke(smoke_generation) -> Path:
+    return smoke_generation[0]
 
 
 @pytest.fixture(scope="session")

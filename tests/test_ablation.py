@@ -1,5 +1,6 @@
-"""The smoke ablation through papermill, end to end, checked through its files and the MLflow client;
-a failing notebook marks its run FAILED and the sweep carries on."""
+"""The smoke ablation through papermill, end to end, checked through its files and the MLflow client; a
+sweep killed twice resumes to the same numbers, and a failing notebook marks its run FAILED while the sweep
+carries on; `runs` compares sweeps; papermill alone reruns a model."""
 import shutil
 import subprocess
 import sys
@@ -8,8 +9,14 @@ import pandas as pd
 import pytest
 from mlflow.tracking import MlflowClient
 
+import torch
+
+from madri_core import finetune as ft
 from madri_core import params, paths, tracking
 from madri_core.notebook import recorded as read_recorded
+
+from .conftest import KILL_SEEDS
+from .killer import kill_after
 
 pytestmark = pytest.mark.e2e
 
@@ -22,11 +29,13 @@ def recorded(nb_name, run="smoke"):
     return read_recorded(paths.recorded(run, nb_name))
 
 
-def runs_of(parent_name):
+def runs_of(parent_name, runs=1):
+    """The newest parent run of that name (there must be `runs` of them) and its children by model."""
     client = MlflowClient(tracking.tracking_uri())
     exp = client.get_experiment_by_name(tracking.EXPERIMENT)
-    parents = client.search_runs([exp.experiment_id], f"attributes.run_name = '{parent_name}'")
-    assert len(parents) == 1
+    parents = client.search_runs([exp.experiment_id], f"attributes.run_name = '{parent_name}'",
+                                 order_by=["attributes.start_time DESC"])
+    assert len(parents) == runs
     parent = parents[0]
     children = client.search_runs([exp.experiment_id], f"tags.mlflow.parentRunId = '{parent.info.run_id}'")
     return client, parent, {c.data.tags["model"]: c for c in children}
@@ -73,7 +82,7 @@ def test_mlflow_holds_the_parent_its_children_their_metrics_and_artifacts(sweep)
     ft_metrics = kids["finetune"].data.metrics
     assert all(0 <= ft_metrics[f"{s}_macro_f1_{how}"] <= 1 for s in ("val", "test") for how in ("online", "offline"))
     assert {"confusion.png", "timelines.png"} <= {a.path for a in client.list_artifacts(kids["finetune"].info.run_id)}
-    for model in ("vision+sensor", "pixel_baseline", "ocsvm"):
+    for model in ("vision+sensor", "pixel_baseline", "iforest"):
         k = kids[model]
         assert 0 <= k.data.metrics["paper/auroc"] <= 1 and "full/false_alarms_per_min" in k.data.metrics
         assert "scores.parquet" in [a.path for a in client.list_artifacts(k.info.run_id)]
@@ -85,24 +94,86 @@ def test_mlflow_holds_the_parent_its_children_their_metrics_and_artifacts(sweep)
     assert uri.startswith(paths.mlflow_artifacts().as_uri())  # under results/, wherever the notebook ran
 
 
-def test_a_failing_notebook_is_marked_failed_and_the_sweep_carries_on(sweep, smoke, tmp_path):
+def test_a_sweep_killed_twice_resumes_as_if_never_killed_and_carries_on_past_a_failing_notebook(sweep, smoke, tmp_path):
+    """`smoke_fail` (vision, and vision+sensor with an impossible bottleneck) from scratch: SIGKILLed (with its
+    kernels) a seeded moment after its first epoch is saved, again while its detectors run, then run to the
+    end. Fine-tuning resumes from the saved epoch and gives the smoke sweep's weights, features and vision
+    scores exactly; the failing notebook is marked FAILED, keeps its error, and the sweep carries on; the
+    killed sweeps' MLflow runs are marked KILLED."""
+    assert sweep.returncode == 0, sweep.stderr[-2000:]
     f = tmp_path / "smoke_fail.yaml"
     f.write_text("extends: smoke.yaml\nmodels: [vision, vision+sensor]\nae_multi_bottleneck: 0\n")
-    # the smoke sweep's fine-tuning resumes here at its last epoch: neither the run's name nor a detector's
-    # setting is part of the resume identity, so no second network is trained
-    shutil.copytree(paths.finetune_dir("smoke"), paths.finetune_dir("smoke_fail"))
-    r = subprocess.run(CLI + ["ablate", "--params", str(f), "--data", str(smoke)], capture_output=True, text=True)
-    assert r.returncode == 1
-    assert "resuming from" in (paths.executed_notebook("smoke_fail", "01_finetune_action_recognition.ipynb")).read_text()
+    cmd = CLI + ["ablate", "--params", str(f), "--data", str(smoke)]
+    last = paths.checkpoint("smoke_fail", "last")
+    k1 = kill_after(cmd, when=lambda _: last.exists(), delay=(0.0, 2.0), seed=KILL_SEEDS[0])
+    assert k1.killed and "finished finetune" not in k1.output, k1.output[-2000:]
+    k2 = kill_after(cmd, when=lambda out: "finished extract" in out, delay=(0.5, 6.0), seed=KILL_SEEDS[0] + 1000)
+    assert k2.killed and "finished compare" not in k2.output, k2.output[-2000:]
+    assert "resuming from" in paths.executed_notebook("smoke_fail", "01_finetune_action_recognition.ipynb").read_text()
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    assert r.returncode == 1, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "took over the lock of pid" in r.stderr and "KILLED" in r.stdout  # the killed run, noticed
+    # the failing notebook: marked, its error kept, nothing recorded, the rest compared
     assert "FAILED vision+sensor" in r.stdout and "1 failed: vision+sensor" in r.stdout
     run = paths.run_dir("smoke_fail")
-    nb = (run / "03_train_autoencoder_vision+sensor.ipynb").read_text()
-    assert "must be positive" in nb  # the executed notebook shows the error
-    assert not paths.recorded("smoke_fail", "03_train_autoencoder_vision+sensor.ipynb").exists()  # nothing recorded
+    assert "must be positive" in (run / "03_train_autoencoder_vision+sensor.ipynb").read_text()
+    assert not paths.recorded("smoke_fail", "03_train_autoencoder_vision+sensor.ipynb").exists()
     assert recorded("03_train_autoencoder_vision.ipynb", "smoke_fail")["model"] == "vision"
     m = pd.read_csv(run / "metrics.csv")
-    assert set(m.model) == {"vision"}  # the rest finished and was compared
-    _, parent, kids = runs_of("ablation smoke_fail")
-    assert parent.info.status == "FAILED"
-    assert kids["vision+sensor"].info.status == "FAILED"
+    assert set(m.model) == {"vision"}
+    client, parent, kids = runs_of("ablation smoke_fail", runs=3)
+    assert parent.info.status == "FAILED" and kids["vision+sensor"].info.status == "FAILED"
     assert kids["vision"].info.status == "FINISHED" and kids["compare"].info.status == "FINISHED"
+    exp = client.get_experiment_by_name(tracking.EXPERIMENT).experiment_id
+    old = client.search_runs([exp], "attributes.run_name = 'ablation smoke_fail'", order_by=["attributes.start_time ASC"])[:2]
+    assert {o.info.status for o in old} == {"KILLED"}
+    # as if never killed: the smoke sweep's fine-tuned weights, features, scores and metrics
+    a, b = (ft.load_checkpoint(c)["model"] for c in (paths.checkpoint("smoke_fail"), paths.checkpoint("smoke")))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    pd.testing.assert_frame_equal(pd.read_parquet(paths.scores_file("smoke_fail", "vision")),
+                                  pd.read_parquet(paths.scores_file("smoke", "vision")))
+    want = pd.read_csv(paths.metrics_csv("smoke"))
+    pd.testing.assert_frame_equal(m.reset_index(drop=True), want[want.model == "vision"].reset_index(drop=True))
+
+
+def test_runs_prints_the_last_sweeps_side_by_side_with_their_parameter_differences(sweep, smoke, tmp_path):
+    """After the smoke sweep and the failing one: both, newest first, their models' matched AUROC (the
+    failed model shows none) and the parameters that differ. Run once more so the failing sweep exists."""
+    if not paths.metrics_csv("smoke_fail").exists():
+        test_a_sweep_killed_twice_resumes_as_if_never_killed_and_carries_on_past_a_failing_notebook(sweep, smoke, tmp_path)
+    r = subprocess.run(CLI + ["runs", "--last", "2"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    table, _, differ = r.stdout.split("\n", 1)[1].partition("parameters that differ:")
+    cols = table.splitlines()[0]
+    assert cols.index("smoke_fail") < cols.index("smoke ")  # newest first
+    m = pd.read_csv(paths.metrics_csv("smoke"))
+    want = m[(m.kind == "all") & (m.eval_set == "full")].set_index("model").auroc_matched
+    rows = {line.split()[0]: line.split()[1:] for line in table.splitlines()[1:] if line.strip()}
+    assert rows["vision+sensor"][0] == "-"  # failed in smoke_fail: no metric
+    assert float(rows["vision"][1]) == pytest.approx(want["vision"], abs=6e-4)
+    assert float(rows["iforest"][1]) == pytest.approx(want["iforest"], abs=6e-4) and rows["iforest"][0] == "-"
+    assert "ae_multi_bottleneck" in differ and "models" in differ and "crop" not in differ
+    r = subprocess.run(CLI + ["runs", "--name", "nothing_like_this"], capture_output=True, text=True)
+    assert r.returncode == 2 and "no ablation run named 'nothing_like_this'" in r.stderr
+
+
+def test_papermill_alone_reruns_a_model_from_the_root_with_p_and_from_notebooks_with_f(sweep, smoke, tmp_path):
+    """What the README's shell loop does: papermill on notebook 03 outside the sweep, from the repository
+    root with -p and from notebooks/ with -f params.yaml; same seed, same features -> the sweep's numbers."""
+    assert sweep.returncode == 0
+    shutil.copytree(paths.finetune_dir("smoke"), paths.finetune_dir("smoke_pm"), dirs_exist_ok=True)
+    overrides = f"{{data_dir: '{smoke}', name: smoke_pm}}"
+    pm = [sys.executable, "-m", "papermill", "--no-progress-bar"]
+    a = subprocess.run(pm + ["notebooks/03_train_autoencoder.ipynb", str(tmp_path / "vision.ipynb"), "-p", "model",
+                             "vision", "-p", "params_file", "smoke.yaml", "-y", f"overrides: {overrides}"],
+                       cwd=paths.ROOT, capture_output=True, text=True)
+    assert a.returncode == 0, a.stderr[-3000:]
+    (tmp_path / "nb.yaml").write_text(f"model: vision+sensor\nparams_file: smoke.yaml\noverrides: {overrides}\n")
+    b = subprocess.run(pm + ["03_train_autoencoder.ipynb", str(tmp_path / "vs.ipynb"), "-f", str(tmp_path / "nb.yaml")],
+                       cwd=paths.NOTEBOOKS, capture_output=True, text=True)
+    assert b.returncode == 0, b.stderr[-3000:]
+    want = pd.read_csv(paths.metrics_csv("smoke"))
+    for model in ("vision", "vision+sensor"):
+        got = pd.read_csv(paths.model_metrics("smoke_pm", model))
+        ref = want[want.model == model].reset_index(drop=True)
+        pd.testing.assert_frame_equal(got[ref.columns].reset_index(drop=True), ref)

@@ -47,12 +47,13 @@ def test_a_lock_left_by_a_killed_run_is_taken_over_and_said_so(capsys):
     holder.send_signal(signal.SIGKILL)
     holder.wait()
     assert str(holder.pid) in (paths.run_dir("killed_run") / ".lock").read_text()  # the dead holder's record stays
-    with paths.run_lock("killed_run", "study") as lock:
-        assert f'"pid": {os.getpid()}' in lock.read_text()
+    lock = paths.run_dir("killed_run") / ".lock"
+    with paths.run_lock("killed_run", "study") as dead:
+        assert f'"pid": {os.getpid()}' in lock.read_text() and dead["pid"] == holder.pid and dead["what"] == "ablate"
     assert f"took over the lock of pid {holder.pid}" in capsys.readouterr().err
     assert (paths.run_dir("killed_run") / ".lock").read_text() == ""  # released cleanly: no one's
-    with paths.run_lock("killed_run"):  # and free again, silently
-        pass
+    with paths.run_lock("killed_run") as dead:  # and free again, silently
+        assert dead is None
     assert "took over" not in capsys.readouterr().err
 
 

@@ -21,12 +21,12 @@ class _Stop(Exception):
 
 @pytest.fixture(scope="module")
 def unlabelled(smoke, tmp_path_factory):
-    """The smoke dataset with the labels of a training participant's normal recording and a test
-    participant's anomalous one left empty in the manifest."""
+    """The smoke dataset with the labels of a training participant's failure recording (its only normal one
+    must stay: the task grammar is learnt from it) and a test participant's left empty in the manifest."""
     root = tmp_path_factory.mktemp("unlabelled") / "data"
     shutil.copytree(smoke, root)
     m = pd.read_csv(root / "manifest.csv", keep_default_na=False, dtype=str)
-    train = m[(m.participant == "P1") & (m.anomaly_type == "")].index[0]
+    train = m[(m.participant == "P1") & (m.anomaly_type != "")].index[0]
     test = m[(m.participant == "P3") & (m.anomaly_type != "")].index[0]
     m.loc[[train, test], "labels"] = ""
     m.to_csv(root / "manifest.csv", index=False)
