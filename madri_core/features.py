@@ -34,9 +34,10 @@ class FeatureNet(torch.nn.Module):
         return swin_features(self.backbone, x)
 
 
-def runner(model: torch.nn.Module, mode: str):
+def runner(model: torch.nn.Module, mode: str, logits: bool = False):
     """A callable x -> float32 features for the given inference mode: `bf16` autocast, `sdpa` (window
-    attention through the fused SDPA kernel, models/fast_attention.py), `compile`, joined by +."""
+    attention through the fused SDPA kernel, models/fast_attention.py), `compile`, joined by +. With
+    `logits`: x -> (features, classifier logits) from one pass (eager; what the live monitor computes)."""
     unknown = set(mode.split("+")) - {"fp32", "bf16", "sdpa", "compile"}
     if unknown:
         raise ValueError(f"unknown inference mode {mode!r}; choose from {', '.join(MODES)}")
@@ -46,12 +47,16 @@ def runner(model: torch.nn.Module, mode: str):
         from .models.fast_attention import use_sdpa
         model = use_sdpa(copy.deepcopy(model))
     net = FeatureNet(model).eval()
-    fn = torch.compile(net) if "compile" in mode else net
+    fn = torch.compile(net) if "compile" in mode and not logits else net
     bf16 = mode.startswith("bf16")
 
     @torch.inference_mode()
-    def run(x: torch.Tensor) -> torch.Tensor:
+    def run(x: torch.Tensor):
         with torch.autocast("cpu" if x.device.type == "cpu" else x.device.type, dtype=torch.bfloat16, enabled=bf16):
+            if logits:
+                from .models.swin import features_and_logits
+                f, z = features_and_logits(model.eval(), x.to(dev))
+                return f.float().cpu(), z.float().cpu()
             return fn(x.to(dev)).float().cpu()
     dev = next(model.parameters()).device
     return run
@@ -84,12 +89,14 @@ def shard_of(table: ClipTable, rank: int, world: int) -> np.ndarray:
 
 
 def extract(model, table: ClipTable, pre: Preprocess, batch: int = 4, mode: str = "fp32",
-            rows: np.ndarray | None = None, progress: bool = True) -> tuple[np.ndarray, dict]:
-    """(features of `rows` (default: every clip), timing) — decoding streams one recording at a time."""
+            rows: np.ndarray | None = None, progress: bool = True, logits: bool = False) -> tuple[np.ndarray, dict]:
+    """(features of `rows` (default: every clip), timing) — decoding streams one recording at a time.
+    With `logits`, timing["logits"] holds the classifier's logits of the same clips (one pass for both)."""
     rows = np.arange(len(table)) if rows is None else np.asarray(rows)
-    run = runner(model, mode)
+    run = runner(model, mode, logits=logits)
     dim = model.num_features
     feats = np.zeros((len(rows), dim), np.float32)
+    zs = np.zeros((len(rows), model.head.out_features), np.float32) if logits else None
     pos = {int(r): i for i, r in enumerate(rows)}
     sub = table.clips.iloc[rows]
     t_model, t0 = 0.0, time.perf_counter()
@@ -100,7 +107,11 @@ def extract(model, table: ClipTable, pre: Preprocess, batch: int = 4, mode: str 
     def flush():
         nonlocal t_model, pending, where
         t1 = time.perf_counter()
-        feats[where] = run(torch.stack(pending)).numpy()
+        out = run(torch.stack(pending))
+        if logits:
+            feats[where], zs[where] = out[0].numpy(), out[1].numpy()
+        else:
+            feats[where] = out.numpy()
         t_model += time.perf_counter() - t1
         bar.update(len(pending))
         pending, where = [], []
@@ -117,8 +128,11 @@ def extract(model, table: ClipTable, pre: Preprocess, batch: int = 4, mode: str 
     bar.close()
     total = time.perf_counter() - t0
     n = max(len(rows), 1)
-    return feats, {"clips": len(rows), "s_per_clip_model": t_model / n, "s_per_clip_total": total / n,
-                   "clips_per_s": len(rows) / total if total else float("nan")}
+    timing = {"clips": len(rows), "s_per_clip_model": t_model / n, "s_per_clip_total": total / n,
+              "clips_per_s": len(rows) / total if total else float("nan")}
+    if logits:
+        timing["logits"] = zs
+    return feats, timing
 
 
 def file_sha(path: Path) -> str:

@@ -141,7 +141,7 @@ def mark_killed(parent_name: str) -> int:
 
 # ---------------------------------------------------------------- comparing sweeps without the UI
 def recent_sweeps(last: int = 3, metric: str = "full/auroc_matched", name: str | None = None, kind: str = "ablation"):
-    """(table, differing params) of the `last` sweeps (newest first) in the project's store: one row per
+    """(table, differing params) of the `last` sweeps (newest first; killed ones left out) in the project's store: one row per
     model, one column per sweep (`<name> <start time>`), the children's `metric`; and the parameters whose
     values differ between those sweeps (a DataFrame: parameter x sweep)."""
     import pandas as pd
@@ -152,13 +152,15 @@ def recent_sweeps(last: int = 3, metric: str = "full/auroc_matched", name: str |
         raise LookupError(f"{tracking_uri()}: no {EXPERIMENT!r} experiment (run a sweep first)")
     where = f"attributes.run_name LIKE '{kind} %'" + (f" and attributes.run_name = '{kind} {name}'" if name else "")
     parents = [r for r in client.search_runs([exp.experiment_id], where, order_by=["attributes.start_time DESC"],
-                                             max_results=200) if "mlflow.parentRunId" not in r.data.tags][:last]
+                                             max_results=200)
+               if "mlflow.parentRunId" not in r.data.tags and r.info.status != "KILLED"][:last]
     if not parents:
         raise LookupError(f"{tracking_uri()}: no {kind} run" + (f" named {name!r}" if name else ""))
     cols, values = [], {}
     for p in parents:
         when = pd.Timestamp(p.info.start_time, unit="ms").strftime("%Y-%m-%d %H:%M")
-        col = f"{p.info.run_name.split(' ', 1)[1]} {when}" + (" (failed)" if p.info.status == "FAILED" else "")
+        col = f"{p.info.run_name.split(' ', 1)[1]} {when}" + {"FAILED": " (failed)", "RUNNING": " (running)"}.get(
+            p.info.status, "")
         cols.append(col)
         kids = client.search_runs([exp.experiment_id], f"tags.mlflow.parentRunId = '{p.info.run_id}'", max_results=500)
         for k in kids:

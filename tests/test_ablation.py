@@ -94,25 +94,26 @@ def test_mlflow_holds_the_parent_its_children_their_metrics_and_artifacts(sweep)
     assert uri.startswith(paths.mlflow_artifacts().as_uri())  # under results/, wherever the notebook ran
 
 
-def test_a_sweep_killed_twice_resumes_as_if_never_killed_and_carries_on_past_a_failing_notebook(sweep, smoke, tmp_path):
-    """`smoke_fail` (vision, and vision+sensor with an impossible bottleneck) from scratch: SIGKILLed (with its
-    kernels) a seeded moment after its first epoch is saved, again while its detectors run, then run to the
-    end. Fine-tuning resumes from the saved epoch and gives the smoke sweep's weights, features and vision
-    scores exactly; the failing notebook is marked FAILED, keeps its error, and the sweep carries on; the
-    killed sweeps' MLflow runs are marked KILLED."""
+def test_a_killed_sweep_resumes_as_if_never_killed_and_carries_on_past_a_failing_notebook(sweep, smoke, tmp_path):
+    """`smoke_fail` (vision, and vision+sensor with an impossible bottleneck) from scratch, SIGKILLed with its
+    kernels a seeded moment after its first fine-tuning epoch is saved (in the second epoch, the evaluation,
+    the extraction or the detectors, by the seed: `MADRI_KILL_SEEDS`), then run to the end. It gives the smoke
+    sweep's weights, features and vision scores exactly; the failing notebook is marked FAILED, keeps its
+    error, and the sweep carries on; the killed sweep's MLflow runs are marked KILLED."""
     assert sweep.returncode == 0, sweep.stderr[-2000:]
     f = tmp_path / "smoke_fail.yaml"
     f.write_text("extends: smoke.yaml\nmodels: [vision, vision+sensor]\nae_multi_bottleneck: 0\n")
     cmd = CLI + ["ablate", "--params", str(f), "--data", str(smoke)]
     last = paths.checkpoint("smoke_fail", "last")
-    k1 = kill_after(cmd, when=lambda _: last.exists(), delay=(0.0, 2.0), seed=KILL_SEEDS[0])
-    assert k1.killed and "finished finetune" not in k1.output, k1.output[-2000:]
-    k2 = kill_after(cmd, when=lambda out: "finished extract" in out, delay=(0.5, 6.0), seed=KILL_SEEDS[0] + 1000)
-    assert k2.killed and "finished compare" not in k2.output, k2.output[-2000:]
-    assert "resuming from" in paths.executed_notebook("smoke_fail", "01_finetune_action_recognition.ipynb").read_text()
+    k = kill_after(cmd, when=lambda _: last.exists(), delay=(0.0, 25.0), seed=KILL_SEEDS[0])
+    assert k.killed and "finished compare" not in k.output, k.output[-2000:]
+    stage = next((s for s in ("extract", "finetune") if f"finished {s}" in k.output), "fine-tuning")
+    print(f"killed {k.after_s:.1f} s in, {k.delay_s:.1f} s after the first epoch was saved, after: {stage}")
     r = subprocess.run(cmd, capture_output=True, text=True)
     assert r.returncode == 1, r.stdout[-2000:] + r.stderr[-2000:]
     assert "took over the lock of pid" in r.stderr and "KILLED" in r.stdout  # the killed run, noticed
+    if "finished finetune" not in k.output:  # killed inside fine-tuning: it went on from the saved epoch
+        assert "resuming from" in paths.executed_notebook("smoke_fail", "01_finetune_action_recognition.ipynb").read_text()
     # the failing notebook: marked, its error kept, nothing recorded, the rest compared
     assert "FAILED vision+sensor" in r.stdout and "1 failed: vision+sensor" in r.stdout
     run = paths.run_dir("smoke_fail")
@@ -121,12 +122,15 @@ def test_a_sweep_killed_twice_resumes_as_if_never_killed_and_carries_on_past_a_f
     assert recorded("03_train_autoencoder_vision.ipynb", "smoke_fail")["model"] == "vision"
     m = pd.read_csv(run / "metrics.csv")
     assert set(m.model) == {"vision"}
-    client, parent, kids = runs_of("ablation smoke_fail", runs=3)
+    client, parent, kids = runs_of("ablation smoke_fail", runs=2)
     assert parent.info.status == "FAILED" and kids["vision+sensor"].info.status == "FAILED"
     assert kids["vision"].info.status == "FINISHED" and kids["compare"].info.status == "FINISHED"
     exp = client.get_experiment_by_name(tracking.EXPERIMENT).experiment_id
-    old = client.search_runs([exp], "attributes.run_name = 'ablation smoke_fail'", order_by=["attributes.start_time ASC"])[:2]
-    assert {o.info.status for o in old} == {"KILLED"}
+    (old,) = client.search_runs([exp], "attributes.run_name = 'ablation smoke_fail'",
+                                order_by=["attributes.start_time ASC"])[:1]
+    assert old.info.status == "KILLED"
+    killed_kids = client.search_runs([exp], f"tags.mlflow.parentRunId = '{old.info.run_id}'")
+    assert killed_kids and {c.info.status for c in killed_kids} <= {"KILLED", "FINISHED", "FAILED"}
     # as if never killed: the smoke sweep's fine-tuned weights, features, scores and metrics
     a, b = (ft.load_checkpoint(c)["model"] for c in (paths.checkpoint("smoke_fail"), paths.checkpoint("smoke")))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
@@ -140,7 +144,7 @@ def test_runs_prints_the_last_sweeps_side_by_side_with_their_parameter_differenc
     """After the smoke sweep and the failing one: both, newest first, their models' matched AUROC (the
     failed model shows none) and the parameters that differ. Run once more so the failing sweep exists."""
     if not paths.metrics_csv("smoke_fail").exists():
-        test_a_sweep_killed_twice_resumes_as_if_never_killed_and_carries_on_past_a_failing_notebook(sweep, smoke, tmp_path)
+        test_a_killed_sweep_resumes_as_if_never_killed_and_carries_on_past_a_failing_notebook(sweep, smoke, tmp_path)
     r = subprocess.run(CLI + ["runs", "--last", "2"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
     table, _, differ = r.stdout.split("\n", 1)[1].partition("parameters that differ:")
@@ -157,23 +161,18 @@ def test_runs_prints_the_last_sweeps_side_by_side_with_their_parameter_differenc
     assert r.returncode == 2 and "no ablation run named 'nothing_like_this'" in r.stderr
 
 
-def test_papermill_alone_reruns_a_model_from_the_root_with_p_and_from_notebooks_with_f(sweep, smoke, tmp_path):
+def test_papermill_alone_reruns_a_model_from_the_root_with_f_and_p(sweep, smoke, tmp_path):
     """What the README's shell loop does: papermill on notebook 03 outside the sweep, from the repository
-    root with -p and from notebooks/ with -f params.yaml; same seed, same features -> the sweep's numbers."""
+    root, the parameters from a -f YAML file and -p; same seed, same features -> the sweep's numbers (the
+    sweep itself runs papermill from notebooks/)."""
     assert sweep.returncode == 0
     shutil.copytree(paths.finetune_dir("smoke"), paths.finetune_dir("smoke_pm"), dirs_exist_ok=True)
-    overrides = f"{{data_dir: '{smoke}', name: smoke_pm}}"
-    pm = [sys.executable, "-m", "papermill", "--no-progress-bar"]
-    a = subprocess.run(pm + ["notebooks/03_train_autoencoder.ipynb", str(tmp_path / "vision.ipynb"), "-p", "model",
-                             "vision", "-p", "params_file", "smoke.yaml", "-y", f"overrides: {overrides}"],
+    (tmp_path / "nb.yaml").write_text(f"params_file: smoke.yaml\noverrides: {{data_dir: '{smoke}', name: smoke_pm}}\n")
+    r = subprocess.run([sys.executable, "-m", "papermill", "--no-progress-bar", "notebooks/03_train_autoencoder.ipynb",
+                        str(tmp_path / "vs.ipynb"), "-f", str(tmp_path / "nb.yaml"), "-p", "model", "vision+sensor"],
                        cwd=paths.ROOT, capture_output=True, text=True)
-    assert a.returncode == 0, a.stderr[-3000:]
-    (tmp_path / "nb.yaml").write_text(f"model: vision+sensor\nparams_file: smoke.yaml\noverrides: {overrides}\n")
-    b = subprocess.run(pm + ["03_train_autoencoder.ipynb", str(tmp_path / "vs.ipynb"), "-f", str(tmp_path / "nb.yaml")],
-                       cwd=paths.NOTEBOOKS, capture_output=True, text=True)
-    assert b.returncode == 0, b.stderr[-3000:]
+    assert r.returncode == 0, r.stderr[-3000:]
     want = pd.read_csv(paths.metrics_csv("smoke"))
-    for model in ("vision", "vision+sensor"):
-        got = pd.read_csv(paths.model_metrics("smoke_pm", model))
-        ref = want[want.model == model].reset_index(drop=True)
-        pd.testing.assert_frame_equal(got[ref.columns].reset_index(drop=True), ref)
+    got = pd.read_csv(paths.model_metrics("smoke_pm", "vision+sensor"))
+    ref = want[want.model == "vision+sensor"].reset_index(drop=True)
+    pd.testing.assert_frame_equal(got[ref.columns].reset_index(drop=True), ref)

@@ -44,8 +44,12 @@ def test_study_profile_has_enough_failures_of_every_kind_for_every_participant(s
     assert len({s.seed for s in specs}) == 120
 
 
-def test_same_seed_gives_identical_labels_bags_and_manifest_row(smoke, manifest, tmp_path):
-    i = 1  # the shortest smoke episode
+def test_same_seed_gives_identical_labels_bags_and_manifest_row(smoke_generation, manifest, tmp_path):
+    """One episode generated on its own equals the session's dataset's: the one its generation's kill caught
+    half-written (conftest.py), else the first made after the resume."""
+    smoke, state = smoke_generation
+    redone = state["half_written"] or sorted(set(manifest.episode) - set(state["done"]))
+    i = int(np.flatnonzero(manifest.episode.to_numpy() == redone[0])[0])
     spec = plan_episodes("smoke", 0)[i]
     row = generate_episode(spec, tmp_path / spec.episode, Options(profile="smoke"), CLOCK_ORIGIN_S + 3600 * i)
     assert {k: str(v) for k, v in row.items()} == {k: str(v) for k, v in manifest.iloc[i].to_dict().items()}

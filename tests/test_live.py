@@ -70,7 +70,7 @@ def test_the_bundle_is_json_and_safetensors_and_scores_as_the_detectors_do(bundl
         want = Detector.load(paths.detector_file(run_params["name"], name)).decision_function(X)
         np.testing.assert_array_equal(d.score(X), want)
         assert d.rule.k >= 1 and 0 < d.rule.alpha < 1
-        assert np.all(np.diff(d.calibration) >= 0) and len(d.calibration) == d.info["calibration"]["calibration_clips"]
+        assert np.all(np.diff(d.calibration.pooled) >= 0) and len(d.calibration.pooled) == d.info["calibration"]["calibration_clips"]
 
 
 class _Boom:
@@ -310,3 +310,33 @@ def test_monitor_eval_reports_the_trade_off_consistently(bundle_dir, smoke, tmp_
     assert row.false_alarms_per_min == pytest.approx(fa)
     assert row.detection_rate == pytest.approx(summ[summ.kind == "all failures"].value.iloc[0])
     assert per.false_alarms.sum() / per.normal_min.sum() == pytest.approx(fa)
+
+
+def test_a_per_phase_bundle_takes_each_clips_p_value_against_the_calibration_clips_of_its_action(
+        sweep, smoke, tmp_path):
+    from madri_core.live.calibrate import pvalues
+    from madri_core.live.monitor import Decision, Monitor
+    from madri_core.live.replay import replay
+    out = tmp_path / "phase"
+    r = _cli("export", "--params", "smoke.yaml", "--data", str(smoke), "--model", "all", "--out", str(out),
+             "--stride", str(STRIDE), "--per-phase", "--quiet")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "per phase: " in r.stdout
+    b = B.load(out)
+    meta = b.meta["detectors"]["all"]["per_phase"]
+    classes = b.meta["backbone"]["classes"]
+    det = b.detectors["all"]
+    assert meta["phases"] and {classes[a] for a in det.calibration.by_phase} == set(meta["phases"])
+    assert all(n >= meta["min_per_phase"] for n in meta["phases"].values())
+    assert sum(meta["phases"].values()) <= len(det.calibration.pooled)
+    ep = _episode(smoke, "drop_cup")
+    res = replay(Monitor(b, video_start_s=ep["video_start_s"]), ep["video"], ep["bag"], ep["scene_graph"])
+    dec = [d for d in res["outputs"] if isinstance(d, Decision) and d.detector == "all"]
+    assert len(dec) > 5
+    own = 0
+    for d in dec:
+        a = classes.index(d.action)
+        cal = det.calibration.by_phase.get(a, det.calibration.pooled)
+        own += a in det.calibration.by_phase
+        assert d.p_value == pytest.approx(float(pvalues(cal, [d.score])[0]), abs=1e-12)
+    assert own  # some clips were judged against their own phase

@@ -120,13 +120,12 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
     if len(rows) == 0:
         raise BundleError(f"no normal clips of the validation participants {p['val_participants']} to calibrate on")
     mode = "fp32" if p["extract_mode"] == "auto" else p["extract_mode"]
-    feats, _ = fx.extract(backbone, t, pre, p["extract_batch"], mode, rows, progress)
+    feats, info = fx.extract(backbone, t, pre, p["extract_batch"], mode, rows, progress, logits=True)
     blocks_all = {"vision": feats, **{b: t.blocks[b][rows] for b in modalities.BLOCKS if b in t.blocks and b != "vision"}}
     cal = t.clips.iloc[rows].reset_index(drop=True)
     minutes = float(cal.groupby("episode").end_s.max().sum() / 60.0)
-    # the online action of each calibration clip, as the monitor decodes it (the head on the features)
-    with torch.inference_mode():
-        logits = backbone.head(torch.from_numpy(feats)).float().numpy()
+    # the online action of each calibration clip, as the monitor decodes it
+    logits = info["logits"]
     interleave = max(1, int(p["clip_stride"]) // int(stride))
     cal["phase"] = -1
     for idx in cal.groupby("episode", sort=True).indices.values():
