@@ -13,6 +13,9 @@ from .ingest.contract import MANIFEST
 from .notebook import run_notebook
 
 
+THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 def jobs(p: dict) -> list[tuple[str, str, dict]]:
     """(label, notebook, extra parameters) in order."""
     out = [("finetune", "01_finetune_action_recognition.ipynb", {}),
@@ -72,11 +75,23 @@ def _ablate(p: dict, params_path: str, overrides: dict) -> int:
     for job in first:  # fine-tuning, then extraction: everything after needs both
         one(*job)
     if p["sweep_workers"] > 1 and len(detectors) > 1:
-        # each notebook is its own kernel process writing only its own outputs: they run side by side
+        # each notebook is its own kernel process writing only its own outputs: they run side by side, each
+        # on its share of the cores (two kernels each spinning on every core run slower than one at a time)
+        import os
         from concurrent.futures import ThreadPoolExecutor
-        longest_first = sorted(detectors, key=lambda job: job[0] != modalities.PIXEL)
-        with ThreadPoolExecutor(p["sweep_workers"]) as pool:
-            list(pool.map(lambda job: one(*job), longest_first))
+        share = str(max(1, (os.cpu_count() or 1) // p["sweep_workers"]))
+        saved = {k: os.environ.get(k) for k in THREAD_VARS}
+        os.environ.update({k: share for k in THREAD_VARS})  # the kernels inherit them
+        try:
+            longest_first = sorted(detectors, key=lambda job: job[0] != modalities.PIXEL)
+            with ThreadPoolExecutor(p["sweep_workers"]) as pool:
+                list(pool.map(lambda job: one(*job), longest_first))
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
     else:
         for job in detectors:
             one(*job)

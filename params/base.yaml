@@ -94,7 +94,7 @@ bootstrap: 1000               # resamples of test videos for the confidence inte
 # --- the sweep ---
 models: [vision, vision+sensor, vision+scene_graph, vision+scene_graph_clean, all, sensor, scene_graph, iforest, ocsvm, pca, clip_time, gripper_rule, torque_rule, pixel_baseline]
 # (clip_time, gripper_rule, torque_rule: the trivial reference scorers a learned model must beat)
-sweep_workers: 1              # notebooks 03/04 run this many at a time once features exist (each its own kernel)
+sweep_workers: 1              # notebooks 03/04 side by side once features exist, each kernel on cores / workers threads
 
 # --- the study (`make study`, madri_core/study.py): participant cross-validation, seeds, paired tests ---
 study_folds: 2                # folds; every participant is a test participant in exactly one (fold 0 = the split above)

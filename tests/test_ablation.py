@@ -1,6 +1,7 @@
 """The smoke ablation through papermill, end to end, checked through its files and the MLflow client; a
 sweep killed twice resumes to the same numbers, and a failing notebook marks its run FAILED while the sweep
 carries on; `runs` compares sweeps; papermill alone reruns a model."""
+import os
 import shutil
 import subprocess
 import sys
@@ -168,9 +169,11 @@ def test_papermill_alone_reruns_a_model_from_the_root_with_f_and_p(sweep, smoke,
     assert sweep.returncode == 0
     shutil.copytree(paths.finetune_dir("smoke"), paths.finetune_dir("smoke_pm"), dirs_exist_ok=True)
     (tmp_path / "nb.yaml").write_text(f"params_file: smoke.yaml\noverrides: {{data_dir: '{smoke}', name: smoke_pm}}\n")
+    threads = str(max(1, (os.cpu_count() or 1) // params.load("smoke.yaml")["sweep_workers"]))  # as the sweep's kernels
+    env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
     r = subprocess.run([sys.executable, "-m", "papermill", "--no-progress-bar", "notebooks/03_train_autoencoder.ipynb",
                         str(tmp_path / "vs.ipynb"), "-f", str(tmp_path / "nb.yaml"), "-p", "model", "vision+sensor"],
-                       cwd=paths.ROOT, capture_output=True, text=True)
+                       cwd=paths.ROOT, capture_output=True, text=True, env=env)
     assert r.returncode == 0, r.stderr[-3000:]
     want = pd.read_csv(paths.metrics_csv("smoke"))
     got = pd.read_csv(paths.model_metrics("smoke_pm", "vision+sensor"))

@@ -143,7 +143,7 @@ def main_eval(args) -> int:
         print(f"madri monitor-eval: error: {e}", file=sys.stderr)
         return 2
     meta = B.verify(args.bundle)
-    out = Path(args.out) if args.out else paths.monitor_dir(meta["params"]["name"], f"eval_{meta['model']}")
+    out = Path(args.out) if args.out else paths.monitor_dir(meta["params"]["name"], f"eval_{Path(args.bundle).resolve().name}")
     out.mkdir(parents=True, exist_ok=True)
     trade = summary.attrs["tradeoff"]
     for name, df in (("recordings.csv", per), ("summary.csv", summary), ("tradeoff.csv", trade)):
