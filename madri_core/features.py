@@ -46,6 +46,7 @@ def runner(model: torch.nn.Module, mode: str, logits: bool = False):
 
         from .models.fast_attention import use_sdpa
         model = use_sdpa(copy.deepcopy(model))
+    from .models.swin import features_and_logits
     net = FeatureNet(model).eval()
     fn = torch.compile(net) if "compile" in mode and not logits else net
     bf16 = mode.startswith("bf16")
@@ -54,7 +55,6 @@ def runner(model: torch.nn.Module, mode: str, logits: bool = False):
     def run(x: torch.Tensor):
         with torch.autocast("cpu" if x.device.type == "cpu" else x.device.type, dtype=torch.bfloat16, enabled=bf16):
             if logits:
-                from .models.swin import features_and_logits
                 f, z = features_and_logits(model.eval(), x.to(dev))
                 return f.float().cpu(), z.float().cpu()
             return fn(x.to(dev)).float().cpu()

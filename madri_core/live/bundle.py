@@ -203,10 +203,6 @@ class BundledDetector:
     rule: AlarmRule
     info: dict
 
-    @property
-    def per_phase(self) -> bool:
-        return bool(self.calibration.by_phase)
-
     def score(self, X: np.ndarray) -> np.ndarray:
         return self.detector.decision_function(X)
 
