@@ -1,10 +1,13 @@
 """The smoke ablation through papermill, end to end, checked through its files and the MLflow client; a
 sweep killed twice resumes to the same numbers, and a failing notebook marks its run FAILED while the sweep
-carries on; `runs` compares sweeps; papermill alone reruns a model."""
+carries on; `runs` compares sweeps; papermill alone reruns a model. Everything here logs to, and reads from,
+the PostgreSQL-backed tracking server the session started for the sweep (conftest.py)."""
+import json
 import os
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -16,7 +19,7 @@ from madri_core import finetune as ft
 from madri_core import params, paths, tracking
 from madri_core.notebook import recorded as read_recorded
 
-from .conftest import KILL_SEEDS
+from .conftest import KILL_SEEDS, WRITER_EXPERIMENT, WRITER_RUNS
 from .killer import kill_after
 
 pytestmark = pytest.mark.e2e
@@ -24,6 +27,13 @@ pytestmark = pytest.mark.e2e
 CLI = [sys.executable, "-m", "madri_core"]
 REQUIRED = ["model", "eval_set", "auroc", "auroc_lo", "auroc_hi", "aupr", "f1_paper", "f1_deploy", "delay_s",
             "false_alarms_per_min", "prevalence", "f1_flag_all", "auroc_clip_time", "auroc_matched", "auroc_matched_clip_time"]
+
+
+@pytest.fixture(autouse=True)
+def _on_the_sweeps_server(sweep, monkeypatch):
+    """Every command and client here talks to the tracking server the smoke sweep logged to."""
+    assert sweep.tracking_uri, "test_ablation.py's worker runs the sweep (conftest.py)"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", sweep.tracking_uri)
 
 
 def recorded(nb_name, run="smoke"):
@@ -91,8 +101,75 @@ def test_mlflow_holds_the_parent_its_children_their_metrics_and_artifacts(sweep)
     cmp_art = [a.path for a in client.list_artifacts(kids["compare"].info.run_id)]
     assert {"roc.png", "metrics.csv"} <= set(cmp_art)
     assert "paper/auroc/vision-sensor" in kids["compare"].data.metrics
+    # artifacts go through the server (proxied) into its artifact root; clients never see that folder
     uri = client.get_run(kids["compare"].info.run_id).info.artifact_uri
-    assert uri.startswith(paths.mlflow_artifacts().as_uri())  # under results/, wherever the notebook ran
+    assert uri.startswith("mlflow-artifacts:/") and uri.endswith(f"/{kids['compare'].info.run_id}/artifacts")
+    stored = Path(sweep.server_root) / "artifacts" / uri.removeprefix("mlflow-artifacts:/")
+    assert (stored / "roc.png").stat().st_size > 10_000
+
+
+def test_the_mlflow_ui_shows_the_sweep_its_model_runs_their_comparison_and_the_roc_figure(sweep):
+    """The server's UI in headless Chromium, as a person clicks through it: the runs table holds the sweep,
+    the parent's page names its child runs, the compare view puts the model runs side by side, and the
+    compare run's artifacts show roc.png as an image. Screenshots go to results/screenshots/."""
+    import json as js
+
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    from .browser import chromium, screenshot, wait_for_text
+    client, parent, kids = runs_of("ablation smoke")
+    eid, base = parent.info.experiment_id, sweep.tracking_uri
+    shots = paths.results_dir() / "screenshots"
+    n_runs = len(client.search_runs([eid], max_results=1000))
+    models = [m for m in params.load("smoke.yaml")["models"]][:4]
+    with chromium() as d:
+        d.get(f"{base}/#/experiments/{eid}/runs")
+        wait_for_text(d, "ablation smoke", f"{n_runs} matching runs")
+        screenshot(d, shots, "mlflow_runs")
+        d.get(f"{base}/#/experiments/{eid}/runs/{parent.info.run_id}")
+        wait_for_text(d, "Child runs", *(kids[m].info.run_name for m in models))
+        screenshot(d, shots, "mlflow_parent_run")
+        ids = [kids[m].info.run_id for m in models]
+        d.get(f"{base}/#/compare-runs?runs={js.dumps(ids)}&experiments={js.dumps([eid])}")
+        text = wait_for_text(d, f"Comparing {len(ids)} Runs from 1 Experiment", "Run details",
+                             *(kids[m].info.run_name for m in models))
+        assert "paper/auroc" in text  # the metrics the model runs logged, compared
+        screenshot(d, shots, "mlflow_compare")
+        d.get(f"{base}/#/experiments/{eid}/runs/{kids['compare'].info.run_id}/artifacts")
+        wait_for_text(d, "roc.png")
+        d.find_element(By.XPATH, "//*[text()='roc.png']").click()
+        shown = WebDriverWait(d, 60, poll_frequency=0.5).until(lambda d: [
+            i for i in d.find_elements(By.TAG_NAME, "img")
+            if (i.get_attribute("src") or "").startswith("data:image/png") and i.get_property("naturalWidth") > 100])
+        assert shown, "roc.png was not shown as an image"
+        screenshot(d, shots, "mlflow_roc")
+    assert all((shots / f"{n}.png").stat().st_size > 20_000 for n in
+               ("mlflow_runs", "mlflow_parent_run", "mlflow_compare", "mlflow_roc"))
+
+
+def test_the_sweep_and_a_second_client_shared_one_postgresql_backed_server(sweep):
+    """While the sweep ran, another process logged 20 runs to the same server: every run of both is in
+    PostgreSQL (counted there, not only through MLflow), with its metric history and its artifact."""
+    import psycopg
+    assert sweep.returncode == 0 and sweep.writer_returncode == 0, sweep.writer_output[-2000:]
+    client = MlflowClient(sweep.tracking_uri)
+    ids = json.loads(sweep.writer_output.strip().splitlines()[-1])
+    exp = client.get_experiment_by_name(WRITER_EXPERIMENT)
+    runs = client.search_runs([exp.experiment_id], max_results=100)
+    assert sorted(r.info.run_id for r in runs) == sorted(ids) and len(ids) == WRITER_RUNS
+    r = client.get_run(ids[7])
+    assert r.data.params == {"i": "7"} and [m.value for m in client.get_metric_history(ids[7], "value")] == \
+        pytest.approx([7.0, 7.1, 7.2, 7.3, 7.4])
+    assert Path(client.download_artifacts(ids[7], "note.txt")).read_text() == "run 7\n"
+    sweep_exp = client.get_experiment_by_name(tracking.EXPERIMENT)
+    n_sweep = len(client.search_runs([sweep_exp.experiment_id], max_results=1000))
+    with psycopg.connect(f"postgresql://postgres@/mlflow?host={Path(sweep.server_root) / 'pgdata'}") as db:
+        counts = dict(db.execute("SELECT e.name, count(*) FROM runs r JOIN experiments e "
+                                 "ON r.experiment_id = e.experiment_id GROUP BY e.name").fetchall())
+        steps = db.execute("SELECT count(*) FROM metrics WHERE run_uuid = %s AND key = 'value'", (ids[7],)).fetchone()
+    assert counts[WRITER_EXPERIMENT] == WRITER_RUNS and counts[tracking.EXPERIMENT] == n_sweep >= 13
+    assert steps == (5,)
 
 
 def test_a_killed_sweep_resumes_as_if_never_killed_and_carries_on_past_a_failing_notebook(sweep, smoke, tmp_path):

@@ -3,6 +3,8 @@ seeded random moment into their work, re-run, and their outputs compared with an
 sweep's kills (fine-tuning, extraction, detectors) are in test_ablation.py. `MADRI_KILL_SEEDS=0,1,2,...`
 draws other moments (prepare runs once per seed)."""
 import os
+import random
+import re
 import subprocess
 import sys
 
@@ -33,7 +35,13 @@ def test_a_killed_prepare_leaves_no_cache_and_the_rerun_builds_the_same_table(sm
     env = {**os.environ, "MADRI_RESULTS": str(tmp_path / "results")}
     cmd = CLI + ["prepare", "--params", "smoke.yaml", "--data", str(smoke)]
     cache = tmp_path / "results" / "cache" / "clip_table"
-    k = kill_after(cmd, env, when=lambda out: "clip table:" in out, delay=(0.0, 3.0), seed=seed)
+    n = len(pd.read_csv(smoke / "manifest.csv"))
+    at = random.Random(seed).randrange(n - 1)  # killed while recording at+1 of n (each takes ~0.4 s) is read
+
+    def read_at_least(out):  # tqdm's "clip table:  25%|...| 3/12 [": the last count shown
+        counts = re.findall(r"\| *(\d+)/\d+ \[", out)
+        return bool(counts) and int(counts[-1]) >= at
+    k = kill_after(cmd, env, when=read_at_least, delay=(0.0, 0.2), seed=seed)
     assert k.killed
     assert not list(cache.glob("*/done"))  # a cache only exists complete
     r = subprocess.run(cmd + ["--quiet"], capture_output=True, text=True, env=env)

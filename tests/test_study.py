@@ -122,6 +122,8 @@ def test_mlflow_holds_the_study_parent_and_a_child_per_fold_and_stage(run):
     assert "fold1/bb0/seed1/vision/auroc_matched" in kids["fold1_bb0/detect"].data.metrics
     assert "pooled/vision/auroc_index" in kids["pooled"].data.metrics
     assert "val_macro_f1" in kids["fold2_bb0/finetune"].data.metrics
+    # a local store keeps artifacts under results/, wherever the process ran
+    assert client.get_run(kids["pooled"].info.run_id).info.artifact_uri.startswith(paths.mlflow_artifacts().as_uri())
 
 
 def test_the_command_resumes_reproduces_and_executes_the_report(run, smoke):

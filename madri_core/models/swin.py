@@ -9,11 +9,15 @@ from pathlib import Path
 
 import torch
 from torch import nn
-from torchvision.models.video import (Swin3D_B_Weights, Swin3D_S_Weights, Swin3D_T_Weights, SwinTransformer3d,
-                                      swin3d_b, swin3d_s, swin3d_t)
 
-BUILDERS = {"swin3d_t": (swin3d_t, Swin3D_T_Weights), "swin3d_s": (swin3d_s, Swin3D_S_Weights),
-            "swin3d_b": (swin3d_b, Swin3D_B_Weights)}
+ARCHS = {"swin3d_t": "Swin3D_T_Weights", "swin3d_s": "Swin3D_S_Weights", "swin3d_b": "Swin3D_B_Weights"}
+
+
+def _builder(arch: str):
+    """(torchvision's builder, its weights enum). torchvision is imported here, not with this module: it pulls in
+    torch._dynamo (seconds), which a process that only reads cached features never needs."""
+    from torchvision.models import video
+    return getattr(video, arch), getattr(video, ARCHS[arch])
 
 
 class WeightsError(ValueError):
@@ -70,7 +74,7 @@ STEMS = {"patch": None, "conv": ConvStem, "motion": partial(ConvStem, motion=Tru
 
 def weights_filename(arch: str) -> str:
     """The file name torchvision caches Kinetics-400 weights under (the user places it there)."""
-    return BUILDERS[arch][1].KINETICS400_V1.url.rsplit("/", 1)[-1]
+    return _builder(arch)[1].KINETICS400_V1.url.rsplit("/", 1)[-1]
 
 
 def find_weights(arch: str, weights: str = "") -> Path | None:
@@ -81,7 +85,7 @@ def find_weights(arch: str, weights: str = "") -> Path | None:
             raise WeightsError(f"{p}: weights file not found (set `weights` to a Kinetics-400 state dict of {arch}, "
                                "or leave it empty to start from random initialisation)")
         return p
-    if arch in BUILDERS:
+    if arch in ARCHS:
         p = Path(torch.hub.get_dir()) / "checkpoints" / weights_filename(arch)
         if p.is_file():
             return p
@@ -117,6 +121,7 @@ def build_backbone(cfg: dict, num_classes: int) -> tuple[SwinTransformer3d, str]
         patch_embed = STEMS[cfg["stem"]]
         if cfg.get("pos_embed"):
             patch_embed = partial(patch_embed, input_size=(cfg["frames_kept"], cfg["crop"], cfg["crop"]))
+        from torchvision.models.video import SwinTransformer3d
         model = SwinTransformer3d(patch_size=list(cfg["patch_size"]), embed_dim=cfg["embed_dim"],
                                   depths=list(cfg["depths"]), num_heads=list(cfg["num_heads"]),
                                   window_size=list(cfg["window_size"]), stochastic_depth_prob=cfg.get("ft_drop_path", 0.1),
@@ -126,7 +131,7 @@ def build_backbone(cfg: dict, num_classes: int) -> tuple[SwinTransformer3d, str]
             load_state_dict(model, find_weights(arch, cfg["weights"]))
             return model, f"file {cfg['weights']}"
         return model, "random initialisation (custom configuration, no weights)"
-    builder = BUILDERS[arch][0]
+    builder = _builder(arch)[0]
     path = find_weights(arch, cfg.get("weights", ""))
     model = builder(weights=None, num_classes=400)
     if path is None:
