@@ -70,8 +70,13 @@ MLFLOW_PORT ?= 5000
 mlflow-server: $(STAMP)
 	$(PY) -m madri_core mlflow-server --port $(MLFLOW_PORT)
 
+# JupyterLab on notebooks/ (LAB_DIR) with the project's kernel; LAB_ARGS adds options (a port, a token).
+# One root-folder option only (JupyterLab 4.6 refuses --notebook-dir beside --ServerApp.root_dir), and
+# --allow-root when run as root (it refuses to start otherwise): both found by tests/test_lab.py.
+LAB_DIR ?= notebooks
+LAB_ARGS ?=
 lab: $(STAMP)
-	$(VENV)/bin/jupyter lab --notebook-dir notebooks --ServerApp.root_dir=notebooks
+	$(VENV)/bin/jupyter lab --ServerApp.root_dir=$(LAB_DIR) $(if $(filter 0,$(shell id -u)),--allow-root) $(LAB_ARGS)
 
 clean-venv:
 	rm -rf $(VENV)

@@ -44,13 +44,22 @@ def page_text(driver) -> str:
     return driver.find_element(By.TAG_NAME, "body").text
 
 
-def wait_for_text(driver, *texts: str, timeout: float = 60.0) -> str:
-    """Until every one of `texts` shows in the page; the page's text then. A timeout names what is missing."""
+# every scrollable element to its end: pages that render only what is in view (MLflow's compare view,
+# JupyterLab's notebook) then render their last sections
+SCROLL_TO_END = ("for (const el of document.querySelectorAll('*')) "
+                 "{ if (el.scrollHeight > el.clientHeight + 10) el.scrollTop = el.scrollHeight; }")
+
+
+def wait_for_text(driver, *texts: str, timeout: float = 60.0, scroll: bool = False) -> str:
+    """Until every one of `texts` shows in the page (scrolled to its end before each look, with `scroll`); the
+    page's text then. A timeout names what is missing."""
     from selenium.common.exceptions import TimeoutException, WebDriverException
     from selenium.webdriver.support.ui import WebDriverWait
 
     def shown(d):
         try:
+            if scroll:
+                d.execute_script(SCROLL_TO_END)
             t = page_text(d)
         except WebDriverException:
             return False
@@ -60,7 +69,7 @@ def wait_for_text(driver, *texts: str, timeout: float = 60.0) -> str:
     except TimeoutException:
         t = page_text(driver)
         raise AssertionError(f"{driver.current_url}: {[x for x in texts if x not in t]} not shown in {timeout:.0f} s; "
-                             f"the page shows:\n{t[:2000]}") from None
+                             f"the page shows:\n{t[:1500]}\n...\n{t[-2500:]}") from None
 
 
 def screenshot(driver, folder: Path, name: str) -> Path:

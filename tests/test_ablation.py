@@ -132,9 +132,10 @@ def test_the_mlflow_ui_shows_the_sweep_its_model_runs_their_comparison_and_the_r
         screenshot(d, shots, "mlflow_parent_run")
         ids = [kids[m].info.run_id for m in models]
         d.get(f"{base}/#/compare-runs?runs={js.dumps(ids)}&experiments={js.dumps([eid])}")
-        text = wait_for_text(d, f"Comparing {len(ids)} Runs from 1 Experiment", "Run details",
-                             *(kids[m].info.run_name for m in models))
-        assert "paper/auroc" in text  # the metrics the model runs logged, compared
+        # the model runs side by side, with the metrics they logged
+        wait_for_text(d, f"Comparing {len(ids)} Runs from 1 Experiment", "Run details",
+                      *(kids[m].info.run_name for m in models))
+        wait_for_text(d, "paper/f1_paper", "val_loss", scroll=True)  # the end of the (virtualised) metric list
         screenshot(d, shots, "mlflow_compare")
         d.get(f"{base}/#/experiments/{eid}/runs/{kids['compare'].info.run_id}/artifacts")
         wait_for_text(d, "roc.png")
