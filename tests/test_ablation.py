@@ -7,6 +7,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pandas as pd
@@ -114,6 +115,8 @@ def test_the_mlflow_ui_shows_the_sweep_its_model_runs_their_comparison_and_the_r
     compare run's artifacts show roc.png as an image. Screenshots go to results/screenshots/."""
     import json as js
 
+    from PIL import Image
+    from selenium.common.exceptions import TimeoutException
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import WebDriverWait
 
@@ -139,11 +142,25 @@ def test_the_mlflow_ui_shows_the_sweep_its_model_runs_their_comparison_and_the_r
         screenshot(d, shots, "mlflow_compare")
         d.get(f"{base}/#/experiments/{eid}/runs/{kids['compare'].info.run_id}/artifacts")
         wait_for_text(d, "roc.png")
-        d.find_element(By.XPATH, "//*[text()='roc.png']").click()
-        shown = WebDriverWait(d, 60, poll_frequency=0.5).until(lambda d: [
-            i for i in d.find_elements(By.TAG_NAME, "img")
-            if (i.get_attribute("src") or "").startswith("data:image/png") and i.get_property("naturalWidth") > 100])
-        assert shown, "roc.png was not shown as an image"
+        # the preview: an image of exactly the figure's size, fetched through the server
+        cmp_uri = kids["compare"].info.artifact_uri.removeprefix("mlflow-artifacts:/")
+        size = Image.open(Path(sweep.server_root) / "artifacts" / cmp_uri / "roc.png").size
+
+        clicked = [0.0]
+
+        def preview(d):  # click the file (again every 5 s, in case the tree was not ready), then look
+            shown = [i for i in d.find_elements(By.TAG_NAME, "img")
+                     if (i.get_property("naturalWidth"), i.get_property("naturalHeight")) == size]
+            if not shown and time.monotonic() - clicked[0] > 5:
+                d.find_element(By.XPATH, "//*[text()='roc.png']").click()
+                clicked[0] = time.monotonic()
+            return shown
+        try:
+            WebDriverWait(d, 60, poll_frequency=0.5).until(preview)
+        except TimeoutException:
+            shown = [(i.get_attribute("src")[:40], i.get_property("naturalWidth"), i.get_property("naturalHeight"))
+                     for i in d.find_elements(By.TAG_NAME, "img")]
+            raise AssertionError(f"roc.png ({size[0]}x{size[1]}) was not shown; the page's images: {shown}") from None
         screenshot(d, shots, "mlflow_roc")
     assert all((shots / f"{n}.png").stat().st_size > 20_000 for n in
                ("mlflow_runs", "mlflow_parent_run", "mlflow_compare", "mlflow_roc"))
@@ -240,20 +257,22 @@ def test_runs_prints_the_last_sweeps_side_by_side_with_their_parameter_differenc
     assert r.returncode == 2 and "no ablation run named 'nothing_like_this'" in r.stderr
 
 
-def test_papermill_alone_reruns_a_model_from_the_root_with_f_and_p(sweep, smoke, tmp_path):
-    """What the README's shell loop does: papermill on notebook 03 outside the sweep, from the repository
-    root, the parameters from a -f YAML file and -p; same seed, same features -> the sweep's numbers (the
-    sweep itself runs papermill from notebooks/)."""
+def test_papermill_alone_reruns_models_from_the_root_and_from_notebooks_with_f_and_p(sweep, smoke, tmp_path):
+    """What the README's shell loop does: papermill's CLI on notebook 03 outside the sweep, from the
+    repository root and from notebooks/, the parameters from a -f YAML file and -p; same seed, same
+    features -> the sweep's numbers."""
     assert sweep.returncode == 0
     shutil.copytree(paths.finetune_dir("smoke"), paths.finetune_dir("smoke_pm"), dirs_exist_ok=True)
     (tmp_path / "nb.yaml").write_text(f"params_file: smoke.yaml\noverrides: {{data_dir: '{smoke}', name: smoke_pm}}\n")
     threads = str(max(1, (os.cpu_count() or 1) // params.load("smoke.yaml")["sweep_workers"]))  # as the sweep's kernels
     env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
-    r = subprocess.run([sys.executable, "-m", "papermill", "--no-progress-bar", "notebooks/03_train_autoencoder.ipynb",
-                        str(tmp_path / "vs.ipynb"), "-f", str(tmp_path / "nb.yaml"), "-p", "model", "vision+sensor"],
-                       cwd=paths.ROOT, capture_output=True, text=True, env=env)
-    assert r.returncode == 0, r.stderr[-3000:]
     want = pd.read_csv(paths.metrics_csv("smoke"))
-    got = pd.read_csv(paths.model_metrics("smoke_pm", "vision+sensor"))
-    ref = want[want.model == "vision+sensor"].reset_index(drop=True)
-    pd.testing.assert_frame_equal(got[ref.columns].reset_index(drop=True), ref)
+    for cwd, notebook, model in ((paths.ROOT, "notebooks/03_train_autoencoder.ipynb", "vision+sensor"),
+                                 (paths.NOTEBOOKS, "03_train_autoencoder.ipynb", "torque_rule")):
+        r = subprocess.run([sys.executable, "-m", "papermill", "--no-progress-bar", notebook, str(tmp_path / f"{model}.ipynb"),
+                            "-f", str(tmp_path / "nb.yaml"), "-p", "model", model],
+                           cwd=cwd, capture_output=True, text=True, env=env)
+        assert r.returncode == 0, f"{cwd}: {r.stderr[-3000:]}"
+        got = pd.read_csv(paths.model_metrics("smoke_pm", model))
+        ref = want[want.model == model].reset_index(drop=True)
+        pd.testing.assert_frame_equal(got[ref.columns].reset_index(drop=True), ref)
