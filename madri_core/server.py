@@ -33,21 +33,27 @@ def start_postgres(pgdata: Path):
     return pg, pg.get_uri(DATABASE)
 
 
-def wait_healthy(url: str, proc: subprocess.Popen | None = None, timeout: float = 120.0) -> None:
-    """Until `url`/health answers OK; a server process that exits first, or the timeout, is an error."""
+def wait_until_answers(url: str, proc: subprocess.Popen | None = None, timeout: float = 120.0,
+                       what: str = "the server") -> None:
+    """Until `url` answers 200; `proc` (the server) exiting first, or the timeout, is an error."""
     t0 = time.monotonic()
     while True:
         if proc is not None and proc.poll() is not None:
-            raise RuntimeError(f"the MLflow server exited with status {proc.returncode} before it answered at {url}")
+            raise RuntimeError(f"{what} exited with status {proc.returncode} before it answered at {url}")
         try:
-            with urllib.request.urlopen(f"{url}/health", timeout=2) as r:
+            with urllib.request.urlopen(url, timeout=2) as r:
                 if r.status == 200:
                     return
         except OSError:
             pass
         if time.monotonic() - t0 > timeout:
-            raise TimeoutError(f"no MLflow server answered at {url}/health within {timeout:.0f} s")
+            raise TimeoutError(f"{what} did not answer at {url} within {timeout:.0f} s")
         time.sleep(0.3)
+
+
+def wait_healthy(url: str, proc: subprocess.Popen | None = None, timeout: float = 120.0) -> None:
+    """Until the MLflow server at `url` answers its health check."""
+    wait_until_answers(f"{url}/health", proc, timeout, "the MLflow server")
 
 
 def serve(root: Path, port: int = 5000, host: str = "127.0.0.1") -> int:

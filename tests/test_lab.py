@@ -9,13 +9,13 @@ import socket
 import subprocess
 import sys
 import time
-import urllib.request
 
 import papermill as pm
 import pytest
 
 from madri_core import paths
 from madri_core.notebook import KERNEL
+from madri_core.server import wait_until_answers
 
 from .browser import SCROLL_TO_END, chromium, screenshot, wait_for_text
 
@@ -44,18 +44,11 @@ def lab(sweep, smoke, tmp_path):
                             cwd=paths.ROOT, stdout=log, stderr=subprocess.STDOUT,
                             env={**os.environ, "JUPYTER_NO_CONFIG": "1"}, start_new_session=True)
     url = f"http://127.0.0.1:{port}"
-    t0 = time.monotonic()
-    while True:
-        try:
-            with urllib.request.urlopen(f"{url}/api/status?token={token}", timeout=2) as r:
-                if r.status == 200:
-                    break
-        except OSError:
-            pass
-        if proc.poll() is not None or time.monotonic() - t0 > 120:
-            _stop(proc)
-            pytest.fail(f"JupyterLab did not start: {(tmp_path / 'lab.log').read_text()[-3000:]}")
-        time.sleep(0.5)
+    try:
+        wait_until_answers(f"{url}/api/status?token={token}", proc, 120, "JupyterLab")
+    except (RuntimeError, TimeoutError) as e:
+        _stop(proc)
+        pytest.fail(f"{e}: {(tmp_path / 'lab.log').read_text()[-3000:]}")
     yield url, token
     _stop(proc)
 
