@@ -16,6 +16,12 @@ from .notebook import run_notebook
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
+def thread_share(workers: int) -> str:
+    """Threads for each of `workers` processes running side by side: their share of the cores."""
+    import os
+    return str(max(1, (os.cpu_count() or 1) // max(1, workers)))
+
+
 def jobs(p: dict) -> list[tuple[str, str, dict]]:
     """(label, notebook, extra parameters) in order."""
     out = [("finetune", "01_finetune_action_recognition.ipynb", {}),
@@ -79,7 +85,7 @@ def _ablate(p: dict, params_path: str, overrides: dict) -> int:
         # on its share of the cores (two kernels each spinning on every core run slower than one at a time)
         import os
         from concurrent.futures import ThreadPoolExecutor
-        share = str(max(1, (os.cpu_count() or 1) // p["sweep_workers"]))
+        share = thread_share(p["sweep_workers"])
         saved = {k: os.environ.get(k) for k in THREAD_VARS}
         os.environ.update({k: share for k in THREAD_VARS})  # the kernels inherit them
         try:

@@ -24,7 +24,6 @@ import pytest
 
 WORKER = os.environ.get("PYTEST_XDIST_WORKER")  # gw0, gw1, ... under xdist; None in a plain run
 SWEEP_RUNNER = "test_ablation"  # the test file whose worker runs the smoke sweep
-THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def pytest_configure(config):
@@ -34,7 +33,8 @@ def pytest_configure(config):
         os.environ["MADRI_RESULTS"] = os.path.join(base, WORKER)
         # each worker its share of the cores (set before torch is imported): two workers whose OpenMP threads
         # each spin on every core run many times slower than either alone (measured: 3 s -> 63 s)
-        share = str(max(1, (os.cpu_count() or 1) // int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))))
+        from madri_core.sweep import THREAD_VARS, thread_share
+        share = thread_share(int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
         for k in THREAD_VARS:
             os.environ.setdefault(k, share)
     os.environ.pop("MLFLOW_TRACKING_URI", None)
@@ -72,11 +72,15 @@ def smoke_generation(tmp_path_factory) -> tuple[Path, dict]:
     """(dataset, what the kill left): episodes finished before it (with their mtimes), the ones it caught
     half-written, whether the dataset or its .partial folder existed. Made by the first worker to ask."""
     from filelock import FileLock
+
+    from madri_core import paths
     shared = _shared(tmp_path_factory)
     root, record = shared / "data" / "smoke", shared / "smoke_generation.json"
     with FileLock(shared / "smoke_generation.lock"):
         if not record.exists():
-            record.write_text(json.dumps(_generate(root)))
+            state = _generate(root)
+            with paths.atomic_write(record) as tmp:
+                tmp.write_text(json.dumps(state))
     return root, json.loads(record.read_text())
 
 
@@ -141,12 +145,11 @@ def sweep(smoke, tmp_path_factory):
                 r = subprocess.run([sys.executable, "-m", "madri_core", "ablate", "--params", "smoke.yaml", "--data",
                                     str(smoke)], capture_output=True, text=True, env=env)
                 w_out, _ = writer.communicate(timeout=600)
-                tmp = record.with_suffix(".tmp")
-                tmp.write_text(json.dumps({"returncode": r.returncode, "stdout": r.stdout, "stderr": r.stderr,
-                                           "results": str(paths.results_dir()), "tracking_uri": uri,
-                                           "server_root": str(root), "writer_returncode": writer.returncode,
-                                           "writer_output": w_out}))
-                tmp.replace(record)
+                with paths.atomic_write(record) as tmp:
+                    tmp.write_text(json.dumps({"returncode": r.returncode, "stdout": r.stdout, "stderr": r.stderr,
+                                               "results": str(paths.results_dir()), "tracking_uri": uri,
+                                               "server_root": str(root), "writer_returncode": writer.returncode,
+                                               "writer_output": w_out}))
     else:
         t0 = time.monotonic()
         while not record.exists():
@@ -170,14 +173,18 @@ def sweep(smoke, tmp_path_factory):
         _stop(server)
 
 
-def _start_tracking_server(root: Path) -> tuple[subprocess.Popen, str]:
-    """`python -m madri_core mlflow-server` on a free port of 127.0.0.1, once it answers."""
+def free_port() -> int:
+    """A port of 127.0.0.1 nothing listens on now."""
     import socket
-
-    from madri_core.server import wait_healthy
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+        return s.getsockname()[1]
+
+
+def _start_tracking_server(root: Path) -> tuple[subprocess.Popen, str]:
+    """`python -m madri_core mlflow-server` on a free port of 127.0.0.1, once it answers."""
+    from madri_core.server import wait_healthy
+    port = free_port()
     root.mkdir(parents=True, exist_ok=True)
     log = open(root / "server.log", "w")
     proc = subprocess.Popen([sys.executable, "-m", "madri_core", "mlflow-server", "--root", str(root), "--port", str(port)],

@@ -18,6 +18,7 @@ import torch
 
 from madri_core import finetune as ft
 from madri_core import params, paths, tracking
+from madri_core import sweep as sweep_runner
 from madri_core.notebook import recorded as read_recorded
 
 from .conftest import KILL_SEEDS, WRITER_EXPERIMENT, WRITER_RUNS
@@ -264,8 +265,8 @@ def test_papermill_alone_reruns_models_from_the_root_and_from_notebooks_with_f_a
     assert sweep.returncode == 0
     shutil.copytree(paths.finetune_dir("smoke"), paths.finetune_dir("smoke_pm"), dirs_exist_ok=True)
     (tmp_path / "nb.yaml").write_text(f"params_file: smoke.yaml\noverrides: {{data_dir: '{smoke}', name: smoke_pm}}\n")
-    threads = str(max(1, (os.cpu_count() or 1) // params.load("smoke.yaml")["sweep_workers"]))  # as the sweep's kernels
-    env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
+    threads = sweep_runner.thread_share(params.load("smoke.yaml")["sweep_workers"])  # as the sweep's kernels
+    env = {**os.environ, **{k: threads for k in sweep_runner.THREAD_VARS}}
     want = pd.read_csv(paths.metrics_csv("smoke"))
     for cwd, notebook, model in ((paths.ROOT, "notebooks/03_train_autoencoder.ipynb", "vision+sensor"),
                                  (paths.NOTEBOOKS, "03_train_autoencoder.ipynb", "torque_rule")):

@@ -5,7 +5,6 @@ on the page. The notebook is notebook 03 with its parameters set for the smoke s
 import os
 import secrets
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -18,6 +17,7 @@ from madri_core.notebook import KERNEL
 from madri_core.server import wait_until_answers
 
 from .browser import SCROLL_TO_END, chromium, screenshot, wait_for_text
+from .conftest import free_port
 
 pytestmark = pytest.mark.e2e
 
@@ -31,9 +31,7 @@ def lab(sweep, smoke, tmp_path):
     pm.execute_notebook(str(paths.notebook_source("03_train_autoencoder.ipynb")), str(nbdir / "03.ipynb"),
                         parameters={"params_file": str(paths.params_file("smoke.yaml")), "model": "all",
                                     "overrides": {"data_dir": str(smoke)}}, prepare_only=True, kernel_name=KERNEL)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     token = secrets.token_hex(16)
     log = open(tmp_path / "lab.log", "w")
     # `make lab` itself, on this interpreter's environment (-o: the venv counts as built), with a port, a
