@@ -6,7 +6,7 @@ import errno
 import sys
 from pathlib import Path
 
-from . import paths
+from . import paths, resources
 
 
 def _simulate(args) -> int:
@@ -340,6 +340,9 @@ def main(argv=None) -> int:
     except paths.RunLocked as e:
         print(f"madri {args.command}: error: {e}", file=sys.stderr)
         return 4
+    except resources.ResourceError as e:
+        print(f"madri {args.command}: error: {e}", file=sys.stderr)
+        return 5
     except OSError as e:
         if e.errno not in WRITE_ERRORS:
             raise

@@ -32,18 +32,31 @@ BACKBONE_KEYS = ("backbone", "embed_dim", "depths", "num_heads", "window_size", 
                  "frames_kept", "crop")  # the input size: a position embedding is built for it
 
 
-def clip_tensors(table: ClipTable, pre: Preprocess, progress: bool = True, desc: str = "decode clips") -> torch.Tensor:
-    """Every clip of the table, preprocessed: (clips, C, T, H, W) float16 (decoded once per video)."""
-    out = [None] * len(table)
+def clip_tensors(table: ClipTable, pre: Preprocess, progress: bool = True, desc: str = "decode clips",
+                 dtype: torch.dtype = torch.float16) -> torch.Tensor:
+    """Every clip of the table, preprocessed: (clips, C, T, H, W), decoded once per video, into one tensor
+    allocated up front (after `resources.require_memory`: a table too large to hold stops before decoding).
+    float16, or uint8 for [0, 1] pixels (rounded x 255, from the same float16 values)."""
+    from . import resources
+    channels = 1 if pre.grayscale else 3
+    shape = (len(table), channels, pre.frames_kept, pre.crop, pre.crop)
+    item = torch.empty(0, dtype=dtype).element_size()
+    resources.require_memory(math.prod(shape) * item, table.root or "the clip table",
+                             f"holding {len(table):,} clips of {channels}x{pre.frames_kept}x{pre.crop}x{pre.crop} "
+                             f"({desc})", "Train on fewer clips (a larger ft_train_stride, fewer participants) or "
+                             "smaller ones (crop, frames_kept, pixel_size), or set MADRI_MEMORY_LIMIT if the figure "
+                             "above is wrong.")
+    out = torch.empty(shape, dtype=dtype)
     frames = table.blocks["frames"]
     bar = tqdm(total=len(table), desc=desc, unit="clip", disable=not progress)
     keep = pre.keep(frames.shape[1])  # decode to RGB only the frames the model sees
     for video, idx in table.clips.groupby("video", sort=False).indices.items():
         for i, clip in zip(idx, load_clip_frames(Path(video), [frames[i][keep] for i in idx])):
-            out[i] = pre(clip).half()
+            x = pre(clip).half()
+            out[i] = (x.float() * 255).round().to(torch.uint8) if dtype == torch.uint8 else x.to(dtype)
             bar.update()
     bar.close()
-    return torch.stack(out) if out else torch.zeros(0)
+    return out
 
 
 def world() -> tuple[int, int]:

@@ -16,6 +16,8 @@ import numpy as np
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
+from .. import resources
+
 
 class SensorError(ValueError):
     pass
@@ -48,6 +50,8 @@ def parse_channels(specs: list[str]) -> list[list[tuple[str, str]]]:
 
 
 def _clean(stamps: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    if len(stamps) < 2 or bool((stamps[1:] > stamps[:-1]).all()):
+        return stamps, values  # sorted and unique already (the usual bag): no copy
     order = np.argsort(stamps, kind="stable")
     stamps, values = stamps[order], values[order]
     # keep the last of each run of equal stamps
@@ -56,8 +60,21 @@ def _clean(stamps: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return stamps[keep], values[keep]
 
 
+def _value(msg, field: str) -> np.ndarray:
+    return np.atleast_1d(np.asarray(getattr(msg, field), dtype=np.float64))
+
+
+def _stamp(msg, bag_ns: int) -> float:
+    header = getattr(msg, "header", None)
+    return header.stamp.sec + header.stamp.nanosec * 1e-9 if header is not None else bag_ns * 1e-9
+
+
 def read_streams(bag: Path, channels: list[str]) -> list[Stream]:
-    """One Stream per channel group, from the first alternative the bag carries."""
+    """One Stream per channel group, from the first alternative the bag carries.
+
+    Memory: each stream's samples go into arrays sized from the bag's message counts, allocated once after
+    `resources.require_memory` has seen what they and the sort in `_clean` will take (a bag too large for the
+    machine stops there, before its messages are read)."""
     bag = Path(bag)
     if not bag.exists():
         raise SensorError(f"{bag}: the bag does not exist")
@@ -67,39 +84,64 @@ def read_streams(bag: Path, channels: list[str]) -> list[Stream]:
             conns = reader.connections
             if not conns or sum(c.msgcount for c in conns) == 0:
                 raise SensorError(f"{bag}: the bag holds no messages")
-            have = {c.topic: c for c in conns}
+            have = {}
+            for c in conns:
+                have.setdefault(c.topic, []).append(c)
             chosen = []
             for alts in groups:
                 pick = next(((t, f) for t, f in alts if t in have), None)
                 if pick is None:
-                    raise SensorError(f"{bag}: none of the topics {[t for t, _ in alts]} is in the bag "
+                    raise SensorError(f"{bag}: none of the topics {sorted(t for t, _ in alts)} is in the bag "
                                       f"(it has {sorted(have)})")
                 chosen.append(pick)
-            data = {pick: ([], []) for pick in chosen}
-            wanted = [have[t] for t in sorted({t for t, _ in chosen})]
-            for conn, bag_ns, raw in reader.messages(connections=wanted):
+            topics = sorted({t for t, _ in chosen})
+            counts = {t: sum(c.msgcount for c in have[t]) for t in topics}
+            # each field's width from the topic's first message
+            widths = {}
+            for t in topics:
+                first = next(reader.messages(connections=have[t]), None)
+                if first is None:
+                    raise SensorError(f"{bag}: topic {t} holds no messages")
+                msg = reader.deserialize(first[2], first[0].msgtype)
+                for topic, field in chosen:
+                    if topic == t:
+                        if not hasattr(msg, field):
+                            raise SensorError(f"{bag}: {first[0].msgtype} on {t} has no field {field!r}")
+                        widths[(topic, field)] = _value(msg, field).shape[0]
+            # the arrays, and as much again for _clean's sorted copies when the stamps come out of order
+            need = sum(2 * counts[t] * (w + 2) * 8 for (t, _), w in widths.items())
+            resources.require_memory(need, bag, f"reading {', '.join(f'{counts[t]:,} messages on {t}' for t in topics)}",
+                                     "Read fewer channels (sensor_channels), split the recording, or set "
+                                     "MADRI_MEMORY_LIMIT if the figure above is wrong.")
+            stamps = {t: np.empty(counts[t]) for t in topics}
+            values = {k: np.empty((counts[k[0]], w)) for k, w in widths.items()}
+            fill = dict.fromkeys(topics, 0)
+            by_topic = {t: [(k, values[k]) for k in values if k[0] == t] for t in topics}
+            for conn, bag_ns, raw in reader.messages(connections=[c for t in topics for c in have[t]]):
+                t = conn.topic
+                i = fill[t]
+                if i == len(stamps[t]):  # more messages than the bag's index counted
+                    stamps[t] = np.resize(stamps[t], 2 * i + 1)
+                    for k, _ in by_topic[t]:
+                        values[k] = np.resize(values[k], (2 * i + 1, widths[k]))
+                    by_topic[t] = [(k, values[k]) for k, _ in by_topic[t]]
                 msg = reader.deserialize(raw, conn.msgtype)
-                header = getattr(msg, "header", None)
-                t = header.stamp.sec + header.stamp.nanosec * 1e-9 if header is not None else bag_ns * 1e-9
-                for (topic, field), (ts, vs) in data.items():
-                    if topic != conn.topic:
-                        continue
-                    if not hasattr(msg, field):
-                        raise SensorError(f"{bag}: {conn.msgtype} on {topic} has no field {field!r}")
-                    ts.append(t)
-                    vs.append(np.atleast_1d(np.asarray(getattr(msg, field), dtype=np.float64)))
-    except SensorError:
+                stamps[t][i] = _stamp(msg, bag_ns)
+                for (topic, field), arr in by_topic[t]:
+                    v = _value(msg, field)
+                    if v.shape[0] != arr.shape[1]:
+                        raise SensorError(f"{bag}: {topic}:{field} changes length between messages "
+                                          f"({arr.shape[1]} in the first, {v.shape[0]} in message {i})")
+                    arr[i] = v
+                fill[t] = i + 1
+    except (SensorError, resources.ResourceError):
         raise
     except Exception as e:  # rosbags raises its own types for junk files; name the file
         raise SensorError(f"{bag}: not a readable ROS bag ({type(e).__name__}: {e})") from e
     streams = []
-    for (topic, field), (ts, vs) in data.items():
-        if not ts:
-            raise SensorError(f"{bag}: topic {topic} holds no messages")
-        widths = {v.shape[0] for v in vs}
-        if len(widths) != 1:
-            raise SensorError(f"{bag}: {topic}:{field} changes length between messages ({sorted(widths)})")
-        s, v = _clean(np.asarray(ts), np.stack(vs))
+    for (topic, field) in chosen:
+        n = fill[topic]
+        s, v = _clean(stamps[topic][:n], values[(topic, field)][:n])
         streams.append(Stream(topic, field, s, v))
     return streams
 
@@ -127,8 +169,10 @@ def sensor_block(streams: list[Stream], t0: float, t1: float, bins: int = 8,
             missing = np.isnan(out[b])
             if missing.any():  # carry the last valid value across a short gap
                 upto = hi[b]
+                # only samples at most max_gap_s old can be carried (a margin for rounding; the test below decides)
+                since = int(np.searchsorted(s.stamps, edges[b + 1] - max_gap_s - 1e-6, side="left"))
                 for c in np.flatnonzero(missing):
-                    prev = np.flatnonzero(~np.isnan(s.values[:upto, c]))
+                    prev = np.flatnonzero(~np.isnan(s.values[since:upto, c])) + since
                     if len(prev) and edges[b + 1] - s.stamps[prev[-1]] <= max_gap_s:
                         out[b, c] = s.values[prev[-1], c]
         cols.append(out)

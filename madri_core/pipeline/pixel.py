@@ -23,7 +23,7 @@ def run(p: dict, progress: bool = True) -> DetectorResult:
     split = split_of(t.clips, p)
     normal_video = (t.clips.anomaly_type == "").to_numpy()
     use = np.isin(split, SPLITS + (UNLABELLED,))
-    X = (clip_tensors(t.subset(use), pre, progress, "decode pixel clips").float() * 255).round().to(torch.uint8)
+    X = clip_tensors(t.subset(use), pre, progress, "decode pixel clips", dtype=torch.uint8)
     split, normal_video, clips = split[use], normal_video[use], t.clips[use].reset_index(drop=True)
     tr, va = (split == "train") & normal_video, (split == "val") & normal_video
     det = PixelAEDetector(p["pixel_channels"], p["pixel_lr"], p["pixel_epochs"], p["pixel_batch_size"],
