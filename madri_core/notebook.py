@@ -58,9 +58,26 @@ def run_notebook(notebook: str, name: str, parameters: dict, out_name: str | Non
     out.parent.mkdir(parents=True, exist_ok=True)
     rec = paths.recorded(name, out.name)
     rec.unlink(missing_ok=True)  # a stale record must not outlive a failed re-run
-    pm.execute_notebook(str(paths.notebook_source(notebook)), str(out), parameters={**parameters, "record_to": str(rec)},
-                        kernel_name=kernel_name(), cwd=str(paths.NOTEBOOKS), progress_bar=progress)
+    kernel = kernel_name()
+    try:
+        pm.execute_notebook(str(paths.notebook_source(notebook)), str(out), parameters={**parameters, "record_to": str(rec)},
+                            kernel_name=kernel, cwd=str(paths.NOTEBOOKS), progress_bar=progress)
+    finally:
+        if kernel != KERNEL and out.exists():
+            _name_kernel(out, kernel)
     return out
+
+
+def _name_kernel(path: Path, kernel: str) -> None:
+    """papermill keeps the source's kernelspec ("madri"); the executed copy names the kernel it ran on, so that
+    opening it again picks that one."""
+    import nbformat
+    from jupyter_client.kernelspec import KernelSpecManager
+    nb = nbformat.read(path, as_version=4)
+    spec = KernelSpecManager().get_kernel_spec(kernel)
+    nb.metadata["kernelspec"] = {"name": kernel, "display_name": spec.display_name, "language": spec.language}
+    with paths.atomic_write(path) as tmp:
+        nbformat.write(nb, str(tmp))
 
 
 def _plain(v):
