@@ -102,7 +102,7 @@ def write_recording(root: Path, minutes: float, fps: int, width: int, height: in
     write_csv(ep / LABELS, ["frame", "t_s", "action", "anomaly", "anomaly_type"],
               [(i, f"{t[i]:.6f}", actions[i], 0, "") for i in range(n)])
     frames = [{"frame": i, "t_s": round(float(t[i]), 6),
-               "triplets": [["person", "holding", "cup", 0.9]] if (i // fps) % 3 else [["person", "looking_at", "cup", 0.7]]}
+               "triplets": [["person", "holding", "cup/glass/bottle", 0.9]] if (i // fps) % 3 else [["person", "looking_at", "cup/glass/bottle", 0.7]]}
               for i in range(n)]
     (ep / SCENE_GRAPH).write_text(json.dumps({"format": SIDECAR_FORMAT, "fps": fps, "frames": frames}, separators=(",", ":")))
     msgs = write_bag(ep / "robot_bag", minutes * 60 + 1, arm_hz, seed)

@@ -127,6 +127,26 @@ def test_clip_tensors_are_checked_before_decoding_and_uint8_pixels_equal_the_rou
     assert decoded == []
 
 
+def test_a_scene_graph_file_too_large_for_the_memory_is_refused_naming_it(tmp_path, monkeypatch):
+    import json
+    import re
+
+    from madri_core.ingest.graphs import JSON_PARSE_FACTOR, frame_matrices
+    f = tmp_path / "sg.json"
+    frames = [{"frame": i, "t_s": i / 15, "triplets": [["person", "holding", "cup/glass/bottle", 0.9]]} for i in range(200)]
+    f.write_text(json.dumps({"format": "madri-scene-graph/1", "fps": 15, "frames": frames}))
+    t, m = frame_matrices(f)
+    assert m.shape[0] == 200 and m.max() == np.float32(0.9)
+    dense = m.nbytes  # the matrices it allocates, more than the parse needs here
+    assert dense > JSON_PARSE_FACTOR * f.stat().st_size
+    monkeypatch.setenv("MADRI_MEMORY_LIMIT", str(int(dense / resources.SHARE) - 64))
+    with pytest.raises(resources.ResourceError, match=rf"^{re.escape(str(f))}: holding the 200 frames' 37 x 26 matrices needs"):
+        frame_matrices(f)
+    monkeypatch.setenv("MADRI_MEMORY_LIMIT", str(int(JSON_PARSE_FACTOR * f.stat().st_size / resources.SHARE) - 64))
+    with pytest.raises(resources.ResourceError, match=rf"^{re.escape(str(f))}: parsing the scene-graph file needs"):
+        frame_matrices(f)
+
+
 def test_prepare_stops_with_exit_5_naming_the_bag_and_writes_no_cache(smoke, tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("MADRI_RESULTS", str(tmp_path / "results"))
     monkeypatch.setenv("MADRI_MEMORY_LIMIT", "2K")

@@ -17,10 +17,14 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import resources
 from ..vocab import AG_ATTENTION, AG_CONTACTING, AG_OBJECTS, AG_PREDICATES, AG_SPATIAL
 
 from .contract import OED_FORMAT as OED
 from .contract import SIDECAR_FORMAT as SIDECAR
+
+
+JSON_PARSE_FACTOR = 12
 
 
 class GraphError(ValueError):
@@ -31,11 +35,18 @@ def frame_matrices(path: Path, objects=AG_OBJECTS, predicates=AG_PREDICATES, fmt
                    subject: str = "person") -> tuple[np.ndarray, np.ndarray]:
     """(t_s per frame, (frames, objects, predicates) confidences) of one scene-graph file."""
     path = Path(path)
+    fix = "Split the recording, or set MADRI_MEMORY_LIMIT if the figure above is wrong."
     try:
+        # parsed JSON takes ~10x its file's size (measured on sidecars; bench/bench_resources.py)
+        resources.require_memory(JSON_PARSE_FACTOR * path.stat().st_size, path, "parsing the scene-graph file", fix)
         doc = json.loads(path.read_text())
         frames = doc["frames"]
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise GraphError(f"{path}: not a readable scene-graph file ({type(e).__name__}: {e})") from e
+    if not isinstance(frames, list):
+        raise GraphError(f"{path}: not a readable scene-graph file ('frames' is a {type(frames).__name__}, not a list)")
+    resources.require_memory(len(frames) * len(objects) * len(predicates) * 4, path,
+                             f"holding the {len(frames):,} frames' {len(objects)} x {len(predicates)} matrices", fix)
     found = doc.get("format")
     fmt = found if fmt == "auto" else fmt
     if found != fmt:
