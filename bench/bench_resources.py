@@ -139,8 +139,12 @@ p = P.load('default.yaml')
 t0 = time.perf_counter()
 t = table.build(Path({root!r}), p, progress=False)
 wall = time.perf_counter() - t0
-print(json.dumps({{"step_s": wall, "clips": len(t), "issues": len(t.errors()),
-                   "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}}))
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+import tempfile
+with tempfile.TemporaryDirectory() as d:
+    t.to_parquet(Path(d) / "t")  # what prepare's cache holds
+    out_mb = sum(f.stat().st_size for f in Path(d).rglob("*") if f.is_file()) / 1e6
+print(json.dumps({{"step_s": wall, "clips": len(t), "issues": len(t.errors()), "peak_mib": peak, "output_mb": out_mb}}))
 """
 
 EXTRACT = """
@@ -160,7 +164,8 @@ model.eval()
 t0 = time.perf_counter()
 f, timing = fx.extract(model, t, Preprocess.from_params(p), mode=p['extract_mode'], progress=False)
 print(json.dumps({{"step_s": time.perf_counter() - t0, "clips": len(f), "table_peak_mib": after_table,
-                   "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}}))
+                   "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                   "output_mb": f.nbytes / 1e6}}))  # the feature cache's array
 """
 
 BAG = """

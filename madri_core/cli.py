@@ -18,6 +18,7 @@ def _simulate(args) -> int:
     try:
         scene = load_scene(args.scene).with_overrides(
             sg_miss_rate=args.sg_miss_rate, sg_false_rate=args.sg_false_rate, sg_score_jitter=args.sg_score_jitter,
+            sg_swap_rate=args.sg_swap_rate, joint_limit_share=args.joint_limit_share,
             robot_speed=args.robot_speed, fault_video_tail_s=args.fault_video_tail_s)
         if args.torque_noise_scale is not None:
             scene = scene.with_overrides(torque_noise=tuple(args.torque_noise_scale * x for x in scene.torque_noise),
@@ -225,6 +226,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sg-miss-rate", type=float, help="noisy scene graph: stationary share of true relations missed (0.2)")
     s.add_argument("--sg-false-rate", type=float, help="noisy scene graph: false relations alive at once, on average (1.0)")
     s.add_argument("--sg-score-jitter", type=float, help="noisy scene graph: score std (0.12)")
+    s.add_argument("--joint-limit-share", type=float, help="share of joint faults that drive a joint against its limit "
+                   "with the torque saturating (the rest lose torque; 0)")
+    s.add_argument("--sg-swap-rate", type=float, help="noisy scene graph: stationary share of frames in which a pair "
+                   "of objects' tracks exchange identities (0: off)")
     s.add_argument("--torque-noise-scale", type=float, help="scales the torque sensor's noise and bias (1: a real Panda's)")
     s.add_argument("--robot-speed", type=float, help="scales the robot's speed (1.0)")
     s.add_argument("--fault-video-tail-s", type=float, help="video after a joint fault's safety stop, s (5.0)")

@@ -78,6 +78,48 @@ def test_joint_fault_stops_the_arm_and_its_data_while_the_video_goes_on(smoke, m
     assert len(after) >= 15 * (tail - 0.2) and after.action.nunique() == 1 and after.anomaly.all()
 
 
+def test_joint_limit_fault_holds_the_joint_at_its_limit_with_the_torque_saturated_until_the_stop():
+    """The paper's other torque case (SceneConfig.joint_limit_share): a wrong command drives a loaded joint past
+    its limit; the joint stops there with its motor at its torque limit, which trips the safety stop; then the
+    arm's data stop and the video goes on, as for the torque loss."""
+    import dataclasses
+
+    from madri_core.sim.failures import LIMIT_REFLEX_S
+    from madri_core.sim.world import JOINT_LOWER, JOINT_UPPER, MAX_TORQUE
+    spec = with_anomaly(plan_episodes("smoke", 0)[2], "joint_fault")
+    spec = dataclasses.replace(spec, scene=dataclasses.replace(spec.scene, joint_limit_share=1.0))
+    rec = simulate(spec, lambda rgb: None)
+    info, onset = rec.info, rec.anomaly_onset_t
+    j = info["fault_joint"] - 1
+    assert info["fault_variant"] == "joint_limit" and info["fault_reflex"] == "torque_saturated_at_limit"
+    assert info["fault_limit_rad"] in (JOINT_LOWER[j], JOINT_UPPER[j])
+    t, q, tau = np.asarray(rec.sensor_t), np.asarray(rec.q)[:, j], np.asarray(rec.tau)[:, j]
+    sign = 1.0 if info["fault_limit_rad"] == JOINT_UPPER[j] else -1.0
+    at_limit = sign * (q - info["fault_limit_rad"]) > -0.01
+    saturated = np.abs(tau) >= 0.99 * MAX_TORQUE[j]
+    assert not at_limit[t < onset].any() and at_limit[t >= onset].any()
+    assert not (np.abs(tau[t < onset]) >= 0.9 * MAX_TORQUE[j]).any()  # the task never needs that much
+    # held at the limit and saturated for the reflex's time (at 30 Hz: >= 3 samples) up to the stop (on the way
+    # the motor may saturate too, fighting the inverse kinematics of the other joints)
+    held = saturated & at_limit
+    assert held.sum() >= int(LIMIT_REFLEX_S * 30) - 1
+    first, last = t[held].min(), t[held].max()
+    assert onset < first < info["reflex_t"] <= first + LIMIT_REFLEX_S + 0.05 and info["reflex_t"] - last < 0.04
+    assert (held[(t >= first) & (t <= last)]).all()  # one run, not bursts
+    assert t[-1] == pytest.approx(info["reflex_t"] + SENSOR_TAIL_S, abs=0.05)  # the arm's data stop
+    assert rec.frame_t[-1] >= info["reflex_t"] + spec.scene.fault_video_tail_s - 0.1  # the video goes on
+
+
+def test_without_a_joint_limit_share_the_joint_fault_is_the_torque_loss():
+    from madri_core.sim.episode import Episode
+    ep = Episode(with_anomaly(plan_episodes("smoke", 0)[2], "joint_fault"))
+    try:
+        assert ep.failure.variant == "torque_loss" and "fault_variant" not in ep.rec.info
+        assert 0.02 <= ep.rec.info["fault_keep"] <= 0.2
+    finally:
+        ep.world.close()
+
+
 def test_failed_handover_opens_the_fingers_before_the_person_holds_the_cup_and_it_falls(smoke, manifest):
     row = row_of(manifest, "failed_handover")
     info = episode_info(smoke, row)

@@ -109,6 +109,38 @@ def test_false_relations_live_for_runs_and_score_like_true_ones():
     assert d["false_per_clip"] == pytest.approx(1.5 * (1 + 31 / 30), rel=0.2) and d["missed_share"] == 0
 
 
+@pytest.mark.parametrize("rate, run", [(0.1, 30.0), (0.2, 8.0)])
+def test_identity_swaps_exchange_two_objects_relations_for_runs_of_frames(rate, run):
+    """A tracker's ID switch: while a pair is swapped, every relation of the one is reported for the other and
+    back, the person stays the subject; per pair the stationary share is the rate, the mean run the run."""
+    cfg = SceneConfig(sg_miss_rate=0.0, sg_drop_rate=0.0, sg_confuse_rate=0.0, sg_false_rate=0.0,
+                      sg_swap_rate=rate, sg_swap_run=run)
+    clean = _constant_scene(32 * 800, n_rel=2)  # the person with the cup (predicate 0) and the box (predicate 1)
+    gen = GeneratorNoise(cfg, np.random.default_rng(4))
+    noisy = [gen(g) for g in clean]
+    cup, box = "cup/glass/bottle", "box"
+    swapped = np.array([{(s, p, o) for s, p, o, _ in g} == {("person", AG_PREDICATES[0], box),
+                                                            ("person", AG_PREDICATES[1], cup)} for g in noisy])
+    plain = np.array([{(s, p, o) for s, p, o, _ in g} == {t[:3] for t in clean[0]} for g in noisy])
+    assert (swapped | plain).all()  # nothing else happens to a frame: the pair is swapped whole or not at all
+    assert swapped.mean() == pytest.approx(rate, abs=0.03)
+    runs = np.diff(np.flatnonzero(np.diff(np.r_[0, swapped.astype(int), 0])))[::2]  # lengths of the swapped runs
+    assert runs.mean() == pytest.approx(run, rel=0.3)
+    # the clip maximum keeps the swap: both relations appear on both objects in a swapped clip
+    t, mc = _matrices(clean)
+    d = clip_distance(t, mc, _matrices(noisy)[1])
+    assert d["false_per_clip"] > 0.5 * rate and d["missed_share"] > 0.5 * rate * (1 - 1 / run) ** 31
+
+
+def test_no_swaps_leaves_the_generator_as_it_was():
+    """sg_swap_rate 0 (the default) draws no random number: the same seed gives the same noisy graphs as a
+    generator without the swap step, so datasets made before swaps existed are made again unchanged."""
+    clean = _constant_scene(500, n_rel=5)
+    gen_a, gen_b = GeneratorNoise(SceneConfig(), np.random.default_rng(5)), GeneratorNoise(SceneConfig(), np.random.default_rng(5))
+    gen_b.swaps = lambda triplets: {}  # the path without the swap step at all
+    assert [gen_a(g) for g in clean] == [gen_b(g) for g in clean]
+
+
 def test_smoke_dataset_reports_its_noisy_to_clean_clip_distance(smoke, manifest):
     for _, row in manifest.iterrows():
         info = episode_info(smoke, row)

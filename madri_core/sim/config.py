@@ -50,6 +50,8 @@ class SceneConfig:
     # after a joint fault's safety stop the video goes on this long while the arm's topics stop (the paper's robot
     # shut down; its Fig. 5 has fewer multimodal than vision clips)
     fault_video_tail_s: float = 5.0
+    # the share of joint faults that drive a joint against its limit (the rest lose torque; 0: as in v0.2)
+    joint_limit_share: float = 0.0
     # the scene-graph generator (sim/scene_graph.py, GeneratorNoise): each true relation is missed at the
     # stationary rate `sg_miss_rate` in runs of `sg_miss_run` frames on average; an object's track drops out
     # (`sg_drop_rate`, runs of `sg_drop_run`) or is given a similar class (`sg_confuse_rate`, `sg_confuse_run`);
@@ -61,6 +63,10 @@ class SceneConfig:
     sg_drop_run: float = 60.0
     sg_confuse_rate: float = 0.05
     sg_confuse_run: float = 45.0
+    # two objects' tracks exchange identities (a tracker's ID switch): each pair of objects related in a frame
+    # is swapped at stationary rate `sg_swap_rate`, in runs of `sg_swap_run` frames (0: off, as in v0.2 datasets)
+    sg_swap_rate: float = 0.0
+    sg_swap_run: float = 30.0
     sg_false_rate: float = 1.0
     sg_false_run: float = 30.0
     sg_false_score: float = 0.6
@@ -96,7 +102,7 @@ class SceneConfig:
                 continue
             if not _num(v):
                 err(f.name, f"must be a number, got {v!r}")
-            rate = f.name.endswith("_rate") and f.name != "sg_false_rate"
+            rate = f.name.endswith(("_rate", "_share")) and f.name != "sg_false_rate"
             if rate and not 0 <= v <= 1:
                 err(f.name, f"is a probability in [0, 1], got {v}")
             if f.name.endswith("_run") and v < 1:

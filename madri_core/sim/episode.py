@@ -368,7 +368,7 @@ class Episode:
                 self.prev_target = resolved
             if not self.braked and k % IK_EVERY == 0:
                 goal = move_start_pos + _minjerk((t - a) / max(b - a, 1e-6)) * (resolved - move_start_pos)
-                q_new = self._ik(goal)
+                q_new = self.failure.arm_target(self, t, self._ik(goal))
                 dq_target = (q_new - q_target) / (IK_EVERY * self.dt) if k > 0 else np.zeros(7)
                 self.q_target = q_target = q_new
                 self.dq_target = dq_target

@@ -12,6 +12,7 @@ Hooks (all optional; `ep` is the running `episode.Episode`, `t` seconds of sim t
     person_takes_cup_back(ep) -> bool               whether the person reaches for the cup at the end
     grip(ep, move, grip) -> grip                    the fingers' target during a move
     motor_forces(ep, t, forces) -> forces           the arm's motor torque limits
+    arm_target(ep, t, q) -> q                       the arm's joint targets (after inverse kinematics)
     step(ep, t)                 before each physics step
     after_step(ep, t)           after each physics step (contacts, safety stops)
     frame(ep, t)                before each video frame is rendered
@@ -55,6 +56,9 @@ class Failure:
 
     def motor_forces(self, ep, t, forces: list) -> list:
         return forces
+
+    def arm_target(self, ep, t, q: np.ndarray) -> np.ndarray:
+        return q
 
     def step(self, ep, t) -> None:
         pass
@@ -167,10 +171,18 @@ class ExtraPerson(Failure):
         return [self.person]
 
 
+LIMIT_REFLEX_S = 0.15  # a joint held at its limit with its motor saturated this long trips the safety stop
+LIMIT_TRACKING_RAD = 0.3  # ... or falling this far behind the wrong command on the way to the limit
+
+
 class JointFault(Failure):
-    """One of the loaded joints (2, 4 or 6) loses 80-98 % of its motor torque; the arm sags, the tracking
-    error trips the safety stop, the brakes hold, the arm's topics stop and the video goes on
-    (`SceneConfig.fault_video_tail_s`), as in the paper's recordings."""
+    """The paper's two torque cases, on one of the loaded joints (2, 4 or 6):
+    `torque_loss`: the joint loses 80-98 % of its motor torque and the arm sags;
+    `joint_limit` (a share `SceneConfig.joint_limit_share` of the faults): a wrong command drives the joint
+    towards its nearer limit, reached 1.5-3 s later, and on past it; the joint stops at the limit with its
+    motor pushing at its torque limit until the stop (`LIMIT_REFLEX_S`).
+    Either way the tracking error trips the safety stop, the brakes hold, the arm's topics stop and the video
+    goes on (`SceneConfig.fault_video_tail_s`), as in the paper's recordings."""
 
     kind = AnomalyKind.JOINT_FAULT.value
 
@@ -178,22 +190,63 @@ class JointFault(Failure):
         self.joint = int(ep.rng.choice([1, 3, 5]))
         self.t = ep.rng.uniform(0.25, 0.8) * ep.t_end
         self.keep = float(ep.rng.uniform(0.02, 0.2))
+        self.variant = "torque_loss"
+        share = ep.spec.scene.joint_limit_share
+        if share > 0 and ep.rng.random() < share:  # drawn after the others: share 0 leaves the episode as it was
+            self.variant, self.keep = "joint_limit", 1.0
+            self.travel_s = float(ep.rng.uniform(1.5, 3.0))  # from the wrong command to the limit
+        self.q0 = None
         ep.set_onset(self.t)
         ep.rec.info.update(fault_joint=self.joint + 1, fault_keep=round(self.keep, 4))
+        if self.variant == "joint_limit":
+            ep.rec.info.update(fault_variant=self.variant)
 
     def motor_forces(self, ep, t, forces):
         if t >= self.t:
             forces[self.joint] *= self.keep
         return forces
 
+    def arm_target(self, ep, t, q):
+        if self.variant != "joint_limit" or t < self.t:
+            return q
+        from .world import JOINT_LOWER, JOINT_UPPER
+        j = self.joint
+        if self.q0 is None:  # towards the nearer limit, and on past it by up to 0.5 rad
+            lo, hi = JOINT_LOWER[j], JOINT_UPPER[j]
+            self.sign = 1.0 if hi - q[j] < q[j] - lo else -1.0
+            self.limit = hi if self.sign > 0 else lo
+            self.q0 = float(q[j])
+            self.speed = max(abs(self.limit - self.q0), 0.1) / self.travel_s
+            ep.rec.info.update(fault_limit_rad=self.limit, fault_speed_rad_s=round(self.speed, 4))
+        q = np.array(q, float)
+        goal = self.q0 + self.sign * self.speed * (t - self.t)
+        beyond = self.limit + self.sign * 0.5
+        q[j] = min(goal, beyond) if self.sign > 0 else max(goal, beyond)
+        return q
+
     def after_step(self, ep, t):
         from .episode import REFLEX_ERROR
         if ep.braked or t < self.t:
             return
-        q = ep.world.arm_state()[0]
-        if abs(q[self.joint] - ep.q_target[self.joint]) > REFLEX_ERROR:
+        q, _, tau = ep.world.arm_state()[:3]
+        j = self.joint
+        if self.variant == "joint_limit":
+            # the stop comes from the joint held at its limit with its motor saturated for LIMIT_REFLEX_S (or,
+            # should it fall behind its command by LIMIT_TRACKING_RAD on the way, from that)
+            from .world import MAX_TORQUE
+            if self.q0 is not None and self.sign * (q[j] - self.limit) > -0.01 and abs(tau[j]) >= 0.99 * MAX_TORQUE[j]:
+                self.saturated_s = getattr(self, "saturated_s", 0.0) + ep.dt
+            else:
+                self.saturated_s = 0.0
+            why = ("torque_saturated_at_limit" if self.saturated_s >= LIMIT_REFLEX_S else
+                   "tracking" if abs(q[j] - ep.q_target[j]) > LIMIT_TRACKING_RAD else None)
+        else:
+            why = "tracking" if abs(q[j] - ep.q_target[j]) > REFLEX_ERROR else None
+        if why:
             ep.brake(t)
             ep.rec.info["reflex_t"] = t
+            if self.variant == "joint_limit":
+                ep.rec.info["fault_reflex"] = why
 
 
 class FailedGrasp(Failure):

@@ -126,7 +126,8 @@ class GeneratorNoise:
     """What a scene-graph generator makes of one episode's true triplets, frame after frame. Its errors
     persist (runs of frames, like a tracker's): a true relation is missed (`sg_miss_*`), an object's track
     drops out and all its relations with it (`sg_drop_*`), an object is given a similar class
-    (`sg_confuse_*`); false relations of the person live for runs of frames (`sg_false_*`), scored around
+    (`sg_confuse_*`), two objects' tracks exchange identities (`sg_swap_*`: the person holds "the box" and
+    looks at "the cup"); false relations of the person live for runs of frames (`sg_false_*`), scored around
     `sg_false_score`, which overlaps the true relations' 0.8. Rates are stationary per-frame rates, runs
     mean lengths in frames; all from a `config.SceneConfig`. Because errors persist, they survive the
     per-clip maximum the detectors see (independent per-frame errors mostly would not)."""
@@ -136,6 +137,7 @@ class GeneratorNoise:
         self.miss = _Markov(cfg.sg_miss_rate, cfg.sg_miss_run)
         self.drop = _Markov(cfg.sg_drop_rate, cfg.sg_drop_run)
         self.confuse = _Markov(cfg.sg_confuse_rate, cfg.sg_confuse_run)
+        self.swap = _Markov(cfg.sg_swap_rate, cfg.sg_swap_run)
         self.as_class: dict = {}
         self.false: list = []  # [subject, predicate, object, base score]
         self.started = False
@@ -146,12 +148,29 @@ class GeneratorNoise:
         p = AG_PREDICATES[int(rng.integers(0, len(AG_PREDICATES)))]
         return [PERSON, p, o, float(rng.normal(self.cfg.sg_false_score, self.cfg.sg_score_jitter))]
 
+    def swaps(self, triplets: list) -> dict:
+        """This frame's identity switches: object -> the object whose identity its track carries (pairs, both
+        ways). Each pair of objects related in the frame (the person's other objects; not the floor) is a key
+        of the swap chain; an object takes part in one swap at a time."""
+        if self.cfg.sg_swap_rate <= 0:
+            return {}
+        objects = sorted({o for _, _, o, _ in triplets if o in SIMILAR and o != FLOOR})
+        out = {}
+        for i, a in enumerate(objects):
+            for b in objects[i + 1:]:
+                if a not in out and b not in out and self.swap.faulty(("swap", a, b), self.rng):
+                    out[a], out[b] = b, a
+        return out
+
     def __call__(self, triplets: list) -> list:
         rng, cfg = self.rng, self.cfg
         out = []
+        swapped = self.swaps(triplets)
         for s, p, o, _ in triplets:
             if self.drop.faulty(("track", o), rng) or self.miss.faulty((s, p, o), rng):
                 continue
+            if swapped:  # the participant stays the subject; a swapped object moves with its track
+                s, o = (s if s == PERSON else swapped.get(s, s)), swapped.get(o, o)
             name = o
             if SIMILAR.get(o) and self.confuse.faulty(("class", o), rng):
                 name = self.as_class.setdefault(o, SIMILAR[o][int(rng.integers(0, len(SIMILAR[o])))])
