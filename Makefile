@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DATA ?= data/sim_default_seed0
 
-.PHONY: ablation study monitor test test-fast lab dataset bench mlflow-ui mlflow-server clean-venv
+.PHONY: ablation study monitor test test-fast lab dataset bench bench-resources mlflow-ui mlflow-server clean-venv
 
 $(STAMP): environment.txt pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -51,6 +51,11 @@ test: $(STAMP)
 # the edit loop: everything except the end-to-end sweeps, notebook runs and torchrun
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -m "not e2e" $(XDIST)
+
+# long inputs: a 30-minute recording through prepare and extraction, a bag of 10^7 messages (~15 min, ~5 GB of data
+# under results/bench/resources_data, reused)
+bench-resources: $(STAMP)
+	$(PY) bench/bench_resources.py
 
 bench: $(STAMP)
 	$(PY) bench/bench_simulate.py

@@ -175,7 +175,9 @@ import numpy as np
 from madri_core import params as P
 from madri_core.ingest.sensors import read_streams, sensor_block, time_range
 p = P.load('default.yaml')
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+def rss_mib():  # resident now (ru_maxrss is the peak so far, which start-up may have set)
+    return next(int(l.split()[1]) for l in open('/proc/self/status') if l.startswith('VmRSS')) / 1024
+before = rss_mib()
 t0 = time.perf_counter()
 streams = read_streams(Path({bag!r}), p['sensor_channels'])
 read_s = time.perf_counter() - t0
@@ -186,6 +188,7 @@ for s in np.arange(a, b - 32 / 15, 32 / 15):
     n += 1
 print(json.dumps({{"step_s": time.perf_counter() - t0, "read_s": read_s, "clips": n, "start_mib": before,
                    "samples": int(sum(len(s.stamps) for s in streams)),
+                   "arrays_mib": sum(s.stamps.nbytes + s.values.nbytes for s in streams) / 2 ** 20,
                    "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}}))
 """
 

@@ -191,26 +191,35 @@ def test_the_sweep_and_a_second_client_shared_one_postgresql_backed_server(sweep
     assert steps == (5,)
 
 
+# the killed sweep's stages, each killed in turn (a seeded moment after the condition that puts it inside them)
+KILLS = (("fine-tuning", lambda out: paths.checkpoint("smoke_fail", "last").exists(), (0.0, 0.2)),
+         ("extraction", lambda out: "finished finetune" in out, (0.0, 0.5)),
+         ("detectors", lambda out: "finished extract" in out, (0.0, 5.0)))
+
+
 def test_a_killed_sweep_resumes_as_if_never_killed_and_carries_on_past_a_failing_notebook(sweep, smoke, tmp_path):
     """`smoke_fail` (vision, and vision+sensor with an impossible bottleneck) from scratch, SIGKILLed with its
-    kernels a seeded moment after its first fine-tuning epoch is saved (in the second epoch, the evaluation,
-    the extraction or the detectors, by the seed: `MADRI_KILL_SEEDS`), then run to the end. It gives the smoke
-    sweep's weights, features and vision scores exactly; the failing notebook is marked FAILED, keeps its
-    error, and the sweep carries on; the killed sweep's MLflow runs are marked KILLED."""
+    kernels in fine-tuning (its second epoch), then again in the extraction, then in the detectors (seeded
+    moments: `MADRI_KILL_SEEDS`), then run to the end. It gives the smoke sweep's weights, features and vision
+    scores exactly; the failing notebook is marked FAILED, keeps its error, and the sweep carries on; each
+    killed sweep's MLflow runs are marked KILLED by the next."""
     assert sweep.returncode == 0, sweep.stderr[-2000:]
     f = tmp_path / "smoke_fail.yaml"
     f.write_text("extends: smoke.yaml\nmodels: [vision, vision+sensor]\nae_multi_bottleneck: 0\n")
     cmd = CLI + ["ablate", "--params", str(f), "--data", str(smoke)]
-    last = paths.checkpoint("smoke_fail", "last")
-    k = kill_after(cmd, when=lambda _: last.exists(), delay=(0.0, 25.0), seed=KILL_SEEDS[0])
-    assert k.killed and "finished compare" not in k.output, k.output[-2000:]
-    stage = next((s for s in ("extract", "finetune") if f"finished {s}" in k.output), "fine-tuning")
-    print(f"killed {k.after_s:.1f} s in, {k.delay_s:.1f} s after the first epoch was saved, after: {stage}")
+    for i, (stage, when, delay) in enumerate(KILLS):
+        k = kill_after(cmd, when=when, delay=delay, seed=KILL_SEEDS[0] + i)
+        assert k.killed and "finished compare" not in k.output, k.output[-2000:]
+        print(f"killed in {stage}: {k.after_s:.1f} s in, {k.delay_s:.2f} s after its condition")
+        done = {s for s in ("finetune", "extract") if f"finished {s}" in k.output}
+        assert done == {"fine-tuning": set(), "extraction": {"finetune"}, "detectors": {"finetune", "extract"}}[stage]
+        if i:
+            assert "took over the lock of pid" in k.output and "KILLED" in k.output  # the run before, noticed
+        if stage == "extraction":  # the run before was killed inside fine-tuning: this one went on from its epoch
+            assert "resuming from" in paths.executed_notebook("smoke_fail", "01_finetune_action_recognition.ipynb").read_text()
     r = subprocess.run(cmd, capture_output=True, text=True)
     assert r.returncode == 1, r.stdout[-2000:] + r.stderr[-2000:]
     assert "took over the lock of pid" in r.stderr and "KILLED" in r.stdout  # the killed run, noticed
-    if "finished finetune" not in k.output:  # killed inside fine-tuning: it went on from the saved epoch
-        assert "resuming from" in paths.executed_notebook("smoke_fail", "01_finetune_action_recognition.ipynb").read_text()
     # the failing notebook: marked, its error kept, nothing recorded, the rest compared
     assert "FAILED vision+sensor" in r.stdout and "1 failed: vision+sensor" in r.stdout
     run = paths.run_dir("smoke_fail")
@@ -219,15 +228,16 @@ def test_a_killed_sweep_resumes_as_if_never_killed_and_carries_on_past_a_failing
     assert recorded("03_train_autoencoder_vision.ipynb", "smoke_fail")["model"] == "vision"
     m = pd.read_csv(run / "metrics.csv")
     assert set(m.model) == {"vision"}
-    client, parent, kids = runs_of("ablation smoke_fail", runs=2)
+    client, parent, kids = runs_of("ablation smoke_fail", runs=len(KILLS) + 1)
     assert parent.info.status == "FAILED" and kids["vision+sensor"].info.status == "FAILED"
     assert kids["vision"].info.status == "FINISHED" and kids["compare"].info.status == "FINISHED"
     exp = client.get_experiment_by_name(tracking.EXPERIMENT).experiment_id
-    (old,) = client.search_runs([exp], "attributes.run_name = 'ablation smoke_fail'",
-                                order_by=["attributes.start_time ASC"])[:1]
-    assert old.info.status == "KILLED"
-    killed_kids = client.search_runs([exp], f"tags.mlflow.parentRunId = '{old.info.run_id}'")
-    assert killed_kids and {c.info.status for c in killed_kids} <= {"KILLED", "FINISHED", "FAILED"}
+    killed = client.search_runs([exp], "attributes.run_name = 'ablation smoke_fail'",
+                                order_by=["attributes.start_time ASC"])[:len(KILLS)]
+    for old in killed:
+        assert old.info.status == "KILLED"
+        killed_kids = client.search_runs([exp], f"tags.mlflow.parentRunId = '{old.info.run_id}'")
+        assert killed_kids and {c.info.status for c in killed_kids} <= {"KILLED", "FINISHED", "FAILED"}
     # as if never killed: the smoke sweep's fine-tuned weights, features, scores and metrics
     a, b = (ft.load_checkpoint(c)["model"] for c in (paths.checkpoint("smoke_fail"), paths.checkpoint("smoke")))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
