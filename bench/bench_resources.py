@@ -127,7 +127,7 @@ def measure(code: str, env: dict | None = None) -> dict:
     wall = time.perf_counter() - t0
     lines = [ln for ln in out.splitlines() if ln.startswith("{")]
     got = json.loads(lines[-1]) if lines else {}
-    return {"wall_s": wall, "rc": proc.returncode, **got, "message": (err.strip().splitlines() or [""])[-1][-200:]}
+    return {"wall_s": wall, "rc": proc.returncode, **got, "message": (err.strip().splitlines() or [""])[-1]}
 
 
 PREPARE = """

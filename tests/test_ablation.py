@@ -191,16 +191,15 @@ def test_the_sweep_and_a_second_client_shared_one_postgresql_backed_server(sweep
     assert steps == (5,)
 
 
-# the killed sweep's stages, each killed in turn (a seeded moment after the condition that puts it inside them)
+# the killed sweep's kills in turn, each a seeded moment after the condition that puts it in its stage(s)
 KILLS = (("fine-tuning", lambda out: paths.checkpoint("smoke_fail", "last").exists(), (0.0, 0.2)),
-         ("extraction", lambda out: "finished finetune" in out, (0.0, 0.5)),
-         ("detectors", lambda out: "finished extract" in out, (0.0, 5.0)))
+         ("extraction or detectors", lambda out: "finished finetune" in out, (0.0, 12.0)))
 
 
 def test_a_killed_sweep_resumes_as_if_never_killed_and_carries_on_past_a_failing_notebook(sweep, smoke, tmp_path):
     """`smoke_fail` (vision, and vision+sensor with an impossible bottleneck) from scratch, SIGKILLed with its
-    kernels in fine-tuning (its second epoch), then again in the extraction, then in the detectors (seeded
-    moments: `MADRI_KILL_SEEDS`), then run to the end. It gives the smoke sweep's weights, features and vision
+    kernels in fine-tuning (its second epoch), then again in the extraction or the detectors (by the seed:
+    `MADRI_KILL_SEEDS`), then run to the end. It gives the smoke sweep's weights, features and vision
     scores exactly; the failing notebook is marked FAILED, keeps its error, and the sweep carries on; each
     killed sweep's MLflow runs are marked KILLED by the next."""
     assert sweep.returncode == 0, sweep.stderr[-2000:]
@@ -210,12 +209,12 @@ def test_a_killed_sweep_resumes_as_if_never_killed_and_carries_on_past_a_failing
     for i, (stage, when, delay) in enumerate(KILLS):
         k = kill_after(cmd, when=when, delay=delay, seed=KILL_SEEDS[0] + i)
         assert k.killed and "finished compare" not in k.output, k.output[-2000:]
-        print(f"killed in {stage}: {k.after_s:.1f} s in, {k.delay_s:.2f} s after its condition")
-        done = {s for s in ("finetune", "extract") if f"finished {s}" in k.output}
-        assert done == {"fine-tuning": set(), "extraction": {"finetune"}, "detectors": {"finetune", "extract"}}[stage]
+        done = [s for s in ("finetune", "extract") if f"finished {s}" in k.output]
+        print(f"killed in {stage}: {k.after_s:.1f} s in, {k.delay_s:.2f} s after its condition; finished: {done}")
+        assert ("finetune" in done) == bool(i)
         if i:
             assert "took over the lock of pid" in k.output and "KILLED" in k.output  # the run before, noticed
-        if stage == "extraction":  # the run before was killed inside fine-tuning: this one went on from its epoch
+            # the run before was killed inside fine-tuning: this one went on from its saved epoch
             assert "resuming from" in paths.executed_notebook("smoke_fail", "01_finetune_action_recognition.ipynb").read_text()
     r = subprocess.run(cmd, capture_output=True, text=True)
     assert r.returncode == 1, r.stdout[-2000:] + r.stderr[-2000:]

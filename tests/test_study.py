@@ -31,11 +31,11 @@ def run(sweep, smoke):
         finally:
             current.clear()  # the pixel baseline decodes clips too, outside fine-tuning
 
-    def clip_tensors(table, pre, progress=True, desc="decode clips"):
+    def clip_tensors(table, pre, progress=True, desc="decode clips", **kw):
         if current:
             seen.append((current["q"]["name"], tuple(current["q"]["test_participants"]), desc,
                          set(table.clips.participant), list(table.clips.clip_id)))
-        return tensors(table, pre, progress, desc)
+        return tensors(table, pre, progress, desc, **kw)
 
     def grammar_sequences(clips):
         seen.append((current["q"]["name"], tuple(current["q"]["test_participants"]), "grammar",

@@ -83,11 +83,11 @@ def test_unlabelled_clips_are_scored_but_never_fitted_on_nor_counted(unlabelled,
     seen = {}
     tensors, sequences = ft.clip_tensors, grammar.sequences
 
-    def clip_tensors(table, pre, progress=True, desc=""):
+    def clip_tensors(table, pre, progress=True, desc="", **kw):
         seen[desc] = set(table.clips.episode)
         if desc == "decode val clips":
             raise _Stop
-        return tensors(table, pre, progress, desc)
+        return tensors(table, pre, progress, desc, **kw)
 
     def grammar_sequences(clips):
         seen["grammar"] = set(clips.episode)
