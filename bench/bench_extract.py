@@ -1,6 +1,8 @@
 """Seconds per clip for feature extraction (the backbone's forward pass, head removed) at the paper's
 configuration (swin3d_t, 32x224x224) and at the CPU default, per inference mode and batch size.
-`python bench/bench_extract.py [--configs default.yaml] [--compile] [--batch 1 4]`; writes
+OpenVINO (its PyTorch frontend, fp32) is measured when installed; `x_eager_fp32` is the speed-up over eager fp32
+in the same run; `first_call_s` includes OpenVINO's conversion and compilation.
+`python bench/bench_extract.py [--configs default.yaml] [--compile] [--batch 1 4] [--modes sdpa openvino]`; writes
 results/bench/extract.csv (the rows of configs not measured this time are kept)."""
 from __future__ import annotations
 
@@ -23,8 +25,12 @@ def main(argv=None):
     ap.add_argument("--configs", nargs="+", default=["default.yaml", "base.yaml"])
     ap.add_argument("--batch", nargs="+", type=int, default=[1, 4])
     ap.add_argument("--compile", action="store_true", help="also torch.compile (minutes to compile at paper size)")
+    ap.add_argument("--modes", nargs="+", help="only these inference modes (fp32 first: the reference)")
     args = ap.parse_args(argv)
-    modes = ["fp32", "bf16", "sdpa", "bf16+sdpa"] + (["compile", "bf16+compile"] if args.compile else [])
+    modes = ["fp32", "bf16", "sdpa", "bf16+sdpa"] + (["compile", "bf16+compile"] if args.compile else []) + \
+        (["openvino"] if fx.openvino_available() else [])
+    if args.modes:
+        modes = ["fp32"] + [m for m in args.modes if m != "fp32"]
     rows = []
     for cfg in args.configs:
         p = P.load(cfg)
@@ -34,7 +40,7 @@ def main(argv=None):
         macs = _macs(model, p)
         for batch in args.batch:
             x = torch.randn(batch, 3, p["frames_kept"], p["crop"], p["crop"])
-            ref = None
+            ref, fp32_s = None, None
             for mode in modes:
                 run = fx.runner(model, mode)
                 t0 = time.perf_counter()
@@ -42,10 +48,12 @@ def main(argv=None):
                 first = time.perf_counter() - t0
                 s = timeit(lambda: run(x), repeats=2 if p["crop"] > 150 else 5, warmup=0) / batch
                 ref = y if ref is None else ref
+                fp32_s = s if fp32_s is None else fp32_s
                 cos = torch.nn.functional.cosine_similarity(y, ref, dim=1).min().item()
                 floor = 2 * macs / FLOPS["bf16" if "bf16" in mode else "fp32"]
                 rows.append({"config": f"{p['backbone']} {p['frames_kept']}x{p['crop']}^2", "batch": batch, "mode": mode,
-                             "s_per_clip": s, "x_real_time": CLIP_S / s, "floor_s": floor, "x_floor": s / floor,
+                             "s_per_clip": s, "x_eager_fp32": fp32_s / s, "x_real_time": CLIP_S / s, "floor_s": floor,
+                             "x_floor": s / floor,
                              "first_call_s": first, "min_cosine": cos, **machine()})
                 print(rows[-1], flush=True)
     write_table("extract", rows, keep_others_by="config")

@@ -1,8 +1,8 @@
 """Feature extraction: the fine-tuned backbone with its head removed -> one vector per clip.
 
 Fast inference on the device at hand: `inference_mode`, batches, and (`extract_mode: auto`) whichever of
-fp32, bf16 autocast, fused SDPA window attention and bf16+SDPA is fastest while matching fp32 (min cosine
->= 0.999); torch.compile only when asked for. The preprocessing is the checkpoint's (`preprocess_of`).
+fp32, bf16 autocast, fused SDPA window attention, bf16+SDPA and OpenVINO (on the CPU, when installed) is
+fastest while matching fp32 (min cosine >= 0.999); torch.compile only when asked for. The preprocessing is the checkpoint's (`preprocess_of`).
 Shardable by recording under torchrun: each rank takes a disjoint set of recordings; merging the shards
 equals one process."""
 from __future__ import annotations
@@ -22,25 +22,72 @@ from .ingest.preprocess import Preprocess
 from .ingest.table import ClipTable
 from .models.swin import features as swin_features
 
-MODES = ("fp32", "bf16", "sdpa", "bf16+sdpa", "compile", "bf16+compile")
+MODES = ("fp32", "bf16", "sdpa", "bf16+sdpa", "compile", "bf16+compile", "openvino")
 
 
 class FeatureNet(torch.nn.Module):
-    def __init__(self, backbone):
+    def __init__(self, backbone, logits: bool = False):
         super().__init__()
-        self.backbone = backbone
+        self.backbone, self.logits = backbone, logits
 
-    def forward(self, x):  # B C T H W -> B D
+    def forward(self, x):  # B C T H W -> B D (and B classes)
+        if self.logits:
+            from .models.swin import features_and_logits
+            return features_and_logits(self.backbone, x)
         return swin_features(self.backbone, x)
+
+
+def openvino_available() -> bool:
+    try:
+        import openvino  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _openvino_runner(model: torch.nn.Module, logits: bool):
+    """The backbone converted to OpenVINO (its PyTorch frontend; fp32 on the CPU, batch size left dynamic, as
+    many threads as torch has), compiled once per clip shape. Deterministic and independent of the batch's
+    size; within 1e-6 of eager fp32 (test_features.py)."""
+    import os
+    os.environ.setdefault("OPENVINO_TELEMETRY_OPTOUT", "1")  # convert_model would otherwise report its use
+    try:
+        import openvino as ov
+    except ImportError as e:
+        raise ValueError("extract_mode 'openvino' needs the openvino package (`pip install openvino`; "
+                         "environment.txt pins it)") from e
+    if next(model.parameters()).device.type != "cpu":
+        import copy
+        model = copy.deepcopy(model).cpu()
+    net = FeatureNet(model.eval(), logits).eval()
+    compiled = {}
+
+    def run(x: torch.Tensor):
+        key = tuple(x.shape[1:])
+        if key not in compiled:
+            import warnings
+            with torch.no_grad(), warnings.catch_warnings():
+                # the trace fixes the window sizes and paddings of this clip shape, which is the one it is kept for
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)
+                m = ov.convert_model(net, example_input=x[:1].cpu(), input=[ov.PartialShape([-1, *key])])
+            compiled[key] = ov.compile_model(m, "CPU", {"INFERENCE_PRECISION_HINT": "f32",
+                                                        "INFERENCE_NUM_THREADS": torch.get_num_threads()})
+        out = compiled[key](x.cpu().numpy())
+        if logits:
+            return torch.from_numpy(out[0].copy()), torch.from_numpy(out[1].copy())
+        return torch.from_numpy(out[0].copy())
+    return run
 
 
 def runner(model: torch.nn.Module, mode: str, logits: bool = False):
     """A callable x -> float32 features for the given inference mode: `bf16` autocast, `sdpa` (window
     attention through the fused SDPA kernel, models/fast_attention.py), `compile`, joined by +. With
     `logits`: x -> (features, classifier logits) from one pass (eager; what the live monitor computes)."""
-    unknown = set(mode.split("+")) - {"fp32", "bf16", "sdpa", "compile"}
-    if unknown:
+    unknown = set(mode.split("+")) - {"fp32", "bf16", "sdpa", "compile", "openvino"}
+    if unknown or ("openvino" in mode and mode != "openvino"):
         raise ValueError(f"unknown inference mode {mode!r}; choose from {', '.join(MODES)}")
+    if mode == "openvino":
+        return _openvino_runner(model, logits)
     if "sdpa" in mode:
         import copy
 
@@ -62,8 +109,12 @@ def runner(model: torch.nn.Module, mode: str, logits: bool = False):
     return run
 
 
-def choose_mode(model, sample: torch.Tensor, candidates=("fp32", "bf16", "sdpa", "bf16+sdpa"), repeats: int = 2) -> dict:
-    """Time each mode on `sample` (a batch); keep the fastest whose features match fp32 (min cosine >= 0.999)."""
+def choose_mode(model, sample: torch.Tensor, candidates=None, repeats: int = 2) -> dict:
+    """Time each mode on `sample` (a batch); keep the fastest whose features match fp32 (min cosine >= 0.999).
+    The candidates: fp32, bf16, sdpa, bf16+sdpa, and openvino when it is installed (on the CPU)."""
+    if candidates is None:
+        cpu = next(model.parameters()).device.type == "cpu"
+        candidates = ("fp32", "bf16", "sdpa", "bf16+sdpa") + (("openvino",) if cpu and openvino_available() else ())
     ref, out = None, {}
     for mode in candidates:
         run = runner(model, mode)

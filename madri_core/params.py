@@ -119,7 +119,7 @@ def validate(params: dict, path: Path | str = "<params>") -> None:
     named = [a for q in pairs for a in q]
     need(all(a in ACTIONS for a in named), f"ft_time_reversal names an unknown action (known: {', '.join(ACTIONS)})")
     need(len(set(named)) == len(named), "ft_time_reversal names an action twice")
-    modes = ("auto", "fp32", "bf16", "sdpa", "bf16+sdpa", "compile", "bf16+compile")
+    modes = ("auto", "fp32", "bf16", "sdpa", "bf16+sdpa", "compile", "bf16+compile", "openvino")
     need(params["extract_mode"] in modes, f"extract_mode must be one of {', '.join(modes)}, got {params['extract_mode']!r}")
     need(params["backbone"] in ("swin3d_t", "swin3d_s", "swin3d_b", "custom"),
          f"backbone must be swin3d_t, swin3d_s, swin3d_b or custom, got {params['backbone']!r}")

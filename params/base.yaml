@@ -61,7 +61,7 @@ grammar_smoothing: 0.1        # task-script decoding of the clip classifier (mad
 
 # --- feature extraction ---
 extract_batch: 4              # clips per forward pass
-extract_mode: auto            # auto (time fp32 / bf16 / sdpa / bf16+sdpa, keep the fastest that matches fp32) | fp32 | bf16 | sdpa | bf16+sdpa | compile | bf16+compile
+extract_mode: auto            # auto (time fp32 / bf16 / sdpa / bf16+sdpa / openvino, keep the fastest that matches fp32) | fp32 | bf16 | sdpa | bf16+sdpa | compile | bf16+compile | openvino
 
 # --- feature autoencoders (the authors' settings) ---
 ae_single_layers: 1           # one-modality models: encoder layers (= decoder layers)

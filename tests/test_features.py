@@ -95,3 +95,43 @@ def test_sdpa_window_attention_equals_torchvision(cfg):
     torch.testing.assert_close(fx.runner(model, "fp32")(x), ref)  # the original model is left as it was
     with pytest.raises(ValueError, match="unknown inference mode"):
         fx.runner(model, "fp16")
+
+
+@pytest.mark.parametrize("cfg", ["smoke.yaml", "default.yaml"])
+def test_openvino_features_equal_fp32_deterministically_whatever_the_batch(cfg):
+    """OpenVINO (its PyTorch frontend, fp32 on the CPU): torch's fp32 features and logits to ~1e-6, the same
+    numbers twice, and a clip's features do not depend on the batch it came in (the batch size is dynamic)."""
+    p = P.load(cfg)
+    torch.manual_seed(0)
+    model, _ = build_backbone(p, 7)
+    model.eval()
+    x = torch.randn(5, 3, p["frames_kept"], p["crop"], p["crop"])
+    ref = fx.runner(model, "fp32")(x)
+    run = fx.runner(model, "openvino")
+    got = run(x)
+    torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5)
+    assert torch.nn.functional.cosine_similarity(got, ref, dim=1).min() >= 0.99999
+    assert torch.equal(run(x), got)  # deterministic
+    assert torch.equal(torch.cat([run(x[:2]), run(x[2:3]), run(x[3:])]), got)  # batches of 2, 1 and 2
+    f, z = fx.runner(model, "openvino", logits=True)(x)
+    f_ref, z_ref = fx.runner(model, "fp32", logits=True)(x)
+    torch.testing.assert_close(f, f_ref, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(z, z_ref, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="unknown inference mode"):
+        fx.runner(model, "bf16+openvino")
+
+
+def test_auto_considers_openvino_on_the_cpu_and_a_missing_package_is_a_clear_error(setup, monkeypatch):
+    import builtins
+    model, _, _ = setup
+    x = torch.randn(2, 3, SMOKE["frames_kept"], SMOKE["crop"], SMOKE["crop"])
+    r = fx.choose_mode(model, x, repeats=1)
+    assert set(r["timings"]) == {"fp32", "bf16", "sdpa", "bf16+sdpa", "openvino"}
+    assert r["timings"]["openvino"]["min_cosine"] >= 0.99999 and r["timings"][r["mode"]]["min_cosine"] >= 0.999
+    real = builtins.__import__
+    monkeypatch.setattr(builtins, "__import__",
+                        lambda name, *a, **k: (_ for _ in ()).throw(ImportError(name)) if name == "openvino" else real(name, *a, **k))
+    assert not fx.openvino_available()
+    assert "openvino" not in fx.choose_mode(model, x, repeats=1)["timings"]
+    with pytest.raises(ValueError, match="extract_mode 'openvino' needs the openvino package"):
+        fx.runner(model, "openvino")
