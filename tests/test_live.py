@@ -114,7 +114,7 @@ def test_a_bundle_holding_a_pickle_or_a_tampered_file_is_refused_without_running
     assert not mark.exists()
 
 
-def _batch_scores(b, run_params, episode):
+def _batch_scores(b, run_params, episode, mode="fp32"):
     """The batch pipeline on a clip table cut at the monitor's stride: the same clips, their scores."""
     import torch
 
@@ -125,7 +125,7 @@ def _batch_scores(b, run_params, episode):
     t = tables.load(Path(q["data_dir"]), q, progress=False)  # (the cache: built once for both cases)
     rows = np.flatnonzero((t.clips.episode == episode).to_numpy())
     pre = b.meta["preprocess"]
-    feats, _ = fx.extract(b.backbone, t, Preprocess(pre["resize"], pre["crop"], pre["frames_kept"]), 8, "fp32",
+    feats, _ = fx.extract(b.backbone, t, Preprocess(pre["resize"], pre["crop"], pre["frames_kept"]), 8, mode,
                           rows, progress=False)
     out = []
     for i, r in enumerate(rows):
@@ -158,6 +158,24 @@ def test_streaming_a_recording_gives_the_batch_scores_clip_for_clip(bundle_dir, 
     if kind == "joint_fault":  # the arm's bag ends after the safety stop: the rest is scored without it
         assert live.detector.iloc[0] == "all" and live.detector.iloc[-1] == "vision+scene_graph"
         assert any(o.get("event") == "silent" and o["stream"] == "arm" for o in res["outputs"] if isinstance(o, dict))
+
+
+def test_a_bundle_on_openvino_streams_the_batch_pipelines_openvino_scores(bundle_dir, run_params, smoke):
+    """The bundle's inference mode decides the monitor's backbone path: with `openvino` (converted when the
+    monitor starts) its scores are the batch pipeline's in the same mode, and lie near the fp32 ones."""
+    from madri_core.live.monitor import Decision, Monitor
+    from madri_core.live.replay import replay
+    ep = _episode(smoke, "drop_cup")
+    b = B.load(bundle_dir)
+    b.meta["backbone"]["inference_mode"] = "openvino"
+    m = Monitor(b, video_start_s=ep["video_start_s"])
+    assert m._openvino is not None
+    res = replay(m, ep["video"], ep["bag"], ep["scene_graph"])
+    live = pd.DataFrame([{"start_s": d.start_s, "score": d.score} for d in res["outputs"] if isinstance(d, Decision)])
+    batch = _batch_scores(b, run_params, ep["episode"], mode="openvino")
+    assert len(live) == len(batch) > 5
+    np.testing.assert_allclose(live.score, batch.score, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(live.score, _batch_scores(b, run_params, ep["episode"]).score, rtol=1e-3, atol=1e-5)
 
 
 def test_an_arm_stream_that_stops_switches_to_the_remaining_modalities_and_back(bundle_dir, smoke):

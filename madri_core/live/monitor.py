@@ -99,6 +99,13 @@ class Monitor:
 
             from ..models.fast_attention import use_sdpa
             self.backbone = use_sdpa(copy.deepcopy(bundle.backbone)).eval()
+        self._openvino = None
+        if mode == "openvino":  # converted and compiled here, not on the first clip (seconds; ~1 min at paper size)
+            import torch
+
+            from .. import features as fx
+            self._openvino = fx.runner(bundle.backbone, "openvino", logits=True)
+            self._openvino(torch.zeros(1, 3, self.pre.frames_kept, self.pre.crop, self.pre.crop))
         self.video_start_s = float(video_start_s)
         sens = bundle.meta["sensor"]
         self.groups = parse_channels(sens["channels"])
@@ -237,6 +244,9 @@ class Monitor:
 
         from ..models.swin import features_and_logits
         x = self.pre(np.stack(frames))[None]
+        if self._openvino is not None:
+            feats, logits = self._openvino(x)
+            return feats.numpy()[0], logits.numpy()
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
             feats, logits = features_and_logits(self.backbone, x)
         return feats.float().numpy()[0], logits.float().numpy()
