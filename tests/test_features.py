@@ -81,15 +81,20 @@ def test_choose_mode_keeps_a_mode_that_matches_fp32(setup):
     assert r["timings"][r["mode"]]["min_cosine"] >= 0.999
 
 
-@pytest.mark.parametrize("cfg", ["smoke.yaml", "default.yaml"])
-def test_sdpa_window_attention_equals_torchvision(cfg):
-    """The fused path gives torchvision's numbers, shifted windows and padding included."""
+def _model_clips_and_fp32(cfg: str, n: int):
+    """A seeded backbone of that configuration, n random clips and their eager fp32 features."""
     p = P.load(cfg)
     torch.manual_seed(0)
     model, _ = build_backbone(p, 7)
     model.eval()
-    x = torch.randn(2, 3, p["frames_kept"], p["crop"], p["crop"])
-    ref = fx.runner(model, "fp32")(x)
+    x = torch.randn(n, 3, p["frames_kept"], p["crop"], p["crop"])
+    return model, x, fx.runner(model, "fp32")(x)
+
+
+@pytest.mark.parametrize("cfg", ["smoke.yaml", "default.yaml"])
+def test_sdpa_window_attention_equals_torchvision(cfg):
+    """The fused path gives torchvision's numbers, shifted windows and padding included."""
+    model, x, ref = _model_clips_and_fp32(cfg, 2)
     fast = fx.runner(model, "sdpa")(x)
     torch.testing.assert_close(fast, ref, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(fx.runner(model, "fp32")(x), ref)  # the original model is left as it was
@@ -101,12 +106,7 @@ def test_sdpa_window_attention_equals_torchvision(cfg):
 def test_openvino_features_equal_fp32_deterministically_whatever_the_batch(cfg):
     """OpenVINO (its PyTorch frontend, fp32 on the CPU): torch's fp32 features and logits to ~1e-6, the same
     numbers twice, and a clip's features do not depend on the batch it came in (the batch size is dynamic)."""
-    p = P.load(cfg)
-    torch.manual_seed(0)
-    model, _ = build_backbone(p, 7)
-    model.eval()
-    x = torch.randn(5, 3, p["frames_kept"], p["crop"], p["crop"])
-    ref = fx.runner(model, "fp32")(x)
+    model, x, ref = _model_clips_and_fp32(cfg, 5)
     run = fx.runner(model, "openvino")
     got = run(x)
     torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5)
