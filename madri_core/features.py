@@ -47,8 +47,8 @@ def openvino_available() -> bool:
 
 def _openvino_runner(model: torch.nn.Module, logits: bool):
     """The backbone converted to OpenVINO (its PyTorch frontend; fp32 on the CPU, batch size left dynamic, as
-    many threads as torch has), compiled once per clip shape. Deterministic and independent of the batch's
-    size; within 1e-6 of eager fp32 (test_features.py)."""
+    many threads as torch has), compiled once per clip shape. Deterministic, independent of the batch's size
+    to 1e-6 (bit for bit on the AVX2 machine) and within 1e-6 of eager fp32 (test_features.py)."""
     import os
     os.environ.setdefault("OPENVINO_TELEMETRY_OPTOUT", "1")  # convert_model would otherwise report its use
     try:

@@ -105,14 +105,15 @@ def test_sdpa_window_attention_equals_torchvision(cfg):
 @pytest.mark.parametrize("cfg", ["smoke.yaml", "default.yaml"])
 def test_openvino_features_equal_fp32_deterministically_whatever_the_batch(cfg):
     """OpenVINO (its PyTorch frontend, fp32 on the CPU): torch's fp32 features and logits to ~1e-6, the same
-    numbers twice, and a clip's features do not depend on the batch it came in (the batch size is dynamic)."""
+    numbers twice, and a clip's features do not depend on the batch it came in (the batch size is dynamic) to 1e-6."""
     model, x, ref = _model_clips_and_fp32(cfg, 5)
     run = fx.runner(model, "openvino")
     got = run(x)
     torch.testing.assert_close(got, ref, rtol=1e-4, atol=1e-5)
     assert torch.nn.functional.cosine_similarity(got, ref, dim=1).min() >= 0.99999
     assert torch.equal(run(x), got)  # deterministic
-    assert torch.equal(torch.cat([run(x[:2]), run(x[2:3]), run(x[3:])]), got)  # batches of 2, 1 and 2
+    # batches of 2, 1 and 2: identical bytes on the AVX2 machine; other CPUs may pick GEMM kernels by batch size
+    torch.testing.assert_close(torch.cat([run(x[:2]), run(x[2:3]), run(x[3:])]), got, rtol=1e-6, atol=1e-7)
     f, z = fx.runner(model, "openvino", logits=True)(x)
     f_ref, z_ref = fx.runner(model, "fp32", logits=True)(x)
     torch.testing.assert_close(f, f_ref, rtol=1e-4, atol=1e-5)
