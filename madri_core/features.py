@@ -59,7 +59,7 @@ def _openvino_runner(model: torch.nn.Module, logits: bool):
     if next(model.parameters()).device.type != "cpu":
         import copy
         model = copy.deepcopy(model).cpu()
-    net = FeatureNet(model.eval(), logits).eval()
+    net = FeatureNet(model, logits).eval()  # eval() reaches the backbone too
     compiled = {}
 
     def run(x: torch.Tensor):

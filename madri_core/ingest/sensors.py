@@ -116,23 +116,22 @@ def read_streams(bag: Path, channels: list[str]) -> list[Stream]:
             stamps = {t: np.empty(counts[t]) for t in topics}
             values = {k: np.empty((counts[k[0]], w)) for k, w in widths.items()}
             fill = dict.fromkeys(topics, 0)
-            by_topic = {t: [(k, values[k]) for k in values if k[0] == t] for t in topics}
+            fields = {t: [k for k in values if k[0] == t] for t in topics}
             for conn, bag_ns, raw in reader.messages(connections=[c for t in topics for c in have[t]]):
                 t = conn.topic
                 i = fill[t]
                 if i == len(stamps[t]):  # more messages than the bag's index counted
                     stamps[t] = np.resize(stamps[t], 2 * i + 1)
-                    for k, _ in by_topic[t]:
+                    for k in fields[t]:
                         values[k] = np.resize(values[k], (2 * i + 1, widths[k]))
-                    by_topic[t] = [(k, values[k]) for k, _ in by_topic[t]]
                 msg = reader.deserialize(raw, conn.msgtype)
                 stamps[t][i] = _stamp(msg, bag_ns)
-                for (topic, field), arr in by_topic[t]:
-                    v = _value(msg, field)
-                    if v.shape[0] != arr.shape[1]:
-                        raise SensorError(f"{bag}: {topic}:{field} changes length between messages "
-                                          f"({arr.shape[1]} in the first, {v.shape[0]} in message {i})")
-                    arr[i] = v
+                for k in fields[t]:
+                    v = _value(msg, k[1])
+                    if v.shape[0] != widths[k]:
+                        raise SensorError(f"{bag}: {t}:{k[1]} changes length between messages "
+                                          f"({widths[k]} in the first, {v.shape[0]} in message {i})")
+                    values[k][i] = v
                 fill[t] = i + 1
     except (SensorError, resources.ResourceError):
         raise

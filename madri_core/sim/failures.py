@@ -26,7 +26,7 @@ import numpy as np
 import pybullet as pb
 
 from ..vocab import AnomalyKind
-from .world import TABLE_TOP, Person
+from .world import JOINT_LOWER, JOINT_UPPER, MAX_TORQUE, TABLE_TOP, Person
 
 REGISTRY: dict[str, type["Failure"]] = {}
 
@@ -181,8 +181,8 @@ class JointFault(Failure):
     `joint_limit` (a share `SceneConfig.joint_limit_share` of the faults): a wrong command drives the joint
     towards its nearer limit, reached 1.5-3 s later, and on past it; the joint stops at the limit with its
     motor pushing at its torque limit until the stop (`LIMIT_REFLEX_S`).
-    Either way the tracking error trips the safety stop, the brakes hold, the arm's topics stop and the video
-    goes on (`SceneConfig.fault_video_tail_s`), as in the paper's recordings."""
+    The tracking error (for `joint_limit`: the saturation at the limit) trips the safety stop, the brakes hold,
+    the arm's topics stop and the video goes on (`SceneConfig.fault_video_tail_s`), as in the paper's recordings."""
 
     kind = AnomalyKind.JOINT_FAULT.value
 
@@ -195,7 +195,7 @@ class JointFault(Failure):
         if share > 0 and ep.rng.random() < share:  # drawn after the others: share 0 leaves the episode as it was
             self.variant, self.keep = "joint_limit", 1.0
             self.travel_s = float(ep.rng.uniform(1.5, 3.0))  # from the wrong command to the limit
-        self.q0 = None
+        self.q0, self.saturated_s = None, 0.0
         ep.set_onset(self.t)
         ep.rec.info.update(fault_joint=self.joint + 1, fault_keep=round(self.keep, 4))
         if self.variant == "joint_limit":
@@ -209,7 +209,6 @@ class JointFault(Failure):
     def arm_target(self, ep, t, q):
         if self.variant != "joint_limit" or t < self.t:
             return q
-        from .world import JOINT_LOWER, JOINT_UPPER
         j = self.joint
         if self.q0 is None:  # towards the nearer limit, and on past it by up to 0.5 rad
             lo, hi = JOINT_LOWER[j], JOINT_UPPER[j]
@@ -233,9 +232,8 @@ class JointFault(Failure):
         if self.variant == "joint_limit":
             # the stop comes from the joint held at its limit with its motor saturated for LIMIT_REFLEX_S (or,
             # should it fall behind its command by LIMIT_TRACKING_RAD on the way, from that)
-            from .world import MAX_TORQUE
             if self.q0 is not None and self.sign * (q[j] - self.limit) > -0.01 and abs(tau[j]) >= 0.99 * MAX_TORQUE[j]:
-                self.saturated_s = getattr(self, "saturated_s", 0.0) + ep.dt
+                self.saturated_s += ep.dt
             else:
                 self.saturated_s = 0.0
             why = ("torque_saturated_at_limit" if self.saturated_s >= LIMIT_REFLEX_S else
