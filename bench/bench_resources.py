@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import struct
 import subprocess
 import sys
@@ -63,9 +64,7 @@ def write_bag(path: Path, seconds: float, arm_hz: float, seed: int) -> int:
     order = np.argsort(events, kind="stable")
     t_start = 1_700_000_000 * 10 ** 9
     tmp = path.with_name(path.name + ".partial")
-    if tmp.exists():
-        import shutil
-        shutil.rmtree(tmp)
+    shutil.rmtree(tmp, ignore_errors=True)  # a write killed half-way
     with Writer(tmp, version=9) as w:
         conns = [w.add_connection(ARM_TOPIC, JOINT_STATE, typestore=store),
                  w.add_connection(GRIPPER_TOPIC, JOINT_STATE, typestore=store)]
@@ -105,6 +104,7 @@ def write_recording(root: Path, minutes: float, fps: int, width: int, height: in
                "triplets": [["person", "holding", "cup/glass/bottle", 0.9]] if (i // fps) % 3 else [["person", "looking_at", "cup/glass/bottle", 0.7]]}
               for i in range(n)]
     (ep / SCENE_GRAPH).write_text(json.dumps({"format": SIDECAR_FORMAT, "fps": fps, "frames": frames}, separators=(",", ":")))
+    shutil.rmtree(ep / "robot_bag", ignore_errors=True)  # a run killed after the bag, before the manifest
     msgs = write_bag(ep / "robot_bag", minutes * 60 + 1, arm_hz, seed)
     write_csv(root / MANIFEST, ["episode", "participant", "trial", "video", "video_start_s", "bag", "scene_graph",
                                 "labels", "anomaly_type", "anomaly_onset_s", "duration_s"],
@@ -113,7 +113,8 @@ def write_recording(root: Path, minutes: float, fps: int, width: int, height: in
     info = {"minutes": minutes, "frames": n, "fps": fps, "size": f"{width}x{height}", "messages": msgs,
             "video_mb": (ep / VIDEO).stat().st_size / 1e6,
             "bag_mb": sum(f.stat().st_size for f in (ep / "robot_bag").iterdir()) / 1e6}
-    info_f.write_text(json.dumps(info))
+    with paths.atomic_write(info_f) as tmp:  # written last: its presence says the recording is complete
+        tmp.write_text(json.dumps(info))
     return info
 
 
