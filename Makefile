@@ -61,6 +61,7 @@ bench: $(STAMP)
 	$(PY) bench/bench_simulate.py
 	$(PY) bench/bench_ingest.py
 	$(PY) bench/bench_extract.py
+	$(PY) bench/bench_train.py
 	$(PY) bench/bench_pixel_vs_feature.py
 	$(PY) bench/bench_monitor.py
 

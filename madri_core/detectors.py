@@ -31,6 +31,11 @@ from .models.autoencoder import FeatureAutoencoder
 from .models.pixel_autoencoder import PixelAutoencoder
 from .scoring import fit_threshold
 
+# The pixel autoencoder's 3-D convolutions run in channels-last layout (its weights; oneDNN then keeps every
+# activation in it): the same arithmetic, with a training step 1.4x (16x64x64 clips) to 1.8x (the paper's
+# 32x224x224) faster on the CPU, mostly in the convolutions' backward (bench/bench_train.py).
+CHANNELS_LAST = torch.channels_last_3d
+
 
 class Detector:
     """The shared half of the contract: thresholds, predict, save/load. A subclass implements
@@ -438,7 +443,7 @@ class PixelAEDetector(Detector):
     def _fit(self, X, X_val):
         X = self._tensor(X)
         torch.manual_seed(self.train_cfg.seed)
-        self.net_ = PixelAutoencoder(X.shape[1], self.channels)
+        self.net_ = PixelAutoencoder(X.shape[1], self.channels).to(memory_format=CHANNELS_LAST)
         self.net_.check(X.shape)
         self.input_shape_ = tuple(X.shape[1:])
         V = self._tensor(X_val) if X_val is not None and len(X_val) else None
@@ -461,7 +466,7 @@ class PixelAEDetector(Detector):
         det = cls(channels=tuple(st["channels"]), lr=tr["lr"], epochs=tr["epochs"], batch_size=tr["batch_size"],
                   patience=tr["patience"], seed=tr["seed"], weight_decay=tr["weight_decay"], progress=False)
         det.input_shape_ = tuple(st["input_shape_"])
-        det.net_ = _load_net(PixelAutoencoder(det.input_shape_[0], det.channels), arrays)
+        det.net_ = _load_net(PixelAutoencoder(det.input_shape_[0], det.channels).to(memory_format=CHANNELS_LAST), arrays)
         return det
 
     @torch.inference_mode()

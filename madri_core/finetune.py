@@ -85,11 +85,18 @@ def device() -> torch.device:
     return torch.device("cpu")
 
 
+# Training runs in channels-last layout (the conv stem's weights and the clips): the same arithmetic, ~13 % less
+# time per step at the CPU default, most of it in the stem's convolution backward (bench/bench_train.py).
+# Checkpoints are saved contiguous, so nothing outside training sees the layout.
+CHANNELS_LAST = torch.channels_last_3d
+
+
 def train_step(model: nn.Module, opt: torch.optim.Optimizer, x: torch.Tensor, y: torch.Tensor,
                weights: torch.Tensor | None) -> float:
     model.train()
     dev = next(model.parameters()).device
-    loss = loss_fn(model(x.to(dev).float()), y.to(dev), None if weights is None else weights.to(dev))
+    x = x.to(dev).float().contiguous(memory_format=CHANNELS_LAST)
+    loss = loss_fn(model(x), y.to(dev), None if weights is None else weights.to(dev))
     opt.zero_grad(set_to_none=True)
     loss.backward()
     opt.step()
@@ -245,7 +252,7 @@ def _fit(params, Xtr, ytr, Xva, yva, ckpt_dir, run_id, on_epoch, progress, max_e
                 print(f"resuming from {last} after epoch {state['epoch']}")
     weights = class_weights(ytr) if params["ft_class_weights"] else None
     dev = device()
-    model.to(dev)
+    model.to(dev, memory_format=CHANNELS_LAST)
     net = model
     if size > 1:
         net = nn.parallel.DistributedDataParallel(model, device_ids=[dev.index] if dev.type == "cuda" else None)
@@ -282,7 +289,7 @@ def _fit(params, Xtr, ytr, Xva, yva, ckpt_dir, run_id, on_epoch, progress, max_e
             better = val["macro_f1"] > state["best_f1"] + 1e-9
             if better:
                 state["best_f1"], state["bad"] = val["macro_f1"], 0
-                save({"model": {k: v.cpu() for k, v in model.state_dict().items()}, "meta": {**meta, "epoch": ep, "val": val}}, best_path)
+                save({"model": contiguous(model.state_dict()), "meta": {**meta, "epoch": ep, "val": val}}, best_path)
             else:
                 state["bad"] += 1
         flag = torch.tensor([state["bad"], state["best_f1"]], dtype=torch.float64)
@@ -294,13 +301,18 @@ def _fit(params, Xtr, ytr, Xva, yva, ckpt_dir, run_id, on_epoch, progress, max_e
         state["epoch"] = ep
         state["history"].append(metrics)
         if rank == 0:
-            save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+            save({"model": contiguous(model.state_dict()), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                    "state": state, "meta": meta}, last)
             if on_epoch:
                 on_epoch(ep, metrics)
             if progress:
                 print(f"epoch {ep}: " + ", ".join(f"{k} {v:.4f}" for k, v in metrics.items()), flush=True)
     return {"state": state, "meta": meta, "best": best_path, "last": last}
+
+
+def contiguous(state: dict) -> dict:
+    """A state dict's tensors on the CPU in the default layout (safetensors and other readers expect it)."""
+    return {k: v.cpu().contiguous() for k, v in state.items()}
 
 
 def random_crop(x: torch.Tensor, jitter: int, g: torch.Generator) -> torch.Tensor:

@@ -145,6 +145,31 @@ def test_two_gloo_processes_equal_one_process_on_the_same_batch(tmp_path):
         torch.testing.assert_close(ddp[k], v, rtol=1e-4, atol=1e-6, msg=k)
 
 
+def test_training_in_channels_last_is_the_same_arithmetic_and_checkpoints_stay_contiguous(tmp_path, monkeypatch):
+    """fit trains the stem in channels-last layout (faster on the CPU); a step gives the weights a step in the
+    default layout gives, and what fit saves is in the default layout (safetensors export needs it)."""
+    x, y = _batch(4, seed=3)
+    after = {}
+    for fmt in (torch.contiguous_format, torch.channels_last_3d):
+        monkeypatch.setattr(ft, "CHANNELS_LAST", fmt)
+        torch.manual_seed(0)
+        model = _no_stochastic_depth(build_backbone(SMOKE, len(ACTIONS))[0]).to(memory_format=fmt)
+        ft.train_step(model, torch.optim.SGD(model.parameters(), lr=0.1), x, y, None)
+        after[fmt] = model.state_dict()
+    stem = next(k for k, v in after[torch.channels_last_3d].items() if v.dim() == 5)
+    assert after[torch.channels_last_3d][stem].is_contiguous(memory_format=torch.channels_last_3d)
+    assert not after[torch.channels_last_3d][stem].is_contiguous()
+    for k, v in after[torch.contiguous_format].items():
+        torch.testing.assert_close(after[torch.channels_last_3d][k], v, rtol=1e-4, atol=1e-6, msg=k)
+    monkeypatch.setattr(ft, "CHANNELS_LAST", torch.channels_last_3d)
+    j = SMOKE["ft_crop_jitter"]
+    x8, y8 = _batch(8, pad=j)
+    ft.fit({**SMOKE, "ft_epochs": 1}, x8, y8.numpy(), x8[:4], y8[:4].numpy(), tmp_path / "ck", progress=False)
+    for name in ("best", "last"):
+        state = ft.load_checkpoint(tmp_path / "ck" / f"{name}.pt")["model"]
+        assert state[stem].dim() == 5 and all(v.is_contiguous() for v in state.values()), name
+
+
 def test_checkpoints_carry_their_meta_and_training_resumes(tmp_path, capsys):
     p = {**SMOKE, "ft_epochs": 3, "ft_patience": 10}
     j = p["ft_crop_jitter"]
