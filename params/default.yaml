@@ -36,9 +36,12 @@ extract_mode: fp32            # not auto: fp32 and SDPA run within 3 % of each o
 # autoencoders: ~160 normal training clips give 5 steps an epoch (the authors' data ~80)
 ae_epochs: 200
 ae_patience: 20
-# pixel baseline: 16 grayscale frames at 64x64, narrower convs
+# pixel baseline: 16 grayscale frames at 64x64, narrower convs; its budget by the autoencoders' rule (at most
+# ae_epochs, early stopping on the normal validation loss with ae_patience): it stops at ~177 epochs (best 157;
+# measured on validation only, 17 min here); until 2026-12-17 it was capped at 15 (validation loss 0.040
+# there against 0.031 at its best)
 pixel_frames: 16
 pixel_size: 64
 pixel_channels: [8, 16, 32]
-pixel_epochs: 15
+pixel_epochs: 200
 pixel_batch_size: 8

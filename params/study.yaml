@@ -9,8 +9,6 @@ study_folds: 2
 study_backbone_seeds: 2
 study_backbone_folds: [0]
 study_detector_seeds: 5
-study_pixel_seeds: 1          # budget: one pixel fit took 15 min here (60 epochs), ~200 autoencoder fits
-pixel_epochs: 60              # early stopping on the normal validation loss with the autoencoders' patience (20);
-                              # (the default caps it at 15 against the autoencoders' 200: not the same rule)
+study_pixel_seeds: 1          # budget: one pixel fit takes ~17 min here (default.yaml: the autoencoders' rule, ~177 epochs)
 study_bootstrap: 2000
 study_share: default
