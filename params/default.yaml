@@ -27,7 +27,7 @@ ft_lr: 0.0003
 ft_schedule: cosine
 ft_warmup_epochs: 2           # without it the position embedding's loss stuck at 1.87
 ft_patience: 20               # validation on one participant jumps +-0.05 between epochs; the best come late
-ft_train_stride: 16           # overlapping training clips: more data (~440 clips, ~17 s an epoch)
+ft_train_stride: 16           # overlapping training clips: more data (~440 clips, 17-25 s an epoch by machine)
 ft_crop_jitter: 4             # clothes and lighting differ between participants, the actions do not
 ft_color_jitter: 0.2
 extract_batch: 8
