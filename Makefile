@@ -64,6 +64,7 @@ bench: $(STAMP)
 	$(PY) bench/bench_train.py
 	$(PY) bench/bench_pixel_vs_feature.py
 	$(PY) bench/bench_monitor.py
+	$(PY) bench/summary.py
 
 # The MLflow UI on the project's store (or on MLFLOW_TRACKING_URI when set).
 mlflow-ui: $(STAMP)
