@@ -32,8 +32,8 @@ from .models.pixel_autoencoder import PixelAutoencoder
 from .scoring import fit_threshold
 
 # The pixel autoencoder's 3-D convolutions run in channels-last layout (its weights; oneDNN then keeps every
-# activation in it): the same arithmetic, with a training step 1.4x (16x64x64 clips) to 1.8x (the paper's
-# 32x224x224) faster on the CPU, mostly in the convolutions' backward (bench/bench_train.py).
+# activation in it): the same arithmetic, with a training epoch up to 1.4x (16x64x64 clips; within the run-to-run
+# spread there) and ~1.5x (the paper's 32x224x224) faster on an AVX2 CPU (bench/bench_train.py).
 CHANNELS_LAST = torch.channels_last_3d
 
 
