@@ -1,7 +1,8 @@
 """Seconds per clip for feature extraction (the backbone's forward pass, head removed) at the paper's
 configuration (swin3d_t, 32x224x224) and at the CPU default, per inference mode and batch size.
 OpenVINO (its PyTorch frontend, fp32) is measured when installed; `x_eager_fp32` is the speed-up over eager fp32
-in the same run; `first_call_s` includes OpenVINO's conversion and compilation.
+in the same run; `first_call_s` includes OpenVINO's conversion and compilation; `floor_s` is the counted FLOPs over
+this CPU's GEMM rate measured at the start of the run (`gemm_gflops`, fp32 or bf16 as the mode computes).
 `python bench/bench_extract.py [--configs default.yaml] [--compile] [--batch 1 4] [--modes sdpa openvino]`; writes
 results/bench/extract.csv (the rows of configs not measured this time are kept)."""
 from __future__ import annotations
@@ -17,7 +18,14 @@ from madri_core import params as P
 from madri_core.models.swin import build_backbone
 
 CLIP_S = 32 / 15  # seconds of video in a clip
-FLOPS = {"fp32": 320e9, "bf16": 1680e9}  # measured GEMM throughput of this CPU (anchors.md)
+
+
+def gemm_rate(dtype: torch.dtype, n: int = 2048, repeats: int = 5) -> float:
+    """This CPU's matrix-multiply throughput (FLOP/s) on torch's threads, measured now: the floor's denominator.
+    bf16 on a CPU without AVX512-BF16 / AMX runs emulated, and its rate shows it (0.3 GFLOP/s against fp32's
+    ~110 on the AVX2 development machine: hence the small matrix for bf16)."""
+    a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+    return 2 * n ** 3 / timeit(lambda: a @ b, repeats=repeats, warmup=1)
 
 
 def main(argv=None):
@@ -31,6 +39,10 @@ def main(argv=None):
         (["openvino"] if fx.openvino_available() else [])
     if args.modes:
         modes = ["fp32"] + [m for m in args.modes if m != "fp32"]
+    rates = {"fp32": gemm_rate(torch.float32)}
+    if any("bf16" in m for m in modes):
+        rates["bf16"] = gemm_rate(torch.bfloat16, n=512, repeats=2)
+    print("GEMM rate here: " + ", ".join(f"{k} {v / 1e9:.1f} GFLOP/s" for k, v in rates.items()), flush=True)
     rows = []
     for cfg in args.configs:
         p = P.load(cfg)
@@ -50,10 +62,11 @@ def main(argv=None):
                 ref = y if ref is None else ref
                 fp32_s = s if fp32_s is None else fp32_s
                 cos = torch.nn.functional.cosine_similarity(y, ref, dim=1).min().item()
-                floor = 2 * macs / FLOPS["bf16" if "bf16" in mode else "fp32"]
+                rate = rates["bf16" if "bf16" in mode else "fp32"]
+                floor = 2 * macs / rate
                 rows.append({"config": f"{p['backbone']} {p['frames_kept']}x{p['crop']}^2", "batch": batch, "mode": mode,
                              "s_per_clip": s, "x_eager_fp32": fp32_s / s, "x_real_time": CLIP_S / s, "floor_s": floor,
-                             "x_floor": s / floor,
+                             "x_floor": s / floor, "gemm_gflops": rate / 1e9,
                              "first_call_s": first, "min_cosine": cos, **machine()})
                 print(rows[-1], flush=True)
     write_table("extract", rows, keep_others_by="config")
