@@ -434,6 +434,11 @@ class PixelAEDetector(Detector):
         return {"channels": str(self.channels), **super().describe()}
 
     @staticmethod
+    def _net(in_channels: int, channels) -> PixelAutoencoder:
+        """The autoencoder as it is fitted and loaded: in channels-last layout."""
+        return PixelAutoencoder(in_channels, channels).to(memory_format=CHANNELS_LAST)
+
+    @staticmethod
     def _tensor(X) -> torch.Tensor:
         X = torch.as_tensor(X)
         if X.ndim != 5:
@@ -443,7 +448,7 @@ class PixelAEDetector(Detector):
     def _fit(self, X, X_val):
         X = self._tensor(X)
         torch.manual_seed(self.train_cfg.seed)
-        self.net_ = PixelAutoencoder(X.shape[1], self.channels).to(memory_format=CHANNELS_LAST)
+        self.net_ = self._net(X.shape[1], self.channels)
         self.net_.check(X.shape)
         self.input_shape_ = tuple(X.shape[1:])
         V = self._tensor(X_val) if X_val is not None and len(X_val) else None
@@ -466,7 +471,7 @@ class PixelAEDetector(Detector):
         det = cls(channels=tuple(st["channels"]), lr=tr["lr"], epochs=tr["epochs"], batch_size=tr["batch_size"],
                   patience=tr["patience"], seed=tr["seed"], weight_decay=tr["weight_decay"], progress=False)
         det.input_shape_ = tuple(st["input_shape_"])
-        det.net_ = _load_net(PixelAutoencoder(det.input_shape_[0], det.channels).to(memory_format=CHANNELS_LAST), arrays)
+        det.net_ = _load_net(cls._net(det.input_shape_[0], det.channels), arrays)
         return det
 
     @torch.inference_mode()

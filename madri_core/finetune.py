@@ -95,7 +95,7 @@ def train_step(model: nn.Module, opt: torch.optim.Optimizer, x: torch.Tensor, y:
                weights: torch.Tensor | None) -> float:
     model.train()
     dev = next(model.parameters()).device
-    x = x.to(dev).float().contiguous(memory_format=CHANNELS_LAST)
+    x = x.to(dev, torch.float32, memory_format=CHANNELS_LAST)  # one copy: device, dtype and layout
     loss = loss_fn(model(x), y.to(dev), None if weights is None else weights.to(dev))
     opt.zero_grad(set_to_none=True)
     loss.backward()
