@@ -154,7 +154,8 @@ def _export(args) -> int:
     p = _params_or_exit(args, "export")
     try:
         out = bundle.export(p, args.model, Path(args.out) if args.out else None, stride=args.stride,
-                            target_per_min=args.target_fa_per_min, progress=not args.quiet, per_phase=args.per_phase)
+                            target_per_min=args.target_fa_per_min, progress=not args.quiet, per_phase=args.per_phase,
+                            cross=args.cross_calibration)
     except (bundle.BundleError, FileNotFoundError, ValueError) as e:
         print(f"madri export: error: {e}", file=sys.stderr)
         return 2
@@ -285,6 +286,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--per-phase", action="store_true",
                    help="p-values against the calibration clips of the same online-decoded action (state-based "
                         "thresholds; a phase with fewer than 20 calibration clips uses the pooled ones)")
+    e.add_argument("--cross-calibration", action="store_true",
+                   help="calibrate on the training participants' normal videos too, each scored by the detector "
+                        "refitted without that participant (more calibration minutes; the backbone has seen them)")
     e.add_argument("--register", metavar="NAME", help="log to MLflow as a pyfunc model and register it under NAME")
     e.add_argument("--quiet", action="store_true", help="no progress bars")
     e.set_defaults(func=_export)

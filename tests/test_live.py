@@ -358,3 +358,39 @@ def test_a_per_phase_bundle_takes_each_clips_p_value_against_the_calibration_cli
         own += a in det.calibration.by_phase
         assert d.p_value == pytest.approx(float(pvalues(cal, [d.score])[0]), abs=1e-12)
     assert own  # some clips were judged against their own phase
+
+
+def test_cross_calibration_scores_each_training_participant_with_the_detector_refitted_without_them(
+        sweep, run_params, tmp_path):
+    """The smoke run trains on P1 alone; the bundle is exported as if P1 and P3 were its training
+    participants, so each is scored by a detector fitted on the other. Its calibration scores are exactly
+    the validation participant's scores from the run's detector and each training participant's from the
+    refit that never saw them; with one training participant it is refused with a clear error."""
+    from madri_core import paths
+    from madri_core.detectors import Detector
+    from madri_core.pipeline.data import clip_table
+    from madri_core.pipeline.detect import fit_without
+    from madri_core.pipeline.extract import feature_table
+    p = {**run_params, "train_participants": ["P1", "P3"], "test_participants": []}
+    with pytest.raises(B.BundleError, match="at least 2"):
+        B.export(run_params, "all", tmp_path / "one", stride=STRIDE, progress=False, cross=True)
+    out = B.export(p, "all", tmp_path / "cross", stride=STRIDE, progress=False, cross=True)
+    b = B.load(out)
+    cal = b.meta["calibration"]
+    assert cal["participants"] == ["P2", "P1", "P3"] and cal["cross"]["participants"] == ["P1", "P3"]
+    t = clip_table({**p, "clip_stride": STRIDE}, False)
+    normal = (t.clips.anomaly_type == "").to_numpy()
+    who = t.clips.participant.astype(str).to_numpy()
+    X = t.blocks["sensor"]
+    ok = np.isfinite(X).all(1)
+    train = feature_table(p)
+    parts = [Detector.load(paths.detector_file(p["name"], "sensor")).decision_function(X[ok & normal & (who == "P2")])]
+    for q in ("P1", "P3"):
+        parts.append(fit_without(p, "sensor", train, q).decision_function(X[ok & normal & (who == q)]))
+    det = b.detectors["sensor"]
+    assert all(len(x) for x in parts)
+    np.testing.assert_allclose(det.calibration.pooled, np.sort(np.concatenate(parts)), rtol=1e-6)
+    # not the run's own detector on its training participant: that would be an in-sample score
+    in_sample = Detector.load(paths.detector_file(p["name"], "sensor")).decision_function(X[ok & normal & (who == "P1")])
+    assert not np.isin(np.round(in_sample, 9), np.round(det.calibration.pooled, 9)).all()
+    assert det.info["calibration"]["calibration_clips"] == sum(len(x) for x in parts)

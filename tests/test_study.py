@@ -94,6 +94,28 @@ def test_the_pooled_analysis_scores_every_anomalous_video_once_beside_its_refere
     assert curve.groupby("model")["quantile"].nunique().eq(26).all()
 
 
+def test_fold_0_takes_the_single_split_runs_detectors_only_where_they_are_the_same_run(run):
+    """Fold 0, backbone seed 0, detector seed 0 is the smoke sweep's run: its detectors are copied, not
+    refitted; a model the sweep did not run, another detector seed, or one changed parameter is fitted."""
+    _, _, p = run
+    sweep_models = set(params.load("smoke.yaml")["models"])
+    mine = study.run_name(p, 0, 0, p["seed"])
+    for m in p["models"]:
+        own = paths.scores_file(mine, m).read_bytes()
+        if m in sweep_models:
+            assert own == paths.scores_file("smoke", m).read_bytes(), m
+        else:
+            assert not paths.scores_file("smoke", m).exists() and own, m
+    other_seed = paths.scores_file(study.run_name(p, 0, 0, p["seed"] + 1), "vision")
+    assert other_seed.read_bytes() != paths.scores_file("smoke", "vision").read_bytes()
+    q = study.fold_params(p, study.plan(p)[0], p["seed"])
+    r = {**q, "seed": p["seed"], "name": "share_probe"}
+    assert study.share_detector(p, q, r, "vision")
+    assert not study.share_detector(p, q, {**r, "ae_epochs": r["ae_epochs"] + 1}, "vision")
+    assert not study.share_detector(p, q, {**r, "seed": p["seed"] + 1}, "vision")
+    assert not study.share_detector({**p, "study_share": ""}, q, r, "vision")
+
+
 def test_the_claims_pair_models_on_the_same_clips_and_give_a_verdict(run):
     _, _, p = run
     c = study.read_claims(paths.run_dir(NAME) / "claims.csv")

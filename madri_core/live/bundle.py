@@ -80,12 +80,15 @@ def online_actions(grammar, logits: np.ndarray, interleave: int) -> np.ndarray:
 
 
 def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target_per_min: float = 0.1,
-           progress: bool = True, per_phase: bool = False) -> Path:
+           progress: bool = True, per_phase: bool = False, cross: bool = False) -> Path:
     """Write the bundle of `model` from the run `p` (fine-tuning, grammar and detectors must exist).
     Calibration: every bundled detector scores the normal videos of the validation participants (held out
     from the detectors' training) cut at the monitor's `stride`; the alarm rule is chosen on them for
     `target_per_min` false alarms per minute. `per_phase`: p-values against the calibration clips of the
-    same online-decoded action (where a phase has MIN_PER_PHASE of them)."""
+    same online-decoded action (where a phase has MIN_PER_PHASE of them). `cross`: the normal videos of
+    every training participant join the calibration, each scored by a detector refitted without that
+    participant (as `ablate` fits it otherwise): more minutes and more people, at the price that the
+    backbone, unlike the detector, has seen them."""
     import torch
     from safetensors.torch import save_file
 
@@ -116,14 +119,24 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
     # calibration clips: normal videos of the validation participants, cut at the monitor's stride
     t = clip_table({**p, "clip_stride": stride}, progress)
     split = split_of(t.clips, p)
-    rows = np.flatnonzero((split == "val") & (t.clips.anomaly_type == "").to_numpy())
-    if len(rows) == 0:
+    normal = (t.clips.anomaly_type == "").to_numpy()
+    if not ((split == "val") & normal).any():
         raise BundleError(f"no normal clips of the validation participants {p['val_participants']} to calibrate on")
+    held_out = sorted(set(t.clips.participant.astype(str)[(split == "train") & normal])) if cross else []
+    if cross and len(held_out) < 2:
+        raise BundleError(f"cross-calibration refits each detector without one training participant: it needs at "
+                          f"least 2 with normal videos, the run has {held_out}")
+    rows = np.flatnonzero(np.isin(split, ["val", "train"] if cross else ["val"]) & normal)
     mode = "fp32" if p["extract_mode"] == "auto" else p["extract_mode"]
     feats, info = fx.extract(backbone, t, pre, p["extract_batch"], mode, rows, progress, logits=True)
     blocks_all = {"vision": feats, **{b: t.blocks[b][rows] for b in modalities.BLOCKS if b in t.blocks and b != "vision"}}
     cal = t.clips.iloc[rows].reset_index(drop=True)
+    by = cal.participant.astype(str).to_numpy()
     minutes = float(cal.groupby("episode").end_s.max().sum() / 60.0)
+    if cross:
+        from ..pipeline.detect import fit_without
+        from ..pipeline.extract import feature_table
+        train_table = feature_table(p)
     # the online action of each calibration clip, as the monitor decodes it
     logits = info["logits"]
     interleave = max(1, int(p["clip_stride"]) // int(stride))
@@ -139,7 +152,15 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
             raise BundleError(f"{name}: a {type(det).__name__} cannot be exported")
         X = np.hstack([blocks_all[b] for b in blocks])
         ok = np.isfinite(X).all(1)
-        s = det.decision_function(X[ok])
+        s_all = np.full(len(X), np.nan)
+        val = ok & np.isin(by, [str(v) for v in p["val_participants"]])
+        s_all[val] = det.decision_function(X[val])
+        for q in held_out:  # a training participant: scored by the detector that never saw them
+            m = ok & (by == q)
+            if m.any():
+                s_all[m] = fit_without(p, name, train_table, q).decision_function(X[m])
+        ok = np.isfinite(s_all)
+        s = s_all[ok]
         c = cal[ok]
         order = c["clip"].to_numpy()
         in_order = [idx[np.argsort(order[idx])] for idx in c.groupby("episode", sort=True).indices.values()]
@@ -177,8 +198,10 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
         "scene_graph": {"objects": list(AG_OBJECTS), "predicates": list(AG_PREDICATES)},
         "grammar": grammar.to_dict(),
         "detectors": dets,
-        "calibration": {"participants": list(p["val_participants"]), "videos": int(cal.episode.nunique()),
+        "calibration": {"participants": list(p["val_participants"]) + held_out, "videos": int(cal.episode.nunique()),
                         "clips": int(len(cal)), "minutes": minutes, "stride": int(stride),
+                        "cross": {"participants": held_out, "rule": "each scored by its detector refitted without them; "
+                                  "the backbone was fine-tuned with them"} if cross else None,
                         "target_false_alarms_per_min": float(target_per_min)},
         "params": _jsonable({k: v for k, v in p.items()}),
     }

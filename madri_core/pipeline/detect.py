@@ -84,10 +84,9 @@ def rule_inputs(model: str, t, p: dict) -> np.ndarray:
     return np.hstack([t.clips.action_idx.to_numpy(float)[:, None], V])
 
 
-def run(p: dict, model: str, progress: bool = True, table=None) -> DetectorResult:
-    """Fit one feature detector on normal clips of normal training videos (its threshold on the normal
-    validation videos); score val and test clips. `table`: the feature table, when the caller has it."""
-    t = table if table is not None else feature_table(p)
+def design(p: dict, model: str, t) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(X, ok, split, normal_video) of one model on the feature table: its input columns, which clips have
+    every one of them, each clip's split and whether it belongs to a normal video."""
     names = modalities.parse(model)
     missing = [b for b in names if b not in t.blocks]
     if missing:
@@ -98,9 +97,27 @@ def run(p: dict, model: str, progress: bool = True, table=None) -> DetectorResul
             X = np.where(np.isfinite(t.blocks["sensor"]).all(1, keepdims=True), X, np.nan)
     else:
         X = np.hstack([t.blocks[b] for b in names])
-    ok = np.isfinite(X).all(1)
-    split = split_of(t.clips, p)
-    normal_video = (t.clips.anomaly_type == "").to_numpy()
+    return X, np.isfinite(X).all(1), split_of(t.clips, p), (t.clips.anomaly_type == "").to_numpy()
+
+
+def fit_without(p: dict, model: str, t, participant: str):
+    """The model's detector fitted exactly as `run` fits it, but without one training participant's clips:
+    what the bundle's cross-calibration scores that participant with."""
+    X, ok, split, normal_video = design(p, model, t)
+    tr = ok & (split == "train") & normal_video & (t.clips.participant.astype(str) != participant).to_numpy()
+    va = ok & (split == "val") & normal_video
+    if not tr.any():
+        raise ValueError(f"{model}: no normal training clip is left without participant {participant}")
+    names = modalities.parse(model)
+    return make_detector(p, model, {b: t.blocks[b].shape[1] for b in names}, False).fit(X[tr], X_val=X[va])
+
+
+def run(p: dict, model: str, progress: bool = True, table=None) -> DetectorResult:
+    """Fit one feature detector on normal clips of normal training videos (its threshold on the normal
+    validation videos); score val and test clips. `table`: the feature table, when the caller has it."""
+    t = table if table is not None else feature_table(p)
+    names = modalities.parse(model)
+    X, ok, split, normal_video = design(p, model, t)
     excluded = {s: int(((split == s) & ~ok).sum()) for s in SPLITS}
     unlabelled = int((split == "unlabelled").sum())
     if sum(excluded.values()) and progress:
