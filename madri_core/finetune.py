@@ -136,13 +136,19 @@ NOT_WEIGHTS = ("name", "test_participants", "grammar_smoothing", "extract_batch"
                "study_share")
 
 
-def config_id(params: dict) -> str:
-    """The resume identity of fine-tuning: a hash of every parameter except NOT_WEIGHTS, the dataset by its
-    resolved folder (a relative path, an absolute one and a link to it are the same dataset)."""
-    q = {k: v for k, v in params.items() if k not in NOT_WEIGHTS}
+def identity(params: dict, ignore) -> dict:
+    """Every parameter but those in `ignore`, the dataset by its resolved folder (a relative path, an absolute
+    one and a link to it are the same dataset)."""
+    q = {k: v for k, v in params.items() if k not in ignore}
     if "data_dir" in q:
         d = Path(q["data_dir"])
         q["data_dir"] = str((d if d.is_absolute() else paths.ROOT / d).resolve())
+    return q
+
+
+def config_id(params: dict) -> str:
+    """The resume identity of fine-tuning: a hash of every parameter except NOT_WEIGHTS (`identity`)."""
+    q = identity(params, NOT_WEIGHTS)
     return hashlib.sha256(json.dumps(q, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 

@@ -97,34 +97,41 @@ SHARE_IGNORES = ("name", "models", "sweep_workers")  # what a detector's outputs
 
 def detector_identity(q: dict) -> dict:
     """The parameters a detector run's outputs depend on (the dataset by its resolved folder)."""
-    out = {k: v for k, v in q.items() if k not in SHARE_IGNORES and not k.startswith("study_")}
-    if "data_dir" in out:
-        d = Path(out["data_dir"])
-        out["data_dir"] = str((d if d.is_absolute() else paths.ROOT / d).resolve())
-    return out
+    from .finetune import identity
+    return identity({k: v for k, v in q.items() if not k.startswith("study_")}, SHARE_IGNORES)
 
 
-def share_detector(p: dict, q: dict, r: dict, model: str) -> bool:
-    """Fold 0 (`q`), backbone seed 0, detector seed 0 (`r`): take the single-split run's outputs of `model` when that run
-    has the same parameters (its params file, on the same dataset), the very same fine-tuned checkpoint,
-    and fitted the detector after that checkpoint was written (so on its features)."""
+def same_run(p: dict, q: dict, r: dict) -> bool:
+    """Whether the detector run `r` (a detector seed of the fold `q`) is the single-split run `study_share`:
+    the same parameters (its params file, on the same dataset) and the very same fine-tuned checkpoint."""
     from .features import file_sha
     other = p["study_share"]
-    src, dst = paths.model_dir(other, model), paths.model_dir(r["name"], model)
-    ck_o, ck_r = paths.checkpoint(other), paths.checkpoint(q["name"])  # r: a detector seed of the fold q
-    if not other or not paths.model_metrics(other, model).exists() or not ck_o.exists() or not ck_r.exists():
+    ck_o, ck_r = paths.checkpoint(other), paths.checkpoint(q["name"])
+    if not other or not ck_o.exists() or not ck_r.exists():
         return False
     try:
         o = P.with_overrides(P.load(f"{other}.yaml"), {"data_dir": r["data_dir"]})
     except (FileNotFoundError, ValueError):
         return False
-    if detector_identity(o) != detector_identity(r) or file_sha(ck_o) != file_sha(ck_r):
+    return detector_identity(o) == detector_identity(r) and file_sha(ck_o) == file_sha(ck_r)
+
+
+def copy_shared(p: dict, r: dict, model: str) -> bool:
+    """Copy the single-split run's outputs of `model` into the run `r` when it has them, fitted after its
+    checkpoint was written (so on its features); the caller has checked `same_run`."""
+    other = p["study_share"]
+    metrics = paths.model_metrics(other, model)
+    if not metrics.exists() or metrics.stat().st_mtime < paths.checkpoint(other).stat().st_mtime:
         return False
-    if paths.model_metrics(other, model).stat().st_mtime < ck_o.stat().st_mtime:
-        return False
-    with paths.atomic_write(dst) as tmp:
-        shutil.copytree(src, tmp)
+    with paths.atomic_write(paths.model_dir(r["name"], model)) as tmp:
+        shutil.copytree(paths.model_dir(other, model), tmp)
     return True
+
+
+def share_detector(p: dict, q: dict, r: dict, model: str) -> bool:
+    """Fold 0 (`q`), backbone seed 0, detector seed 0 (`r`): take the single-split run's outputs of `model`
+    when it is the same run (`same_run`, `copy_shared`)."""
+    return same_run(p, q, r) and copy_shared(p, r, model)
 
 
 def run(params_file: str, data_dir: str | None = None, progress: bool = True) -> int:
@@ -211,9 +218,9 @@ def _detect_all(p: dict, q: dict, fold: int, bb: int, progress: bool, log=None) 
     from .pipeline import detect, extract, pixel
     runs = [(m, d) for m in p["models"] for d in detector_seeds(p, m, bb)]
     todo = [(m, d) for m, d in runs if not paths.model_metrics(run_name(p, fold, bb, d), m).exists()]
-    if fold == 0 and bb == p["seed"]:
-        shared = [(m, d) for m, d in todo if d == p["seed"] and share_detector(p, q, {**q, "seed": d, "name": run_name(
-            p, fold, bb, d)}, m)]
+    r0 = {**q, "seed": p["seed"], "name": run_name(p, fold, bb, p["seed"])}
+    if fold == 0 and bb == p["seed"] and same_run(p, q, r0):  # checked once: params and checkpoint hash
+        shared = [(m, d) for m, d in todo if d == p["seed"] and copy_shared(p, r0, m)]
         if shared:
             print(f"  shared with results/{p['study_share']} (same configuration): {', '.join(m for m, _ in shared)}")
         todo = [x for x in todo if x not in shared]

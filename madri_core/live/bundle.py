@@ -131,7 +131,7 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
     feats, info = fx.extract(backbone, t, pre, p["extract_batch"], mode, rows, progress, logits=True)
     blocks_all = {"vision": feats, **{b: t.blocks[b][rows] for b in modalities.BLOCKS if b in t.blocks and b != "vision"}}
     cal = t.clips.iloc[rows].reset_index(drop=True)
-    by = cal.participant.astype(str).to_numpy()
+    by, cal_split = cal.participant.astype(str).to_numpy(), split[rows]
     minutes = float(cal.groupby("episode").end_s.max().sum() / 60.0)
     if cross:
         from ..pipeline.detect import fit_without
@@ -153,7 +153,7 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
         X = np.hstack([blocks_all[b] for b in blocks])
         ok = np.isfinite(X).all(1)
         s_all = np.full(len(X), np.nan)
-        val = ok & np.isin(by, [str(v) for v in p["val_participants"]])
+        val = ok & (cal_split == "val")
         s_all[val] = det.decision_function(X[val])
         for q in held_out:  # a training participant: scored by the detector that never saw them
             m = ok & (by == q)
