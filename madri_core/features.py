@@ -17,10 +17,14 @@ import torch
 from tqdm.auto import tqdm
 
 from . import paths
-from .ingest.clips import load_clip_frames
+from .ingest.clips import load_clip_frames, prefetch
 from .ingest.preprocess import Preprocess
 from .ingest.table import ClipTable
 from .models.swin import features as swin_features
+
+# Decoding and preprocessing run in a background thread, ahead of the backbone (`clips.prefetch`): the same
+# features, bit for bit (tested); bench/bench_ingest.py measures both ways in one run.
+PREFETCH = True
 
 MODES = ("fp32", "bf16", "sdpa", "bf16+sdpa", "compile", "bf16+compile", "openvino")
 
@@ -167,14 +171,17 @@ def extract(model, table: ClipTable, pre: Preprocess, batch: int = 4, mode: str 
         bar.update(len(pending))
         pending, where = [], []
 
-    for video, idx in sub.groupby("video", sort=False).indices.items():
-        idx = rows[idx]
-        for i, clip in zip(idx, load_clip_frames(Path(video), [table.blocks["frames"][i][keep] for i in idx])):
-            pending.append(pre(clip))
-            where.append(pos[int(i)])
-            if len(pending) == batch:
-                flush()
-        if pending:
+    def decoded():  # (row, preprocessed clip, last of its recording), produced ahead in a background thread
+        for video, idx in sub.groupby("video", sort=False).indices.items():
+            idx = rows[idx]
+            for k, (i, clip) in enumerate(zip(idx, load_clip_frames(Path(video), [table.blocks["frames"][i][keep]
+                                                                                  for i in idx]))):
+                yield i, pre(clip), k == len(idx) - 1
+
+    for i, x, last in (prefetch(decoded(), 2 * batch) if PREFETCH else decoded()):
+        pending.append(x)
+        where.append(pos[int(i)])
+        if len(pending) == batch or last:
             flush()
     bar.close()
     total = time.perf_counter() - t0

@@ -136,3 +136,15 @@ def test_auto_considers_openvino_on_the_cpu_and_a_missing_package_is_a_clear_err
     assert "openvino" not in fx.choose_mode(model, x, repeats=1)["timings"]
     with pytest.raises(ValueError, match="extract_mode 'openvino' needs the openvino package"):
         fx.runner(model, "openvino")
+
+
+def test_prefetched_extraction_equals_decoding_in_line(setup, monkeypatch):
+    """Decoding ahead in a background thread changes when a clip is decoded, not what the backbone sees: the
+    features must be the same to the bit, in the same rows (batches cut at the same recording boundaries)."""
+    model, t, pre = setup
+    got = {}
+    for on in (False, True):
+        monkeypatch.setattr(fx, "PREFETCH", on)
+        got[on], _ = fx.extract(model, t, pre, batch=3, mode="fp32", progress=False)
+    assert np.array_equal(got[False], got[True])
+    assert np.abs(got[True]).sum(1).min() > 0  # every row written

@@ -128,3 +128,96 @@ def test_preprocessing_sizes_are_parameters():
     assert x.shape == (3, 16, 112, 112)
     g = Preprocess(64, 64, 8, grayscale=True, normalize=False)(np.full((32, 72, 96, 3), 255, np.uint8))
     assert g.shape == (1, 8, 64, 64) and torch.allclose(g, torch.ones_like(g), atol=1e-5)
+
+
+def moving_video(path, codec: str, n: int = 90, size=(96, 72)) -> "Path":
+    """Textured frames that move, encoded with the codec's inter-frame prediction (B-frames for x264): what
+    FFmpeg's frame threading reorders and what a wrong threaded decode would get wrong."""
+    import av
+    rng = np.random.default_rng(1)
+    texture = rng.integers(0, 256, (size[1] * 2, size[0] * 2, 3), dtype=np.uint8)
+    with av.open(str(path), mode="w") as c:
+        s = c.add_stream(codec, rate=30)
+        s.width, s.height, s.pix_fmt = size[0], size[1], "yuv420p"
+        for i in range(n):
+            y, x = (i * 2) % size[1], (i * 3) % size[0]
+            for p in s.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(texture[y:y + size[1], x:x + size[0]]),
+                                                         format="rgb24")):
+                c.mux(p)
+        for p in s.encode():
+            c.mux(p)
+    return path
+
+
+@pytest.mark.parametrize("codec,ext", [("libx264", "mp4"), ("mpeg4", "avi"), ("libvpx-vp9", "mkv")])
+def test_threaded_decoding_gives_the_same_frames_and_times(tmp_path, monkeypatch, codec, ext, smoke):
+    from madri_core.ingest import clips
+    paths = [moving_video(tmp_path / f"v.{ext}", codec)] + sorted(smoke.glob("episodes/*/video.mp4"))[:1]
+    for path in paths:
+        got = {}
+        for mode in ("SLICE", "AUTO"):
+            monkeypatch.setattr(clips, "THREAD_TYPE", mode)
+            got[mode] = [(t, f.to_ndarray(format="rgb24")) for t, f in iter_frames(path)]
+        (a, b) = got.values()
+        assert len(a) == len(b) > 30
+        assert [t for t, _ in a] == [t for t, _ in b]
+        assert all(np.array_equal(x, y) for (_, x), (_, y) in zip(a, b))
+        assert not all(np.array_equal(a[0][1], f) for _, f in a)  # the frames differ: a real test of the decoder
+
+
+def test_preprocessing_resizes_the_same_values_as_the_channels_last_view():
+    """The frames are laid out C H W before the resize (faster); the values must be those of the resize on the
+    permuted (channels-last) view the suite used before, to the bit, or every cached feature would move."""
+    import torch.nn.functional as F
+    rng = np.random.default_rng(2)
+    for shape, pre in [((32, 144, 192, 3), Preprocess(128, 112, 16)), ((32, 180, 320, 3), Preprocess()),
+                       ((32, 72, 96, 3), Preprocess(64, 64, 16, grayscale=True, normalize=False))]:
+        frames = rng.integers(0, 256, shape, dtype=np.uint8)
+        x = torch.from_numpy(frames[pre.keep(len(frames))]).permute(0, 3, 1, 2).float().div_(255.0)  # the view
+        if pre.grayscale:
+            x = (x * torch.tensor([0.299, 0.587, 0.114]).view(1, 3, 1, 1)).sum(1, keepdim=True)
+        h, w = x.shape[-2:]
+        size = (pre.resize, max(pre.resize, int(w * pre.resize / h)))
+        x = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=False)
+        top, left = int(round((size[0] - pre.crop) / 2.0)), int(round((size[1] - pre.crop) / 2.0))
+        x = x[..., top:top + pre.crop, left:left + pre.crop]
+        if pre.normalize:
+            x = (x - torch.tensor((0.485, 0.456, 0.406)).view(1, 3, 1, 1)) / torch.tensor((0.229, 0.224, 0.225)).view(1, 3, 1, 1)
+        assert torch.equal(pre(frames), x.permute(1, 0, 2, 3).contiguous())
+
+
+def test_prefetch_keeps_order_raises_where_the_producer_failed_and_stops_with_the_consumer():
+    import threading
+    import time as _time
+
+    from madri_core.ingest.clips import prefetch
+    assert list(prefetch(iter(range(100)), depth=3)) == list(range(100))
+    assert list(prefetch(iter([]))) == []
+
+    def failing():
+        yield from range(5)
+        raise VideoError("p3_t02/video.mp4: ends before frame 40")
+
+    seen = []
+    with pytest.raises(VideoError, match="p3_t02"):
+        for x in prefetch(failing(), depth=2):
+            seen.append(x)
+    assert seen == [0, 1, 2, 3, 4]  # every item before the failure, then the producer's own error
+
+    produced = []
+
+    def endless():
+        i = 0
+        while True:
+            produced.append(i)
+            yield i
+            i += 1
+
+    for x in prefetch(endless(), depth=4):
+        if x == 10:
+            break
+    _time.sleep(0.2)
+    n = len(produced)
+    _time.sleep(0.2)
+    assert len(produced) == n <= 10 + 4 + 2  # the producer stopped, at most a queue ahead
+    assert not any(t.name == "madri-prefetch" for t in threading.enumerate())

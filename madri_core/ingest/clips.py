@@ -1,6 +1,8 @@
 """Video -> 15 FPS ticks by presentation timestamps -> fixed-length clips (from a file or a live stream)."""
 from __future__ import annotations
 
+import queue
+import threading
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,6 +14,11 @@ import numpy as np
 # seconds: a frame stamped this close after a tick still counts as at the tick. Containers round
 # timestamps (MKV and WebM to the millisecond), so a frame due exactly at a tick may read 0.5 ms late.
 EPS = 2e-3
+
+
+# FFmpeg's decoder threading: "AUTO" (frame and slice threads) or "SLICE" (PyAV's default); the same frames
+# either way, bit for bit (tested)
+THREAD_TYPE = "AUTO"
 
 
 class VideoError(ValueError):
@@ -31,13 +38,16 @@ class ClipSpec:
 
 
 def iter_frames(path: Path) -> Iterator[tuple[float, av.VideoFrame]]:
-    """(presentation time in s, undecoded-to-RGB frame) of the first video stream, any container."""
+    """(presentation time in s, undecoded-to-RGB frame) of the first video stream, any container.
+    FFmpeg decodes with its own threads (frame and slice threading, `thread_type = "AUTO"`): the same frames,
+    bit for bit (tested), ~1.3x faster here (`bench/bench_ingest.py`)."""
     path = Path(path)
     try:
         with av.open(str(path)) as c:
             if not c.streams.video:
                 raise VideoError(f"{path}: holds no video stream")
             s = c.streams.video[0]
+            s.thread_type = THREAD_TYPE
             for f in c.decode(s):
                 if f.pts is None:
                     continue
@@ -151,3 +161,52 @@ def load_clip_frames(path: Path, clips: list[np.ndarray]) -> Iterator[np.ndarray
     if k < len(clips):
         raise VideoError(f"{path}: ends before frame {int(clips[k].max())} (did the video change since the clip "
                          "table was built?)")
+
+
+class _Failed:
+    def __init__(self, error: BaseException):
+        self.error = error
+
+
+_END = object()
+
+
+def prefetch(items: Iterable, depth: int = 8) -> Iterator:
+    """`items`, produced up to `depth` ahead by a background thread: decoding (FFmpeg and the RGB conversion
+    release the GIL) runs while the caller computes. The same items in the same order; an exception in the
+    producer is raised in the caller, at the item it stopped at. Stopping early (break, an error, the
+    generator closed) stops the producer at its next item."""
+    q: queue.Queue = queue.Queue(maxsize=max(1, depth))
+    stop = threading.Event()
+
+    def put(x) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(x, timeout=0.05)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def work():
+        try:
+            for x in items:
+                if not put(x):
+                    return
+            put(_END)
+        except BaseException as e:  # noqa: BLE001 - handed to the consumer, raised there
+            put(_Failed(e))
+
+    t = threading.Thread(target=work, name="madri-prefetch", daemon=True)
+    t.start()
+    try:
+        while True:
+            x = q.get()
+            if x is _END:
+                return
+            if isinstance(x, _Failed):
+                raise x.error
+            yield x
+    finally:
+        stop.set()
+        t.join()
