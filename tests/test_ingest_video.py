@@ -165,25 +165,19 @@ def test_threaded_decoding_gives_the_same_frames_and_times(tmp_path, monkeypatch
         assert not all(np.array_equal(a[0][1], f) for _, f in a)  # the frames differ: a real test of the decoder
 
 
-def test_preprocessing_resizes_the_same_values_as_the_channels_last_view():
+def test_preprocessing_resizes_the_same_values_as_the_channels_last_view(monkeypatch):
     """The frames are laid out C H W before the resize (faster); the values must be those of the resize on the
     permuted (channels-last) view the suite used before, to the bit, or every cached feature would move."""
-    import torch.nn.functional as F
+    from madri_core.ingest import preprocess
     rng = np.random.default_rng(2)
     for shape, pre in [((32, 144, 192, 3), Preprocess(128, 112, 16)), ((32, 180, 320, 3), Preprocess()),
                        ((32, 72, 96, 3), Preprocess(64, 64, 16, grayscale=True, normalize=False))]:
         frames = rng.integers(0, 256, shape, dtype=np.uint8)
-        x = torch.from_numpy(frames[pre.keep(len(frames))]).permute(0, 3, 1, 2).float().div_(255.0)  # the view
-        if pre.grayscale:
-            x = (x * torch.tensor([0.299, 0.587, 0.114]).view(1, 3, 1, 1)).sum(1, keepdim=True)
-        h, w = x.shape[-2:]
-        size = (pre.resize, max(pre.resize, int(w * pre.resize / h)))
-        x = F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=False)
-        top, left = int(round((size[0] - pre.crop) / 2.0)), int(round((size[1] - pre.crop) / 2.0))
-        x = x[..., top:top + pre.crop, left:left + pre.crop]
-        if pre.normalize:
-            x = (x - torch.tensor((0.485, 0.456, 0.406)).view(1, 3, 1, 1)) / torch.tensor((0.229, 0.224, 0.225)).view(1, 3, 1, 1)
-        assert torch.equal(pre(frames), x.permute(1, 0, 2, 3).contiguous())
+        got = {}
+        for chw in (False, True):
+            monkeypatch.setattr(preprocess, "CHW_RESIZE", chw)
+            got[chw] = pre(frames, offset=(1, -2))
+        assert torch.equal(got[False], got[True]) and got[True].is_contiguous()
 
 
 def test_prefetch_keeps_order_raises_where_the_producer_failed_and_stops_with_the_consumer():

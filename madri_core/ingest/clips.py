@@ -16,9 +16,10 @@ import numpy as np
 EPS = 2e-3
 
 
-# FFmpeg's decoder threading: "AUTO" (frame and slice threads) or "SLICE" (PyAV's default); the same frames
-# either way, bit for bit (tested)
-THREAD_TYPE = "AUTO"
+# FFmpeg's decoder threading: "SLICE" (PyAV's default) or "AUTO" (frame threads too). The same frames either way,
+# bit for bit (tested). On the 2-core development machine frame threads made decoding the CPU default's clips
+# slower, 9.5 against 7.6 ms a clip (bench/bench_ingest.py): the default stays; a many-core machine may differ.
+THREAD_TYPE = "SLICE"
 
 
 class VideoError(ValueError):
@@ -38,9 +39,8 @@ class ClipSpec:
 
 
 def iter_frames(path: Path) -> Iterator[tuple[float, av.VideoFrame]]:
-    """(presentation time in s, undecoded-to-RGB frame) of the first video stream, any container.
-    FFmpeg decodes with its own threads (frame and slice threading, `thread_type = "AUTO"`): the same frames,
-    bit for bit (tested), ~1.3x faster here (`bench/bench_ingest.py`)."""
+    """(presentation time in s, undecoded-to-RGB frame) of the first video stream, any container, decoded with
+    FFmpeg's `THREAD_TYPE` threading."""
     path = Path(path)
     try:
         with av.open(str(path)) as c:

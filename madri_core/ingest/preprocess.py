@@ -10,6 +10,9 @@ import torch.nn.functional as F
 
 MEAN = (0.485, 0.456, 0.406)
 STD = (0.229, 0.224, 0.225)
+# The frames are laid out C H W before the resize, which runs ~2.5x faster on them than on the channels-last view
+# a plain permute of (T, H, W, 3) gives, with the same values to the bit (tested; bench/bench_ingest.py: both)
+CHW_RESIZE = True
 
 
 @dataclass(frozen=True)
@@ -35,9 +38,10 @@ class Preprocess:
         if frames.ndim != 4 or frames.shape[-1] != 3:
             raise ValueError(f"expected frames shaped (T, H, W, 3), got {frames.shape}")
         x = torch.from_numpy(np.ascontiguousarray(frames[self.keep(len(frames))]))
-        # T C H W in [0, 1], laid out C H W: the resize below runs ~2.5x faster on it than on the channels-last view
-        # a plain permute gives, with the same values (tested)
-        x = x.permute(0, 3, 1, 2).contiguous().float().div_(255.0)
+        x = x.permute(0, 3, 1, 2)  # T C H W
+        if CHW_RESIZE:
+            x = x.contiguous()
+        x = x.float().div_(255.0)  # in [0, 1]
         if self.grayscale:
             x = (x * torch.tensor([0.299, 0.587, 0.114]).view(1, 3, 1, 1)).sum(1, keepdim=True)
         h, w = x.shape[-2:]
