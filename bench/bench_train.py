@@ -2,11 +2,16 @@
 default and the paper's clip size), each in the default memory layout ("before") and in channels-last
 ("after", what the suite runs), measured in one run through the suite's own `finetune.fit` and
 `PixelAEDetector.fit` on synthetic clips, the two layouts alternating. Also the final training loss of
-each, to show the arithmetic is the same. `python bench/bench_train.py [--clips 96] [--repeats 2]`;
-writes results/bench/train.csv."""
+each, to show the arithmetic is the same. Then one fine-tuning step (8 clips) by every path tried, measured
+in one run beside eager channels-last: the default layout, `torch.compile` (inductor), bf16 autocast; with the
+counted floor (the step's FLOPs, forward and backward, over this CPU's GEMM rate measured now) and the share
+of the eager step spent in matrix products and convolutions (profiled): the most any fusion of the rest
+could gain. `python bench/bench_train.py [--clips 96] [--repeats 2] [--no-step]`; writes
+results/bench/train.csv and train_step.csv."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import tempfile
 import time
 from pathlib import Path
@@ -16,6 +21,7 @@ import torch
 from common import machine, write_table
 
 from madri_core import detectors, finetune as ft, params as P
+from madri_core.models.swin import build_backbone
 
 LAYOUTS = {"before (contiguous)": torch.contiguous_format, "after (channels_last)": torch.channels_last_3d}
 
@@ -45,10 +51,78 @@ def pixel_epoch(p: dict, clips: int, epochs: int) -> tuple[float, float]:
     return (time.perf_counter() - t0) / epochs, det.history_["train_loss"][-1]
 
 
+MATRIX_OPS = ("aten::mm", "aten::bmm", "aten::addmm", "aten::mkldnn_convolution", "aten::convolution_backward")
+STEP_PATHS = {"eager fp32, channels-last (the suite's)": (torch.channels_last_3d, None, False),
+              "eager fp32, contiguous": (torch.contiguous_format, None, False),
+              "torch.compile (inductor), channels-last": (torch.channels_last_3d, "compile", False),
+              "bf16 autocast, channels-last": (torch.channels_last_3d, None, True)}
+
+
+def step_time(p: dict, path: str, steps: int) -> dict:
+    """One path's training step on a fixed batch of 8 clips, under the suite's deterministic algorithms:
+    first step (compilation included), then the median of `steps` after one more warm-up."""
+    fmt, wrap, bf16 = STEP_PATHS[path]
+    ft.CHANNELS_LAST = fmt
+    torch.manual_seed(0)
+    model, _ = build_backbone(p, 7)
+    model.to(memory_format=fmt)
+    opt = torch.optim.AdamW(model.parameters(), lr=p["ft_lr"])
+    net = torch.compile(model, dynamic=False) if wrap == "compile" else model
+    g = torch.Generator().manual_seed(0)
+    x = (torch.rand(8, 3, p["frames_kept"], p["crop"], p["crop"], generator=g) * 4 - 2).half()
+    y = torch.randint(0, 7, (8,), generator=g)
+    ctx = (lambda: torch.autocast("cpu", torch.bfloat16)) if bf16 else contextlib.nullcontext
+    with ft.deterministic(), ctx():
+        t0 = time.perf_counter()
+        ft.train_step(net, opt, x, y, None)
+        first = time.perf_counter() - t0
+        ft.train_step(net, opt, x, y, None)
+        ts = []
+        for _ in range(steps):
+            t0 = time.perf_counter()
+            ft.train_step(net, opt, x, y, None)
+            ts.append(time.perf_counter() - t0)
+        out = {"first_step_s": first, "s_per_step": float(np.median(ts))}
+        if path.startswith("eager fp32, channels-last"):
+            from torch.profiler import profile
+            from torch.utils.flop_counter import FlopCounterMode
+            with profile() as prof:
+                ft.train_step(net, opt, x, y, None)
+            ev = prof.key_averages()
+            out["matrix_share"] = sum(e.self_cpu_time_total for e in ev if e.key in MATRIX_OPS) / \
+                sum(e.self_cpu_time_total for e in ev)
+            with FlopCounterMode(display=False) as fc:
+                ft.train_step(net, opt, x, y, None)
+            out["gflop_per_step"] = fc.get_total_flops() / 1e9
+    ft.CHANNELS_LAST = torch.channels_last_3d
+    return out
+
+
+def steps_table(p: dict, steps: int) -> list[dict]:
+    from bench_extract import gemm_rate
+    rate = gemm_rate(torch.float32)
+    print(f"GEMM rate here: fp32 {rate / 1e9:.1f} GFLOP/s", flush=True)
+    got = {path: step_time(p, path, steps if "bf16" not in path else 1) for path in STEP_PATHS}  # bf16: emulated, slow
+    ref = got["eager fp32, channels-last (the suite's)"]
+    floor = ref["gflop_per_step"] * 1e9 / rate
+    rows = []
+    for path, r in got.items():
+        rows.append({"training": "fine-tuning step", "config": "default, 8 clips", "path": path,
+                     "s_per_step": r["s_per_step"], "s_per_clip": r["s_per_step"] / 8,
+                     "x_reference": ref["s_per_step"] / r["s_per_step"], "first_step_s": r["first_step_s"],
+                     "gflop_per_step": ref["gflop_per_step"], "gemm_gflops": rate / 1e9, "floor_s": floor,
+                     "x_floor": r["s_per_step"] / floor,
+                     "matrix_share": r.get("matrix_share", ""),
+                     "max_x_if_rest_free": 1 / r["matrix_share"] if "matrix_share" in r else "", **machine()})
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--clips", type=int, default=96, help="training clips per epoch (CPU default)")
     ap.add_argument("--repeats", type=int, default=2, help="runs per layout, alternating; the median is kept")
+    ap.add_argument("--steps", type=int, default=5, help="timed fine-tuning steps per path in the step table")
+    ap.add_argument("--no-step", action="store_true", help="skip the step table (torch.compile takes ~1 min)")
     args = ap.parse_args(argv)
     default, base = P.load("params/default.yaml"), P.load("params/base.yaml")
     cases = [("fine-tuning", "default", lambda: finetune_epoch(default, args.clips, 3), args.clips),
@@ -68,6 +142,8 @@ def main(argv=None):
             rows.append({"training": what, "config": cfg, "layout": name, "clips": clips, "s_per_epoch": s,
                          "s_per_clip": s / clips, "speedup": before / s, "train_loss": runs[-1][1]})
     write_table("train", [{**r, **machine()} for r in rows])
+    if not args.no_step:
+        write_table("train_step", steps_table(default, args.steps))
 
 
 if __name__ == "__main__":

@@ -1,7 +1,9 @@
 """One table of every measured path's time per clip, each beside the reference path measured in the same
-run: extraction per inference mode against eager fp32, with the counted floor (`bench_extract.py`), and
-training per memory layout against the default layout (`bench_train.py`). Reads results/bench/extract.csv
-and train.csv (whichever exist: a missing one is named) and prints; `make bench` runs it last.
+run: extraction per inference mode against eager fp32, with the counted floor (`bench_extract.py`); training
+per memory layout against the default layout, and a fine-tuning step by every path tried against eager
+channels-last, with its floor (`bench_train.py`); ingestion before / after and extraction end to end with
+decoding ahead (`bench_ingest.py`). Reads results/bench/extract.csv, train.csv, train_step.csv and ingest.csv
+(whichever exist: a missing one is named) and prints; `make bench` runs it last.
 `python bench/summary.py`; writes results/bench/summary.csv."""
 from __future__ import annotations
 
@@ -36,6 +38,21 @@ def rows() -> list[dict]:
                     "reference": "before (contiguous)",
                     "x_reference": float(r["speedup"]), "floor_s": "", "x_floor": "", "cpu": r["cpu"],
                     "isa": r["isa"]})
+    steps = _read("train_step") or []
+    ref = next((r for r in steps if "the suite's" in r["path"]), None)
+    for r in steps:
+        out.append({"stage": r["training"], "config": r["config"], "path": r["path"], "batch": 8,
+                    "s_per_clip": float(r["s_per_clip"]), "s_per_epoch": "", "reference": ref["path"] if ref else "",
+                    "x_reference": float(r["x_reference"]), "floor_s": float(r["floor_s"]) / 8,
+                    "x_floor": float(r["x_floor"]), "cpu": r["cpu"], "isa": r["isa"]})
+    for r in _read("ingest") or []:
+        if not r.get("path"):
+            continue  # the sensor and scene-graph block rates: no before / after
+        end = r["config"].startswith("extraction end to end")
+        out.append({"stage": "extraction end to end" if end else "ingestion (decode + preprocess)",
+                    "config": r["config"], "path": r["path"], "batch": "", "s_per_clip": float(r["decode_preprocess_s_per_clip"]),
+                    "s_per_epoch": "", "reference": "decoded in line" if end else "before (channels-last resize)",
+                    "x_reference": float(r["x_before"]), "floor_s": "", "x_floor": "", "cpu": r["cpu"], "isa": r["isa"]})
     return out
 
 
