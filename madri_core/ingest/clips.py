@@ -18,7 +18,8 @@ EPS = 2e-3
 
 # FFmpeg's decoder threading: "SLICE" (PyAV's default) or "AUTO" (frame threads too). The same frames either way,
 # bit for bit (tested). On the 2-core development machine frame threads made decoding the CPU default's clips
-# slower, 9.5 against 7.6 ms a clip (bench/bench_ingest.py): the default stays; a many-core machine may differ.
+# slower (9.5 against 7.6 ms a clip over 5 alternating runs; bench/bench_ingest.py measures both): the default
+# stays; a many-core machine may differ.
 THREAD_TYPE = "SLICE"
 
 
