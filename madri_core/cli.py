@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import errno
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 from . import paths, resources
@@ -78,29 +79,41 @@ def _params_or_exit(args, cmd):
         raise SystemExit(2)
 
 
+@contextmanager
 def _distributed():
-    """torchrun sets WORLD_SIZE / RANK: join the process group (gloo on CPUs, nccl on GPUs)."""
+    """(rank, world) for the command. torchrun sets WORLD_SIZE / RANK: the command joins the process group (gloo on
+    CPUs, nccl on GPUs) and leaves it at the end: the ranks wait for each other (a barrier), then each destroys the
+    group. A rank that exits with the group alive can abort in the destructors of gloo's threads ("terminate called
+    without an active exception", SIGABRT: seen once in a test run, rank 1 exiting while rank 0 still evaluated)."""
     import os
     import torch
     import torch.distributed as dist
+    joined = False
     if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-    return (dist.get_rank(), dist.get_world_size()) if dist.is_initialized() else (0, 1)
+        joined = True
+    try:
+        yield (dist.get_rank(), dist.get_world_size()) if dist.is_initialized() else (0, 1)
+        if joined:
+            dist.barrier()
+    finally:
+        if joined:
+            dist.destroy_process_group()
 
 
 def _finetune(args) -> int:
     from . import tracking
     from .pipeline import finetune
     p = _params_or_exit(args, "finetune")
-    rank, world = _distributed()
-    if rank == 0:
-        with tracking.run(name=f"finetune {p['name']}", params=p):
-            r = finetune.run(p)
-        m = r.metrics
-        print(f"single clip: val macro-F1 {m['val_macro_f1']:.3f}, test {m['test_macro_f1']:.3f}; decoded online: "
-              f"val {m['val_macro_f1_online']:.3f}, test {m['test_macro_f1_online']:.3f}")
-    else:
-        finetune.run(p, progress=False)
+    with _distributed() as (rank, world):
+        if rank == 0:
+            with tracking.run(name=f"finetune {p['name']}", params=p):
+                r = finetune.run(p)
+            m = r.metrics
+            print(f"single clip: val macro-F1 {m['val_macro_f1']:.3f}, test {m['test_macro_f1']:.3f}; decoded online: "
+                  f"val {m['val_macro_f1_online']:.3f}, test {m['test_macro_f1_online']:.3f}")
+        else:
+            finetune.run(p, progress=False)
     return 0
 
 
@@ -108,13 +121,13 @@ def _extract(args) -> int:
     from . import tracking
     from .pipeline import extract
     p = _params_or_exit(args, "extract")
-    rank, world = _distributed()
-    if rank == 0:
-        with tracking.run(name=f"extract {p['name']}"):
-            r = extract.run(p, rank=rank, world=world)
-        print(f"{r.clips} clips, {r.dim}-d features ({r.mode}): {r.cache}")
-    else:
-        extract.run(p, progress=False, rank=rank, world=world)
+    with _distributed() as (rank, world):
+        if rank == 0:
+            with tracking.run(name=f"extract {p['name']}"):
+                r = extract.run(p, rank=rank, world=world)
+            print(f"{r.clips} clips, {r.dim}-d features ({r.mode}): {r.cache}")
+        else:
+            extract.run(p, progress=False, rank=rank, world=world)
     return 0
 
 

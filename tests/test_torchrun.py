@@ -11,6 +11,8 @@ import torch
 
 from madri_core import paths, tracking
 
+from .conftest import free_port
+
 TORCHRUN = [str(Path(sys.executable).with_name("torchrun")), "--nproc-per-node", "2", "-m", "madri_core"]
 
 
@@ -45,3 +47,36 @@ def test_a_tracking_uri_from_the_environment_is_honoured(tmp_path, monkeypatch):
     assert not mlflow.get_experiment(exp).artifact_location.startswith(paths.mlflow_artifacts().as_uri())
     monkeypatch.delenv("MLFLOW_TRACKING_URI")
     assert tracking.tracking_uri() == f"sqlite:///{paths.mlflow_db()}"
+
+
+def _rank(rank: int, port: int, out):
+    import time
+
+    import torch.distributed as dist
+
+    from madri_core import cli
+    os.environ.update({"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port), "RANK": str(rank), "WORLD_SIZE": "2",
+                       "LOCAL_RANK": str(rank)})
+    with cli._distributed() as (r, w):
+        inside = dist.is_initialized()
+        if r == 0:
+            time.sleep(1.0)  # rank 0 still evaluating and logging while rank 1 is done
+    out.put((r, w, inside, dist.is_initialized(), time.monotonic()))
+
+
+def test_the_ranks_leave_the_process_group_together_and_destroy_it():
+    """A rank that exits with the process group alive can abort in gloo's destructors (SIGABRT, seen in a test run
+    of the torchrun test above): each command waits for the other ranks, then destroys the group."""
+    import multiprocessing as mp
+    ctx = mp.get_context("spawn")
+    out = ctx.Queue()
+    port = free_port()
+    procs = [ctx.Process(target=_rank, args=(r, port, out)) for r in range(2)]
+    for p in procs:
+        p.start()
+    got = sorted(out.get(timeout=120) for _ in procs)
+    for p in procs:
+        p.join(timeout=60)
+    assert [p.exitcode for p in procs] == [0, 0]
+    assert [(r, w, inside, after) for r, w, inside, after, _ in got] == [(0, 2, True, False), (1, 2, True, False)]
+    assert got[1][4] >= got[0][4] - 0.5  # rank 1 left when rank 0 did, not a second before
