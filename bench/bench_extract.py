@@ -43,6 +43,12 @@ def main(argv=None):
     if any("bf16" in m for m in modes):
         rates["bf16"] = gemm_rate(torch.bfloat16, n=512, repeats=2)
     print("GEMM rate here: " + ", ".join(f"{k} {v / 1e9:.1f} GFLOP/s" for k, v in rates.items()), flush=True)
+    if not args.modes and "bf16" in rates and rates["bf16"] < rates["fp32"] / 4:
+        # emulated bf16 (no AVX512-BF16 / AMX): a paper-size clip would take minutes per mode; named modes still run
+        skipped = [m for m in modes if "bf16" in m]
+        modes = [m for m in modes if "bf16" not in m]
+        print(f"bf16 runs emulated here ({rates['bf16'] / 1e9:.1f} against fp32's {rates['fp32'] / 1e9:.1f} GFLOP/s): "
+              f"skipping {', '.join(skipped)} (name them with --modes to measure them anyway)", flush=True)
     rows = []
     for cfg in args.configs:
         p = P.load(cfg)
