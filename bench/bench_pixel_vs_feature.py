@@ -21,6 +21,18 @@ from madri_core import params as P
 FEATURE_DIM = {"base.yaml": 768 + 72 + 962, "default.yaml": 256 + 72 + 962}  # the `all` model's input
 
 
+def extract_path() -> str:
+    """bf16 + SDPA where bf16 runs natively (AMX, AVX512-BF16: the fastest path measured there), else OpenVINO when
+    installed (fastest at the paper's size on the AVX2 machine, `bench_extract.py`), else SDPA: emulated bf16 would
+    make the feature path look ~5x dearer than it is."""
+    from bench_extract import gemm_rate
+
+    from madri_core.features import openvino_available
+    if gemm_rate(torch.bfloat16, n=512, repeats=2) >= gemm_rate(torch.float32, n=512, repeats=2) / 4:
+        return "bf16+sdpa"
+    return "openvino" if openvino_available() else "sdpa"
+
+
 def measure(kind: str, cfg: str, clips: int) -> dict:
     p = P.load(cfg)
     import madri_core.detectors  # noqa: F401  (everything imported: the baseline RSS below is the libraries')
@@ -37,18 +49,19 @@ def measure(kind: str, cfg: str, clips: int) -> dict:
                                  p["ae_multi_dec_layers"], p["ae_dropout"])
         X = torch.randn(clips, FEATURE_DIM[cfg])
         batch = p["ae_batch_size"]
-    else:  # the backbone's extraction (its fastest path here, bf16 + SDPA), which the feature path needs first
+    else:  # the backbone's extraction by its fastest path on this CPU (`extract_path`), which the feature path needs first
         from madri_core.features import runner
         from madri_core.models.swin import build_backbone
         net, _ = build_backbone(p, 7)
         net.eval()
-        run = runner(net, "bf16+sdpa")
+        run = runner(net, extract_path())
         X = torch.randn(clips, 3, p["frames_kept"], p["crop"], p["crop"])
         run(X[:1])  # warm-up
         t0 = time.perf_counter()
         for i in range(clips):
             run(X[i:i + 1])
-        return {"params": sum(q.numel() for q in net.parameters()), "infer_s_per_clip": (time.perf_counter() - t0) / clips,
+        return {"params": sum(q.numel() for q in net.parameters()), "path": extract_path(),
+                "infer_s_per_clip": (time.perf_counter() - t0) / clips,
                 "train_s_per_clip_epoch": float("nan"), "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - base_mb}
     opt = torch.optim.AdamW(net.parameters(), lr=1e-3)
     net.train()
