@@ -60,7 +60,7 @@ def _rank(rank: int, port: int, out):
     with cli._distributed() as (r, w):
         inside = dist.is_initialized()
         if r == 0:
-            time.sleep(1.0)  # rank 0 still evaluating and logging while rank 1 is done
+            time.sleep(2.0)  # rank 0 still evaluating and logging while rank 1 is done
     out.put((r, w, inside, dist.is_initialized(), time.monotonic()))
 
 
@@ -79,4 +79,4 @@ def test_the_ranks_leave_the_process_group_together_and_destroy_it():
         p.join(timeout=60)
     assert [p.exitcode for p in procs] == [0, 0]
     assert [(r, w, inside, after) for r, w, inside, after, _ in got] == [(0, 2, True, False), (1, 2, True, False)]
-    assert got[1][4] >= got[0][4] - 0.5  # rank 1 left when rank 0 did, not a second before
+    assert got[1][4] >= got[0][4] - 1.0  # rank 1 left when rank 0 did, not 2 s before
