@@ -28,6 +28,11 @@ def gemm_rate(dtype: torch.dtype, n: int = 2048, repeats: int = 5) -> float:
     return 2 * n ** 3 / timeit(lambda: a @ b, repeats=repeats, warmup=1)
 
 
+def bf16_emulated(rates: dict) -> bool:
+    """Whether bf16 runs emulated here (no AVX512-BF16 / AMX): its measured rate under a quarter of fp32's."""
+    return rates["bf16"] < rates["fp32"] / 4
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--configs", nargs="+", default=["default.yaml", "base.yaml"])
@@ -43,7 +48,7 @@ def main(argv=None):
     if any("bf16" in m for m in modes):
         rates["bf16"] = gemm_rate(torch.bfloat16, n=512, repeats=2)
     print("GEMM rate here: " + ", ".join(f"{k} {v / 1e9:.1f} GFLOP/s" for k, v in rates.items()), flush=True)
-    if not args.modes and "bf16" in rates and rates["bf16"] < rates["fp32"] / 4:
+    if not args.modes and "bf16" in rates and bf16_emulated(rates):
         # emulated bf16 (no AVX512-BF16 / AMX): a paper-size clip would take minutes per mode; named modes still run
         skipped = [m for m in modes if "bf16" in m]
         modes = [m for m in modes if "bf16" not in m]

@@ -25,10 +25,11 @@ def extract_path() -> str:
     """bf16 + SDPA where bf16 runs natively (AMX, AVX512-BF16: the fastest path measured there), else OpenVINO when
     installed (fastest at the paper's size on the AVX2 machine, `bench_extract.py`), else SDPA: emulated bf16 would
     make the feature path look ~5x dearer than it is."""
-    from bench_extract import gemm_rate
+    from bench_extract import bf16_emulated, gemm_rate
 
     from madri_core.features import openvino_available
-    if gemm_rate(torch.bfloat16, n=512, repeats=2) >= gemm_rate(torch.float32, n=512, repeats=2) / 4:
+    rates = {"bf16": gemm_rate(torch.bfloat16, n=512, repeats=2), "fp32": gemm_rate(torch.float32, n=512, repeats=2)}
+    if not bf16_emulated(rates):
         return "bf16+sdpa"
     return "openvino" if openvino_available() else "sdpa"
 
@@ -54,13 +55,14 @@ def measure(kind: str, cfg: str, clips: int) -> dict:
         from madri_core.models.swin import build_backbone
         net, _ = build_backbone(p, 7)
         net.eval()
-        run = runner(net, extract_path())
+        path = extract_path()
+        run = runner(net, path)
         X = torch.randn(clips, 3, p["frames_kept"], p["crop"], p["crop"])
         run(X[:1])  # warm-up
         t0 = time.perf_counter()
         for i in range(clips):
             run(X[i:i + 1])
-        return {"params": sum(q.numel() for q in net.parameters()), "path": extract_path(),
+        return {"params": sum(q.numel() for q in net.parameters()), "path": path,
                 "infer_s_per_clip": (time.perf_counter() - t0) / clips,
                 "train_s_per_clip_epoch": float("nan"), "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - base_mb}
     opt = torch.optim.AdamW(net.parameters(), lr=1e-3)
