@@ -26,9 +26,15 @@ WORKER = os.environ.get("PYTEST_XDIST_WORKER")  # gw0, gw1, ... under xdist; Non
 SWEEP_RUNNER = "test_ablation"  # the test file whose worker runs the smoke sweep
 
 
+CREATED: list = []  # the results folder this session made (removed at its end; a MADRI_RESULTS given is kept)
+
+
 def pytest_configure(config):
     # no test writes into the repository's results/ (caches, MLflow, executed notebooks)
-    base = os.environ.setdefault("MADRI_RESULTS", tempfile.mkdtemp(prefix="madri-test-results-"))
+    if "MADRI_RESULTS" not in os.environ:
+        os.environ["MADRI_RESULTS"] = tempfile.mkdtemp(prefix="madri-test-results-")
+        CREATED.append(os.environ["MADRI_RESULTS"])
+    base = os.environ["MADRI_RESULTS"]
     if WORKER:  # the controller's folder, inherited: one folder per worker inside it
         os.environ["MADRI_RESULTS"] = os.path.join(base, WORKER)
         # each worker its share of the cores (set before torch is imported): two workers whose OpenMP threads
@@ -38,6 +44,12 @@ def pytest_configure(config):
         for k in THREAD_VARS:
             os.environ.setdefault(k, share)
     os.environ.pop("MLFLOW_TRACKING_URI", None)
+
+
+def pytest_unconfigure(config):
+    """The session's results folder (~190 MB after a full run) goes with it: every `make test` used to leave one."""
+    for d in CREATED:
+        shutil.rmtree(d, ignore_errors=True)
 
 
 @pytest.hookimpl(tryfirst=True)  # before xdist reads the groups

@@ -1,4 +1,4 @@
-"""atomic_write: a result appears whole under its name or not at all."""
+"""atomic_write: a result appears whole under its name or not at all; a test session cleans up its results folder."""
 import pytest
 
 from madri_core import paths
@@ -38,3 +38,24 @@ def test_every_artefact_lives_under_the_run_folder(monkeypatch, tmp_path):
     assert paths.recorded("r", "03_train_autoencoder_vision+sensor.ipynb").name == "03_train_autoencoder_vision+sensor.json"
     with pytest.raises(ValueError, match="'best' or 'last'"):
         paths.checkpoint("r", "newest")
+
+
+def test_a_test_session_removes_the_results_folder_it_made(tmp_path):
+    """Each `make test` used to leave its ~190 MB results folder in the temp directory; one it was given stays."""
+    import os
+    import subprocess
+    import sys
+    (tmp_path / "test_one.py").write_text("import os\n\ndef test_writes():\n"
+                                          "    open(os.path.join(os.environ['MADRI_RESULTS'], 'x'), 'w').write('x')\n")
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    env = {k: v for k, v in os.environ.items() if k not in ("MADRI_RESULTS", "PYTEST_XDIST_WORKER")}
+    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "tests.conftest", str(tmp_path / "test_one.py")]
+    r = subprocess.run(cmd, env={**env, "TMPDIR": str(tmp)}, cwd=paths.ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout[-2000:]
+    assert not list(tmp.glob("madri-test-results-*"))
+    given = tmp_path / "given"
+    given.mkdir()
+    r = subprocess.run(cmd, env={**env, "MADRI_RESULTS": str(given)}, cwd=paths.ROOT, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0 and (given / "x").exists()
