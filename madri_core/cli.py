@@ -217,6 +217,11 @@ def _monitor(args) -> int:
     return main_monitor(args)
 
 
+def _enrol(args) -> int:
+    from .live.enrol import main_enrol
+    return main_enrol(args)
+
+
 def _monitor_eval(args) -> int:
     from .live.evaluate import main_eval
     return main_eval(args)
@@ -326,9 +331,26 @@ def build_parser() -> argparse.ArgumentParser:
     mo.add_argument("--onset-s", type=float, help="the true onset, for the timeline (default: from the manifest)")
     mo.add_argument("--stride", type=int, help="clip stride in frames (default: the bundle's)")
     mo.add_argument("--realtime", action="store_true", help="feed the stream at wall-clock pace")
+    mo.add_argument("--enrolment", help="an operator's enrolment for this bundle (written by `enrol`): their scores "
+                                        "mapped onto the calibration's scale before each p-value")
     mo.add_argument("--out", help="output folder (default results/<name>/monitor/<recording>)")
     mo.add_argument("--quiet", action="store_true", help="no line per clip")
     mo.set_defaults(func=_monitor)
+    en = sub.add_parser("enrol", help="enrol a new operator from a few of their normal recordings (a score map the "
+                                      "monitor applies before its p-values)",
+                        description="Replay an operator's normal recordings through a bundle, every bundled detector "
+                                    "scoring each clip, and write the map of their scores onto the calibration's "
+                                    "(median and IQR of log score; live/enrol.py). Refuses recordings the manifest "
+                                    "labels anomalous.")
+    en.add_argument("--bundle", required=True, help="a folder written by `export`")
+    en.add_argument("--data", default=str(paths.sim_dataset("default")), help="the dataset folder")
+    en.add_argument("--episode", nargs="+", required=True, help="the operator's normal recordings (manifest episodes)")
+    en.add_argument("--operator", help="a name for the operator (default: the recordings' participant)")
+    en.add_argument("--stride", type=int, help="clip stride in frames (default: the bundle's)")
+    en.add_argument("--min-clips", type=int, default=20, help="enrolment clips a detector needs for its own map (20)")
+    en.add_argument("--out", help="the enrolment file (default results/<name>/enrolments/<bundle>/<operator>.json)")
+    en.add_argument("--quiet", action="store_true", help="no progress bar")
+    en.set_defaults(func=_enrol)
     me = sub.add_parser("monitor-eval", help="replay held-out recordings through a bundle: false alarms per minute, "
                                             "detection and delay per failure kind",
                         description="Stream every recording of the given participants (default: the bundle's test "
@@ -337,7 +359,11 @@ def build_parser() -> argparse.ArgumentParser:
     me.add_argument("--data", default=str(paths.sim_dataset("default")), help="the dataset folder")
     me.add_argument("--participants", nargs="+", help="default: the run's test participants")
     me.add_argument("--stride", type=int, help="clip stride in frames (default: the bundle's)")
-    me.add_argument("--out", help="output folder (default results/<name>/monitor/eval_<model>)")
+    me.add_argument("--enrol", type=int, default=0, metavar="N",
+                    help="enrol each participant on their first N normal recordings (left out of the evaluation), "
+                         "then report with and without enrolment on the same recordings")
+    me.add_argument("--min-clips", type=int, help="with --enrol: enrolment clips a detector needs (default 20)")
+    me.add_argument("--out", help="output folder (default results/<name>/monitor/eval_<model>[_enrol<N>])")
     me.add_argument("--quiet", action="store_true", help="no progress bar")
     me.set_defaults(func=_monitor_eval)
     sv = sub.add_parser("mlflow-server", help="a shared MLflow tracking server: PostgreSQL backend store, proxied "

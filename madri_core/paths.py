@@ -206,6 +206,11 @@ def monitor_dir(name: str, recording: str) -> Path:
     return run_dir(name) / "monitor" / recording
 
 
+def enrolment_file(name: str, bundle: str, operator: str) -> Path:
+    """An operator's enrolment for one bundle of run `name` (`enrol`; JSON)."""
+    return run_dir(name) / "enrolments" / bundle / f"{operator}.json"
+
+
 # ---------------------------------------------------------------- caches, benchmarks, MLflow
 def cache_dir(kind: str) -> Path:
     """results/cache/<kind>/: derived data keyed by its inputs (clip tables, features)."""

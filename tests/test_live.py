@@ -394,3 +394,49 @@ def test_cross_calibration_scores_each_training_participant_with_the_detector_re
     in_sample = Detector.load(paths.detector_file(p["name"], "sensor")).decision_function(X[ok & normal & (who == "P1")])
     assert not np.isin(np.round(in_sample, 9), np.round(det.calibration.pooled, 9)).all()
     assert det.info["calibration"]["calibration_clips"] == sum(len(x) for x in parts)
+
+
+def test_an_enrolled_operators_clips_take_their_p_values_on_the_map_and_monitor_eval_reports_both(
+        bundle_dir, smoke, tmp_path):
+    """`enrol` on P3's first normal recording writes the map (an anomalous recording is refused); the monitor
+    with it scores as before and takes each p-value for the mapped score; `monitor-eval --enrol 1` leaves the
+    enrolment recording out and reports the same recordings with and without enrolment."""
+    from madri_core.live import enrol as E
+    from madri_core.live.monitor import Decision, Monitor
+    from madri_core.live.replay import replay
+    f = tmp_path / "P3.json"
+    r = _cli("enrol", "--bundle", str(bundle_dir), "--data", str(smoke), "--episode", "p3_t01", "--out", str(f), "--quiet")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "enrolled P3 for the all bundle on 1 recording(s)" in r.stdout and f.is_file()
+    bad = _cli("enrol", "--bundle", str(bundle_dir), "--data", str(smoke), "--episode", "p3_t02", "--out",
+               str(tmp_path / "bad.json"), "--quiet")
+    assert bad.returncode == 2 and "p3_t02: labelled drop_cup; enrolment takes normal recordings only" in bad.stderr
+    assert not (tmp_path / "bad.json").exists()
+    b = B.load(bundle_dir)
+    e = E.load(f, b)
+    assert e.recordings == ["p3_t01"] and e.maps["all"]["clips"] >= E.MIN_CLIPS
+    m = pd.read_csv(smoke / "manifest.csv", keep_default_na=False, dtype=str).set_index("episode").loc["p3_t03"]
+    args = (smoke / m.video, smoke / m.bag, smoke / m.scene_graph)
+    plain = [d for d in replay(Monitor(b, video_start_s=float(m.video_start_s)), *args)["outputs"] if isinstance(d, Decision)]
+    enrolled = [d for d in replay(Monitor(b, video_start_s=float(m.video_start_s), enrolment=e), *args)["outputs"]
+                if isinstance(d, Decision)]
+    assert len(plain) == len(enrolled) > 5 and all(d.enrolled for d in enrolled) and not any(d.enrolled for d in plain)
+    np.testing.assert_array_equal([d.score for d in enrolled], [d.score for d in plain])
+    for d in enrolled:
+        assert d.p_value == b.detectors[d.detector].pvalue(e.map(d.detector, [d.score]))[0]
+    assert any(d.p_value != p.p_value for d, p in zip(enrolled, plain))
+    out = tmp_path / "eval"
+    r = _cli("monitor-eval", "--bundle", str(bundle_dir), "--data", str(smoke), "--participants", "P3", "--enrol", "1",
+             "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "each enrolled on their first 1 normal recording(s)" in r.stdout and "exact paired test p =" in r.stdout
+    per = pd.read_csv(out / "recordings.csv", keep_default_na=False)
+    per0 = pd.read_csv(out / "recordings_without_enrolment.csv", keep_default_na=False)
+    assert sorted(per.episode) == sorted(per0.episode) == ["p3_t02", "p3_t03", "p3_t04"]
+    assert (per.enrolled_share > 0).all() and (per0.enrolled_share == 0).all()
+    assert E.load(out / "enrolments" / "P3.json", b).maps == e.maps  # the same recording, the same map
+    for name in ("summary.csv", "summary_without_enrolment.csv"):
+        s = pd.read_csv(out / name)
+        fa = s[s.kind == "false alarms"].value.iloc[0]
+        p = per if name == "summary.csv" else per0
+        assert p.false_alarms.sum() / p.normal_min.sum() == pytest.approx(fa)

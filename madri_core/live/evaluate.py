@@ -12,12 +12,14 @@ import pandas as pd
 from tqdm.auto import tqdm
 
 
-def evaluate(bundle_dir, data, participants=None, stride=None, progress=True) -> tuple[pd.DataFrame, pd.DataFrame]:
+def evaluate(bundle_dir, data, participants=None, stride=None, progress=True, enrol: int = 0,
+             min_clips: int | None = None) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """(per recording, summary). With `enrol` = N: each participant's first N normal recordings (by trial)
+    enrol them (live/enrol.py) and leave the evaluation; the rest are replayed with their enrolment, and
+    again without it (`summary.attrs["without_enrolment"]`: (per recording, summary) on the same recordings)."""
     from ..ingest.table import read_manifest
     from . import bundle as B
-    from .calibrate import events, upper_rate
-    from .monitor import Decision, Monitor
-    from .replay import replay
+    from . import enrol as E
     b = B.load(bundle_dir)
     participants = list(participants or b.meta["params"]["test_participants"])
     m = read_manifest(data)
@@ -28,9 +30,36 @@ def evaluate(bundle_dir, data, participants=None, stride=None, progress=True) ->
         raise ValueError(f"{data}: no labelled recording of the participants {participants}")
     if len(unlabelled) and progress:
         print(f"left out, no labels: {', '.join(unlabelled.episode)}")
+    enrolments = {}
+    if enrol:
+        for part, g in m.groupby("participant"):
+            normal = g[g.anomaly_type == ""]
+            normal = normal.iloc[np.argsort(pd.to_numeric(normal.trial, errors="coerce").fillna(np.inf).to_numpy(),
+                                            kind="stable")]  # trial order (the manifest's trial is text)
+            if len(normal) <= enrol:
+                raise ValueError(f"{data}: {part} has {len(normal)} normal recording(s); enrolling with {enrol} "
+                                 f"leaves none to count false alarms on")
+            take = list(normal.episode[:enrol])
+            enrolments[part] = E.enrol(b, E.manifest_recordings(data, take), part, stride,
+                                       min_clips or E.MIN_CLIPS)
+            m = m[~m.episode.isin(take)]
+    per, streams = _replay_all(b, m, data, stride, progress, enrolments)
+    summary = _summarise(per, streams, unlabelled)
+    if enrol:
+        per0, streams0 = _replay_all(b, m, data, stride, progress, {})
+        summary.attrs["without_enrolment"] = (per0, _summarise(per0, streams0, unlabelled))
+        summary.attrs["enrolments"] = enrolments
+    return per, summary
+
+
+def _replay_all(b, m: pd.DataFrame, data, stride, progress: bool, enrolments: dict) -> tuple[pd.DataFrame, list]:
+    from .calibrate import events
+    from .monitor import Decision, Monitor
+    from .replay import replay
     rows, streams = [], []
-    for _, r in tqdm(list(m.iterrows()), desc="monitor", unit="recording", disable=not progress):
-        mon = Monitor(b, stride=stride, video_start_s=float(r.video_start_s))
+    desc = "monitor, enrolled" if enrolments else "monitor"
+    for _, r in tqdm(list(m.iterrows()), desc=desc, unit="recording", disable=not progress):
+        mon = Monitor(b, stride=stride, video_start_s=float(r.video_start_s), enrolment=enrolments.get(r.participant))
         res = replay(mon, data / r.video, data / r.bag if r.bag else None, data / r.scene_graph if r.scene_graph else None)
         dec = [d for d in res["outputs"] if isinstance(d, Decision)]
         onset = float(r.anomaly_onset_s) if r.anomaly_onset_s else np.nan
@@ -48,9 +77,14 @@ def evaluate(bundle_dir, data, participants=None, stride=None, progress=True) ->
                      "false_alarms": events(a[pre]), "detected": bool(hits.any()),
                      "delay_s": float(t_end[hits][0] - onset) if hits.any() else np.nan,
                      "missing_share": float(np.mean([bool(d.missing) for d in dec])) if dec else np.nan,
+                     "enrolled_share": float(np.mean([d.enrolled for d in dec])) if dec else np.nan,
                      "latency_p95_s": float(np.quantile(lat, 0.95)) if lat else np.nan,
                      "problems": "; ".join(res["problems"])})
-    per = pd.DataFrame(rows)
+    return pd.DataFrame(rows), streams
+
+
+def _summarise(per: pd.DataFrame, streams: list, unlabelled: pd.DataFrame) -> pd.DataFrame:
+    from .calibrate import upper_rate
     fa, minutes = int(per.false_alarms.sum()), float(per.normal_min.sum())
     rate = fa / minutes if minutes else np.nan
     out = [{"kind": "false alarms", "videos": len(per), "value": rate, "detail": f"{fa} events in {minutes:.1f} min of "
@@ -76,7 +110,15 @@ def evaluate(bundle_dir, data, participants=None, stride=None, progress=True) ->
                             ignore_index=True)
     summary["latency_p95_s"] = float(per.latency_p95_s.max())
     summary.attrs["tradeoff"] = tradeoff(streams)
-    return per, summary
+    return summary
+
+
+def paired_events(with_: int, without: int) -> float:
+    """Two-sided exact test of equal false-alarm rates on the same minutes of video: conditional on the total,
+    the count with enrolment is binomial(total, 1/2) under equal rates."""
+    from scipy.stats import binomtest
+    n = with_ + without
+    return float(binomtest(with_, n, 0.5).pvalue) if n else 1.0
 
 
 def tradeoff(streams: list[dict]) -> pd.DataFrame:
@@ -138,15 +180,24 @@ def main_eval(args) -> int:
     from .. import paths
     from . import bundle as B
     try:
-        per, summary = evaluate(Path(args.bundle), Path(args.data), args.participants, args.stride, not args.quiet)
+        per, summary = evaluate(Path(args.bundle), Path(args.data), args.participants, args.stride, not args.quiet,
+                                getattr(args, "enrol", 0), getattr(args, "min_clips", None))
     except (B.BundleError, ValueError, FileNotFoundError) as e:
         print(f"madri monitor-eval: error: {e}", file=sys.stderr)
         return 2
     meta = B.verify(args.bundle)
-    out = Path(args.out) if args.out else paths.monitor_dir(meta["params"]["name"], f"eval_{Path(args.bundle).resolve().name}")
+    suffix = f"_enrol{args.enrol}" if getattr(args, "enrol", 0) else ""
+    out = Path(args.out) if args.out else paths.monitor_dir(meta["params"]["name"],
+                                                            f"eval_{Path(args.bundle).resolve().name}{suffix}")
     out.mkdir(parents=True, exist_ok=True)
     trade = summary.attrs["tradeoff"]
-    for name, df in (("recordings.csv", per), ("summary.csv", summary), ("tradeoff.csv", trade)):
+    tables = [("recordings.csv", per), ("summary.csv", summary), ("tradeoff.csv", trade)]
+    if "without_enrolment" in summary.attrs:
+        per0, summary0 = summary.attrs["without_enrolment"]
+        tables += [("recordings_without_enrolment.csv", per0), ("summary_without_enrolment.csv", summary0)]
+        for who, e in summary.attrs["enrolments"].items():
+            e.save(out / "enrolments" / f"{who}.json")
+    for name, df in tables:
         with paths.atomic_write(out / name) as tmp:
             df.to_csv(tmp, index=False)
     from .evaluate import tradeoff_figure
@@ -154,11 +205,28 @@ def main_eval(args) -> int:
                           f"{', '.join(sorted(per.participant.unique()))} (stride {meta['preprocess']['stride']})")
     with paths.atomic_write(out / "tradeoff.png") as tmp:
         fig.savefig(tmp, dpi=110)
+    enrolled = "without_enrolment" in summary.attrs
     print(f"{meta['model']} bundle, stride {args.stride or meta['preprocess']['stride']} frames, participants "
-          f"{', '.join(sorted(per.participant.unique()))}:")
-    for r in summary.itertuples():
-        val = f"{r.value:.2f}/min" if r.kind == "false alarms" else f"{r.value:.2f}"
-        print(f"  {r.kind:20s} {r.videos:3d} videos  {val:>9s}  {r.detail}")
+          f"{', '.join(sorted(per.participant.unique()))}"
+          + (f", each enrolled on their first {args.enrol} normal recording(s) (left out below):" if enrolled else ":"))
+    if enrolled:
+        for who, e in summary.attrs["enrolments"].items():
+            mm = e.maps[meta["model"]]
+            print(f"  {who}: enrolled on {', '.join(e.recordings)} ({mm['clips']} clips): typical score "
+                  f"x{np.exp(mm['median'] - mm['cal_median']):.2f} the calibration's, spread x{mm['iqr'] / mm['cal_iqr']:.2f}")
+    blocks = [("enrolled" if enrolled else "", summary)]
+    if enrolled:
+        blocks.append(("without enrolment, same recordings", summary.attrs["without_enrolment"][1]))
+    for title, summ in blocks:
+        if title:
+            print(f" {title}:")
+        for r in summ.itertuples():
+            val = f"{r.value:.2f}/min" if r.kind == "false alarms" else f"{r.value:.2f}"
+            print(f"  {r.kind:20s} {r.videos:3d} videos  {val:>9s}  {r.detail}")
+    if enrolled:
+        a, b0 = int(per.false_alarms.sum()), int(summary.attrs["without_enrolment"][0].false_alarms.sum())
+        print(f"  false-alarm events {a} enrolled against {b0} without, on the same {per.normal_min.sum():.1f} min: "
+              f"exact paired test p = {paired_events(a, b0):.3f}")
     low = trade[trade.false_alarms_per_min <= 0.1]
     best = low.sort_values(["detection_rate", "median_delay_s"], ascending=[False, True]).head(1)
     if len(best):

@@ -47,6 +47,7 @@ class Decision:
     action: str               # the online-decoded action
     latency_s: float          # wall time from the frame that completed the clip to the decision
     rule: dict = field(default_factory=dict)
+    enrolled: bool = False    # the p-value was taken on the operator's enrolment map (live/enrol.py)
 
     def to_dict(self) -> dict:
         return {"type": "clip", **self.__dict__}
@@ -54,6 +55,7 @@ class Decision:
     def line(self) -> str:
         flag = "ALARM" if self.alarm else "     "
         miss = f"  (without {', '.join(self.missing)})" if self.missing else ""
+        miss += "  (enrolled)" if self.enrolled else ""
         return (f"{self.end_s:8.2f} s  {flag}  score {self.score:8.4f}  p {self.p_value:.4f}  {self.detector:32s} "
                 f"fired: {self.fired} {100 * self.shares.get(self.fired, 0):3.0f} %  action: {self.action:14s} "
                 f"{1000 * self.latency_s:6.1f} ms{miss}")
@@ -83,7 +85,9 @@ class _Buffer:
 
 class Monitor:
     def __init__(self, bundle, stride: int | None = None, video_start_s: float = 0.0, topics=None,
-                 silent_s: float = SILENT_S):
+                 silent_s: float = SILENT_S, enrolment=None, score_all: bool = False):
+        """`enrolment`: an operator's map (live/enrol.py) applied before each p-value; `score_all`: every
+        bundled detector scores every clip it can (`all_scores`, what enrolment measures)."""
         from ..ingest.preprocess import Preprocess
         self.bundle = bundle
         pre = bundle.meta["preprocess"]
@@ -133,6 +137,9 @@ class Monitor:
         self.events: list = []
         self._t_push = time.perf_counter()
         self.main_blocks = set(bundle.detectors[bundle.model].blocks)
+        self.enrolment = enrolment
+        self.score_all = score_all
+        self.all_scores: dict = {name: [] for name in bundle.detectors}
 
     # ------------------------------------------------------------------------------------- inputs
     def select_topics(self, topics) -> None:
@@ -265,11 +272,18 @@ class Monitor:
                                f"{'+'.join(sorted(have))}"}
         X = np.concatenate([have[b] for b in det.blocks])[None].astype(np.float32)
         score = float(det.score(X)[0])
+        if self.score_all:
+            for name, d in self.bundle.detectors.items():
+                if set(d.blocks) <= set(have):
+                    self.all_scores[name].append(score if d is det else float(
+                        d.score(np.concatenate([have[b] for b in d.blocks])[None].astype(np.float32))[0]))
+        enrolled = self.enrolment is not None and det.name in self.enrolment.maps
+        s_cal = float(self.enrolment.map(det.name, [score])[0]) if enrolled else score
         phase = self.n_clips % self.phases
         self.beliefs[phase] = self.bundle.grammar.filter_step(self.beliefs.get(phase), logits)
         a = int(self.bundle.grammar.action_posterior(self.beliefs[phase]).argmax())
         action = self.classes[a]
-        p = float(det.pvalue([score], [a])[0])
+        p = float(det.pvalue([s_cal], [a])[0])
         self.p_history.append(p)
         alarm = bool(det.rule.alarms(np.asarray(self.p_history))[-1])
         errs = det.detector.block_errors(X)
@@ -278,6 +292,6 @@ class Monitor:
         fired = max(shares, key=shares.get)
         d = Decision(self.n_clips, start_s, end_s, score, p, alarm, det.name, sorted(self.main_blocks - set(det.blocks)),
                      fired, shares, {b: float(errs[b][0]) for b in det.blocks}, action,
-                     time.perf_counter() - self._t_push, det.rule.to_dict())
+                     time.perf_counter() - self._t_push, det.rule.to_dict(), enrolled)
         self.n_clips += 1
         return d

@@ -266,7 +266,15 @@ def main_monitor(args) -> int:
     onset = args.onset_s
     if onset is None and found is not None and found[1].get("anomaly_onset_s"):
         onset = float(found[1]["anomaly_onset_s"])
-    m = Monitor(b, stride=args.stride, video_start_s=start)
+    enrolment = None
+    if getattr(args, "enrolment", None):
+        from .enrol import EnrolmentError, load as load_enrolment
+        try:
+            enrolment = load_enrolment(args.enrolment, b)
+        except (EnrolmentError, FileNotFoundError) as e:
+            print(f"madri monitor: error: {e}", file=sys.stderr)
+            return 2
+    m = Monitor(b, stride=args.stride, video_start_s=start, enrolment=enrolment)
     quiet = args.quiet
 
     def show(o):

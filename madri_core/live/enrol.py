@@ -1,0 +1,204 @@
+"""Operator enrolment: a new person's normal handovers, recorded at commissioning, put their scores on the
+calibration's scale.
+
+Why: the calibration participants fix the p-values, and a person unlike all of them (another stance, another
+reach, slower reactions) raises false alarms in normal work that no threshold can remove without silencing
+the detector for everyone (README, "Live monitoring": one test participant raised nearly all of them). A
+cell commissioned for a new operator records a few of their handovers, confirmed normal; from those:
+
+- every bundled detector scores the enrolment clips (cut at the monitor's stride, each detector on the
+  clips whose modalities it needs);
+- per detector, the median m_e and interquartile range q_e of log(score) on those clips, against the
+  median m_c and IQR q_c of log(score) of the bundle's calibration clips;
+- the monitor then takes each clip's p-value for  log s' = m_c + (log s - m_e) * q_c / q_e: the operator's
+  typical score becomes the calibration's typical score, their spread its spread. The alarm rule stays the
+  bundle's. Reconstruction errors are positive and right-skewed, hence the log; median and IQR, so that one
+  odd enrolment clip moves little.
+
+What it costs: p-values are no longer exactly conformal (the map is fitted on a few dozen overlapping clips),
+and an enrolment that holds a failure teaches the monitor that failure is this person's normal - `enrol`
+refuses recordings the manifest labels anomalous. The file records the bundle it was measured with (the
+sha256 of its bundle.json) and is refused with any other bundle. Plain JSON: loading one runs no code."""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+FORMAT = "madri-enrolment/1"
+MIN_CLIPS = 20  # enrolment clips a detector needs for a map of its own (else its scores stay unmapped)
+
+
+class EnrolmentError(ValueError):
+    pass
+
+
+def bundle_id(bundle_path) -> str:
+    from .bundle import MANIFEST, _sha
+    return _sha(Path(bundle_path) / MANIFEST)
+
+
+def _log(s) -> np.ndarray:
+    s = np.asarray(s, np.float64)
+    return np.log(np.maximum(s, np.finfo(np.float64).tiny))
+
+
+def _median_iqr(s) -> tuple[float, float]:
+    q1, m, q3 = np.quantile(_log(s), [0.25, 0.5, 0.75])
+    return float(m), float(q3 - q1)
+
+
+@dataclass
+class Enrolment:
+    operator: str
+    bundle_sha: str                               # sha256 of the bundle.json it was measured with
+    maps: dict                                    # detector -> {median, iqr, cal_median, cal_iqr, clips}
+    recordings: list = field(default_factory=list)
+    unmapped: dict = field(default_factory=dict)  # detector -> why its scores stay as they are
+    stride: int = 0
+
+    def map(self, detector: str, scores) -> np.ndarray:
+        """The scores on the calibration's scale (unchanged for a detector without a map)."""
+        s = np.asarray(scores, np.float64)
+        m = self.maps.get(detector)
+        if m is None:
+            return s
+        return np.exp(m["cal_median"] + (_log(s) - m["median"]) * (m["cal_iqr"] / m["iqr"]))
+
+    def to_dict(self) -> dict:
+        return {"format": FORMAT, **asdict(self)}
+
+    def save(self, path) -> Path:
+        from .. import paths
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with paths.atomic_write(path) as tmp:
+            tmp.write_text(json.dumps(self.to_dict(), indent=1))
+        return path
+
+
+def fit(bundle, scores: dict, operator: str, recordings=(), stride: int = 0,
+        min_clips: int = MIN_CLIPS) -> Enrolment:
+    """An enrolment from each bundled detector's scores of the operator's normal clips
+    (`scores`: detector name -> scores). The bundle's main detector must get a map."""
+    maps, unmapped = {}, {}
+    for name, det in bundle.detectors.items():
+        s = np.asarray(scores.get(name, []), np.float64)
+        if s.size < min_clips:
+            unmapped[name] = f"{s.size} enrolment clips with its modalities (needs {min_clips})"
+            continue
+        if not np.isfinite(s).all():
+            raise EnrolmentError(f"{name}: non-finite enrolment scores")
+        m, q = _median_iqr(s)
+        cm, cq = _median_iqr(det.calibration.pooled)
+        if q <= 0 or cq <= 0:
+            unmapped[name] = f"no spread in its {'enrolment' if q <= 0 else 'calibration'} scores"
+            continue
+        maps[name] = {"median": m, "iqr": q, "cal_median": cm, "cal_iqr": cq, "clips": int(s.size)}
+    if bundle.model not in maps:
+        raise EnrolmentError(f"cannot enrol {operator!r} for the {bundle.model} detector: "
+                             f"{unmapped.get(bundle.model, 'no scores')}; record more normal handovers")
+    return Enrolment(operator, bundle_id(bundle.path), maps, list(recordings), unmapped, int(stride))
+
+
+def load(path, bundle=None) -> Enrolment:
+    """An enrolment file, checked: its format, finite maps with positive spreads, and (with `bundle`) that
+    it was measured with that very bundle."""
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise
+    except ValueError as e:
+        raise EnrolmentError(f"{path}: not valid JSON ({e})") from e
+    if not isinstance(d, dict) or d.get("format") != FORMAT:
+        raise EnrolmentError(f"{path}: format {d.get('format') if isinstance(d, dict) else None!r}, expected {FORMAT!r}")
+    maps = d.get("maps")
+    if not isinstance(maps, dict) or not maps:
+        raise EnrolmentError(f"{path}: no detector maps")
+    for name, m in maps.items():
+        try:
+            vals = [float(m[k]) for k in ("median", "iqr", "cal_median", "cal_iqr")]
+        except (KeyError, TypeError, ValueError) as e:
+            raise EnrolmentError(f"{path}: the map of {name!r} is incomplete ({e})") from e
+        if not all(np.isfinite(vals)) or vals[1] <= 0 or vals[3] <= 0:
+            raise EnrolmentError(f"{path}: the map of {name!r} needs finite values and positive spreads, got {m}")
+    e = Enrolment(str(d.get("operator", "")), str(d.get("bundle_sha", "")), maps, list(d.get("recordings", [])),
+                  dict(d.get("unmapped", {})), int(d.get("stride", 0)))
+    if bundle is not None:
+        have = bundle_id(bundle.path)
+        if e.bundle_sha != have:
+            raise EnrolmentError(f"{path}: measured with another bundle (bundle.json sha256 {e.bundle_sha[:12]}...), "
+                                 f"not {bundle.path} ({have[:12]}...): enrol the operator again with this bundle")
+        unknown = sorted(set(maps) - set(bundle.detectors))
+        if unknown:
+            raise EnrolmentError(f"{path}: maps detectors the bundle does not hold: {', '.join(unknown)}")
+    return e
+
+
+def enrol(bundle, recordings: list[dict], operator: str, stride: int | None = None,
+          min_clips: int = MIN_CLIPS, progress: bool = False) -> Enrolment:
+    """Replay the operator's normal recordings (dicts of video, bag, scene_graph, video_start_s, and a name)
+    through the monitor, every bundled detector scoring each clip it can, and fit the maps."""
+    from tqdm.auto import tqdm
+
+    from .monitor import Monitor
+    from .replay import replay
+    if not recordings:
+        raise EnrolmentError("enrolment needs at least one normal recording of the operator")
+    scores: dict = {}
+    for r in tqdm(recordings, desc="enrol", unit="recording", disable=not progress):
+        mon = Monitor(bundle, stride=stride, video_start_s=float(r.get("video_start_s") or 0.0), score_all=True)
+        res = replay(mon, Path(r["video"]), Path(r["bag"]) if r.get("bag") else None,
+                     Path(r["scene_graph"]) if r.get("scene_graph") else None)
+        if res["problems"]:
+            raise EnrolmentError(f"{r['video']}: {'; '.join(res['problems'])}: an enrolment recording must be whole")
+        for name, s in mon.all_scores.items():
+            scores.setdefault(name, []).extend(s)
+    names = [str(r.get("name") or r["video"]) for r in recordings]
+    return fit(bundle, scores, operator, names, stride or bundle.meta["preprocess"]["stride"], min_clips)
+
+
+def manifest_recordings(data: Path, episodes: list[str]) -> list[dict]:
+    """The manifest rows of `episodes`, refusing any the manifest labels anomalous or unlabelled."""
+    from ..ingest.table import read_manifest
+    m = read_manifest(data)
+    out = []
+    for ep in episodes:
+        row = m[m.episode == ep]
+        if not len(row):
+            raise EnrolmentError(f"{Path(data) / 'manifest.csv'}: no episode {ep!r}")
+        r = row.iloc[0]
+        if r.anomaly_type or not r.labels:
+            why = f"labelled {r.anomaly_type}" if r.anomaly_type else "without labels"
+            raise EnrolmentError(f"{ep}: {why}; enrolment takes normal recordings only (a failure in it would "
+                                 f"become the operator's normal)")
+        out.append({"name": ep, "participant": r.participant, "video_start_s": float(r.video_start_s),
+                    **{k: (str(Path(data) / r[k]) if r[k] else None) for k in ("video", "bag", "scene_graph")}})
+    return out
+
+
+def main_enrol(args) -> int:
+    """`python -m madri_core enrol` (see cli.py)."""
+    import sys
+
+    from .. import paths
+    from . import bundle as B
+    try:
+        b = B.load(args.bundle)
+        recs = manifest_recordings(Path(args.data), args.episode)
+        who = args.operator or "+".join(sorted({r["participant"] for r in recs}))
+        e = enrol(b, recs, who, args.stride, args.min_clips, progress=not args.quiet)
+    except (B.BundleError, EnrolmentError, FileNotFoundError, ValueError) as e:
+        print(f"madri enrol: error: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else paths.enrolment_file(b.meta["params"]["name"], Path(args.bundle).resolve().name, who)
+    e.save(out)
+    m = e.maps[b.model]
+    print(f"enrolled {who} for the {b.model} bundle on {len(recs)} recording(s), {m['clips']} clips: typical score "
+          f"x{np.exp(m['median'] - m['cal_median']):.2f} the calibration's, spread x{m['iqr'] / m['cal_iqr']:.2f}"
+          + (f"; unmapped: {', '.join(f'{k} ({v})' for k, v in e.unmapped.items())}" if e.unmapped else "")
+          + f" -> {out}")
+    return 0
