@@ -6,8 +6,11 @@ each, to show the arithmetic is the same. Then one fine-tuning step (8 clips) by
 in one run beside eager channels-last: the default layout, `torch.compile` (inductor), bf16 autocast; with the
 counted floor (the step's FLOPs, forward and backward, over this CPU's GEMM rate measured now) and the share
 of the eager step spent in matrix products and convolutions (profiled): the most any fusion of the rest
-could gain. `python bench/bench_train.py [--clips 96] [--repeats 2] [--no-step]`; writes
-results/bench/train.csv and train_step.csv."""
+could gain. Last, how the two cores are best used (`threads.csv`): the fine-tuning step and the pixel
+autoencoder's step (8 clips each, CPU default) in one process on both cores, in one process on one core, and
+two one-core processes side by side (what running two stages at once would give); throughput against the
+first. `python bench/bench_train.py [--clips 96] [--repeats 2] [--no-step] [--no-threads]`; writes
+results/bench/train.csv, train_step.csv and threads.csv."""
 from __future__ import annotations
 
 import argparse
@@ -117,13 +120,84 @@ def steps_table(p: dict, steps: int) -> list[dict]:
     return rows
 
 
+def probe(kind: str, steps: int) -> float:
+    """Median seconds per training step of `kind` (finetune | pixel), 8 CPU-default clips, in this process
+    (its threads set by the caller's OMP_NUM_THREADS)."""
+    p = P.load("params/default.yaml")
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(0)
+    if kind == "finetune":
+        model, _ = build_backbone(p, 7)
+        model.to(memory_format=torch.channels_last_3d)
+        opt = torch.optim.AdamW(model.parameters(), lr=p["ft_lr"])
+        x = (torch.rand(8, 3, p["frames_kept"], p["crop"], p["crop"], generator=g) * 4 - 2).half()
+        y = torch.randint(0, 7, (8,), generator=g)
+        step = lambda: ft.train_step(model, opt, x, y, None)  # noqa: E731
+    else:
+        net = detectors.PixelAEDetector._net(1, p["pixel_channels"])
+        opt = torch.optim.AdamW(net.parameters(), lr=p["pixel_lr"])
+        x = torch.rand(8, 1, p["pixel_frames"], p["pixel_size"], p["pixel_size"], generator=g)
+
+        def step():
+            loss = torch.nn.functional.l1_loss(net(x), x)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    ts = []
+    with ft.deterministic():
+        for i in range(steps + 2):
+            t0 = time.perf_counter()
+            step()
+            if i >= 2:
+                ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+THREAD_CASES = {"one process, 2 threads": (1, 2), "one process, 1 thread": (1, 1),
+                "two 1-thread processes side by side": (2, 1)}
+
+
+def threads_table(steps: int) -> list[dict]:
+    """Each case in fresh processes (the thread count is fixed when torch starts), the cases alternating twice."""
+    import json
+    import os
+    import subprocess
+    import sys
+    got = {(k, c): [] for k in ("finetune", "pixel") for c in THREAD_CASES}
+    for _ in range(2):
+        for kind in ("finetune", "pixel"):
+            for case, (procs, threads) in THREAD_CASES.items():
+                env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+                cmd = [sys.executable, __file__, "--probe", kind, "--steps", str(steps)]
+                ps = [subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, text=True) for _ in range(procs)]
+                outs = [json.loads(q.communicate()[0].strip().splitlines()[-1]) for q in ps]
+                got[(kind, case)].append(float(np.mean([o["s_per_step"] for o in outs])))
+    rows = []
+    for kind in ("finetune", "pixel"):
+        ref = float(np.median(got[(kind, "one process, 2 threads")]))
+        for case, (procs, threads) in THREAD_CASES.items():
+            s = float(np.median(got[(kind, case)]))
+            rows.append({"training": "fine-tuning step" if kind == "finetune" else "pixel autoencoder step",
+                         "config": "default, 8 clips", "case": case, "processes": procs, "threads_each": threads,
+                         "s_per_step_each": s, "throughput_x": procs * ref / s, **machine()})
+            print(f"{rows[-1]['training']:24s} {case:38s} {s:.3f} s/step each, throughput {procs * ref / s:.2f}x",
+                  flush=True)
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--probe", choices=["finetune", "pixel"], help=argparse.SUPPRESS)  # one step timing, as JSON
+    ap.add_argument("--no-threads", action="store_true", help="skip the thread table (~3 min)")
     ap.add_argument("--clips", type=int, default=96, help="training clips per epoch (CPU default)")
     ap.add_argument("--repeats", type=int, default=2, help="runs per layout, alternating; the median is kept")
     ap.add_argument("--steps", type=int, default=5, help="timed fine-tuning steps per path in the step table")
     ap.add_argument("--no-step", action="store_true", help="skip the step table (torch.compile takes ~1 min)")
     args = ap.parse_args(argv)
+    if args.probe:
+        import json
+        print(json.dumps({"s_per_step": probe(args.probe, max(args.steps, 8))}))
+        return
     default, base = P.load("params/default.yaml"), P.load("params/base.yaml")
     cases = [("fine-tuning", "default", lambda: finetune_epoch(default, args.clips, 3), args.clips),
              ("pixel autoencoder", "default", lambda: pixel_epoch(default, args.clips, 2), args.clips),
@@ -144,6 +218,8 @@ def main(argv=None):
     write_table("train", [{**r, **machine()} for r in rows])
     if not args.no_step:
         write_table("train_step", steps_table(default, args.steps))
+    if not args.no_threads:
+        write_table("threads", threads_table(max(args.steps, 8)))
 
 
 if __name__ == "__main__":

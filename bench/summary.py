@@ -1,8 +1,9 @@
 """One table of every measured path's time per clip, each beside the reference path measured in the same
 run: extraction per inference mode against eager fp32, with the counted floor (`bench_extract.py`); training
 per memory layout against the default layout, and a fine-tuning step by every path tried against eager
-channels-last, with its floor (`bench_train.py`); ingestion before / after and extraction end to end with
-decoding ahead (`bench_ingest.py`). Reads results/bench/extract.csv, train.csv, train_step.csv and ingest.csv
+channels-last, with its floor, and the training steps by how they use the two cores, as throughput against
+one process on both (`bench_train.py`); ingestion before / after and extraction end to end with
+decoding ahead (`bench_ingest.py`). Reads results/bench/extract.csv, train.csv, train_step.csv, threads.csv and ingest.csv
 (whichever exist: a missing one is named) and prints; `make bench` runs it last.
 `python bench/summary.py`; writes results/bench/summary.csv."""
 from __future__ import annotations
@@ -45,6 +46,11 @@ def rows() -> list[dict]:
                     "s_per_clip": float(r["s_per_clip"]), "s_per_epoch": "", "reference": ref["path"] if ref else "",
                     "x_reference": float(r["x_reference"]), "floor_s": float(r["floor_s"]) / 8,
                     "x_floor": float(r["x_floor"]), "cpu": r["cpu"], "isa": r["isa"]})
+    for r in _read("threads") or []:  # throughput: clips per second of all processes together, as a ratio
+        out.append({"stage": r["training"], "config": r["config"], "path": r["case"], "batch": 8,
+                    "s_per_clip": float(r["s_per_step_each"]) / 8 / int(r["processes"]), "s_per_epoch": "",
+                    "reference": "one process, 2 threads", "x_reference": float(r["throughput_x"]), "floor_s": "",
+                    "x_floor": "", "cpu": r["cpu"], "isa": r["isa"]})
     for r in _read("ingest") or []:
         if not r.get("path"):
             continue  # the sensor and scene-graph block rates: no before / after
