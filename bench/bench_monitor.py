@@ -74,9 +74,13 @@ def stream(b, rec, stride: int, minutes: float) -> dict:
 
 def paper_backbone(data: Path, episode: str) -> dict:
     """swin3d_t at 32x224x224 (random weights: the speed does not depend on them): s per clip for the
-    forward pass (fp32, bf16, bf16 + SDPA window attention) and for preprocessing one clip of the recording."""
+    forward pass as the monitor runs it, features and logits (fp32; bf16 and bf16 + SDPA window attention
+    where bf16 is native; OpenVINO where installed, converted first) and for preprocessing one clip."""
     import copy
 
+    from bench_extract import bf16_emulated, gemm_rate
+
+    from madri_core import features as fx
     from madri_core import params as P
     from madri_core.ingest.clips import iter_frames
     from madri_core.ingest.preprocess import Preprocess
@@ -95,7 +99,17 @@ def paper_backbone(data: Path, episode: str) -> dict:
     x = pre(np.stack(frames))[None]
     t_pre = time.perf_counter() - t0
     out = {}
-    for mode in ("fp32", "bf16", "bf16+sdpa"):
+    emulated = bf16_emulated({"fp32": gemm_rate(torch.float32), "bf16": gemm_rate(torch.bfloat16, n=512, repeats=2)})
+    modes = ["fp32"] + ([] if emulated else ["bf16", "bf16+sdpa"]) + (["openvino"] if fx.openvino_available() else [])
+    for mode in modes:
+        if mode == "openvino":  # the monitor's path for a bundle exported with extract_mode: openvino
+            run = fx.runner(model, "openvino", logits=True)
+            run(x)
+            t0 = time.perf_counter()
+            for _ in range(2):
+                run(x)
+            out[mode] = (time.perf_counter() - t0) / 2
+            continue
         net = use_sdpa(copy.deepcopy(model)).eval() if "sdpa" in mode else model
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode.startswith("bf16")):
             features_and_logits(net, x)
@@ -105,6 +119,10 @@ def paper_backbone(data: Path, episode: str) -> dict:
         out[mode] = (time.perf_counter() - t0) / 2
     best = min(out, key=out.get)
     per_clip = out[best] + t_pre
+    if emulated:
+        print("bf16 runs emulated here: the paper-size bf16 modes are skipped", flush=True)
+    print("paper size: " + ", ".join(f"{m} {v:.2f} s" for m, v in out.items()) + f" a clip; preprocessing {t_pre:.3f} s; "
+          f"the fastest ({best}) sustains a stride of {math.ceil(per_clip * 15)} frames", flush=True)
     return {"stride": "paper " + ", ".join(f"{m} {v:.2f}" for m, v in out.items()) + f" s/clip; preprocess {t_pre:.3f}",
             "clips": 0, "latency_p50_ms": 1000 * per_clip, "sustained_stride_frames": math.ceil(per_clip * 15),
             "realtime_factor": per_clip / (16 / 15)}
