@@ -397,20 +397,22 @@ def test_cross_calibration_scores_each_training_participant_with_the_detector_re
 
 
 def test_an_enrolled_operators_clips_take_their_p_values_on_the_map_and_monitor_eval_reports_both(
-        bundle_dir, smoke, tmp_path):
+        bundle_dir, smoke, tmp_path, capsys):
     """`enrol` on P3's first normal recording writes the map (an anomalous recording is refused); the monitor
     with it scores as before and takes each p-value for the mapped score; `monitor-eval --enrol 1` leaves the
-    enrolment recording out and reports the same recordings with and without enrolment."""
+    enrolment recording out and reports the same recordings with and without enrolment. (The commands run
+    in this process, through the CLI's own entry point.)"""
+    from madri_core.cli import main
     from madri_core.live import enrol as E
     from madri_core.live.monitor import Decision, Monitor
     from madri_core.live.replay import replay
     f = tmp_path / "P3.json"
-    r = _cli("enrol", "--bundle", str(bundle_dir), "--data", str(smoke), "--episode", "p3_t01", "--out", str(f), "--quiet")
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert "enrolled P3 for the all bundle on 1 recording(s)" in r.stdout and f.is_file()
-    bad = _cli("enrol", "--bundle", str(bundle_dir), "--data", str(smoke), "--episode", "p3_t02", "--out",
-               str(tmp_path / "bad.json"), "--quiet")
-    assert bad.returncode == 2 and "p3_t02: labelled drop_cup; enrolment takes normal recordings only" in bad.stderr
+    assert main(["enrol", "--bundle", str(bundle_dir), "--data", str(smoke), "--episode", "p3_t01", "--out", str(f),
+                 "--quiet"]) == 0
+    assert "enrolled P3 for the all bundle on 1 recording(s)" in capsys.readouterr().out and f.is_file()
+    assert main(["enrol", "--bundle", str(bundle_dir), "--data", str(smoke), "--episode", "p3_t02", "--out",
+                 str(tmp_path / "bad.json"), "--quiet"]) == 2
+    assert "p3_t02: labelled drop_cup; enrolment takes normal recordings only" in capsys.readouterr().err
     assert not (tmp_path / "bad.json").exists()
     b = B.load(bundle_dir)
     e = E.load(f, b)
@@ -425,11 +427,20 @@ def test_an_enrolled_operators_clips_take_their_p_values_on_the_map_and_monitor_
     for d in enrolled:
         assert d.p_value == b.detectors[d.detector].pvalue(e.map(d.detector, [d.score]))[0]
     assert any(d.p_value != p.p_value for d, p in zip(enrolled, plain))
+    # the registered model's input may name an enrolment per recording
+    from madri_core.live.pyfunc import predict_recordings
+    rows = pd.DataFrame({"video": [str(args[0])] * 2, "bag": [str(args[1])] * 2, "scene_graph": [str(args[2])] * 2,
+                         "enrolment": ["", str(f)]})
+    got = predict_recordings(b, rows)
+    n = len(plain)
+    assert list(got.enrolled) == [False] * n + [True] * n
+    np.testing.assert_array_equal(got.p_value[n:], [d.p_value for d in enrolled])
+    np.testing.assert_array_equal(got.p_value[:n], [d.p_value for d in plain])
     out = tmp_path / "eval"
-    r = _cli("monitor-eval", "--bundle", str(bundle_dir), "--data", str(smoke), "--participants", "P3", "--enrol", "1",
-             "--out", str(out), "--quiet")
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert "each enrolled on their first 1 normal recording(s)" in r.stdout and "exact paired test p =" in r.stdout
+    assert main(["monitor-eval", "--bundle", str(bundle_dir), "--data", str(smoke), "--participants", "P3", "--enrol",
+                 "1", "--out", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "each enrolled on their first 1 normal recording(s)" in printed and "exact paired test p =" in printed
     per = pd.read_csv(out / "recordings.csv", keep_default_na=False)
     per0 = pd.read_csv(out / "recordings_without_enrolment.csv", keep_default_na=False)
     assert sorted(per.episode) == sorted(per0.episode) == ["p3_t02", "p3_t03", "p3_t04"]

@@ -6,11 +6,12 @@ does.
     m = mlflow.pyfunc.load_model("models:/madri-all/1")
     m.predict(pd.DataFrame({"video": [...], "bag": [...], "scene_graph": [...]}))
     # -> one row per clip: recording, start_s, end_s, score, p_value, alarm, detector, missing, fired, action,
-    #    err_<modality> (its block's reconstruction error), share_<modality> (its share of the error)
+    #    enrolled, err_<modality> (its block's reconstruction error), share_<modality> (its share of the error)
 
 Input columns: `video` (required), `bag`, `scene_graph` (paths or empty), `video_start_s` (optional:
-else looked up in a manifest.csv above the video, else the bag's first stamp). Each recording is
-replayed through the monitor at the bundle's stride."""
+else looked up in a manifest.csv above the video, else the bag's first stamp), `enrolment` (optional: an
+operator's enrolment file for this bundle, `python -m madri_core enrol`). Each recording is replayed
+through the monitor at the bundle's stride."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -19,10 +20,11 @@ import mlflow
 import pandas as pd
 
 OUTPUT_COLUMNS = ["recording", "clip", "start_s", "end_s", "score", "p_value", "alarm", "detector", "missing", "fired",
-                  "action"]
+                  "action", "enrolled"]
 
 
 def predict_recordings(b, rows: pd.DataFrame) -> pd.DataFrame:
+    from madri_core.live import enrol as E
     from madri_core.live.monitor import Decision, Monitor
     from madri_core.live.replay import bag_messages, bag_topics, find_video_start, replay
     if "video" not in rows.columns:
@@ -42,13 +44,15 @@ def predict_recordings(b, rows: pd.DataFrame) -> pd.DataFrame:
                 start = first[0] if first else 0.0
             else:
                 start = 0.0
-        m = Monitor(b, video_start_s=float(start))
+        enr = r.get("enrolment")
+        enrolment = E.load(enr, b) if isinstance(enr, str) and enr else None
+        m = Monitor(b, video_start_s=float(start), enrolment=enrolment)
         res = replay(m, video, bag, sg)
         for d in res["outputs"]:
             if isinstance(d, Decision):
                 row = {"recording": str(video), "clip": d.clip, "start_s": d.start_s, "end_s": d.end_s,
                        "score": d.score, "p_value": d.p_value, "alarm": d.alarm, "detector": d.detector,
-                       "missing": ",".join(d.missing), "fired": d.fired, "action": d.action}
+                       "missing": ",".join(d.missing), "fired": d.fired, "action": d.action, "enrolled": d.enrolled}
                 row.update({f"err_{k}": v for k, v in d.errors.items()})
                 row.update({f"share_{k}": v for k, v in d.shares.items()})
                 out.append(row)
