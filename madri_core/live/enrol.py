@@ -109,8 +109,6 @@ def load(path, bundle=None) -> Enrolment:
     path = Path(path)
     try:
         d = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise
     except ValueError as e:
         raise EnrolmentError(f"{path}: not valid JSON ({e})") from e
     if not isinstance(d, dict) or d.get("format") != FORMAT:
