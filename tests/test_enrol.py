@@ -66,7 +66,8 @@ def test_the_file_round_trips_and_is_refused_with_another_bundle_or_broken_maps(
     assert "vision" in e.unmapped and "5 enrolment clips" in e.unmapped["vision"]
     f = e.save(tmp_path / "P9.json")
     back = E.load(f, b)
-    assert back.maps == e.maps and back.recordings == ["p9_t01"] and back.stride == 8
+    assert back.maps == e.maps and back.recordings == ["p9_t01"] and back.stride == 8 and back.scores == e.scores
+    assert len(e.scores) == 40
     np.testing.assert_allclose(back.map("all", [0.3, 3.0]), e.map("all", [0.3, 3.0]))
     with pytest.raises(E.EnrolmentError, match="measured with another bundle"):
         E.load(f, other)

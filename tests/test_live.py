@@ -410,6 +410,7 @@ def test_an_enrolled_operators_clips_take_their_p_values_on_the_map_and_monitor_
     assert main(["enrol", "--bundle", str(bundle_dir), "--data", str(smoke), "--episode", "p3_t01", "--out", str(f),
                  "--quiet"]) == 0
     assert "enrolled P3 for the all bundle on 1 recording(s)" in capsys.readouterr().out and f.is_file()
+    assert f.with_suffix(".png").stat().st_size > 10_000  # the figure beside it
     assert main(["enrol", "--bundle", str(bundle_dir), "--data", str(smoke), "--episode", "p3_t02", "--out",
                  str(tmp_path / "bad.json"), "--quiet"]) == 2
     assert "p3_t02: labelled drop_cup; enrolment takes normal recordings only" in capsys.readouterr().err
@@ -445,7 +446,9 @@ def test_an_enrolled_operators_clips_take_their_p_values_on_the_map_and_monitor_
     per0 = pd.read_csv(out / "recordings_without_enrolment.csv", keep_default_na=False)
     assert sorted(per.episode) == sorted(per0.episode) == ["p3_t02", "p3_t03", "p3_t04"]
     assert (per.enrolled_share > 0).all() and (per0.enrolled_share == 0).all()
-    assert E.load(out / "enrolments" / "P3.json", b).maps == e.maps  # the same recording, the same map
+    again = E.load(out / "enrolments" / "P3.json", b)
+    assert again.maps == e.maps and again.scores == e.scores  # the same recording, the same map
+    assert (out / "enrolments" / "P3.png").exists()
     for name in ("summary.csv", "summary_without_enrolment.csv"):
         s = pd.read_csv(out / name)
         fa = s[s.kind == "false alarms"].value.iloc[0]

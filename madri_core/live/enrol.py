@@ -58,6 +58,7 @@ class Enrolment:
     recordings: list = field(default_factory=list)
     unmapped: dict = field(default_factory=dict)  # detector -> why its scores stay as they are
     stride: int = 0
+    scores: list = field(default_factory=list)    # the main detector's enrolment scores (for the figure, an audit)
 
     def map(self, detector: str, scores) -> np.ndarray:
         """The scores on the calibration's scale (unchanged for a detector without a map)."""
@@ -100,7 +101,8 @@ def fit(bundle, scores: dict, operator: str, recordings=(), stride: int = 0,
     if bundle.model not in maps:
         raise EnrolmentError(f"cannot enrol {operator!r} for the {bundle.model} detector: "
                              f"{unmapped.get(bundle.model, 'no scores')}; record more normal handovers")
-    return Enrolment(operator, bundle_id(bundle.path), maps, list(recordings), unmapped, int(stride))
+    return Enrolment(operator, bundle_id(bundle.path), maps, list(recordings), unmapped, int(stride),
+                     [float(x) for x in scores.get(bundle.model, [])])
 
 
 def load(path, bundle=None) -> Enrolment:
@@ -124,7 +126,7 @@ def load(path, bundle=None) -> Enrolment:
         if not all(np.isfinite(vals)) or vals[1] <= 0 or vals[3] <= 0:
             raise EnrolmentError(f"{path}: the map of {name!r} needs finite values and positive spreads, got {m}")
     e = Enrolment(str(d.get("operator", "")), str(d.get("bundle_sha", "")), maps, list(d.get("recordings", [])),
-                  dict(d.get("unmapped", {})), int(d.get("stride", 0)))
+                  dict(d.get("unmapped", {})), int(d.get("stride", 0)), [float(x) for x in d.get("scores", [])])
     if bundle is not None:
         have = bundle_id(bundle.path)
         if e.bundle_sha != have:
@@ -157,6 +159,46 @@ def enrol(bundle, recordings: list[dict], operator: str, stride: int | None = No
             scores.setdefault(name, []).extend(s)
     names = [str(r.get("name") or r["video"]) for r in recordings]
     return fit(bundle, scores, operator, names, stride or bundle.meta["preprocess"]["stride"], min_clips)
+
+
+def figure(e: Enrolment, bundle):
+    """The main detector's log scores: the calibration clips, the operator's enrolment clips as they are and
+    mapped, with the score a clip needs for p <= the rule's alpha."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    det = bundle.detectors[bundle.model]
+    cal = _log(det.calibration.pooled)
+    raw = _log(e.scores)
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    bins = np.linspace(min(cal.min(), raw.min()), max(cal.max(), raw.max(), _log(e.map(bundle.model, e.scores)).max()), 40)
+    ax.hist(cal, bins, density=True, alpha=0.45, label=f"calibration clips ({cal.size})")
+    ax.hist(raw, bins, density=True, histtype="step", lw=1.8, label=f"{e.operator}: enrolment clips ({raw.size})")
+    ax.hist(_log(e.map(bundle.model, e.scores)), bins, density=True, histtype="step", lw=1.8, ls="--",
+            label=f"{e.operator}: mapped")
+    alpha = det.rule.alpha
+    ax.axvline(np.quantile(cal, 1 - alpha), color="k", lw=1, ls=":", label=f"p <= {alpha:g} beyond")
+    m = e.maps[bundle.model]
+    ax.set_title(f"{bundle.model}: {e.operator}'s typical score x{np.exp(m['median'] - m['cal_median']):.2f} the "
+                 f"calibration's, spread x{m['iqr'] / m['cal_iqr']:.2f}", fontsize=10)
+    ax.set_xlabel("log reconstruction error")
+    ax.set_ylabel("density")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def save_with_figure(e: Enrolment, bundle, path) -> Path:
+    """The enrolment file and its figure beside it (same name, .png)."""
+    from .. import paths
+    path = e.save(path)
+    if e.scores:
+        fig = figure(e, bundle)
+        with paths.atomic_write(path.with_suffix(".png")) as tmp:
+            fig.savefig(tmp, dpi=110)
+        import matplotlib.pyplot as plt
+        plt.close(fig)
+    return path
 
 
 def manifest_recordings(data: Path, episodes: list[str]) -> list[dict]:
@@ -193,10 +235,10 @@ def main_enrol(args) -> int:
         print(f"madri enrol: error: {e}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else paths.enrolment_file(b.meta["params"]["name"], Path(args.bundle).resolve().name, who)
-    e.save(out)
+    save_with_figure(e, b, out)
     m = e.maps[b.model]
     print(f"enrolled {who} for the {b.model} bundle on {len(recs)} recording(s), {m['clips']} clips: typical score "
           f"x{np.exp(m['median'] - m['cal_median']):.2f} the calibration's, spread x{m['iqr'] / m['cal_iqr']:.2f}"
           + (f"; unmapped: {', '.join(f'{k} ({v})' for k, v in e.unmapped.items())}" if e.unmapped else "")
-          + f" -> {out}")
+          + f" -> {out} (and {out.with_suffix('.png').name})")
     return 0

@@ -195,8 +195,10 @@ def main_eval(args) -> int:
     if "without_enrolment" in summary.attrs:
         per0, summary0 = summary.attrs["without_enrolment"]
         tables += [("recordings_without_enrolment.csv", per0), ("summary_without_enrolment.csv", summary0)]
+        from .enrol import save_with_figure
+        b = B.load(args.bundle)
         for who, e in summary.attrs["enrolments"].items():
-            e.save(out / "enrolments" / f"{who}.json")
+            save_with_figure(e, b, out / "enrolments" / f"{who}.json")
     for name, df in tables:
         with paths.atomic_write(out / name) as tmp:
             df.to_csv(tmp, index=False)
