@@ -149,3 +149,22 @@ def test_one_pass_features_and_logits_equal_the_separate_ones():
         f, lg = features_and_logits(model, x)
         torch.testing.assert_close(f, features(model, x))
         torch.testing.assert_close(lg, model(x))
+
+
+def test_alarm_events_are_runs_of_alarmed_clips_false_before_the_onset_and_name_what_fired():
+    """monitor-eval's events.csv: one row per run of alarmed decisions, from its first clip; false when that
+    clip ends at or before the onset; the number of false ones is what the recording's false alarms count."""
+    from madri_core.live.evaluate import event_rows
+    from madri_core.live.monitor import Decision
+    alarms = [0, 1, 1, 0, 0, 1, 0, 1, 1, 1]
+    dec = [Decision(i, 0.5 * i, 0.5 * i + 2.0, 1.0, 0.5, bool(a), "all", [], "sensor" if i < 5 else "vision",
+                    {"sensor": 0.7 if i < 5 else 0.2, "vision": 0.3 if i < 5 else 0.8}, {}, "Idle", 0.01)
+           for i, a in enumerate(alarms)]
+    onset = 4.4  # clip 5 ends at 4.5: the second and third events come after it
+    rows = event_rows(dec, onset, episode="e")
+    assert [r["start_s"] for r in rows] == [0.5, 2.5, 3.5]
+    assert [r["false_alarm"] for r in rows] == [True, False, False]
+    assert [(r["fired"], r["fired_share"]) for r in rows] == [("sensor", 0.7), ("vision", 0.8), ("vision", 0.8)]
+    assert sum(r["false_alarm"] for r in rows) == events(np.array(alarms, bool)[[d.end_s <= onset for d in dec]])
+    assert rows[-1]["to_recording_end_s"] == 1.0 and rows[0]["episode"] == "e"  # 6.5 - 5.5
+    assert all(r["false_alarm"] for r in event_rows(dec, float("nan")))  # a normal recording: every event

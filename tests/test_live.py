@@ -328,6 +328,11 @@ def test_monitor_eval_reports_the_trade_off_consistently(bundle_dir, smoke, tmp_
     assert row.false_alarms_per_min == pytest.approx(fa)
     assert row.detection_rate == pytest.approx(summ[summ.kind == "all failures"].value.iloc[0])
     assert per.false_alarms.sum() / per.normal_min.sum() == pytest.approx(fa)
+    # one row per alarm event: the false ones are the recordings' false alarms, each names what fired
+    from madri_core.live.evaluate import EVENT_COLUMNS
+    ev = pd.read_csv(out / "events.csv", dtype={"false_alarm": bool})
+    assert list(ev.columns) == EVENT_COLUMNS and ev.false_alarm.sum() == per.false_alarms.sum()
+    assert set(ev.episode) <= set(per.episode) and set(ev.fired) <= {"vision", "sensor", "scene_graph"}
 
 
 def test_a_per_phase_bundle_takes_each_clips_p_value_against_the_calibration_clips_of_its_action(

@@ -14,9 +14,10 @@ from tqdm.auto import tqdm
 
 def evaluate(bundle_dir, data, participants=None, stride=None, progress=True, enrol: int = 0,
              min_clips: int | None = None) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """(per recording, summary). With `enrol` = N: each participant's first N normal recordings (by trial)
-    enrol them (live/enrol.py) and leave the evaluation; the rest are replayed with their enrolment, and
-    again without it (`summary.attrs["without_enrolment"]`: (per recording, summary) on the same recordings)."""
+    """(per recording, summary); `summary.attrs["events"]`: one row per alarm event. With `enrol` = N: each
+    participant's first N normal recordings (by trial) enrol them (live/enrol.py) and leave the evaluation;
+    the rest are replayed with their enrolment, and again without it (`summary.attrs["without_enrolment"]`:
+    (per recording, summary, alarm events) on the same recordings)."""
     from ..ingest.table import read_manifest
     from . import bundle as B
     from . import enrol as E
@@ -43,20 +44,23 @@ def evaluate(bundle_dir, data, participants=None, stride=None, progress=True, en
             enrolments[part] = E.enrol(b, E.manifest_recordings(data, take), part, stride,
                                        min_clips or E.MIN_CLIPS)
             m = m[~m.episode.isin(take)]
-    per, streams = _replay_all(b, m, data, stride, progress, enrolments)
+    per, streams, ev = _replay_all(b, m, data, stride, progress, enrolments)
     summary = _summarise(per, streams, unlabelled)
+    summary.attrs["events"] = ev
     if enrol:
-        per0, streams0 = _replay_all(b, m, data, stride, progress, {})
-        summary.attrs["without_enrolment"] = (per0, _summarise(per0, streams0, unlabelled))
+        per0, streams0, ev0 = _replay_all(b, m, data, stride, progress, {})
+        summary.attrs["without_enrolment"] = (per0, _summarise(per0, streams0, unlabelled), ev0)
         summary.attrs["enrolments"] = enrolments
     return per, summary
 
 
-def _replay_all(b, m: pd.DataFrame, data, stride, progress: bool, enrolments: dict) -> tuple[pd.DataFrame, list]:
+def _replay_all(b, m: pd.DataFrame, data, stride, progress: bool, enrolments: dict):
+    """(per recording, streams, events): events has one row per alarm event (its first clip: when, which
+    modality fired and its share of the error, the online action, the detector; false or after the onset)."""
     from .calibrate import events
     from .monitor import Decision, Monitor
     from .replay import replay
-    rows, streams = [], []
+    rows, streams, alarm_events = [], [], []
     desc = "monitor, enrolled" if enrolments else "monitor"
     for _, r in tqdm(list(m.iterrows()), desc=desc, unit="recording", disable=not progress):
         mon = Monitor(b, stride=stride, video_start_s=float(r.video_start_s), enrolment=enrolments.get(r.participant))
@@ -69,6 +73,8 @@ def _replay_all(b, m: pd.DataFrame, data, stride, progress: bool, enrolments: di
         pre = t_end <= onset if np.isfinite(onset) else np.ones(len(dec), bool)
         hits = a & (t_end > onset) if np.isfinite(onset) else np.zeros(len(dec), bool)
         lat = [d.latency_s for d in dec]
+        alarm_events += event_rows(dec, onset, episode=r.episode, participant=r.participant,
+                                   kind=r.anomaly_type or "normal")
         streams.append({"p": np.array([d.p_value for d in dec]), "t_end": t_end, "onset": onset})
         rows.append({"episode": r.episode, "participant": r.participant, "kind": r.anomaly_type or "normal",
                      "onset_s": onset, "duration_s": end, "clips": len(dec),
@@ -80,7 +86,25 @@ def _replay_all(b, m: pd.DataFrame, data, stride, progress: bool, enrolments: di
                      "enrolled_share": float(np.mean([d.enrolled for d in dec])) if dec else np.nan,
                      "latency_p95_s": float(np.quantile(lat, 0.95)) if lat else np.nan,
                      "problems": "; ".join(res["problems"])})
-    return pd.DataFrame(rows), streams
+    return pd.DataFrame(rows), streams, pd.DataFrame(alarm_events, columns=EVENT_COLUMNS)
+
+
+EVENT_COLUMNS = ["episode", "participant", "kind", "start_s", "end_s", "to_recording_end_s", "false_alarm", "fired",
+                 "fired_share", "action", "detector", "p_value"]
+
+
+def event_rows(dec: list, onset: float, **ids) -> list[dict]:
+    """One row per alarm event of a recording's decisions (a run of alarmed clips), from its first clip: a
+    false alarm when that clip ends at or before the onset (or the recording is normal)."""
+    end = max((d.end_s for d in dec), default=0.0)
+    out = []
+    for i, d in enumerate(dec):
+        if d.alarm and (i == 0 or not dec[i - 1].alarm):
+            out.append({**ids, "start_s": d.start_s, "end_s": d.end_s, "to_recording_end_s": end - d.end_s,
+                        "false_alarm": bool(not np.isfinite(onset) or d.end_s <= onset), "fired": d.fired,
+                        "fired_share": d.shares[d.fired], "action": d.action, "detector": d.detector,
+                        "p_value": d.p_value})
+    return out
 
 
 def _summarise(per: pd.DataFrame, streams: list, unlabelled: pd.DataFrame) -> pd.DataFrame:
@@ -191,10 +215,12 @@ def main_eval(args) -> int:
                                                             f"eval_{Path(args.bundle).resolve().name}{suffix}")
     out.mkdir(parents=True, exist_ok=True)
     trade = summary.attrs["tradeoff"]
-    tables = [("recordings.csv", per), ("summary.csv", summary), ("tradeoff.csv", trade)]
+    tables = [("recordings.csv", per), ("summary.csv", summary), ("tradeoff.csv", trade),
+              ("events.csv", summary.attrs["events"])]
     if "without_enrolment" in summary.attrs:
-        per0, summary0 = summary.attrs["without_enrolment"]
-        tables += [("recordings_without_enrolment.csv", per0), ("summary_without_enrolment.csv", summary0)]
+        per0, summary0, ev0 = summary.attrs["without_enrolment"]
+        tables += [("recordings_without_enrolment.csv", per0), ("summary_without_enrolment.csv", summary0),
+                   ("events_without_enrolment.csv", ev0)]
         from .enrol import save_with_figure
         b = B.load(args.bundle)
         for who, e in summary.attrs["enrolments"].items():
@@ -235,5 +261,11 @@ def main_eval(args) -> int:
         b = best.iloc[0]
         print(f"  of every candidate rule on these participants, at <= 0.1 false alarms/min the most detected "
               f"{b.detection_rate:.2f} ({int(b.k)} of {int(b.n)}, p <= {b.alpha:g}): a description, not a choice")
+    fa = summary.attrs["events"][summary.attrs["events"].false_alarm]
+    if len(fa):
+        by = fa.groupby("fired").size().sort_values(ascending=False)
+        print(f"  false alarms by the modality that fired: " + ", ".join(f"{k} {v}" for k, v in by.items())
+              + "; by action: " + ", ".join(f"{k} {v}" for k, v in fa.groupby("action").size().sort_values(
+                  ascending=False).items()) + " (events.csv)")
     print(f"  decision latency p95 (worst recording): {1000 * summary.latency_p95_s.iloc[0]:.0f} ms -> {out}")
     return 0
