@@ -265,6 +265,17 @@ def _read_tensors(path: Path) -> dict:
         raise BundleError(f"{path}: not a readable safetensors file ({e})") from e
 
 
+def read_json(path: Path, fmt: str, error=BundleError) -> dict:
+    """A JSON object whose "format" is `fmt` (what the bundle manifest and an enrolment file are), else `error`."""
+    try:
+        d = json.loads(Path(path).read_text())
+    except ValueError as e:
+        raise error(f"{path}: not valid JSON ({e})") from e
+    if not isinstance(d, dict) or d.get("format") != fmt:
+        raise error(f"{path}: format {d.get('format') if isinstance(d, dict) else None!r}, expected {fmt!r}")
+    return d
+
+
 def verify(path: Path) -> dict:
     """The manifest of a bundle folder, after checking that it lists every file, holds nothing but JSON
     and safetensors, and that every file's sha256 matches."""
@@ -272,12 +283,7 @@ def verify(path: Path) -> dict:
     mpath = path / MANIFEST
     if not mpath.is_file():
         raise BundleError(f"{path}: no {MANIFEST} (not a MADRI bundle; write one with `python -m madri_core export`)")
-    try:
-        meta = json.loads(mpath.read_text())
-    except ValueError as e:
-        raise BundleError(f"{mpath}: not valid JSON ({e})") from e
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise BundleError(f"{mpath}: format {meta.get('format') if isinstance(meta, dict) else None!r}, expected {FORMAT!r}")
+    meta = read_json(mpath, FORMAT)
     files = meta.get("files", {})
     for f in sorted(x for x in path.rglob("*") if x.is_file() or x.is_symlink()):
         rel = f.relative_to(path).as_posix()

@@ -108,13 +108,9 @@ def fit(bundle, scores: dict, operator: str, recordings=(), stride: int = 0,
 def load(path, bundle=None) -> Enrolment:
     """An enrolment file, checked: its format, finite maps with positive spreads, and (with `bundle`) that
     it was measured with that very bundle."""
+    from .bundle import read_json
     path = Path(path)
-    try:
-        d = json.loads(path.read_text())
-    except ValueError as e:
-        raise EnrolmentError(f"{path}: not valid JSON ({e})") from e
-    if not isinstance(d, dict) or d.get("format") != FORMAT:
-        raise EnrolmentError(f"{path}: format {d.get('format') if isinstance(d, dict) else None!r}, expected {FORMAT!r}")
+    d = read_json(path, FORMAT, EnrolmentError)
     maps = d.get("maps")
     if not isinstance(maps, dict) or not maps:
         raise EnrolmentError(f"{path}: no detector maps")
