@@ -68,6 +68,12 @@ class Enrolment:
             return s
         return np.exp(m["cal_median"] + (_log(s) - m["median"]) * (m["cal_iqr"] / m["iqr"]))
 
+    def describe(self, detector: str) -> str:
+        """How the operator's scores compare with the calibration's, in words."""
+        m = self.maps[detector]
+        return (f"typical score x{np.exp(m['median'] - m['cal_median']):.2f} the calibration's, "
+                f"spread x{m['iqr'] / m['cal_iqr']:.2f}")
+
     def to_dict(self) -> dict:
         return {"format": FORMAT, **asdict(self)}
 
@@ -174,9 +180,7 @@ def figure(e: Enrolment, bundle):
             label=f"{e.operator}: mapped")
     alpha = det.rule.alpha
     ax.axvline(np.quantile(cal, 1 - alpha), color="k", lw=1, ls=":", label=f"p <= {alpha:g} beyond")
-    m = e.maps[bundle.model]
-    ax.set_title(f"{bundle.model}: {e.operator}'s typical score x{np.exp(m['median'] - m['cal_median']):.2f} the "
-                 f"calibration's, spread x{m['iqr'] / m['cal_iqr']:.2f}", fontsize=10)
+    ax.set_title(f"{bundle.model}: {e.operator}'s {e.describe(bundle.model)}", fontsize=10)
     ax.set_xlabel("log reconstruction error")
     ax.set_ylabel("density")
     ax.legend(fontsize=8)
@@ -232,9 +236,8 @@ def main_enrol(args) -> int:
         return 2
     out = Path(args.out) if args.out else paths.enrolment_file(b.meta["params"]["name"], Path(args.bundle).resolve().name, who)
     save_with_figure(e, b, out)
-    m = e.maps[b.model]
-    print(f"enrolled {who} for the {b.model} bundle on {len(recs)} recording(s), {m['clips']} clips: typical score "
-          f"x{np.exp(m['median'] - m['cal_median']):.2f} the calibration's, spread x{m['iqr'] / m['cal_iqr']:.2f}"
+    print(f"enrolled {who} for the {b.model} bundle on {len(recs)} recording(s), {e.maps[b.model]['clips']} clips: "
+          f"{e.describe(b.model)}"
           + (f"; unmapped: {', '.join(f'{k} ({v})' for k, v in e.unmapped.items())}" if e.unmapped else "")
           + f" -> {out} (and {out.with_suffix('.png').name})")
     return 0

@@ -14,14 +14,14 @@ from tqdm.auto import tqdm
 
 def evaluate(bundle_dir, data, participants=None, stride=None, progress=True, enrol: int = 0,
              min_clips: int | None = None) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """(per recording, summary); `summary.attrs["events"]`: one row per alarm event. With `enrol` = N: each
+    """(per recording, summary) of a bundle (its folder, or one already loaded); `summary.attrs["events"]`: one row per alarm event. With `enrol` = N: each
     participant's first N normal recordings (by trial) enrol them (live/enrol.py) and leave the evaluation;
     the rest are replayed with their enrolment, and again without it (`summary.attrs["without_enrolment"]`:
     (per recording, summary, alarm events) on the same recordings)."""
     from ..ingest.table import read_manifest
     from . import bundle as B
     from . import enrol as E
-    b = B.load(bundle_dir)
+    b = bundle_dir if isinstance(bundle_dir, B.Bundle) else B.load(bundle_dir)
     participants = list(participants or b.meta["params"]["test_participants"])
     m = read_manifest(data)
     m = m[m.participant.isin(participants)]
@@ -204,12 +204,13 @@ def main_eval(args) -> int:
     from .. import paths
     from . import bundle as B
     try:
-        per, summary = evaluate(Path(args.bundle), Path(args.data), args.participants, args.stride, not args.quiet,
+        b = B.load(args.bundle)
+        per, summary = evaluate(b, Path(args.data), args.participants, args.stride, not args.quiet,
                                 getattr(args, "enrol", 0), getattr(args, "min_clips", None))
     except (B.BundleError, ValueError, FileNotFoundError) as e:
         print(f"madri monitor-eval: error: {e}", file=sys.stderr)
         return 2
-    meta = B.verify(args.bundle)
+    meta = b.meta
     suffix = f"_enrol{args.enrol}" if getattr(args, "enrol", 0) else ""
     out = Path(args.out) if args.out else paths.monitor_dir(meta["params"]["name"],
                                                             f"eval_{Path(args.bundle).resolve().name}{suffix}")
@@ -222,7 +223,6 @@ def main_eval(args) -> int:
         tables += [("recordings_without_enrolment.csv", per0), ("summary_without_enrolment.csv", summary0),
                    ("events_without_enrolment.csv", ev0)]
         from .enrol import save_with_figure
-        b = B.load(args.bundle)
         for who, e in summary.attrs["enrolments"].items():
             save_with_figure(e, b, out / "enrolments" / f"{who}.json")
     for name, df in tables:
@@ -239,9 +239,8 @@ def main_eval(args) -> int:
           + (f", each enrolled on their first {args.enrol} normal recording(s) (left out below):" if enrolled else ":"))
     if enrolled:
         for who, e in summary.attrs["enrolments"].items():
-            mm = e.maps[meta["model"]]
-            print(f"  {who}: enrolled on {', '.join(e.recordings)} ({mm['clips']} clips): typical score "
-                  f"x{np.exp(mm['median'] - mm['cal_median']):.2f} the calibration's, spread x{mm['iqr'] / mm['cal_iqr']:.2f}")
+            print(f"  {who}: enrolled on {', '.join(e.recordings)} ({e.maps[meta['model']]['clips']} clips): "
+                  f"{e.describe(meta['model'])}")
     blocks = [("enrolled" if enrolled else "", summary)]
     if enrolled:
         blocks.append(("without enrolment, same recordings", summary.attrs["without_enrolment"][1]))
@@ -258,9 +257,9 @@ def main_eval(args) -> int:
     low = trade[trade.false_alarms_per_min <= 0.1]
     best = low.sort_values(["detection_rate", "median_delay_s"], ascending=[False, True]).head(1)
     if len(best):
-        b = best.iloc[0]
+        top = best.iloc[0]
         print(f"  of every candidate rule on these participants, at <= 0.1 false alarms/min the most detected "
-              f"{b.detection_rate:.2f} ({int(b.k)} of {int(b.n)}, p <= {b.alpha:g}): a description, not a choice")
+              f"{top.detection_rate:.2f} ({int(top.k)} of {int(top.n)}, p <= {top.alpha:g}): a description, not a choice")
     fa = summary.attrs["events"][summary.attrs["events"].false_alarm]
     if len(fa):
         by = fa.groupby("fired").size().sort_values(ascending=False)

@@ -277,10 +277,8 @@ def main_monitor(args) -> int:
     m = Monitor(b, stride=args.stride, video_start_s=start, enrolment=enrolment)
     quiet = args.quiet
     if enrolment is not None and not quiet:
-        mm = enrolment.maps[b.model]
         print(f"enrolment of {enrolment.operator} ({', '.join(enrolment.recordings)}): their scores mapped onto the "
-              f"calibration's (typical x{np.exp(mm['median'] - mm['cal_median']):.2f}, spread "
-              f"x{mm['iqr'] / mm['cal_iqr']:.2f})", flush=True)
+              f"calibration's ({enrolment.describe(b.model)})", flush=True)
 
     def show(o):
         if quiet:
