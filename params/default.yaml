@@ -22,7 +22,7 @@ pos_embed: true               # the camera is fixed: where and when a token is c
 time_bins: 4                  # placing and picking up are the same scene in opposite orders: the head sees the order
 patch_size: [4, 4, 4]         # 4-frame patches: ~3x the epochs of the paper's 2x4x4 for the same validation macro-F1 per epoch
 # fine-tuning from random initialisation (the paper's 1e-5 plateau schedule suits pretrained weights)
-ft_epochs: 55
+ft_epochs: 25                 # 55 until session 18; halved for issue 14's 90-minute study (README, "How the CPU default was chosen")
 ft_lr: 0.0003
 ft_schedule: cosine
 ft_warmup_epochs: 2           # without it the position embedding's loss stuck at 1.87
