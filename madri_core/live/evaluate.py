@@ -12,7 +12,7 @@ import pandas as pd
 from tqdm.auto import tqdm
 
 
-def evaluate(bundle_dir, data, participants=None, stride=None, progress=True, enrol: int = 0,
+def evaluate(bundle, data, participants=None, stride=None, progress=True, enrol: int = 0,
              min_clips: int | None = None) -> tuple[pd.DataFrame, pd.DataFrame]:
     """(per recording, summary) of a bundle (its folder, or one already loaded); `summary.attrs["events"]`: one row per alarm event. With `enrol` = N: each
     participant's first N normal recordings (by trial) enrol them (live/enrol.py) and leave the evaluation;
@@ -21,7 +21,7 @@ def evaluate(bundle_dir, data, participants=None, stride=None, progress=True, en
     from ..ingest.table import read_manifest
     from . import bundle as B
     from . import enrol as E
-    b = bundle_dir if isinstance(bundle_dir, B.Bundle) else B.load(bundle_dir)
+    b = bundle if isinstance(bundle, B.Bundle) else B.load(bundle)
     participants = list(participants or b.meta["params"]["test_participants"])
     m = read_manifest(data)
     m = m[m.participant.isin(participants)]
@@ -263,7 +263,7 @@ def main_eval(args) -> int:
     fa = summary.attrs["events"][summary.attrs["events"].false_alarm]
     if len(fa):
         by = fa.groupby("fired").size().sort_values(ascending=False)
-        print(f"  false alarms by the modality that fired: " + ", ".join(f"{k} {v}" for k, v in by.items())
+        print("  false alarms by the modality that fired: " + ", ".join(f"{k} {v}" for k, v in by.items())
               + "; by action: " + ", ".join(f"{k} {v}" for k, v in fa.groupby("action").size().sort_values(
                   ascending=False).items()) + " (events.csv)")
     print(f"  decision latency p95 (worst recording): {1000 * summary.latency_p95_s.iloc[0]:.0f} ms -> {out}")
