@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DATA ?= data/sim_default_seed0
 
-.PHONY: ablation study monitor test test-fast lab dataset bench bench-resources mlflow-ui mlflow-server clean-venv
+.PHONY: ablation study monitor coverage test test-fast lab dataset bench bench-resources mlflow-ui mlflow-server clean-venv
 
 $(STAMP): environment.txt pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -35,6 +35,21 @@ monitor: $(STAMP)
 	$(PY) -m madri_core monitor --bundle results/default/bundles/all --data $(DATA) --episode p4_t12 --realtime
 	$(PY) -m madri_core monitor --bundle results/default/bundles/all --data $(DATA) --episode p4_t01 --realtime
 	$(PY) -m madri_core monitor-eval --bundle results/default/bundles/all --data $(DATA)
+
+# Live monitoring's coverage experiment, after `make ablation` (its backbone): the `study` profile's dataset
+# (10 participants; generated when absent, ~12 min), the `all` detector fitted and calibrated on the default's
+# 3 people (params/coverage_narrow.yaml) and on 7 (coverage_wide.yaml), both replayed on the same test
+# participants P4, P5, P6 and compared with paired exact tests (results/coverage/). ~25 min from the dataset.
+STUDY_DATA ?= data/sim_study_seed0
+coverage: $(STAMP)
+	test -f results/default/finetune/best.pt || { echo "make coverage: run make ablation first (its fine-tuned backbone)"; exit 2; }
+	test -f $(STUDY_DATA)/manifest.csv || $(PY) -m madri_core simulate --profile study --out $(STUDY_DATA)
+	for arm in narrow wide; do \
+	  $(PY) -m madri_core ablate --params params/coverage_$$arm.yaml --data $(STUDY_DATA) && \
+	  $(PY) -m madri_core export --params params/coverage_$$arm.yaml --data $(STUDY_DATA) --model all && \
+	  $(PY) -m madri_core monitor-eval --bundle results/coverage_$$arm/bundles/all --data $(STUDY_DATA) || exit 1; \
+	done
+	$(PY) -m madri_core monitor-compare results/coverage_narrow/monitor/eval_all results/coverage_wide/monitor/eval_all --out results/coverage
 
 dataset: $(STAMP)
 	$(PY) -m madri_core simulate --profile default --out $(DATA)

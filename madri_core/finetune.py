@@ -133,7 +133,7 @@ NOT_WEIGHTS = ("name", "test_participants", "grammar_smoothing", "extract_batch"
                "ae_patience", "pixel_frames", "pixel_size", "pixel_channels", "pixel_epochs", "pixel_batch_size",
                "pixel_lr", "n_thresholds", "threshold_percentile", "threshold_k", "bootstrap", "models", "sweep_workers",
                "study_folds", "study_backbone_seeds", "study_backbone_folds", "study_detector_seeds", "study_pixel_seeds", "study_bootstrap",
-               "study_share")
+               "study_share", "ft_from")
 
 
 def identity(params: dict, ignore) -> dict:
@@ -314,6 +314,33 @@ def _fit(params, Xtr, ytr, Xva, yva, ckpt_dir, run_id, on_epoch, progress, max_e
             if progress:
                 print(f"epoch {ep}: " + ", ".join(f"{k} {v:.4f}" for k, v in metrics.items()), flush=True)
     return {"state": state, "meta": meta, "best": best_path, "last": last}
+
+
+def adopt(params: dict, ckpt_dir: Path) -> dict:
+    """`ft_from`: the run `params["ft_from"]`'s finished fine-tuning instead of a new one. Its `best.pt` and
+    `last.pt` are copied into `ckpt_dir` (each atomically, only when their bytes differ: a re-run, or the other
+    run fine-tuned again, ends with the same files) after checking that it was trained on the clips and the
+    preprocessing these parameters ask for. Returns what `fit` returns."""
+    import shutil
+
+    from .features import file_sha, preprocess_of
+    other = params["ft_from"]
+    src = paths.finetune_dir(other)
+    best, last = paths.checkpoint_in(src, "best"), paths.checkpoint_in(src, "last")
+    if not best.is_file() or not last.is_file():
+        raise FileNotFoundError(f"{best}: the run {other!r} named by ft_from has no finished fine-tuning to take "
+                                f"(fine-tune it first: `python -m madri_core ablate --params {other}.yaml`)")
+    preprocess_of(load_checkpoint(best), params, best)  # the same clip and preprocessing, or a clear error
+    Path(ckpt_dir).mkdir(parents=True, exist_ok=True)
+    mine = {}
+    for which, path in (("best", best), ("last", last)):
+        dst = paths.checkpoint_in(ckpt_dir, which)
+        if not dst.exists() or file_sha(dst) != file_sha(path):
+            with paths.atomic_write(dst) as tmp:
+                shutil.copyfile(path, tmp)
+        mine[which] = dst
+    ck = load_checkpoint(mine["last"])
+    return {"state": ck["state"], "meta": ck["meta"], "best": mine["best"], "last": mine["last"]}
 
 
 def contiguous(state: dict) -> dict:

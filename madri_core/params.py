@@ -5,6 +5,7 @@ base.yaml and keep its type (an int may stand for a float); anything else is an 
 file, raised before any work starts."""
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import yaml
@@ -112,6 +113,9 @@ def validate(params: dict, path: Path | str = "<params>") -> None:
     need(params["ft_episodes"] in ("all", "normal"), f"ft_episodes must be all or normal, got {params['ft_episodes']!r}")
     need(0 <= params["ft_warmup_epochs"] < max(params["ft_epochs"], 1), "ft_warmup_epochs must lie in [0, ft_epochs)")
     need(params["grammar_smoothing"] > 0, "grammar_smoothing must be > 0 (a failure may break the task's script)")
+    src = params["ft_from"]
+    need(not src or (re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", src) is not None and src != params.get("name")),
+         f"ft_from must name another run (a folder of results/), got {src!r}")
     need(0.0 <= params["ft_drop_path"] < 1.0, "ft_drop_path must lie in [0, 1)")
     pairs = params["ft_time_reversal"]
     need(all(isinstance(q, list) and len(q) == 2 for q in pairs), "ft_time_reversal is a list of [action, action] pairs")

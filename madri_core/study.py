@@ -139,6 +139,9 @@ def run(params_file: str, data_dir: str | None = None, progress: bool = True) ->
     p = P.load(params_file)
     if data_dir:
         p = P.with_overrides(p, {"data_dir": str(Path(data_dir).resolve())})
+    if p["ft_from"]:
+        raise P.ParamsError(f"{params_file}: ft_from ({p['ft_from']!r}) is for a single run; the study fine-tunes "
+                            "every fold on that fold's training participants (study_share reuses the single split's)")
     folds = plan(p)
     with paths.run_lock(p["name"], "study") as killed:
         if killed:

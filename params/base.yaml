@@ -56,6 +56,7 @@ ft_time_reversal: []          # action pairs that become each other when a clip 
 ft_label: majority            # training target: majority (the clip's majority action) | fraction (the share of its frames per action, a soft target)
 ft_episodes: all              # fine-tuning (training and epoch selection) on every episode of its participants | normal: normal episodes only (the backbone never sees a failure)
 ft_warmup_epochs: 0           # linear learning-rate warm-up over this many epochs (cosine schedule only; counted in steps)
+ft_from: ""                   # a run name: take that run's fine-tuned backbone (results/<run>/finetune, the same clip and preprocessing) instead of fine-tuning one; its action recognition is still scored on this run's participants. "": fine-tune
 ft_drop_path: 0.1             # stochastic depth of the Swin blocks; custom only (torchvision's swin3d_t/s/b fix 0.1)
 grammar_smoothing: 0.1        # task-script decoding of the clip classifier (madri_core/grammar.py): pseudo-count on every clip-to-clip transition, so a failure that breaks the script stays possible; > 0
 

@@ -60,3 +60,55 @@ def test_a_checkpoint_holding_a_pickle_that_would_run_code_is_refused_naming_the
     with pytest.raises(ValueError, match=r"shared\.pt: refused: .*could run code"):
         ft.load_checkpoint(bad)
     assert not mark.exists()
+
+
+def _finished_run(name: str, params: dict, epoch: int = 3, seed: int = 0) -> None:
+    """A run folder as a finished fine-tuning leaves it: best.pt and last.pt."""
+    torch.manual_seed(seed)
+    model, source = build_backbone(params, 7)
+    meta = ft.checkpoint_meta({**params, "name": name}, model, source)
+    ft.save({"model": model.state_dict(), "meta": {**meta, "epoch": epoch}}, paths.checkpoint(name, "best"))
+    ft.save({"model": model.state_dict(), "meta": meta, "state": {"epoch": epoch, "best_f1": 0.5, "history": []}},
+            paths.checkpoint(name, "last"))
+
+
+def test_ft_from_takes_the_other_runs_checkpoints_byte_for_byte_and_again_when_they_change(tmp_path, monkeypatch):
+    monkeypatch.setenv("MADRI_RESULTS", str(tmp_path))
+    _finished_run("src", SMOKE)
+    p = {**SMOKE, "name": "dst", "ft_from": "src"}
+    out = ft.adopt(p, paths.finetune_dir("dst"))
+    assert out["state"]["epoch"] == 3 and out["meta"]["params_name"] == "src"
+    for which in ("best", "last"):
+        assert paths.checkpoint("dst", which).read_bytes() == paths.checkpoint("src", which).read_bytes()
+    stamp = paths.checkpoint("dst").stat().st_mtime_ns
+    ft.adopt(p, paths.finetune_dir("dst"))  # a re-run: the same files, not rewritten
+    assert paths.checkpoint("dst").stat().st_mtime_ns == stamp
+    _finished_run("src", SMOKE, epoch=5, seed=1)  # the other run fine-tuned again: taken again
+    assert ft.adopt(p, paths.finetune_dir("dst"))["state"]["epoch"] == 5
+    assert paths.checkpoint("dst").read_bytes() == paths.checkpoint("src").read_bytes()
+
+
+def test_ft_from_refuses_a_missing_run_and_a_backbone_trained_on_other_clips_copying_nothing(tmp_path, monkeypatch):
+    monkeypatch.setenv("MADRI_RESULTS", str(tmp_path))
+    with pytest.raises(FileNotFoundError, match=r"the run 'nowhere' named by ft_from has no finished fine-tuning"):
+        ft.adopt({**SMOKE, "name": "dst", "ft_from": "nowhere"}, paths.finetune_dir("dst"))
+    _finished_run("src", SMOKE)
+    with pytest.raises(ValueError, match=r"src/finetune/best\.pt: .*crop is 48 in the parameters"):
+        ft.adopt({**SMOKE, "name": "dst", "ft_from": "src", "crop": 48}, paths.finetune_dir("dst"))
+    assert not paths.finetune_dir("dst").exists() or not list(paths.finetune_dir("dst").iterdir())
+
+
+@pytest.mark.parametrize("value", ["smoke", "../default", "a/b"])
+def test_ft_from_must_name_another_run(value):
+    with pytest.raises(P.ParamsError, match="ft_from must name another run"):
+        P.with_overrides(SMOKE, {"ft_from": value})
+
+
+def test_the_study_refuses_ft_from_it_fine_tunes_every_fold(tmp_path, monkeypatch):
+    from madri_core import study
+    monkeypatch.setenv("MADRI_RESULTS", str(tmp_path))
+    f = tmp_path / "study_from.yaml"
+    f.write_text(f"extends: {paths.PARAMS / 'smoke_study.yaml'}\nft_from: smoke\n")
+    with pytest.raises(P.ParamsError, match=r"study_from\.yaml: ft_from \('smoke'\) is for a single run"):
+        study.run(str(f))
+    assert not (tmp_path / "study_from").exists()

@@ -459,3 +459,27 @@ def test_an_enrolled_operators_clips_take_their_p_values_on_the_map_and_monitor_
         fa = s[s.kind == "false alarms"].value.iloc[0]
         p = per if name == "summary.csv" else per0
         assert p.false_alarms.sum() / p.normal_min.sum() == pytest.approx(fa)
+
+
+def test_a_run_with_ft_from_takes_the_other_runs_backbone_without_training_and_extracts_its_features(
+        sweep, run_params, monkeypatch):
+    """The coverage experiment's arms (params/coverage_*.yaml) fit detectors on another dataset or split with the
+    default run's backbone: `ft_from` copies it, trains nothing, scores action recognition on this run's
+    participants, and extraction then gives the very features of the run it came from."""
+    from madri_core import finetune as ft
+    from madri_core import params as P
+    from madri_core import paths
+    from madri_core.pipeline import extract
+    from madri_core.pipeline import finetune as stage
+    assert sweep.returncode == 0, sweep.stderr[-2000:]
+    p = P.with_overrides(run_params, {"name": "smoke_from", "ft_from": "smoke"})
+
+    def no_training(*a, **k):
+        raise AssertionError("ft_from must not fine-tune")
+    monkeypatch.setattr(ft, "fit", no_training)
+    res = stage.run(p, progress=False)
+    assert paths.checkpoint("smoke_from").read_bytes() == paths.checkpoint("smoke").read_bytes()
+    assert paths.grammar_file("smoke_from").exists() and res.counts["test_clips"] > 0
+    assert 0.0 <= res.metrics["test_macro_f1_online"] <= 1.0 and res.best_epoch >= 1
+    ours, theirs = extract.run(p, progress=False), extract.run(run_params, progress=False)
+    assert theirs.reused and ours.reused and ours.cache == theirs.cache  # the same checkpoint bytes, clips, mode

@@ -50,15 +50,21 @@ def run(p: dict, run_id: str = "", progress: bool = True, max_epochs: int | None
         gram = Grammar.fit(grammar_sequences(eval_t.clips[split == "train"]), len(ACTIONS), p["grammar_smoothing"])
     except ValueError as e:
         raise ValueError(f"{data_root(p)}, train_participants {p['train_participants']}: {e}") from e
-    Xtr = ft.clip_tensors(train_t, pre, progress, "decode train clips")
     Xva = ft.clip_tensors(val_t, pre, progress, "decode val clips")
     ytr, yva = train_t.clips.action_idx.to_numpy(), val_t.clips.action_idx.to_numpy()
     rank, _ = ft.world()
-    tracking.log_params({"train_clips": len(Xtr), "val_clips": len(Xva)})
+    tracking.log_params({"train_clips": len(ytr), "val_clips": len(Xva)})
     t0 = time.perf_counter()
-    out = ft.fit(p, Xtr, ytr, Xva, yva, paths.finetune_dir(p["name"]), run_id,
-                 on_epoch=lambda ep, m: tracking.log_metrics(m, step=ep), progress=progress,
-                 max_epochs=max_epochs, soft=train_t.blocks["actions"])
+    if p["ft_from"]:  # another run's backbone, scored below on this run's participants
+        out = ft.adopt(p, paths.finetune_dir(p["name"]))
+        print(f"fine-tuning taken from the run {p['ft_from']!r} (ft_from): {out['best']}")
+        tracking.set_tag("ft_from", p["ft_from"])
+    else:
+        Xtr = ft.clip_tensors(train_t, pre, progress, "decode train clips")
+        out = ft.fit(p, Xtr, ytr, Xva, yva, paths.finetune_dir(p["name"]), run_id,
+                     on_epoch=lambda ep, m: tracking.log_metrics(m, step=ep), progress=progress,
+                     max_epochs=max_epochs, soft=train_t.blocks["actions"])
+        del Xtr
     train_s = time.perf_counter() - t0
     if rank != 0:
         return None
@@ -66,7 +72,6 @@ def run(p: dict, run_id: str = "", progress: bool = True, max_epochs: int | None
     tracking.set_tag("weights_source", out["meta"]["weights_source"])
     best = ft.load_checkpoint(out["best"])
     model = ft.model_from_checkpoint(best)
-    del Xtr
     Xte = ft.clip_tensors(test_t, Preprocess(p["resize"], p["crop"], p["frames_kept"]), progress, "decode test clips")
     if jitter:
         Xva = ft.center(Xva, jitter)
