@@ -37,7 +37,7 @@ record_to = ""  # JSON file for the recorded values (the sweep sets it beside th
 # %%
 p = params.with_overrides(params.load(params_file), overrides)
 {k: p[k] for k in ["backbone", "embed_dim", "depths", "frames_kept", "crop", "ft_epochs", "ft_lr",
-                   "train_participants", "val_participants"]}
+                   "train_participants", "val_participants", "ft_from"]}
 
 # %%
 with tracking.run(run_id, name="finetune " + p["name"], params=p) as run:

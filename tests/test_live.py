@@ -479,7 +479,7 @@ def test_a_run_with_ft_from_takes_the_other_runs_backbone_without_training_and_e
     monkeypatch.setattr(ft, "fit", no_training)
     res = stage.run(p, progress=False)
     assert paths.checkpoint("smoke_from").read_bytes() == paths.checkpoint("smoke").read_bytes()
-    assert paths.grammar_file("smoke_from").exists() and res.counts["test_clips"] > 0
+    assert paths.grammar_file("smoke_from").exists() and res.counts["test_clips"] > 0 and res.counts["train_clips"] == 0
     assert 0.0 <= res.metrics["test_macro_f1_online"] <= 1.0 and res.best_epoch >= 1
     ours, theirs = extract.run(p, progress=False), extract.run(run_params, progress=False)
     assert theirs.reused and ours.reused and ours.cache == theirs.cache  # the same checkpoint bytes, clips, mode

@@ -36,10 +36,8 @@ def run(p: dict, run_id: str = "", progress: bool = True, max_epochs: int | None
     from ..vocab import ACTIONS
     jitter = p["ft_crop_jitter"]
     pre = Preprocess(p["resize"], p["crop"] + 2 * jitter, p["frames_kept"])
-    train_t = clip_table(p, progress, clip_stride=p["ft_train_stride"])
     # ft_episodes: normal fine-tunes (and selects its epoch) on normal episodes only
     usable = (lambda c: c.anomaly_type == "") if p["ft_episodes"] == "normal" else (lambda c: True)
-    train_t = train_t.subset((split_of(train_t.clips, p) == "train") & usable(train_t.clips))
     eval_t = clip_table(p, progress)
     split = split_of(eval_t.clips, p)
     val_t = eval_t.subset((split == "val") & usable(eval_t.clips))
@@ -51,15 +49,20 @@ def run(p: dict, run_id: str = "", progress: bool = True, max_epochs: int | None
     except ValueError as e:
         raise ValueError(f"{data_root(p)}, train_participants {p['train_participants']}: {e}") from e
     Xva = ft.clip_tensors(val_t, pre, progress, "decode val clips")
-    ytr, yva = train_t.clips.action_idx.to_numpy(), val_t.clips.action_idx.to_numpy()
+    yva = val_t.clips.action_idx.to_numpy()
     rank, _ = ft.world()
-    tracking.log_params({"train_clips": len(ytr), "val_clips": len(Xva)})
     t0 = time.perf_counter()
-    if p["ft_from"]:  # another run's backbone, scored below on this run's participants
+    if p["ft_from"]:  # another run's backbone, scored below on this run's participants; nothing trained here
+        ytr = np.zeros(0, int)
+        tracking.log_params({"train_clips": 0, "val_clips": len(Xva)})
         out = ft.adopt(p, paths.finetune_dir(p["name"]))
         print(f"fine-tuning taken from the run {p['ft_from']!r} (ft_from): {out['best']}")
         tracking.set_tag("ft_from", p["ft_from"])
     else:
+        train_t = clip_table(p, progress, clip_stride=p["ft_train_stride"])
+        train_t = train_t.subset((split_of(train_t.clips, p) == "train") & usable(train_t.clips))
+        ytr = train_t.clips.action_idx.to_numpy()
+        tracking.log_params({"train_clips": len(ytr), "val_clips": len(Xva)})
         Xtr = ft.clip_tensors(train_t, pre, progress, "decode train clips")
         out = ft.fit(p, Xtr, ytr, Xva, yva, paths.finetune_dir(p["name"]), run_id,
                      on_epoch=lambda ep, m: tracking.log_metrics(m, step=ep), progress=progress,
