@@ -20,7 +20,7 @@ def _simulate(args) -> int:
         scene = load_scene(args.scene).with_overrides(
             sg_miss_rate=args.sg_miss_rate, sg_false_rate=args.sg_false_rate, sg_score_jitter=args.sg_score_jitter,
             sg_swap_rate=args.sg_swap_rate, joint_limit_share=args.joint_limit_share,
-            robot_speed=args.robot_speed, fault_video_tail_s=args.fault_video_tail_s)
+            joint_limit_margin=args.joint_limit_margin, robot_speed=args.robot_speed, fault_video_tail_s=args.fault_video_tail_s)
         if args.torque_noise_scale is not None:
             scene = scene.with_overrides(torque_noise=tuple(args.torque_noise_scale * x for x in scene.torque_noise),
                                          torque_bias=tuple(args.torque_noise_scale * x for x in scene.torque_bias))
@@ -252,6 +252,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sg-score-jitter", type=float, help="noisy scene graph: score std (0.12)")
     s.add_argument("--joint-limit-share", type=float, help="share of joint faults that drive a joint against its limit "
                    "with the torque saturating (the rest lose torque; 0)")
+    s.add_argument("--joint-limit-margin", type=float, help="keep the arm inside its joint limits by this margin "
+                   "(rad) in normal work, moving a handover point it cannot reach within them towards the robot "
+                   "(0: off, as in v0.2, where P5's far handovers pass joint 4's limit; 0.05 tried in session 19)")
     s.add_argument("--sg-swap-rate", type=float, help="noisy scene graph: stationary share of frames in which a pair "
                    "of objects' tracks exchange identities (0: off)")
     s.add_argument("--torque-noise-scale", type=float, help="scales the torque sensor's noise and bias (1: a real Panda's)")

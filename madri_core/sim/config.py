@@ -52,6 +52,11 @@ class SceneConfig:
     fault_video_tail_s: float = 5.0
     # the share of joint faults that drive a joint against its limit (the rest lose torque; 0: as in v0.2)
     joint_limit_share: float = 0.0
+    # keep the arm inside its joint limits by this margin (rad) in normal work: a handover point the arm cannot
+    # reach within them is moved towards the robot until it can (the person hands over there), and no joint is
+    # commanded past them. 0: off, as in v0.2, where a far handover (P5's) drives joint 4 past its limit with
+    # its torque saturated: a state a real Panda stops in (joint_position_limits_violation), recorded as normal
+    joint_limit_margin: float = 0.0
     # the scene-graph generator (sim/scene_graph.py, GeneratorNoise): each true relation is missed at the
     # stationary rate `sg_miss_rate` in runs of `sg_miss_run` frames on average; an object's track drops out
     # (`sg_drop_rate`, runs of `sg_drop_run`) or is given a similar class (`sg_confuse_rate`, `sg_confuse_run`);
@@ -113,6 +118,8 @@ class SceneConfig:
                 err(f.name, f"must be > 0, got {v}")
             if v < 0:
                 err(f.name, f"must be >= 0, got {v}")
+        if self.joint_limit_margin > 0.3:
+            err("joint_limit_margin", f"must lie in [0, 0.3] rad, got {self.joint_limit_margin}")
         if self.sg_false_score > 1:
             err("sg_false_score", f"is a confidence in [0, 1], got {self.sg_false_score}")
         if not 0.5 <= self.person_height_scale <= 1.5:

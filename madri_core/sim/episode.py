@@ -154,6 +154,11 @@ class Episode:
         self.cup_hand = None  # constraint that keeps the cup on the person's palm
         self.cup_robot = None  # weld between the gripper and the cup after a successful grasp
         self.rec = Recording()
+        if S.joint_limit_margin > 0:  # where the cup changes hands must lie within the arm's reach
+            far = (self.hp, self.hp2)
+            self.hp, self.hp2 = self._reachable(self.hp), self._reachable(self.hp2)
+            self.rec.info["handover_moved_in_m"] = [round(float(np.linalg.norm(a - b)), 4)
+                                                   for a, b in zip(far, (self.hp, self.hp2))]
         self._build_plan()
         self.failure = failures.make(spec.anomaly)
         self.failure.plan(self)  # the failure, if any: its times, objects and planned onset
@@ -243,7 +248,40 @@ class Episode:
         q = pb.calculateInverseKinematics(self.world.robot, GRASP_LINK, list(pos), GRASP_ORN, list(JOINT_LOWER),
                                           list(JOINT_UPPER), JOINT_RANGES, list(HOME), maxNumIterations=60,
                                           residualThreshold=1e-5, physicsClientId=self.c)
-        return np.array(q[:7])
+        q = np.array(q[:7])
+        m = self.spec.scene.joint_limit_margin
+        if m > 0:  # PyBullet's null-space limits are soft: a target out of reach comes back past them
+            q = np.clip(q, np.array(JOINT_LOWER) + m, np.array(JOINT_UPPER) - m)
+        return q
+
+    def _reachable(self, hp, tol: float = 0.005):
+        """`hp`, or the first point on the way from it towards the robot's base (in the horizontal plane) whose
+        grasp and approach poses the arm reaches within `tol` from its home posture with every joint inside its
+        limits by the scene's `joint_limit_margin`."""
+        r, m = self.world.robot, self.spec.scene.joint_limit_margin
+        lo, hi = np.array(JOINT_LOWER) + m, np.array(JOINT_UPPER) - m
+        base = self.world.pose(r)[0]
+        saved = [pb.getJointState(r, j, physicsClientId=self.c)[0] for j in ARM_JOINTS]
+        try:
+            for s in np.linspace(1.0, 0.5, 51):
+                p = np.r_[base[:2] + s * (hp[:2] - base[:2]), hp[2]]
+                ok = True
+                for goal in (p + np.array([0, 0, GRASP_DEPTH]), p + np.array([0, 0, 0.1 + GRASP_DEPTH])):
+                    for j, v in enumerate(HOME):
+                        pb.resetJointState(r, j, v, physicsClientId=self.c)
+                    q = pb.calculateInverseKinematics(r, GRASP_LINK, list(goal), GRASP_ORN, list(JOINT_LOWER),
+                                                      list(JOINT_UPPER), JOINT_RANGES, list(HOME), maxNumIterations=500,
+                                                      residualThreshold=1e-5, physicsClientId=self.c)
+                    q = np.array(q[:7])  # from home, iterated to convergence (the arm's own IK is warm-started)
+                    ok = ok and bool((q >= lo).all() and (q <= hi).all()) and \
+                        float(np.linalg.norm(self._fk_grasp_point(q) - goal)) < tol
+                if ok:
+                    return p
+        finally:
+            for j, v in enumerate(saved):
+                pb.resetJointState(r, j, v, physicsClientId=self.c)
+        raise ValueError(f"no handover point within the arm's reach between {np.round(hp, 3).tolist()} and the robot "
+                         f"with joint_limit_margin {m} rad")
 
     # --- the person ---------------------------------------------------------------------------
     def _person_pose(self, t):
