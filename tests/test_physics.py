@@ -183,3 +183,37 @@ def test_normal_twin_runs_the_whole_script():
     assert [g["ok"] for g in rec.info["grasps"]] == [True, True]
     assert rec.anomaly_onset_t is None and not rec.truncated and not any(rec.anomalous)
     assert rec.frame_t[-1] > rec.info["planned_end_s"] - 0.1
+
+
+def _p5(trial: int, margin: float):
+    """P5's normal default-profile trial, its frames small (they do not change the physics)."""
+    import dataclasses
+    spec = [s for s in plan_episodes("default", 0) if s.participant.pid == "P5" and s.anomaly is None][trial]
+    return dataclasses.replace(spec, width=96, height=72, scene=dataclasses.replace(spec.scene, joint_limit_margin=margin))
+
+
+def test_a_far_handover_passes_joint_4s_limit_in_v02_and_stays_inside_it_with_a_joint_limit_margin():
+    """P5 hands over further out than the arm reaches inside its limits: in v0.2 (margin 0) joint 4 goes past its
+    limit with its motor saturated, in a recording labelled normal (a real Panda stops there). With a margin the
+    handover point moves towards the robot until it is reachable, and the same trial runs its whole script with
+    every joint inside its limits and no torque near saturation."""
+    from madri_core.sim.world import JOINT_LOWER, JOINT_UPPER, MAX_TORQUE
+    lo, hi = np.array(JOINT_LOWER), np.array(JOINT_UPPER)
+    before, after = simulate(_p5(0, 0.0), lambda rgb: None), simulate(_p5(0, 0.05), lambda rgb: None)
+    q0, tau0 = np.asarray(before.q), np.asarray(before.tau)
+    assert (q0[:, 3] > hi[3]).any() and np.abs(tau0[:, 3]).max() >= 0.99 * MAX_TORQUE[3]
+    q1, tau1 = np.asarray(after.q), np.asarray(after.tau)
+    assert ((q1 >= lo) & (q1 <= hi)).all() and np.abs(tau1[:, 3]).max() < 0.5 * MAX_TORQUE[3]
+    assert [g["ok"] for g in after.info["grasps"]] == [True, True] and after.anomaly_onset_t is None
+    assert after.frame_t[-1] > after.info["planned_end_s"] - 0.1 and 0 < max(after.info["handover_moved_in_m"]) < 0.1
+
+
+def test_a_handover_point_within_reach_is_left_where_it_is():
+    from madri_core.sim.episode import Episode
+    eps = [Episode(_p5(1, m)) for m in (0.0, 0.05)]
+    try:
+        assert np.array_equal(eps[0].hp, eps[1].hp) and np.array_equal(eps[0].hp2, eps[1].hp2)
+        assert eps[1].rec.info["handover_moved_in_m"] == [0.0, 0.0] and "handover_moved_in_m" not in eps[0].rec.info
+    finally:
+        for ep in eps:
+            ep.world.close()
