@@ -48,22 +48,24 @@ def run(p: dict, run_id: str = "", progress: bool = True, max_epochs: int | None
         gram = Grammar.fit(grammar_sequences(eval_t.clips[split == "train"]), len(ACTIONS), p["grammar_smoothing"])
     except ValueError as e:
         raise ValueError(f"{data_root(p)}, train_participants {p['train_participants']}: {e}") from e
-    Xva = ft.clip_tensors(val_t, pre, progress, "decode val clips")
     yva = val_t.clips.action_idx.to_numpy()
     rank, _ = ft.world()
-    t0 = time.perf_counter()
     if p["ft_from"]:  # another run's backbone, scored below on this run's participants; nothing trained here
+        Xva = ft.clip_tensors(val_t, pre, progress, "decode val clips")
         ytr = np.zeros(0, int)
         tracking.log_params({"train_clips": 0, "val_clips": len(Xva)})
+        t0 = time.perf_counter()
         out = ft.adopt(p, paths.finetune_dir(p["name"]))
         print(f"fine-tuning taken from the run {p['ft_from']!r} (ft_from): {out['best']}")
         tracking.set_tag("ft_from", p["ft_from"])
     else:
         train_t = clip_table(p, progress, clip_stride=p["ft_train_stride"])
         train_t = train_t.subset((split_of(train_t.clips, p) == "train") & usable(train_t.clips))
-        ytr = train_t.clips.action_idx.to_numpy()
-        tracking.log_params({"train_clips": len(ytr), "val_clips": len(Xva)})
         Xtr = ft.clip_tensors(train_t, pre, progress, "decode train clips")
+        Xva = ft.clip_tensors(val_t, pre, progress, "decode val clips")
+        ytr = train_t.clips.action_idx.to_numpy()
+        tracking.log_params({"train_clips": len(Xtr), "val_clips": len(Xva)})
+        t0 = time.perf_counter()
         out = ft.fit(p, Xtr, ytr, Xva, yva, paths.finetune_dir(p["name"]), run_id,
                      on_epoch=lambda ep, m: tracking.log_metrics(m, step=ep), progress=progress,
                      max_epochs=max_epochs, soft=train_t.blocks["actions"])
