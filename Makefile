@@ -37,9 +37,10 @@ monitor: $(STAMP)
 	$(PY) -m madri_core monitor-eval --bundle results/default/bundles/all --data $(DATA)
 
 # Live monitoring's coverage experiment, after `make ablation` (its backbone): the `study` profile's dataset
-# (10 participants; generated when absent, ~12 min), the `all` detector fitted and calibrated on the default's
+# (10 participants; generated when absent), the `all` detector fitted and calibrated on the default's
 # 3 people (params/coverage_narrow.yaml) and on 7 (coverage_wide.yaml), both replayed on the same test
-# participants P4, P5, P6 and compared with paired exact tests (results/coverage/). ~25 min from the dataset.
+# participants P4, P5, P6 and compared with paired exact tests (results/coverage/). 13 min from the dataset
+# (generating it: 16 min) on the 2-core machine.
 STUDY_DATA ?= data/sim_study_seed0
 coverage: $(STAMP)
 	test -f results/default/finetune/best.pt || { echo "make coverage: run make ablation first (its fine-tuned backbone)"; exit 2; }
