@@ -34,6 +34,10 @@ def _simulate(args) -> int:
     mean = sum(per.values()) / len(per) if per else float("nan")
     print(f"{out}: {stats['episodes']} episodes ({stats['generated']} generated, {stats['workers']} workers) "
           f"in {stats['total_s']:.1f} s; {mean:.2f} s per episode")
+    if stats["outside_limits"]:
+        worst = ", ".join(f"{k} {v:.3f} rad" for k, v in sorted(stats["outside_limits"].items(), key=lambda kv: -kv[1])[:5])
+        print(f"madri simulate: warning: in {len(stats['outside_limits'])} normal episodes the arm passes a joint limit "
+              f"(a real Panda stops there; info.json joint_limit_excursion_rad): {worst}", file=sys.stderr)
     return 0
 
 
@@ -254,7 +258,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "with the torque saturating (the rest lose torque; 0)")
     s.add_argument("--joint-limit-margin", type=float, help="keep the arm inside its joint limits by this margin "
                    "(rad) in normal work, moving a handover point it cannot reach within them towards the robot "
-                   "(0: off, as in v0.2, where P5's far handovers pass joint 4's limit; 0.05 tried in session 19)")
+                   "and taking the arm home in joint space (0.05; 0: off, recreates v0.2, where far handovers pass "
+                   "joint 4's limit)")
     s.add_argument("--sg-swap-rate", type=float, help="noisy scene graph: stationary share of frames in which a pair "
                    "of objects' tracks exchange identities (0: off)")
     s.add_argument("--torque-noise-scale", type=float, help="scales the torque sensor's noise and bias (1: a real Panda's)")

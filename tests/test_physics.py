@@ -217,3 +217,28 @@ def test_a_handover_point_within_reach_is_left_where_it_is():
     finally:
         for ep in eps:
             ep.world.close()
+
+
+def test_the_arm_goes_home_in_joint_space_from_a_far_hand_back_inside_its_limits():
+    """P9 (study profile) takes the cup back far out. In v0.2 the warm-started inverse kinematics of the move home
+    follows a branch with the elbow stretched against joint 4's limit: the arm passes it, saturated, and stops
+    0.2 m short of home, in a recording labelled normal. v0.3 (the default margin) goes home in joint space."""
+    import dataclasses
+    from madri_core.sim.episode import joint_limit_excursion
+    spec = next(s for s in plan_episodes("study", 0) if s.episode == "p9_t04")
+    assert spec.anomaly is None and spec.scene.joint_limit_margin == 0.05  # v0.3's default
+    spec = dataclasses.replace(spec, width=96, height=72)
+    v02, v03 = (simulate(dataclasses.replace(spec, scene=dataclasses.replace(spec.scene, joint_limit_margin=m)),
+                         lambda rgb: None) for m in (0.0, 0.05))
+    home = np.asarray(v03.info["grasp_point_final"])
+    for rec in (v02, v03):
+        assert rec.info["joint_limit_excursion_rad"] == joint_limit_excursion(rec.q).round(4).tolist()
+    assert v02.info["joint_limit_excursion_rad"][3] > 0.05
+    assert np.linalg.norm(np.asarray(v02.info["grasp_point_final"]) - home) > 0.15
+    assert max(v03.info["joint_limit_excursion_rad"]) == 0.0
+    from madri_core.sim.episode import Episode
+    ep = Episode(spec)
+    try:
+        assert np.linalg.norm(home - ep.home) < 0.01  # v0.3 ends where it started
+    finally:
+        ep.world.close()

@@ -14,7 +14,9 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -63,11 +65,28 @@ class ClipTable:
             df.to_parquet(tmp, index=False)
 
 
+@lru_cache(maxsize=None)
+def _warn_old_simulator(root: Path) -> None:
+    """Say once per process when a simulated dataset comes from a simulator before v0.3, whose normal recordings can
+    hold the arm past its joint limits (`simulate --force` makes it again; `--joint-limit-margin 0` keeps v0.2)."""
+    try:
+        ident = json.loads((root / "dataset.json").read_text())
+        version = tuple(int(x) for x in str(ident["generator"]).split(".")[:2])
+        margin = float(ident.get("scene", {}).get("joint_limit_margin", 0.0))
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return  # not a simulated dataset, or not one this check can read: nothing to say
+    if version < (0, 3) and margin == 0:
+        print(f"madri: note: {root} was made by simulator v{version[0]}.{version[1]}, whose far handovers hold the arm "
+              "past joint 4's limit in recordings labelled normal; `madri simulate --force` makes it again as v0.3",
+              file=sys.stderr)
+
+
 def read_manifest(root: Path) -> pd.DataFrame:
     root = Path(root)
     path = root / MANIFEST
     if not path.exists():
         raise FileNotFoundError(f"{path}: no {MANIFEST} in the dataset folder (see the README's data contract)")
+    _warn_old_simulator(root.resolve())
     m = pd.read_csv(path, keep_default_na=False, dtype=str)
     missing = [c for c in MANIFEST_REQUIRED if c not in m.columns]
     if missing:

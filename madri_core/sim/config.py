@@ -53,10 +53,12 @@ class SceneConfig:
     # the share of joint faults that drive a joint against its limit (the rest lose torque; 0: as in v0.2)
     joint_limit_share: float = 0.0
     # keep the arm inside its joint limits by this margin (rad) in normal work: a handover point the arm cannot
-    # reach within them is moved towards the robot until it can (the person hands over there), and no joint is
-    # commanded past them. 0: off, as in v0.2, where a far handover (P5's) drives joint 4 past its limit with
-    # its torque saturated: a state a real Panda stops in (joint_position_limits_violation), recorded as normal
-    joint_limit_margin: float = 0.0
+    # reach within them is moved towards the robot until it can (the person hands over there), no joint is
+    # commanded past them, and the arm goes home in joint space. v0.3: 0.05. 0 recreates v0.2, where a far
+    # handover (P5's) drives joint 4 past its limit with its torque saturated, and a return home from a far
+    # hand-back can stop short on a stretched elbow: states a real Panda stops in
+    # (joint_position_limits_violation), recorded as normal
+    joint_limit_margin: float = 0.05
     # the scene-graph generator (sim/scene_graph.py, GeneratorNoise): each true relation is missed at the
     # stationary rate `sg_miss_rate` in runs of `sg_miss_run` frames on average; an object's track drops out
     # (`sg_drop_rate`, runs of `sg_drop_run`) or is given a similar class (`sg_confuse_rate`, `sg_confuse_run`);

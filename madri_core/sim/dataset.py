@@ -236,4 +236,17 @@ def generate_dataset(out: Path, opts: Options, force: bool = False, progress: bo
     else:
         os.replace(partial, out)
     return {"episodes": len(specs), "generated": len(todo), "workers": workers,
-            "total_s": time.perf_counter() - t0, "episode_s": times}
+            "total_s": time.perf_counter() - t0, "episode_s": times, "outside_limits": outside_limits(out)}
+
+
+def outside_limits(root: Path) -> dict[str, float]:
+    """The normal episodes of a dataset whose arm passed a joint limit, with how far (rad): a state a real Panda stops
+    in (joint_position_limits_violation), which should not be labelled normal. Empty for v0.3 datasets; episodes of
+    generators before v0.3 record no excursion and are not listed."""
+    out = {}
+    for info_file in sorted(Path(root).glob(f"episodes/*/{SIM_INFO}")):
+        info = json.loads(info_file.read_text())
+        exc = max(info.get("joint_limit_excursion_rad") or [0.0])
+        if not info["anomaly_type"] and exc > 0:
+            out[info_file.parent.name] = exc
+    return out

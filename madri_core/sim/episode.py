@@ -373,7 +373,11 @@ class Episode:
         pb.resetBasePositionAndOrientation(w.cup, list(hand + HAND_TO_CUP), [0, 0, 0, 1], physicsClientId=c)
         self._attach_cup_to_hand(hand)
         idx, move_start_pos, resolved = 0, self.home.copy(), None
-        self.q_target = q_target = self._settle()
+        self.q_target = q_target = self.q_home = self._settle()
+        # with a joint-limit margin (v0.3) the arm goes home in joint space, as a Panda's joint motion generator
+        # does: the inverse kinematics, warm-started from a far reach, can follow a branch with the elbow
+        # stretched against its limit and stop short of home (v0.2: P9's hand-backs, 0.24 m short)
+        joint_space, move_start_q = spec.scene.joint_limit_margin > 0, None
         self.braked = False
         self.brake_end = None
         self.sensors_end = None
@@ -394,6 +398,7 @@ class Episode:
             a, b = self.move_t[idx]
             if resolved is None:
                 move_start_pos = w.pose(w.robot, GRASP_LINK)[0] if t > 0 else self.home.copy()
+                move_start_q = None
                 if isinstance(m.target, str):
                     if m.target == "cup":
                         resolved = w.pose(w.cup)[0] + np.array([0, 0, GRASP_DEPTH])
@@ -405,8 +410,14 @@ class Episode:
                     resolved = np.asarray(m.target, float)
                 self.prev_target = resolved
             if not self.braked and k % IK_EVERY == 0:
-                goal = move_start_pos + _minjerk((t - a) / max(b - a, 1e-6)) * (resolved - move_start_pos)
-                q_new = self.failure.arm_target(self, t, self._ik(goal))
+                frac = _minjerk((t - a) / max(b - a, 1e-6))
+                if joint_space and m.target is self.home:  # home in joint space, from where the move began
+                    if move_start_q is None:
+                        move_start_q = q_target.copy()
+                    q_goal = move_start_q + frac * (self.q_home - move_start_q)
+                else:
+                    q_goal = self._ik(move_start_pos + frac * (resolved - move_start_pos))
+                q_new = self.failure.arm_target(self, t, q_goal)
                 dq_target = (q_new - q_target) / (IK_EVERY * self.dt) if k > 0 else np.zeros(7)
                 self.q_target = q_target = q_new
                 self.dq_target = dq_target
@@ -552,7 +563,17 @@ class Episode:
                 "fingers_final": fq.round(5).tolist(),
                 "camera": {"eye": np.round(self.camera.eye, 5).tolist(), "target": np.round(self.camera.target, 5).tolist(),
                            "fov": round(float(self.camera.fov), 4)},
-                "planned_end_s": round(self.t_end, 4)}
+                "planned_end_s": round(self.t_end, 4),
+                # how far each joint went past its limit over the recording (rad; 0: inside it throughout)
+                "joint_limit_excursion_rad": joint_limit_excursion(self.rec.q).round(4).tolist()}
+
+
+def joint_limit_excursion(q) -> np.ndarray:
+    """Per joint, the largest distance by which the samples `q` (n, 7) pass the Panda's joint limits (0 if never)."""
+    q = np.asarray(q, float).reshape(-1, 7)
+    if not len(q):
+        return np.zeros(7)
+    return np.maximum(np.maximum(q - np.array(JOINT_UPPER), np.array(JOINT_LOWER) - q).max(0), 0.0)
 
 
 def simulate(spec: EpisodeSpec, frame_sink) -> Recording:
