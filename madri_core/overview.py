@@ -164,6 +164,31 @@ def failure_families(root: Path) -> pd.DataFrame:
     return df[["episode", "kind", *[c for c in FAMILY_FIELDS if c in df]]].set_index("episode").sort_values("kind")
 
 
+def joint_limits(root: Path) -> pd.DataFrame:
+    """Per participant, normal and failure episodes apart: how many pass a joint limit and by how much at most
+    (`joint_limit_excursion_rad`: a real Panda stops there, so a normal one should not), and how far the handover
+    points were moved towards the robot to stay within reach (`handover_moved_in_m`, simulator v0.3). Empty for
+    recordings without the simulator's record."""
+    m = load_manifest(root)
+    rows = []
+    for _, row in m.iterrows():
+        info = _info(root, row)
+        if "joint_limit_excursion_rad" not in info:
+            continue
+        exc = np.asarray(info["joint_limit_excursion_rad"], float)
+        moved = info.get("handover_moved_in_m") or [0.0]
+        rows.append({"participant": row["participant"], "episodes": "failure" if row["anomaly_type"] else "normal",
+                     "n": 1, "past a limit": int(exc.max() > 0), "largest excursion (rad)": float(exc.max()),
+                     "joint": int(exc.argmax()) + 1 if exc.max() > 0 else 0, "handover moved (cm, max)": 100 * max(moved)})
+    if not rows:
+        return pd.DataFrame()
+    df = pd.DataFrame(rows)
+    g = df.groupby(["participant", "episodes"])
+    return pd.DataFrame({"episodes": g["n"].sum(), "past a limit": g["past a limit"].sum(),
+                         "largest excursion (rad)": g["largest excursion (rad)"].max().round(3),
+                         "handover moved (cm, max)": g["handover moved (cm, max)"].max().round(1)})
+
+
 def torque_sensor_noise(root: Path, episodes: int = 12) -> pd.DataFrame:
     """The measured torque's noise per joint, from the bags alone: tau_J (measured) minus tau_J_d (the
     applied motor torque) of FrankaState, robust sigma of first differences / sqrt(2) (the estimator the

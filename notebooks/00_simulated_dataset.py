@@ -70,6 +70,16 @@ overview.torque_traces(root);
 overview.failure_families(root)
 
 # %% [markdown]
+# ## Joint limits
+# Per participant: episodes in which the arm passes a joint limit (a real Panda stops there, so a normal episode
+# should not: simulator v0.2 let far handovers do it), the largest excursion, and how far v0.3 moved handover
+# points towards the robot to keep them within reach.
+
+# %%
+limits = overview.joint_limits(root)
+limits
+
+# %% [markdown]
 # ## The torque sensor
 # `tau_J` (measured) minus `tau_J_d` (the motor torque the physics applied), per joint: white noise and a
 # slowly drifting bias, as configured — beside a real Panda's log (robust σ of first differences / √2).
@@ -102,4 +112,6 @@ notebook.record({"episodes": len(manifest), "failures": int((manifest.anomaly_ty
                  "graph_relations_clean": int((mats["scene_graph_clean"] > 0).sum()),
                  "graph_relations_noisy": int((mats["scene_graph"] > 0).sum()),
                  "sg_missed_share": float(sg_distance.loc["all", "missed_share"]) if len(sg_distance) else None,
-                 "torque_noise_measured": noise.iloc[:, 0].tolist()}, record_to)
+                 "torque_noise_measured": noise.iloc[:, 0].tolist(),
+                 "normal_past_joint_limits": int(limits.xs("normal", level="episodes")["past a limit"].sum())
+                 if len(limits) else None}, record_to)

@@ -109,3 +109,4 @@ def test_overview_notebook_runs_on_the_smoke_dataset(smoke, tmp_path, monkeypatc
     assert 0 < recorded["sg_missed_share"] < 0.5  # the generator's persistent misses survive the clip maximum
     from madri_core.sim.config import REAL_TAU_J_NOISE
     np.testing.assert_allclose(recorded["torque_noise_measured"], REAL_TAU_J_NOISE, rtol=0.2)
+    assert recorded["normal_past_joint_limits"] == 0  # v0.3 keeps normal work inside the joint limits
