@@ -110,3 +110,25 @@ def test_overview_notebook_runs_on_the_smoke_dataset(smoke, tmp_path, monkeypatc
     from madri_core.sim.config import REAL_TAU_J_NOISE
     np.testing.assert_allclose(recorded["torque_noise_measured"], REAL_TAU_J_NOISE, rtol=0.2)
     assert recorded["normal_past_joint_limits"] == 0  # v0.3 keeps normal work inside the joint limits
+
+
+def test_a_dataset_of_simulator_v02_is_named_once_and_v03_is_not(smoke, tmp_path, capsys):
+    """A v0.2 dataset (made before v0.3, or with --joint-limit-margin 0) lets far handovers pass joint 4's limit in
+    normal recordings: reading it says so, once per process; the smoke fixture (v0.3) says nothing."""
+    import shutil
+    from madri_core.ingest.table import _warn_old_simulator, read_manifest
+    _warn_old_simulator.cache_clear()
+    old = tmp_path / "old"
+    shutil.copytree(smoke, old, ignore=shutil.ignore_patterns("episodes"))
+    ident = json.loads((old / "dataset.json").read_text())
+    ident["generator"], ident["scene"]["joint_limit_margin"] = "0.2.0", 0.0
+    (old / "dataset.json").write_text(json.dumps(ident))
+    read_manifest(smoke)
+    assert "simulator" not in capsys.readouterr().err
+    for _ in range(2):
+        try:
+            read_manifest(old)  # its episodes are not there: the manifest's check may refuse it, after the note
+        except ValueError:
+            pass
+    err = capsys.readouterr().err
+    assert err.count("was made by simulator v0.2") == 1 and str(old.resolve()) in err and "simulate --force" in err
