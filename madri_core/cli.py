@@ -34,10 +34,10 @@ def _simulate(args) -> int:
     mean = sum(per.values()) / len(per) if per else float("nan")
     print(f"{out}: {stats['episodes']} episodes ({stats['generated']} generated, {stats['workers']} workers) "
           f"in {stats['total_s']:.1f} s; {mean:.2f} s per episode")
-    if stats["outside_limits"]:
-        worst = ", ".join(f"{k} {v:.3f} rad" for k, v in sorted(stats["outside_limits"].items(), key=lambda kv: -kv[1])[:5])
-        print(f"madri simulate: warning: in {len(stats['outside_limits'])} normal episodes the arm passes a joint limit "
-              f"(a real Panda stops there; info.json joint_limit_excursion_rad): {worst}", file=sys.stderr)
+    if stats["suspect"]:
+        listed = "; ".join(f"{k}: {v}" for k, v in list(stats["suspect"].items())[:6])
+        print(f"madri simulate: warning: {len(stats['suspect'])} episode(s) whose physics contradicts their label "
+              f"(see the README's simulated dataset, info.json): {listed}", file=sys.stderr)
     return 0
 
 

@@ -132,3 +132,25 @@ def test_a_dataset_of_simulator_v02_is_named_once_and_v03_is_not(smoke, tmp_path
             pass
     err = capsys.readouterr().err
     assert err.count("was made by simulator v0.2") == 1 and str(old.resolve()) in err and "simulate --force" in err
+
+
+def test_episodes_whose_physics_contradicts_their_label_are_listed(tmp_path):
+    """`simulate` warns about these: a normal episode past a joint limit or with a grasp on nothing, a failure that
+    never happened. A collision pushed past a limit, a failed grasp that is the failure, and a v0.2 record (no
+    excursion field) with good grasps are not listed."""
+    from madri_core.sim.dataset import suspect_episodes
+    ok = [{"ok": True}, {"ok": True}]
+    infos = {"n_ok": ("", 0.0, ok, [0.0] * 7), "n_limit": ("", None, ok, [0, 0, 0, 0.12, 0, 0, 0]),
+             "n_grasp": ("", None, [{"ok": False}], [0.0] * 7), "c_pushed": ("collision", 7.2, ok, [0, 0, 0, 0.1, 0, 0, 0]),
+             "g_failed": ("failed_grasp", 3.7, [{"ok": False}], [0.0] * 7), "d_never": ("drop_cup", None, [{"ok": False}], [0.0] * 7),
+             "old_v02": ("", None, ok, None)}
+    for name, (kind, onset, grasps, exc) in infos.items():
+        (tmp_path / "episodes" / name).mkdir(parents=True)
+        info = {"anomaly_type": kind or None, "anomaly_onset_s": onset, "grasps": grasps}
+        if exc is not None:
+            info["joint_limit_excursion_rad"] = exc
+        (tmp_path / "episodes" / name / "info.json").write_text(json.dumps(info))
+    found = suspect_episodes(tmp_path)
+    assert set(found) == {"n_limit", "n_grasp", "d_never"}
+    assert "joint 4 passed its limit by 0.120 rad" in found["n_limit"] and "closed on nothing" in found["n_grasp"]
+    assert "drop_cup never happened" in found["d_never"]

@@ -236,17 +236,27 @@ def generate_dataset(out: Path, opts: Options, force: bool = False, progress: bo
     else:
         os.replace(partial, out)
     return {"episodes": len(specs), "generated": len(todo), "workers": workers,
-            "total_s": time.perf_counter() - t0, "episode_s": times, "outside_limits": outside_limits(out)}
+            "total_s": time.perf_counter() - t0, "episode_s": times, "suspect": suspect_episodes(out)}
 
 
-def outside_limits(root: Path) -> dict[str, float]:
-    """The normal episodes of a dataset whose arm passed a joint limit, with how far (rad): a state a real Panda stops
-    in (joint_position_limits_violation), which should not be labelled normal. Empty for v0.3 datasets; episodes of
-    generators before v0.3 record no excursion and are not listed."""
+def suspect_episodes(root: Path) -> dict[str, str]:
+    """The episodes of a simulated dataset whose physics contradicts their label, each with why: a normal episode
+    whose arm passed a joint limit (a real Panda stops there: joint_position_limits_violation) or whose grasp closed
+    on nothing (its script aborted), and a failure episode whose failure never happened (no onset: its frames are
+    all labelled normal, so the pipeline counts it as a normal recording). Generators before v0.3 record no
+    joint-limit excursion: only their grasps and onsets are checked."""
     out = {}
     for info_file in sorted(Path(root).glob(f"episodes/*/{SIM_INFO}")):
-        info = json.loads(info_file.read_text())
-        exc = max(info.get("joint_limit_excursion_rad") or [0.0])
-        if not info["anomaly_type"] and exc > 0:
-            out[info_file.parent.name] = exc
+        info, why = json.loads(info_file.read_text()), []
+        if info["anomaly_type"]:
+            if info.get("anomaly_onset_s") is None:
+                why.append(f"planned {info['anomaly_type']} never happened (no onset)")
+        else:
+            exc = info.get("joint_limit_excursion_rad") or [0.0]
+            if max(exc) > 0:
+                why.append(f"joint {int(np.argmax(exc)) + 1} passed its limit by {max(exc):.3f} rad")
+            if not all(g.get("ok", True) for g in info.get("grasps", [])):
+                why.append("a grasp closed on nothing")
+        if why:
+            out[info_file.parent.name] = "; ".join(why)
     return out
