@@ -401,6 +401,29 @@ def test_cross_calibration_scores_each_training_participant_with_the_detector_re
     assert det.info["calibration"]["calibration_clips"] == sum(len(x) for x in parts)
 
 
+def test_a_failure_that_never_happened_is_counted_as_a_normal_recording(bundle_dir, smoke, monkeypatch):
+    """A recording with a failure kind but no onset (the simulator's planned failure that did not happen) has only
+    normal frames: monitor-eval counts its alarms as false ones and it among the normal recordings, as the
+    offline metrics do, never as an undetectable failure."""
+    from madri_core.ingest import table
+    from madri_core.live.evaluate import evaluate
+    real = table.read_manifest
+    m = real(smoke)
+    gone = m[(m.participant == "P3") & (m.anomaly_type != "")].episode.iloc[0]
+
+    def blanked(root):
+        out = real(root)
+        out.loc[out.episode == gone, "anomaly_onset_s"] = ""
+        return out
+    per0, summ0 = evaluate(bundle_dir, smoke, participants=["P3"], progress=False)
+    monkeypatch.setattr(table, "read_manifest", blanked)
+    per, summ = evaluate(bundle_dir, smoke, participants=["P3"], progress=False)
+    row = per.set_index("episode").loc[gone]
+    assert row.kind == "normal" and not row.detected and row.normal_min == pytest.approx(row.duration_s / 60)
+    failures = lambda s: s[s.kind == "all failures"].videos.sum()  # noqa: E731
+    assert failures(summ) == failures(summ0) - 1
+
+
 def test_an_enrolled_operators_clips_take_their_p_values_on_the_map_and_monitor_eval_reports_both(
         bundle_dir, smoke, tmp_path, capsys):
     """`enrol` on P3's first normal recording writes the map (an anomalous recording is refused); the monitor

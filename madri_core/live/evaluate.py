@@ -31,6 +31,11 @@ def evaluate(bundle, data, participants=None, stride=None, progress=True, enrol:
         raise ValueError(f"{data}: no labelled recording of the participants {participants}")
     if len(unlabelled) and progress:
         print(f"left out, no labels: {', '.join(unlabelled.episode)}")
+    never = (m.anomaly_type != "") & (m.anomaly_onset_s.str.strip() == "")
+    if never.any():  # a failure that never happened (no onset): its frames are all normal, as the offline metrics count it
+        if progress:
+            print(f"counted as normal, a failure kind but no onset: {', '.join(m.episode[never])}")
+        m = m.assign(anomaly_type=m.anomaly_type.where(~never, ""))
     enrolments = {}
     if enrol:
         for part, g in m.groupby("participant"):
