@@ -249,17 +249,21 @@ class Episode:
                                           list(JOINT_UPPER), JOINT_RANGES, list(HOME), maxNumIterations=60,
                                           residualThreshold=1e-5, physicsClientId=self.c)
         q = np.array(q[:7])
-        m = self.spec.scene.joint_limit_margin
-        if m > 0:  # PyBullet's null-space limits are soft: a target out of reach comes back past them
-            q = np.clip(q, np.array(JOINT_LOWER) + m, np.array(JOINT_UPPER) - m)
+        if self.spec.scene.joint_limit_margin > 0:  # PyBullet's null-space limits are soft: a target out of reach comes back past them
+            q = np.clip(q, *self._margin_limits())
         return q
+
+    def _margin_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lower, upper): the joint limits narrowed by the scene's `joint_limit_margin`."""
+        m = self.spec.scene.joint_limit_margin
+        return np.array(JOINT_LOWER) + m, np.array(JOINT_UPPER) - m
 
     def _reachable(self, hp, tol: float = 0.005):
         """`hp`, or the first point on the way from it towards the robot's base (in the horizontal plane) whose
         grasp and approach poses the arm reaches within `tol` from its home posture with every joint inside its
         limits by the scene's `joint_limit_margin`."""
         r, m = self.world.robot, self.spec.scene.joint_limit_margin
-        lo, hi = np.array(JOINT_LOWER) + m, np.array(JOINT_UPPER) - m
+        lo, hi = self._margin_limits()
         base = self.world.pose(r)[0]
         saved = [pb.getJointState(r, j, physicsClientId=self.c)[0] for j in ARM_JOINTS]
         try:
