@@ -132,6 +132,15 @@ def test_a_dataset_of_simulator_v02_is_named_once_and_v03_is_not(smoke, tmp_path
             pass
     err = capsys.readouterr().err
     assert err.count("was made by simulator v0.2") == 1 and str(old.resolve()) in err and "simulate --force" in err
+    ident["generator"], ident["scene"]["joint_limit_margin"] = "0.3.0", 0.05  # v0.3.0: grasps on nothing (P5)
+    (old / "dataset.json").write_text(json.dumps(ident))
+    _warn_old_simulator.cache_clear()
+    try:
+        read_manifest(old)
+    except ValueError:
+        pass
+    err = capsys.readouterr().err
+    assert "was made by simulator v0.3.0" in err and "grasp on nothing" in err
 
 
 def test_episodes_whose_physics_contradicts_their_label_are_listed(tmp_path):

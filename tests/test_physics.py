@@ -242,3 +242,17 @@ def test_the_arm_goes_home_in_joint_space_from_a_far_hand_back_inside_its_limits
         assert np.linalg.norm(home - ep.home) < 0.01  # v0.3 ends where it started
     finally:
         ep.world.close()
+
+
+def test_a_handover_the_warm_started_ik_would_miss_is_solved_from_home_and_grasped():
+    """P5 (default profile) hands over far out. In v0.3.0 the inverse kinematics, warm-started from the arm's
+    posture, took the branch with the elbow stretched against joint 4's limit: clipped to the margin, the arm
+    stood 7 cm short of the cup and the handover grasp of `p5_t12`, a normal recording, closed on nothing.
+    Solved again from home when the warm start leaves the limits, the grasp holds the cup."""
+    import dataclasses
+    spec = next(s for s in plan_episodes("default", 0) if s.episode == "p5_t12")
+    assert spec.anomaly is None and spec.scene.joint_limit_margin == 0.05
+    rec = simulate(dataclasses.replace(spec, width=96, height=72), lambda rgb: None)
+    assert rec.info.get("ik_from_home", 0) > 0  # the warm start did leave the limits here
+    assert [g["ok"] for g in rec.info["grasps"]] == [True, True]  # the handover, and the pick from the box
+    assert max(rec.info["joint_limit_excursion_rad"]) == 0.0

@@ -67,17 +67,22 @@ class ClipTable:
 
 @lru_cache(maxsize=None)
 def _warn_old_simulator(root: Path) -> None:
-    """Say once per process when a simulated dataset comes from a simulator before v0.3, whose normal recordings can
-    hold the arm past its joint limits (`simulate --force` makes it again; `--joint-limit-margin 0` keeps v0.2)."""
+    """Say once per process when a simulated dataset comes from a simulator with a known defect in recordings
+    labelled normal: before v0.3 the far handovers hold the arm past its joint limits (`--joint-limit-margin 0`
+    keeps v0.2); v0.3.0's far handovers can close the grasp on nothing. `simulate --force` makes it again."""
     try:
         ident = json.loads((root / "dataset.json").read_text())
-        version = tuple(int(x) for x in str(ident["generator"]).split(".")[:2])
+        version = tuple(int(x) for x in str(ident["generator"]).split(".")[:3])
         margin = float(ident.get("scene", {}).get("joint_limit_margin", 0.0))
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return  # not a simulated dataset, or not one this check can read: nothing to say
-    if version < (0, 3) and margin == 0:
+    if version[:2] < (0, 3) and margin == 0:
         print(f"madri: note: {root} was made by simulator v{version[0]}.{version[1]}, whose far handovers hold the arm "
               "past joint 4's limit in recordings labelled normal; `madri simulate --force` makes it again as v0.3",
+              file=sys.stderr)
+    elif version == (0, 3, 0) and margin > 0:
+        print(f"madri: note: {root} was made by simulator v0.3.0, whose far handovers can close the grasp on nothing "
+              "in recordings labelled normal (P5's); `madri simulate --force` makes it again as v0.3.1",
               file=sys.stderr)
 
 

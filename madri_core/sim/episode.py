@@ -245,13 +245,31 @@ class Episode:
         return pos
 
     def _ik(self, pos):
-        q = pb.calculateInverseKinematics(self.world.robot, GRASP_LINK, list(pos), GRASP_ORN, list(JOINT_LOWER),
-                                          list(JOINT_UPPER), JOINT_RANGES, list(HOME), maxNumIterations=60,
-                                          residualThreshold=1e-5, physicsClientId=self.c)
-        q = np.array(q[:7])
-        if self.spec.scene.joint_limit_margin > 0:  # PyBullet's null-space limits are soft: a target out of reach comes back past them
-            q = np.clip(q, *self._margin_limits())
+        """The joint target that puts the grasp point at `pos`, warm-started from the arm's present posture. With a
+        joint-limit margin (v0.3), a warm-started solution past the narrowed limits is solved again from the home
+        posture, as `_reachable` solves it (v0.3.0: P5's handovers stopped 7 cm short of the cup on the branch
+        with the elbow stretched against its limit, the grasp closing on nothing), and then clipped to them:
+        PyBullet's null-space limits are soft, a target out of reach comes back past them."""
+        q = np.array(self._solve_ik(pos, None, 60))
+        if self.spec.scene.joint_limit_margin > 0:
+            lo, hi = self._margin_limits()
+            if not ((q >= lo).all() and (q <= hi).all()):
+                q = np.array(self._solve_ik(pos, HOME, 500))
+                self.rec.info["ik_from_home"] = self.rec.info.get("ik_from_home", 0) + 1
+            q = np.clip(q, lo, hi)
         return q
+
+    def _solve_ik(self, pos, start, iterations: int):
+        """PyBullet's inverse kinematics for the grasp point at `pos`: from the arm's present posture (`start`
+        None) or from the arm posture `start` (the fingers where they are; the simulation's state is untouched)."""
+        kw = {}
+        if start is not None:
+            fingers = [pb.getJointState(self.world.robot, j, physicsClientId=self.c)[0] for j in FINGER_JOINTS]
+            kw["currentPositions"] = list(start) + fingers
+        q = pb.calculateInverseKinematics(self.world.robot, GRASP_LINK, list(pos), GRASP_ORN, list(JOINT_LOWER),
+                                          list(JOINT_UPPER), JOINT_RANGES, list(HOME), maxNumIterations=iterations,
+                                          residualThreshold=1e-5, physicsClientId=self.c, **kw)
+        return q[:7]
 
     def _margin_limits(self) -> tuple[np.ndarray, np.ndarray]:
         """(lower, upper): the joint limits narrowed by the scene's `joint_limit_margin`."""

@@ -35,6 +35,11 @@ PROFILES = {
     # for tests: 3 participants (train / val / test of the smoke sweep) x 4 trials; trial 1 of each is normal,
     # one episode of each failure kind; small frames
     "smoke": {"participants": 3, "trials": 4, "failures": 7, "width": 96, "height": 72},
+    # a confirmation set for live monitoring: new recordings of the default's test participants P4, P5, P6
+    # (3 x 32 = 96 episodes, 14 failures: 2 of each kind, 82 normal, about 35 minutes of normal video), drawn
+    # from a random stream of its own, so that no episode repeats one of the default dataset's (same seed)
+    "holdout": {"first": 3, "participants": 3, "trials": 32, "failures": 14, "width": 192, "height": 144,
+                "stream": 1},
 }
 
 
@@ -45,8 +50,9 @@ def plan_episodes(profile: str, seed: int, width: int | None = None, height: int
     if profile not in PROFILES:
         raise ValueError(f"unknown profile {profile!r}; choose one of {sorted(PROFILES)}")
     cfg = PROFILES[profile]
-    rng = np.random.default_rng(seed)
-    n_p, n_t = cfg["participants"], cfg["trials"]
+    root = np.random.SeedSequence([seed, cfg["stream"]] if "stream" in cfg else seed)
+    rng = np.random.default_rng(root)
+    n_p, n_t, first = cfg["participants"], cfg["trials"], cfg.get("first", 0)
     slots = [(p, t) for p in range(n_p) for t in range(1, n_t)]  # trial 0 of each participant stays normal
     # round-robin over participants so that every held-out participant has failures
     order = sorted(slots, key=lambda s: (rng.random(), s))
@@ -61,11 +67,11 @@ def plan_episodes(profile: str, seed: int, width: int | None = None, height: int
     kinds = [KINDS[i % len(KINDS)] for i in range(cfg["failures"])]
     rng.shuffle(kinds)
     failure = dict(zip(chosen, kinds))
-    seeds = np.random.SeedSequence(seed).spawn(n_p * n_t)
+    seeds = root.spawn(n_p * n_t)
     specs = []
     for p in range(n_p):
         for t in range(n_t):
-            part = PARTICIPANTS[p]
+            part = PARTICIPANTS[first + p]
             specs.append(EpisodeSpec(
                 episode=f"{part.pid.lower()}_t{t + 1:02d}", participant=part, trial=t + 1,
                 seed=int(seeds[p * n_t + t].generate_state(1)[0]), anomaly=failure.get((p, t)),
