@@ -244,7 +244,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--profile", default="default", choices=["default", "study", "smoke", "holdout"],
                    help="default: 6 participants x 12 trials, 21 failures (3 per kind); study: 10 x 12, 42 failures "
                         "(6 per kind); smoke: 3 x 4, 12 small episodes (7 failures) for tests; holdout: new "
-                        "recordings of the default's test participants P4-P6, 3 x 32, 14 failures (live monitoring's "
+                        "recordings of the default's test participants P4-P6, 3 x 40, 14 failures (live monitoring's "
                         "confirmation set)")
     s.add_argument("--out", help="dataset folder (default: data/sim_<profile>_seed<seed>)")
     s.add_argument("--seed", type=int, default=0, help="the same seed gives the same dataset")

@@ -32,6 +32,23 @@ def test_plan_is_deterministic_and_spreads_failures():
     assert set(kinds) == set(ANOMALY_KINDS) and set(kinds.values()) == {3}
 
 
+def test_the_holdout_profile_records_the_test_participants_anew():
+    """Live monitoring's confirmation set: new recordings of the default's test participants P4-P6 only, every
+    failure kind twice, more than 30 minutes' worth of normal video (recordings are 17-18 s before an onset on
+    average), and not one episode
+    seed shared with the default dataset of the same seed (its own random stream)."""
+    specs = plan_episodes("holdout", 0)
+    assert len(specs) == 120 and {s.participant.pid for s in specs} == {"P4", "P5", "P6"}
+    assert set(Counter(s.anomaly for s in specs if s.anomaly).values()) == {2}
+    assert len(set(Counter(s.anomaly for s in specs if s.anomaly))) == len(ANOMALY_KINDS)
+    assert sum(s.anomaly is None for s in specs) == 106
+    assert all(s.trial > 1 for s in specs if s.anomaly)
+    default = plan_episodes("default", 0)
+    assert not {s.seed for s in specs} & {s.seed for s in default} and len({s.seed for s in specs}) == 120
+    # the other profiles draw as before the holdout's own stream existed
+    assert [s.seed for s in default] == [int(c.generate_state(1)[0]) for c in np.random.SeedSequence(0).spawn(72)]
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_study_profile_has_enough_failures_of_every_kind_for_every_participant(seed):
     specs = plan_episodes("study", seed)

@@ -36,9 +36,9 @@ PROFILES = {
     # one episode of each failure kind; small frames
     "smoke": {"participants": 3, "trials": 4, "failures": 7, "width": 96, "height": 72},
     # a confirmation set for live monitoring: new recordings of the default's test participants P4, P5, P6
-    # (3 x 32 = 96 episodes, 14 failures: 2 of each kind, 82 normal, about 35 minutes of normal video), drawn
+    # (3 x 40 = 120 episodes, 14 failures: 2 of each kind; about 35 minutes of normal video), drawn
     # from a random stream of its own, so that no episode repeats one of the default dataset's (same seed)
-    "holdout": {"first": 3, "participants": 3, "trials": 32, "failures": 14, "width": 192, "height": 144,
+    "holdout": {"first": 3, "participants": 3, "trials": 40, "failures": 14, "width": 192, "height": 144,
                 "stream": 1},
 }
 
