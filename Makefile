@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DATA ?= data/sim_default_seed0
 
-.PHONY: ablation study monitor coverage test test-fast lab dataset bench bench-resources mlflow-ui mlflow-server clean-venv
+.PHONY: ablation study monitor confirm coverage test test-fast lab dataset bench bench-resources mlflow-ui mlflow-server clean-venv
 
 $(STAMP): environment.txt pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -30,8 +30,9 @@ study: $(STAMP)
 # Live monitoring after `make ablation`: export the `all` detector as a bundle (registered in MLflow as
 # madri-default-all), replay a collision and a normal recording of test participant P4 at real time,
 # then every test recording as a stream: false alarms per minute, detection and delay per failure kind.
+MONITOR_CALIBRATION ?=
 monitor: $(STAMP)
-	$(PY) -m madri_core export --params params/default.yaml --data $(DATA) --model all --register madri-default-all
+	$(PY) -m madri_core export --params params/default.yaml --data $(DATA) --model all $(MONITOR_CALIBRATION) --register madri-default-all
 	$(PY) -m madri_core monitor --bundle results/default/bundles/all --data $(DATA) --episode p4_t12 --realtime
 	$(PY) -m madri_core monitor --bundle results/default/bundles/all --data $(DATA) --episode p4_t01 --realtime
 	$(PY) -m madri_core monitor-eval --bundle results/default/bundles/all --data $(DATA)
@@ -51,6 +52,20 @@ coverage: $(STAMP)
 	  $(PY) -m madri_core monitor-eval --bundle results/coverage_$$arm/bundles/all --data $(STUDY_DATA) || exit 1; \
 	done
 	$(PY) -m madri_core monitor-compare results/coverage_narrow/monitor/eval_all results/coverage_wide/monitor/eval_all --out results/coverage
+
+# The confirmation of live monitoring's false-alarm rate (README, "The confirmation set"), after `make monitor`:
+# 120 new recordings of the test participants P4, P5, P6 (`--profile holdout`; generated when absent), replayed
+# through `make monitor`'s bundle and, for the paired comparison, through the pooled calibration's.
+HOLDOUT_DATA ?= data/sim_holdout_seed0
+confirm: $(STAMP)
+	test -f results/default/bundles/all/bundle.json || { echo "make confirm: run make monitor first (its bundle)"; exit 2; }
+	test -f $(HOLDOUT_DATA)/manifest.csv || $(PY) -m madri_core simulate --profile holdout --out $(HOLDOUT_DATA)
+	$(PY) -m madri_core monitor-eval --bundle results/default/bundles/all --data $(HOLDOUT_DATA) --out results/default/monitor/holdout_all
+	if $(PY) -c "import json, sys; b = json.load(open('results/default/bundles/all/bundle.json')); sys.exit(0 if b['calibration']['cross'] or b['detectors']['all']['per_phase'] else 1)"; then \
+	  test -f results/default/bundles/all_pooled/bundle.json || $(PY) -m madri_core export --params params/default.yaml --data $(DATA) --model all --out results/default/bundles/all_pooled && \
+	  $(PY) -m madri_core monitor-eval --bundle results/default/bundles/all_pooled --data $(HOLDOUT_DATA) --out results/default/monitor/holdout_all_pooled && \
+	  $(PY) -m madri_core monitor-compare results/default/monitor/holdout_all_pooled results/default/monitor/holdout_all --names pooled chosen --out results/default/monitor/holdout_compare; \
+	fi
 
 dataset: $(STAMP)
 	$(PY) -m madri_core simulate --profile default --out $(DATA)

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from madri_core.live.calibrate import (AlarmRule, AlarmState, Calibration, choose_rule, events,
-                                      leave_one_out_pvalues, pvalues, upper_rate)
+                                      leave_one_out_pvalues, pvalues, target_verdict, upper_rate)
 
 CLIP_S = 8 / 15  # stride 8 at 15 FPS
 
@@ -124,6 +124,16 @@ def test_rule_choice_refuses_bad_input():
 def test_poisson_upper_bound():
     assert upper_rate(0, 1.0) == pytest.approx(2.9957, abs=1e-3)  # -ln(0.05)
     assert upper_rate(0, 10.0) == pytest.approx(0.29957, abs=1e-4)
+
+
+def test_a_false_alarm_target_is_met_only_when_its_upper_bound_is_within_it():
+    """0 events in 30 minutes bound the rate at 0.0999/min: one in ten minutes is shown; in 29 minutes, or with one
+    event in 40 (0.025/min, bound 0.12), it is only consistent; 13 in 10.5 minutes are above it."""
+    assert target_verdict(0, 30.0, 0.1) == "met"
+    assert target_verdict(0, 29.0, 0.1) == "consistent"
+    assert target_verdict(1, 40.0, 0.1) == "consistent"
+    assert target_verdict(13, 10.5, 0.1) == "above"
+    assert target_verdict(1, 5.0, 0.1) == "above"
 
 
 def test_the_online_filter_step_by_step_equals_the_grammars_online_decoding():

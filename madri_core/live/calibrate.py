@@ -114,6 +114,16 @@ def upper_rate(n_events: int, minutes: float) -> float:
     return float(chi2.ppf(0.95, 2 * (n_events + 1)) / 2 / minutes) if minutes > 0 else float("inf")
 
 
+def target_verdict(n_events: int, minutes: float, target_per_min: float) -> str:
+    """What `n_events` false-alarm events in `minutes` of normal video show about a target rate: "met" when the
+    one-sided 95 % upper bound is at most the target (0 events need 30 minutes for 0.1 per minute), "consistent"
+    when only the point estimate is, "above" when the estimate exceeds it."""
+    rate = n_events / minutes if minutes > 0 else float("inf")
+    if upper_rate(n_events, minutes) <= target_per_min:
+        return "met"
+    return "consistent" if rate <= target_per_min else "above"
+
+
 def leave_one_out_pvalues(streams: list[np.ndarray], phases: list[np.ndarray] | None = None,
                           min_per_phase: int = MIN_PER_PHASE) -> tuple[list[np.ndarray], float]:
     """Each stream's p-values against the scores of every other stream (per phase with `phases`), and the

@@ -208,6 +208,7 @@ def main_eval(args) -> int:
 
     from .. import paths
     from . import bundle as B
+    from .calibrate import target_verdict, upper_rate
     try:
         b = B.load(args.bundle)
         per, summary = evaluate(b, Path(args.data), args.participants, args.stride, not args.quiet,
@@ -271,5 +272,13 @@ def main_eval(args) -> int:
         print("  false alarms by the modality that fired: " + ", ".join(f"{k} {v}" for k, v in by.items())
               + "; by action: " + ", ".join(f"{k} {v}" for k, v in fa.groupby("action").size().sort_values(
                   ascending=False).items()) + " (events.csv)")
+    target = float(meta["detectors"][meta["model"]]["calibration"]["target_per_min"])
+    n_fa, minutes = int(per.false_alarms.sum()), float(per.normal_min.sum())
+    verdict = target_verdict(n_fa, minutes, target)
+    why = {"met": "the 95 % upper bound is within it",
+           "consistent": f"the estimate is within it, the 95 % upper bound {upper_rate(n_fa, minutes):.2f}/min is not "
+                         f"(0 events would need {upper_rate(0, 1.0) / target:.0f} min)",
+           "above": "the estimate exceeds it"}[verdict]
+    print(f"  target {target:g} false alarms/min: {verdict.upper() if verdict == 'met' else verdict} ({why})")
     print(f"  decision latency p95 (worst recording): {1000 * summary.latency_p95_s.iloc[0]:.0f} ms -> {out}")
     return 0
