@@ -30,7 +30,9 @@ study: $(STAMP)
 # Live monitoring after `make ablation`: export the `all` detector as a bundle (registered in MLflow as
 # madri-default-all), replay a collision and a normal recording of test participant P4 at real time,
 # then every test recording as a stream: false alarms per minute, detection and delay per failure kind.
-MONITOR_CALIBRATION ?=
+# The calibration: per phase, with the training participants joining the validation participant
+# (chosen in session 21 by the protocol in the README's "The confirmation set"; MONITOR_CALIBRATION= : pooled).
+MONITOR_CALIBRATION ?= --cross-calibration --per-phase
 monitor: $(STAMP)
 	$(PY) -m madri_core export --params params/default.yaml --data $(DATA) --model all $(MONITOR_CALIBRATION) --register madri-default-all
 	$(PY) -m madri_core monitor --bundle results/default/bundles/all --data $(DATA) --episode p4_t12 --realtime
