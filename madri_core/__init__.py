@@ -1,2 +1,2 @@
 """MADRI: multimodal anomaly detection in human-robot interaction by feature reconstruction."""
-__version__ = "0.3.1"
+__version__ = "0.4.0"

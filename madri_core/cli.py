@@ -20,7 +20,7 @@ def _simulate(args) -> int:
         scene = load_scene(args.scene).with_overrides(
             sg_miss_rate=args.sg_miss_rate, sg_false_rate=args.sg_false_rate, sg_score_jitter=args.sg_score_jitter,
             sg_swap_rate=args.sg_swap_rate, joint_limit_share=args.joint_limit_share,
-            joint_limit_margin=args.joint_limit_margin, robot_speed=args.robot_speed, fault_video_tail_s=args.fault_video_tail_s)
+            joint_limit_margin=args.joint_limit_margin, joint_speed_limit=args.joint_speed_limit, robot_speed=args.robot_speed, fault_video_tail_s=args.fault_video_tail_s)
         if args.torque_noise_scale is not None:
             scene = scene.with_overrides(torque_noise=tuple(args.torque_noise_scale * x for x in scene.torque_noise),
                                          torque_bias=tuple(args.torque_noise_scale * x for x in scene.torque_bias))
@@ -262,6 +262,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "(rad) in normal work, moving a handover point it cannot reach within them towards the robot "
                    "and taking the arm home in joint space (0.05; 0: off, recreates v0.2, where far handovers pass "
                    "joint 4's limit)")
+    s.add_argument("--joint-speed-limit", type=float, help="keep the arm's commanded joint motion within this share "
+                   "of the Panda's joint speed limits, as libfranka's rate limiter does (0.95; 0: off, recreates v0.3, "
+                   "where far handovers move joint 4 at up to 4.5 times its limit)")
     s.add_argument("--sg-swap-rate", type=float, help="noisy scene graph: stationary share of frames in which a pair "
                    "of objects' tracks exchange identities (0: off)")
     s.add_argument("--torque-noise-scale", type=float, help="scales the torque sensor's noise and bias (1: a real Panda's)")

@@ -167,8 +167,9 @@ def failure_families(root: Path) -> pd.DataFrame:
 def joint_limits(root: Path) -> pd.DataFrame:
     """Per participant, normal and failure episodes apart: how many pass a joint limit and by how much at most
     (`joint_limit_excursion_rad`: a real Panda stops there, so a normal one should not), and how far the handover
-    points were moved towards the robot to stay within reach (`handover_moved_in_m`, simulator v0.3). Empty for
-    recordings without the simulator's record."""
+    points were moved towards the robot to stay within reach (`handover_moved_in_m`, simulator v0.3), how many move
+    a joint faster than its speed limit and the fastest as a share of it (`joint_speed_ratio`, v0.4; NaN before).
+    Empty for recordings without the simulator's record."""
     m = load_manifest(root)
     rows = []
     for _, row in m.iterrows():
@@ -177,16 +178,20 @@ def joint_limits(root: Path) -> pd.DataFrame:
             continue
         exc = np.asarray(info["joint_limit_excursion_rad"], float)
         moved = info.get("handover_moved_in_m") or [0.0]
+        speed = max(info.get("joint_speed_ratio") or [np.nan])
         rows.append({"participant": row["participant"], "episodes": "failure" if row["anomaly_type"] else "normal",
                      "n": 1, "past a limit": int(exc.max() > 0), "largest excursion (rad)": float(exc.max()),
-                     "joint": int(exc.argmax()) + 1 if exc.max() > 0 else 0, "handover moved (cm, max)": 100 * max(moved)})
+                     "joint": int(exc.argmax()) + 1 if exc.max() > 0 else 0, "handover moved (cm, max)": 100 * max(moved),
+                     "past a speed limit": int(speed > 1), "fastest (x limit)": speed})
     if not rows:
         return pd.DataFrame()
     df = pd.DataFrame(rows)
     g = df.groupby(["participant", "episodes"])
     return pd.DataFrame({"episodes": g["n"].sum(), "past a limit": g["past a limit"].sum(),
                          "largest excursion (rad)": g["largest excursion (rad)"].max().round(3),
-                         "handover moved (cm, max)": g["handover moved (cm, max)"].max().round(1)})
+                         "handover moved (cm, max)": g["handover moved (cm, max)"].max().round(1),
+                         "past a speed limit": g["past a speed limit"].sum(),
+                         "fastest (x limit)": g["fastest (x limit)"].max().round(2)})
 
 
 def torque_sensor_noise(root: Path, episodes: int = 12) -> pd.DataFrame:

@@ -72,8 +72,10 @@ overview.failure_families(root)
 # %% [markdown]
 # ## Joint limits
 # Per participant: episodes in which the arm passes a joint limit (a real Panda stops there, so a normal episode
-# should not: simulator v0.2 let far handovers do it), the largest excursion, and how far v0.3 moved handover
-# points towards the robot to keep them within reach.
+# should not: simulator v0.2 let far handovers do it), the largest excursion, how far v0.3 moved handover
+# points towards the robot to keep them within reach, and episodes in which a joint moves faster than its speed
+# limit (a real Panda stops there too: v0.3 let far handovers do it; v0.4 holds the commands within 0.95 of the
+# limits, a collision can still push the arm faster).
 
 # %%
 limits = overview.joint_limits(root)
@@ -114,4 +116,6 @@ notebook.record({"episodes": len(manifest), "failures": int((manifest.anomaly_ty
                  "sg_missed_share": float(sg_distance.loc["all", "missed_share"]) if len(sg_distance) else None,
                  "torque_noise_measured": noise.iloc[:, 0].tolist(),
                  "normal_past_joint_limits": int(limits.xs("normal", level="episodes")["past a limit"].sum())
+                 if len(limits) else None,
+                 "normal_past_speed_limits": int(limits.xs("normal", level="episodes")["past a speed limit"].sum())
                  if len(limits) else None}, record_to)

@@ -127,11 +127,13 @@ def test_overview_notebook_runs_on_the_smoke_dataset(smoke, tmp_path, monkeypatc
     from madri_core.sim.config import REAL_TAU_J_NOISE
     np.testing.assert_allclose(recorded["torque_noise_measured"], REAL_TAU_J_NOISE, rtol=0.2)
     assert recorded["normal_past_joint_limits"] == 0  # v0.3 keeps normal work inside the joint limits
+    assert recorded["normal_past_speed_limits"] == 0  # v0.4 within the joint speed limits
 
 
-def test_a_dataset_of_simulator_v02_is_named_once_and_v03_is_not(smoke, tmp_path, capsys):
+def test_a_dataset_of_simulator_v02_or_v03_is_named_once_and_v04_is_not(smoke, tmp_path, capsys):
     """A v0.2 dataset (made before v0.3, or with --joint-limit-margin 0) lets far handovers pass joint 4's limit in
-    normal recordings: reading it says so, once per process; the smoke fixture (v0.3) says nothing."""
+    normal recordings, a v0.3.0 one close grasps on nothing, a v0.3 one move joints faster than their limits: reading
+    it says so, once per process; the smoke fixture (v0.4) says nothing."""
     import shutil
     from madri_core.ingest.table import _warn_old_simulator, read_manifest
     _warn_old_simulator.cache_clear()
@@ -158,25 +160,41 @@ def test_a_dataset_of_simulator_v02_is_named_once_and_v03_is_not(smoke, tmp_path
         pass
     err = capsys.readouterr().err
     assert "was made by simulator v0.3.0" in err and "grasp on nothing" in err
+    ident["generator"] = "0.3.1"  # v0.3 without joint speed limits: P5's far handovers move joint 4 too fast
+    del ident["scene"]["joint_speed_limit"]  # a field v0.3 did not have
+    (old / "dataset.json").write_text(json.dumps(ident))
+    _warn_old_simulator.cache_clear()
+    try:
+        read_manifest(old)
+    except ValueError:
+        pass
+    err = capsys.readouterr().err
+    assert "was made by simulator v0.3.1" in err and "speed limit" in err
 
 
 def test_episodes_whose_physics_contradicts_their_label_are_listed(tmp_path):
-    """`simulate` warns about these: a normal episode past a joint limit or with a grasp on nothing, a failure that
-    never happened. A collision pushed past a limit, a failed grasp that is the failure, and a v0.2 record (no
-    excursion field) with good grasps are not listed."""
+    """`simulate` warns about these: a normal episode past a joint limit, faster than a joint's speed limit or with
+    a grasp on nothing, a failure that never happened. A collision pushed past a limit or beyond a speed limit, a
+    failed grasp that is the failure, and a v0.2 record (no excursion field) with good grasps are not listed."""
     from madri_core.sim.dataset import suspect_episodes
     ok = [{"ok": True}, {"ok": True}]
     infos = {"n_ok": ("", 0.0, ok, [0.0] * 7), "n_limit": ("", None, ok, [0, 0, 0, 0.12, 0, 0, 0]),
              "n_grasp": ("", None, [{"ok": False}], [0.0] * 7), "c_pushed": ("collision", 7.2, ok, [0, 0, 0, 0.1, 0, 0, 0]),
              "g_failed": ("failed_grasp", 3.7, [{"ok": False}], [0.0] * 7), "d_never": ("drop_cup", None, [{"ok": False}], [0.0] * 7),
              "old_v02": ("", None, ok, None)}
+    speeds = {"n_ok": [0.5, 0.9, 0.3, 0.99, 0.2, 0.6, 0.4], "n_fast": [0.5, 0.9, 0.3, 1.62, 0.2, 0.6, 0.4],
+              "c_pushed": [0, 0, 0, 6.0, 0, 0, 0]}
+    infos["n_fast"] = ("", None, ok, [0.0] * 7)
     for name, (kind, onset, grasps, exc) in infos.items():
         (tmp_path / "episodes" / name).mkdir(parents=True)
         info = {"anomaly_type": kind or None, "anomaly_onset_s": onset, "grasps": grasps}
         if exc is not None:
             info["joint_limit_excursion_rad"] = exc
+        if name in speeds:
+            info["joint_speed_ratio"] = speeds[name]
         (tmp_path / "episodes" / name / "info.json").write_text(json.dumps(info))
     found = suspect_episodes(tmp_path)
-    assert set(found) == {"n_limit", "n_grasp", "d_never"}
+    assert set(found) == {"n_limit", "n_grasp", "d_never", "n_fast"}
+    assert "joint 4 moved at 1.62 times its speed limit" in found["n_fast"]
     assert "joint 4 passed its limit by 0.120 rad" in found["n_limit"] and "closed on nothing" in found["n_grasp"]
     assert "drop_cup never happened" in found["d_never"]

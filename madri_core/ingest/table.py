@@ -68,12 +68,15 @@ class ClipTable:
 @lru_cache(maxsize=None)
 def _warn_old_simulator(root: Path) -> None:
     """Say once per process when a simulated dataset comes from a simulator with a known defect in recordings
-    labelled normal: before v0.3 the far handovers hold the arm past its joint limits (`--joint-limit-margin 0`
-    keeps v0.2); v0.3.0's far handovers can close the grasp on nothing. `simulate --force` makes it again."""
+    labelled normal: before v0.3 the far handovers hold the arm past its joint limits (`--joint-limit-margin 0
+    --joint-speed-limit 0` keeps v0.2); v0.3.0's far handovers can close the grasp on nothing; v0.3's far handovers
+    move the arm faster than its joint speed limits (`--joint-speed-limit 0` keeps v0.3). `simulate --force` makes
+    it again."""
     try:
         ident = json.loads((root / "dataset.json").read_text())
         version = tuple(int(x) for x in str(ident["generator"]).split(".")[:3])
         margin = float(ident.get("scene", {}).get("joint_limit_margin", 0.0))
+        speed = float(ident.get("scene", {}).get("joint_speed_limit", 0.0))
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return  # not a simulated dataset, or not one this check can read: nothing to say
     if version[:2] < (0, 3) and margin == 0:
@@ -82,8 +85,12 @@ def _warn_old_simulator(root: Path) -> None:
               file=sys.stderr)
     elif version == (0, 3, 0) and margin > 0:
         print(f"madri: note: {root} was made by simulator v0.3.0, whose far handovers can close the grasp on nothing "
-              "in recordings labelled normal (P5's); `madri simulate --force` makes it again as v0.3.1",
+              "in recordings labelled normal (P5's); `madri simulate --force` makes it again as v0.4",
               file=sys.stderr)
+    elif version[:2] == (0, 3) and margin > 0 and speed == 0:
+        print(f"madri: note: {root} was made by simulator v{version[0]}.{version[1]}.{version[2]}, whose far handovers "
+              "move the arm at up to 4.5 times a joint's speed limit in recordings labelled normal (P5's); "
+              "`madri simulate --force` makes it again as v0.4", file=sys.stderr)
 
 
 def read_manifest(root: Path) -> pd.DataFrame:

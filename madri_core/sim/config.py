@@ -59,6 +59,14 @@ class SceneConfig:
     # hand-back can stop short on a stretched elbow: states a real Panda stops in
     # (joint_position_limits_violation), recorded as normal
     joint_limit_margin: float = 0.05
+    # the arm's commanded joint motion keeps within this share of the Panda's joint speed limits (2.175 rad/s on
+    # joints 1-4, 2.61 on 5-7), as libfranka's rate limiter holds a motion generator's commands: a move whose
+    # inverse kinematics asks for more (near a stretched elbow, P5's far handovers) runs late and catches up in the
+    # next; the IK warm-starts from the last command. v0.4: 0.95. 0 recreates v0.3 (and, with `joint_limit_margin`
+    # 0, v0.2): warm-started from the arm's posture, its solve from home did not converge, and in recordings
+    # labelled normal the arm lurched at up to 4.5 times a joint's limit (a real Panda stops:
+    # joint_velocity_violation)
+    joint_speed_limit: float = 0.95
     # the scene-graph generator (sim/scene_graph.py, GeneratorNoise): each true relation is missed at the
     # stationary rate `sg_miss_rate` in runs of `sg_miss_run` frames on average; an object's track drops out
     # (`sg_drop_rate`, runs of `sg_drop_run`) or is given a similar class (`sg_confuse_rate`, `sg_confuse_run`);
@@ -120,6 +128,9 @@ class SceneConfig:
                 err(f.name, f"must be > 0, got {v}")
             if v < 0:
                 err(f.name, f"must be >= 0, got {v}")
+        if not 0 <= self.joint_speed_limit <= 1:
+            err("joint_speed_limit", f"must lie in [0, 1] (a share of the Panda's joint speed limits), got "
+                f"{self.joint_speed_limit}")
         if self.joint_limit_margin > 0.3:
             err("joint_limit_margin", f"must lie in [0, 0.3] rad, got {self.joint_limit_margin}")
         if self.sg_false_score > 1:

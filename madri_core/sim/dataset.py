@@ -241,10 +241,11 @@ def generate_dataset(out: Path, opts: Options, force: bool = False, progress: bo
 
 def suspect_episodes(root: Path) -> dict[str, str]:
     """The episodes of a simulated dataset whose physics contradicts their label, each with why: a normal episode
-    whose arm passed a joint limit (a real Panda stops there: joint_position_limits_violation) or whose grasp closed
+    whose arm passed a joint limit or moved faster than a joint's speed limit (a real Panda stops there:
+    joint_position_limits_violation, joint_velocity_violation) or whose grasp closed
     on nothing (its script aborted), and a failure episode whose failure never happened (no onset: its frames are
     all labelled normal, so the pipeline counts it as a normal recording). Generators before v0.3 record no
-    joint-limit excursion: only their grasps and onsets are checked."""
+    joint-limit excursion, before v0.4 no joint speed: only what they record is checked."""
     out = {}
     for info_file in sorted(Path(root).glob(f"episodes/*/{SIM_INFO}")):
         info, why = json.loads(info_file.read_text()), []
@@ -255,6 +256,9 @@ def suspect_episodes(root: Path) -> dict[str, str]:
             exc = info.get("joint_limit_excursion_rad") or [0.0]
             if max(exc) > 0:
                 why.append(f"joint {int(np.argmax(exc)) + 1} passed its limit by {max(exc):.3f} rad")
+            speed = info.get("joint_speed_ratio") or [0.0]
+            if max(speed) > 1:
+                why.append(f"joint {int(np.argmax(speed)) + 1} moved at {max(speed):.2f} times its speed limit")
             if not all(g.get("ok", True) for g in info.get("grasps", [])):
                 why.append("a grasp closed on nothing")
         if why:

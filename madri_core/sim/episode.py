@@ -19,7 +19,7 @@ from .config import SceneConfig
 from .franka import ROBOT_MODE_MOVE, ROBOT_MODE_REFLEX
 from .scene_graph import Scene, relations
 from .world import (ARM_JOINTS, CUP_HEIGHT, FINGER_FORCE, FINGER_SPEED, FINGER_JOINTS, GRASP_LINK, GRASP_YAW, HOME,
-                    JOINT_LOWER, JOINT_UPPER, MAX_TORQUE, TABLE_TOP, Camera, Person, World)
+                    JOINT_LOWER, JOINT_UPPER, MAX_JOINT_SPEED, MAX_TORQUE, TABLE_TOP, Camera, Person, World)
 
 PHYSICS_HZ = 240
 IK_EVERY = 4  # steps between IK solutions (60 Hz)
@@ -153,6 +153,7 @@ class Episode:
         self.pace = rng.uniform(0.92, 1.08) / S.robot_speed  # the robot's duration scaling this trial
         self.cup_hand = None  # constraint that keeps the cup on the person's palm
         self.cup_robot = None  # weld between the gripper and the cup after a successful grasp
+        self.q_plan = None  # with the speed limits (v0.4): the last commanded arm posture, the IK's warm start
         self.rec = Recording()
         if S.joint_limit_margin > 0:  # where the cup changes hands must lie within the arm's reach
             far = (self.hp, self.hp2)
@@ -245,30 +246,50 @@ class Episode:
         return pos
 
     def _ik(self, pos):
-        """The joint target that puts the grasp point at `pos`, warm-started from the arm's present posture. With a
-        joint-limit margin (v0.3), a warm-started solution past the narrowed limits is solved again from the home
-        posture, as `_reachable` solves it (v0.3.0: P5's handovers stopped 7 cm short of the cup on the branch
-        with the elbow stretched against its limit, the grasp closing on nothing), and then clipped to them:
-        PyBullet's null-space limits are soft, a target out of reach comes back past them."""
-        q = np.array(self._solve_ik(pos, None, 60))
+        """The joint target that puts the grasp point at `pos`. With a joint-limit margin (v0.3), a solution past the
+        narrowed limits is solved again from the home posture, as `_reachable` solves it (v0.3.0: P5's handovers
+        stopped 7 cm short of the cup on the branch with the elbow stretched against its limit, the grasp closing on
+        nothing), and then clipped to them: PyBullet's null-space limits are soft, a target out of reach comes back
+        past them. v0.4 (the joint speed limits) warm-starts from the last command, the plan's own continuation; v0.3
+        from the arm's present posture, and its solve from home (PyBullet's `currentPositions`) did not converge: the
+        target jumped to a posture 0.3 m off for an update, the arm lurching at up to 4.5 times a joint's speed limit."""
+        v04 = self.spec.scene.joint_speed_limit > 0
+        q = np.array(self._solve_ik(pos, self.q_plan if v04 else None, 60))
         if self.spec.scene.joint_limit_margin > 0:
             lo, hi = self._margin_limits()
             if not ((q >= lo).all() and (q <= hi).all()):
-                q = np.array(self._solve_ik(pos, HOME, 500))
+                q = np.array(self._solve_ik(pos, HOME, 500) if v04 else self._solve_ik_v03(pos, HOME, 500))
                 self.rec.info["ik_from_home"] = self.rec.info.get("ik_from_home", 0) + 1
             q = np.clip(q, lo, hi)
         return q
 
     def _solve_ik(self, pos, start, iterations: int):
-        """PyBullet's inverse kinematics for the grasp point at `pos`: from the arm's present posture (`start`
-        None) or from the arm posture `start` (the fingers where they are; the simulation's state is untouched)."""
-        kw = {}
+        """PyBullet's inverse kinematics for the grasp point at `pos`, iterated from the arm's present posture (`start`
+        None) or from the arm posture `start`: the arm is set there for the solve and put back, velocities included
+        (PyBullet's `currentPositions` seeds only the first iteration: it does not converge)."""
+        r, c = self.world.robot, self.c
+        saved = None
         if start is not None:
-            fingers = [pb.getJointState(self.world.robot, j, physicsClientId=self.c)[0] for j in FINGER_JOINTS]
-            kw["currentPositions"] = list(start) + fingers
+            saved = [pb.getJointState(r, j, physicsClientId=c)[:2] for j in ARM_JOINTS]
+            for j, v in zip(ARM_JOINTS, start):
+                pb.resetJointState(r, j, float(v), physicsClientId=c)
+        try:
+            q = pb.calculateInverseKinematics(r, GRASP_LINK, list(pos), GRASP_ORN, list(JOINT_LOWER), list(JOINT_UPPER),
+                                              JOINT_RANGES, list(HOME), maxNumIterations=iterations,
+                                              residualThreshold=1e-5, physicsClientId=c)
+        finally:
+            for j, (v, dv) in zip(ARM_JOINTS, saved or ()):
+                pb.resetJointState(r, j, v, dv, physicsClientId=c)
+        return q[:7]
+
+    def _solve_ik_v03(self, pos, start, iterations: int):
+        """v0.3's solve from the posture `start` through PyBullet's `currentPositions`, kept to make v0.3 datasets
+        again (`joint_speed_limit` 0): it seeds only the first iteration and can end far from `pos`."""
+        fingers = [pb.getJointState(self.world.robot, j, physicsClientId=self.c)[0] for j in FINGER_JOINTS]
         q = pb.calculateInverseKinematics(self.world.robot, GRASP_LINK, list(pos), GRASP_ORN, list(JOINT_LOWER),
                                           list(JOINT_UPPER), JOINT_RANGES, list(HOME), maxNumIterations=iterations,
-                                          residualThreshold=1e-5, physicsClientId=self.c, **kw)
+                                          residualThreshold=1e-5, currentPositions=list(start) + fingers,
+                                          physicsClientId=self.c)
         return q[:7]
 
     def _margin_limits(self) -> tuple[np.ndarray, np.ndarray]:
@@ -404,6 +425,11 @@ class Episode:
         self.brake_end = None
         self.sensors_end = None
         self.dq_target = np.zeros(7)
+        # the planned motion before a failure changes it, and the most it moves per IK update under the speed limits
+        limited, step = 0, None
+        if spec.scene.joint_speed_limit > 0:
+            step = spec.scene.joint_speed_limit * np.array(MAX_JOINT_SPEED) * IK_EVERY * self.dt
+            self.q_plan = q_target.copy()
         k = 0
         while True:
             t = k * self.dt
@@ -439,6 +465,10 @@ class Episode:
                     q_goal = move_start_q + frac * (self.q_home - move_start_q)
                 else:
                     q_goal = self._ik(move_start_pos + frac * (resolved - move_start_pos))
+                if step is not None:  # v0.4: the Panda's joint speed limits hold the command (libfranka's limitRate)
+                    d = q_goal - self.q_plan
+                    limited += bool(np.any(np.abs(d) > step))
+                    self.q_plan = q_goal = self.q_plan + np.clip(d, -step, step)
                 q_new = self.failure.arm_target(self, t, q_goal)
                 dq_target = (q_new - q_target) / (IK_EVERY * self.dt) if k > 0 else np.zeros(7)
                 self.q_target = q_target = q_new
@@ -469,6 +499,8 @@ class Episode:
             if k >= offset and (k - offset) % frame_every == 0:
                 self._sample_frame(t, frame_sink, self._label(idx))
         rec.info.update(self._final_state())
+        if step is not None:
+            rec.info["speed_limited_updates"] = limited
         w.close()
         return rec
 
@@ -587,7 +619,9 @@ class Episode:
                            "fov": round(float(self.camera.fov), 4)},
                 "planned_end_s": round(self.t_end, 4),
                 # how far each joint went past its limit over the recording (rad; 0: inside it throughout)
-                "joint_limit_excursion_rad": joint_limit_excursion(self.rec.q).round(4).tolist()}
+                "joint_limit_excursion_rad": joint_limit_excursion(self.rec.q).round(4).tolist(),
+                # each joint's fastest sampled speed as a share of the Panda's limit (above 1: a real Panda stops)
+                "joint_speed_ratio": joint_speed_ratio(self.rec.sensor_t, self.rec.q).round(3).tolist()}
 
 
 def joint_limit_excursion(q) -> np.ndarray:
@@ -596,6 +630,15 @@ def joint_limit_excursion(q) -> np.ndarray:
     if not len(q):
         return np.zeros(7)
     return np.maximum(np.maximum(q - np.array(JOINT_UPPER), np.array(JOINT_LOWER) - q).max(0), 0.0)
+
+
+def joint_speed_ratio(t, q) -> np.ndarray:
+    """Per joint, the fastest speed between consecutive samples `q` (n, 7) at times `t`, as a share of the Panda's
+    joint velocity limit (0 with fewer than two samples)."""
+    t, q = np.asarray(t, float), np.asarray(q, float).reshape(-1, 7)
+    if len(q) < 2:
+        return np.zeros(7)
+    return (np.abs(np.diff(q, axis=0)) / np.diff(t)[:, None]).max(0) / np.array(MAX_JOINT_SPEED)
 
 
 def simulate(spec: EpisodeSpec, frame_sink) -> Recording:

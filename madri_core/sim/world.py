@@ -17,6 +17,7 @@ ARM_JOINTS = tuple(range(7))
 FINGER_JOINTS = (9, 10)
 GRASP_LINK = 11  # panda_grasptarget: the point between the fingertips
 MAX_TORQUE = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)  # Panda's joint torque limits, Nm
+MAX_JOINT_SPEED = (2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61)  # Panda's joint velocity limits, rad/s
 FINGER_FORCE = 20.0
 FINGER_SPEED = 0.05  # m/s per finger
 HOME = (0.0, -0.45, 0.0, -2.1, 0.0, 1.65, -0.785)
