@@ -57,11 +57,13 @@ coverage: $(STAMP)
 
 # The confirmation of live monitoring's false-alarm rate (README, "The confirmation set"), after `make monitor`:
 # 120 new recordings of the test participants P4, P5, P6 (`--profile holdout`; generated when absent), replayed
-# through `make monitor`'s bundle and, for the paired comparison, through the pooled calibration's.
-HOLDOUT_DATA ?= data/sim_holdout_seed0
+# through `make monitor`'s bundle and, for the paired comparison, through the pooled calibration's. Seed 1: seed 0's
+# holdout confirmed session 21's choice on simulator v0.3.1, and its false alarms were looked at afterwards.
+HOLDOUT_SEED ?= 1
+HOLDOUT_DATA ?= data/sim_holdout_seed$(HOLDOUT_SEED)
 confirm: $(STAMP)
 	test -f results/default/bundles/all/bundle.json || { echo "make confirm: run make monitor first (its bundle)"; exit 2; }
-	test -f $(HOLDOUT_DATA)/manifest.csv || $(PY) -m madri_core simulate --profile holdout --out $(HOLDOUT_DATA)
+	test -f $(HOLDOUT_DATA)/manifest.csv || $(PY) -m madri_core simulate --profile holdout --seed $(HOLDOUT_SEED) --out $(HOLDOUT_DATA)
 	$(PY) -m madri_core monitor-eval --bundle results/default/bundles/all --data $(HOLDOUT_DATA) --out results/default/monitor/holdout_all
 	if $(PY) -c "import json, sys; b = json.load(open('results/default/bundles/all/bundle.json')); sys.exit(0 if b['calibration']['cross'] or b['detectors']['all']['per_phase'] else 1)"; then \
 	  test -f results/default/bundles/all_pooled/bundle.json || $(PY) -m madri_core export --params params/default.yaml --data $(DATA) --model all --out results/default/bundles/all_pooled && \
