@@ -151,24 +151,22 @@ def test_a_dataset_of_simulator_v02_or_v03_is_named_once_and_v04_is_not(smoke, t
             pass
     err = capsys.readouterr().err
     assert err.count("was made by simulator v0.2") == 1 and str(old.resolve()) in err and "simulate --force" in err
+
+    def note_for(ident) -> str:
+        (old / "dataset.json").write_text(json.dumps(ident))
+        _warn_old_simulator.cache_clear()
+        try:
+            read_manifest(old)
+        except ValueError:
+            pass
+        return capsys.readouterr().err
+
     ident["generator"], ident["scene"]["joint_limit_margin"] = "0.3.0", 0.05  # v0.3.0: grasps on nothing (P5)
-    (old / "dataset.json").write_text(json.dumps(ident))
-    _warn_old_simulator.cache_clear()
-    try:
-        read_manifest(old)
-    except ValueError:
-        pass
-    err = capsys.readouterr().err
+    err = note_for(ident)
     assert "was made by simulator v0.3.0" in err and "grasp on nothing" in err
     ident["generator"] = "0.3.1"  # v0.3 without joint speed limits: P5's far handovers move joint 4 too fast
     del ident["scene"]["joint_speed_limit"]  # a field v0.3 did not have
-    (old / "dataset.json").write_text(json.dumps(ident))
-    _warn_old_simulator.cache_clear()
-    try:
-        read_manifest(old)
-    except ValueError:
-        pass
-    err = capsys.readouterr().err
+    err = note_for(ident)
     assert "was made by simulator v0.3.1" in err and "speed limit" in err
 
 
