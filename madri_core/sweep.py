@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from . import modalities, params as P, paths, tracking
+from . import modalities, params as P, paths, provenance, tracking
 from .ingest.contract import MANIFEST
 from .notebook import run_notebook
 
@@ -108,6 +108,8 @@ def _ablate(p: dict, params_path: str, overrides: dict) -> int:
     with paths.atomic_write(paths.timings_csv(p["name"])) as tmp:
         pd.DataFrame(timings).to_csv(tmp, index=False)
     total = time.perf_counter() - t_start  # wall time (notebooks may overlap)
+    provenance.write(paths.run_dir(p["name"]), f"madri ablate --params {Path(params_path).name}",
+                     paths.ROOT / p["data_dir"], failed=failed, sweep_min=round(total / 60, 1))
     sweep.log_metric("sweep_s", total)
     sweep.end(sweep.parent, failed=bool(failed))
     metrics = paths.metrics_csv(p["name"])

@@ -234,6 +234,9 @@ def main_eval(args) -> int:
     for name, df in tables:
         with paths.atomic_write(out / name) as tmp:
             df.to_csv(tmp, index=False)
+    from .. import provenance
+    provenance.write(out, f"madri monitor-eval --bundle {Path(args.bundle).name}", Path(args.data),
+                     bundle=str(Path(args.bundle).resolve().name))
     from .evaluate import tradeoff_figure
     fig = tradeoff_figure(trade, meta["detectors"][meta["model"]]["rule"], f"{meta['model']}: every candidate rule on "
                           f"{', '.join(sorted(per.participant.unique()))} (stride {meta['preprocess']['stride']})")

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from .. import __version__
+from .. import __version__, provenance
 from .. import paths
 from ..ingest.contract import (BAG_FORMATS, LABEL_COLUMNS, LABELS, MANIFEST, MANIFEST_COLUMNS, SCENE_GRAPH,
                                SCENE_GRAPH_CLEAN, SIM_INFO, SIM_STATE, VIDEO, bag_path)
@@ -189,17 +189,21 @@ def generate_dataset(out: Path, opts: Options, force: bool = False, progress: bo
     partial = out.with_name(out.name + ".partial")
     ident = {"generator": __version__, **opts.identity()}
     cfg_file = partial / "dataset.json"
+    record = {**ident, "commit": provenance.commit()}  # the commit that made it: `git checkout` it to make it again
     if partial.exists():
         try:
-            same = json.loads(cfg_file.read_text()) == ident
-        except (OSError, ValueError):
+            done = json.loads(cfg_file.read_text())
+            same = {k: v for k, v in done.items() if k != "commit"} == ident
+            record["commit"] = done.get("commit", record["commit"])  # resumed: the commit that started it
+        except (OSError, ValueError, AttributeError):
             same = False
         if not same:
             shutil.rmtree(partial)
+            record["commit"] = provenance.commit()
     (partial / "episodes").mkdir(parents=True, exist_ok=True)
     for stale in (partial / "episodes").glob(".*.tmp*"):  # an episode killed half-way (kill -9): start it again
         shutil.rmtree(stale, ignore_errors=True)
-    cfg_file.write_text(json.dumps(ident, indent=1))
+    cfg_file.write_text(json.dumps(record, indent=1))
     specs = plan_episodes(opts.profile, opts.seed, opts.width, opts.height, scene=opts.scene)
     rows, todo, times = {}, [], {}
     for i, spec in enumerate(specs):
