@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DATA ?= data/sim_default_seed0
 
-.PHONY: ablation study monitor confirm coverage test test-fast lab dataset bench bench-resources mlflow-ui mlflow-server clean-venv
+.PHONY: ablation study monitor confirm coverage docs test test-fast lab dataset bench bench-resources mlflow-ui mlflow-server clean-venv
 
 $(STAMP): environment.txt pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -30,8 +30,8 @@ study: $(STAMP)
 # Live monitoring after `make ablation`: export the `all` detector as a bundle (registered in MLflow as
 # madri-default-all), replay a collision and a normal recording of test participant P4 at real time,
 # then every test recording as a stream: false alarms per minute, detection and delay per failure kind.
-# The calibration: per phase, with the training participants joining the validation participant
-# (chosen in session 21 by the protocol in the README's "The confirmation set"; MONITOR_CALIBRATION= : pooled).
+# The calibration: per phase, with the training participants joining the validation participant (chosen on
+# the development recordings by the protocol in docs/protocols.md; MONITOR_CALIBRATION= : pooled).
 MONITOR_CALIBRATION ?= --cross-calibration --per-phase
 monitor: $(STAMP)
 	$(PY) -m madri_core export --params params/default.yaml --data $(DATA) --model all $(MONITOR_CALIBRATION) --register madri-default-all
@@ -55,10 +55,10 @@ coverage: $(STAMP)
 	done
 	$(PY) -m madri_core monitor-compare results/coverage_narrow/monitor/eval_all results/coverage_wide/monitor/eval_all --out results/coverage
 
-# The confirmation of live monitoring's false-alarm rate (README, "The confirmation set"), after `make monitor`:
-# 120 new recordings of the test participants P4, P5, P6 (`--profile holdout`; generated when absent), replayed
-# through `make monitor`'s bundle and, for the paired comparison, through the pooled calibration's. Seed 1: seed 0's
-# holdout confirmed session 21's choice on simulator v0.3.1, and its false alarms were looked at afterwards.
+# The confirmation of live monitoring's false-alarm rate (docs/protocols.md), after `make monitor`: 120 new
+# recordings of the test participants P4, P5, P6 (`--profile holdout`; generated when absent), replayed through
+# `make monitor`'s bundle and, for the paired comparison, through the pooled calibration's. Seed 1: the holdout
+# of seed 0 is retired (its false alarms were read, docs/protocols.md).
 HOLDOUT_SEED ?= 1
 HOLDOUT_DATA ?= data/sim_holdout_seed$(HOLDOUT_SEED)
 confirm: $(STAMP)
@@ -70,6 +70,10 @@ confirm: $(STAMP)
 	  $(PY) -m madri_core monitor-eval --bundle results/default/bundles/all_pooled --data $(HOLDOUT_DATA) --out results/default/monitor/holdout_all_pooled && \
 	  $(PY) -m madri_core monitor-compare results/default/monitor/holdout_all_pooled results/default/monitor/holdout_all --names pooled chosen --out results/default/monitor/holdout_compare; \
 	fi
+
+# docs/results.md, docs/benchmarks.md and the README's results at a glance, regenerated from results/ (seconds)
+docs: $(STAMP)
+	$(PY) -m madri_core report-docs
 
 dataset: $(STAMP)
 	$(PY) -m madri_core simulate --profile default --out $(DATA)

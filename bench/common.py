@@ -42,6 +42,8 @@ def write_table(name: str, rows: list[dict], keep_others_by: str | None = None) 
     print("\n" + "  ".join(c.rjust(widths[c]) for c in cols))
     for r in rows:
         print("  ".join(_fmt(r.get(c, "")).rjust(widths[c]) for c in cols))
+    from madri_core import provenance
+    provenance.write_sidecar(out, " ".join(["python", f"bench/{Path(sys.argv[0]).name}", *sys.argv[1:]]))
     print(f"written: {out}")
     return out
 

@@ -20,7 +20,7 @@ def _simulate(args) -> int:
         scene = load_scene(args.scene).with_overrides(
             sg_miss_rate=args.sg_miss_rate, sg_false_rate=args.sg_false_rate, sg_score_jitter=args.sg_score_jitter,
             sg_swap_rate=args.sg_swap_rate, joint_limit_share=args.joint_limit_share,
-            joint_limit_margin=args.joint_limit_margin, joint_speed_limit=args.joint_speed_limit, robot_speed=args.robot_speed, fault_video_tail_s=args.fault_video_tail_s)
+            robot_speed=args.robot_speed, fault_video_tail_s=args.fault_video_tail_s)
         if args.torque_noise_scale is not None:
             scene = scene.with_overrides(torque_noise=tuple(args.torque_noise_scale * x for x in scene.torque_noise),
                                          torque_bias=tuple(args.torque_noise_scale * x for x in scene.torque_bias))
@@ -37,7 +37,7 @@ def _simulate(args) -> int:
     if stats["suspect"]:
         listed = "; ".join(f"{k}: {v}" for k, v in list(stats["suspect"].items())[:6])
         print(f"madri simulate: warning: {len(stats['suspect'])} episode(s) whose physics contradicts their label "
-              f"(see the README's simulated dataset, info.json): {listed}", file=sys.stderr)
+              f"(see docs/simulator.md, info.json): {listed}", file=sys.stderr)
     return 0
 
 
@@ -192,6 +192,18 @@ def _export(args) -> int:
     return 0
 
 
+def _report_docs(args) -> int:
+    from . import docs_report
+    try:
+        written = docs_report.write(args.results, args.docs, args.readme)
+    except ValueError as e:
+        print(f"madri report-docs: error: {e}", file=sys.stderr)
+        return 2
+    for path in written:
+        print(f"written: {path}")
+    return 0
+
+
 def _runs(args) -> int:
     import pandas as pd
 
@@ -258,13 +270,6 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--sg-score-jitter", type=float, help="noisy scene graph: score std (0.12)")
     s.add_argument("--joint-limit-share", type=float, help="share of joint faults that drive a joint against its limit "
                    "with the torque saturating (the rest lose torque; 0)")
-    s.add_argument("--joint-limit-margin", type=float, help="keep the arm inside its joint limits by this margin "
-                   "(rad) in normal work, moving a handover point it cannot reach within them towards the robot "
-                   "and taking the arm home in joint space (0.05; 0: off, recreates v0.2, where far handovers pass "
-                   "joint 4's limit)")
-    s.add_argument("--joint-speed-limit", type=float, help="keep the arm's commanded joint motion within this share "
-                   "of the Panda's joint speed limits, as libfranka's rate limiter does (0.95; 0: off, recreates v0.3, "
-                   "where far handovers move joint 4 at up to 4.5 times its limit)")
     s.add_argument("--sg-swap-rate", type=float, help="noisy scene graph: stationary share of frames in which a pair "
                    "of objects' tracks exchange identities (0: off)")
     s.add_argument("--torque-noise-scale", type=float, help="scales the torque sensor's noise and bias (1: a real Panda's)")
@@ -335,6 +340,14 @@ def build_parser() -> argparse.ArgumentParser:
                     help="a metric the model runs log (full/auroc_matched, paper/auroc, full/false_alarms_per_min, ...)")
     ru.add_argument("--name", help="only sweeps of this params name")
     ru.set_defaults(func=_runs)
+    rd = sub.add_parser("report-docs", help="docs/results.md, docs/benchmarks.md and the README's results at a glance, "
+                        "generated from results/", description="Regenerate the shown results from the files under "
+                        "results/, each table under the stamp (simulator, commit, machine, command) of its run; "
+                        "hand-written note blocks are kept.")
+    rd.add_argument("--results", help="the results folder (default: results/, or MADRI_RESULTS)")
+    rd.add_argument("--docs", help="the docs folder to write results.md and benchmarks.md into (default: docs/)")
+    rd.add_argument("--readme", help="the README whose results block is filled (default: README.md)")
+    rd.set_defaults(func=_report_docs)
     mo = sub.add_parser("monitor", help="stream a recording through a bundle: one decision per clip, alarms",
                         description="Replay a video (and its bag, scene graph) as a stream through a bundle; prints one "
                                     "line per clip and writes decisions.jsonl, frames.csv, timeline.png, summary.json.")

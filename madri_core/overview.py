@@ -167,8 +167,8 @@ def failure_families(root: Path) -> pd.DataFrame:
 def joint_limits(root: Path) -> pd.DataFrame:
     """Per participant, normal and failure episodes apart: how many pass a joint limit and by how much at most
     (`joint_limit_excursion_rad`: a real Panda stops there, so a normal one should not), and how far the handover
-    points were moved towards the robot to stay within reach (`handover_moved_in_m`, simulator v0.3), how many move
-    a joint faster than its speed limit and the fastest as a share of it (`joint_speed_ratio`, v0.4; NaN before).
+    points were moved towards the robot to stay within reach (`handover_moved_in_m`), how many move a joint faster
+    than its speed limit and the fastest as a share of it (`joint_speed_ratio`; NaN where not recorded).
     Empty for recordings without the simulator's record."""
     m = load_manifest(root)
     rows = []

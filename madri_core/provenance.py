@@ -90,7 +90,30 @@ def write(folder: Path, command: str, data_root: Path | None = None, **extra) ->
 
 def read(folder: Path) -> dict:
     """`folder/provenance.json`, or {} when there is none."""
+    return _read(Path(folder) / PROVENANCE)
+
+
+def sidecar(path: Path) -> Path:
+    """The provenance file beside one result file: `<stem>.provenance.json`."""
+    return Path(path).with_name(Path(path).stem + ".provenance.json")
+
+
+def write_sidecar(path: Path, command: str, **extra) -> Path:
+    """Write the provenance of the result file `path` beside it (atomically)."""
+    from . import paths
+    out = sidecar(path)
+    with paths.atomic_write(out) as tmp:
+        tmp.write_text(json.dumps(stamp(command, **extra), indent=1))
+    return out
+
+
+def read_sidecar(path: Path) -> dict:
+    return _read(sidecar(path))
+
+
+def _read(path: Path) -> dict:
     try:
-        return json.loads((Path(folder) / PROVENANCE).read_text())
+        record = json.loads(path.read_text())
     except (OSError, ValueError):
         return {}
+    return record if isinstance(record, dict) else {}

@@ -198,7 +198,7 @@ def study_table(pooled: pd.DataFrame) -> pd.DataFrame:
 
 
 def study_markdown(pooled: pd.DataFrame, claims: pd.DataFrame, by_kind: pd.DataFrame) -> str:
-    """The study's four tables as Markdown (written to tables.md; the README's are pasted from it): pooled,
+    """The study's four tables as Markdown (written to tables.md): pooled,
     overall claims, matched AUROC per kind, paired differences per kind. Reference scorers in italics."""
     from .modalities import RULES
 

@@ -30,8 +30,8 @@ import pandas as pd
 from . import modalities, params as P, paths, scoring, tracking
 from .folds import Fold, make_folds
 
-# (a, b, the paper's AUROC of a minus b): ../shared/reference/anchors.md (pixel 0.64, vision 0.70,
-# vision+scene graph 0.60, vision+sensor 0.78, all 0.79); None: the paper does not report it.
+# (a, b, the paper's AUROC of a minus b): the MADRI paper's ROC AUCs (Ribeiro et al., CITATION.cff; pixel 0.64,
+# vision 0.70, vision+scene graph 0.60, vision+sensor 0.78, all 0.79); None: the paper does not report it.
 BEST_PAIR, BEST_RULE = "best two-modality model", "best reference scorer"
 CLAIMS = [("vision", modalities.PIXEL, 0.06), ("vision+sensor", "vision", 0.08),
           ("vision+scene_graph", "vision", -0.10), ("vision+scene_graph_clean", "vision+scene_graph", None),
@@ -203,6 +203,9 @@ def _run(p: dict, folds: list[Fold], params_file: str, progress: bool) -> int:
     with paths.atomic_write(paths.run_dir(p["name"]) / "timings.csv") as tmp:
         pd.DataFrame(timings).to_csv(tmp, index=False)
     total = sum(t["seconds"] for t in timings)
+    from . import provenance
+    provenance.write(paths.run_dir(p["name"]), f"madri study --params {p['name']}.yaml", paths.ROOT / p["data_dir"],
+                     failed=failed, study_min=round(total / 60, 1))
     sweep.log_metric("study_s", total)
     sweep.end(sweep.parent, failed=bool(failed))
     claims = paths.run_dir(p["name"]) / "claims.csv"

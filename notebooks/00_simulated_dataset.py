@@ -72,10 +72,9 @@ overview.failure_families(root)
 # %% [markdown]
 # ## Joint limits
 # Per participant: episodes in which the arm passes a joint limit (a real Panda stops there, so a normal episode
-# should not: simulator v0.2 let far handovers do it), the largest excursion, how far v0.3 moved handover
-# points towards the robot to keep them within reach, and episodes in which a joint moves faster than its speed
-# limit (a real Panda stops there too: v0.3 let far handovers do it; v0.4 holds the commands within 0.95 of the
-# limits, a collision can still push the arm faster).
+# should not), the largest excursion, how far the simulator moved handover points towards the robot to keep them
+# within reach, and episodes in which a joint moves faster than its speed limit (a real Panda stops there too; the
+# simulator holds the commands within 0.95 of the limits, a collision can still push the arm faster).
 
 # %%
 limits = overview.joint_limits(root)

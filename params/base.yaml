@@ -1,4 +1,4 @@
-# The paper's configuration (madri-paper.tex, ../shared/reference/anchors.md). Every key of every
+# The paper's configuration (the MADRI paper and its authors' public release: CITATION.cff). Every key of every
 # other parameter file must appear here; a difference file changes only what differs.
 name: ""                      # run name: outputs go to results/<name>/ (default: the file's stem)
 data_dir: data/sim_default_seed0   # dataset folder in the manifest layout (relative to the repo root)

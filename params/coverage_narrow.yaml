@@ -1,4 +1,4 @@
-# Live monitoring's coverage experiment (README, "Live monitoring"; `make coverage`), arm 1 of 2: the
+# Live monitoring's coverage experiment (docs/live-monitoring.md; `make coverage`), arm 1 of 2: the
 # default split on the `study` profile's dataset (10 participants) — detectors trained on P1, P3,
 # calibrated on P2 — with the default run's fine-tuned backbone (ft_from: trained on P1, P3 of the default
 # dataset, no test participant). Fixed, with coverage_wide.yaml, before either arm's first number.

@@ -1,9 +1,9 @@
 # The embedded default: the simulated dataset on a 2-core CPU. Only what differs from the paper's
-# configuration (base.yaml). How these values were chosen, and what else was tried: README, "Results"
-# and "How the CPU default was chosen".
+# configuration (base.yaml). How these values were chosen, and what else was tried: docs/protocols.md,
+# "How the CPU default was chosen".
 extends: base.yaml
 # split: training P1, P3 as before; the test participants the ones that hold out all 7 failure kinds of the
-# default dataset (chosen from the manifest, before any score; until v0.2 of the simulator: test P2, P4, P5, val P6)
+# default dataset (chosen from the manifest, before any score)
 train_participants: [P1, P3]
 val_participants: [P2]
 test_participants: [P4, P5, P6]
@@ -22,7 +22,7 @@ pos_embed: true               # the camera is fixed: where and when a token is c
 time_bins: 4                  # placing and picking up are the same scene in opposite orders: the head sees the order
 patch_size: [4, 4, 4]         # 4-frame patches: ~3x the epochs of the paper's 2x4x4 for the same validation macro-F1 per epoch
 # fine-tuning from random initialisation (the paper's 1e-5 plateau schedule suits pretrained weights)
-ft_epochs: 25                 # 55 until session 18; halved for issue 14's 90-minute study (README, "How the CPU default was chosen")
+ft_epochs: 25                 # keeps `make study` within 90 minutes of the dataset (docs/protocols.md, "How the CPU default was chosen")
 ft_lr: 0.0003
 ft_schedule: cosine
 ft_warmup_epochs: 2           # without it the position embedding's loss stuck at 1.87

@@ -1,4 +1,4 @@
-# The tiny sweep the tests run on the smoke dataset (3 participants x 3 trials, 96x72): every notebook
+# The tiny sweep the tests run on the smoke dataset (3 participants x 4 trials, 96x72): every notebook
 # and every model, in minutes. Its numbers mean nothing.
 extends: default.yaml
 data_dir: data/sim_smoke_seed0

@@ -130,44 +130,39 @@ def test_overview_notebook_runs_on_the_smoke_dataset(smoke, tmp_path, monkeypatc
     assert recorded["normal_past_speed_limits"] == 0  # v0.4 within the joint speed limits
 
 
-def test_a_dataset_of_simulator_v02_or_v03_is_named_once_and_v04_is_not(smoke, tmp_path, capsys):
-    """A v0.2 dataset (made before v0.3, or with --joint-limit-margin 0) lets far handovers pass joint 4's limit in
-    normal recordings, a v0.3.0 one close grasps on nothing, a v0.3 one move joints faster than their limits: reading
-    it says so, once per process; the smoke fixture (v0.4) says nothing."""
+def test_a_dataset_of_another_simulator_version_is_named_once_with_the_commit_that_makes_it(smoke, tmp_path, capsys):
+    """dataset.json records the simulator version and the commit that made it. Reading a dataset of another version
+    says so once per process, naming that commit (or, for a dataset from before commits were recorded, the release's
+    commit); this checkout's own version says nothing."""
+    import re
     import shutil
-    from madri_core.ingest.table import _warn_old_simulator, read_manifest
-    _warn_old_simulator.cache_clear()
+    from madri_core import __version__
+    from madri_core.ingest.table import read_manifest
+    from madri_core.sim import releases
+    ident = json.loads((smoke / "dataset.json").read_text())
+    assert ident["generator"] == __version__ and re.fullmatch(r"[0-9a-f]{12}(\+dirty)?|unknown", ident["commit"])
+    releases.note_once.cache_clear()
     old = tmp_path / "old"
     shutil.copytree(smoke, old, ignore=shutil.ignore_patterns("episodes"))
-    ident = json.loads((old / "dataset.json").read_text())
-    ident["generator"], ident["scene"]["joint_limit_margin"] = "0.2.0", 0.0
-    (old / "dataset.json").write_text(json.dumps(ident))
-    read_manifest(smoke)
-    assert "simulator" not in capsys.readouterr().err
-    for _ in range(2):
-        try:
-            read_manifest(old)  # its episodes are not there: the manifest's check may refuse it, after the note
-        except ValueError:
-            pass
-    err = capsys.readouterr().err
-    assert err.count("was made by simulator v0.2") == 1 and str(old.resolve()) in err and "simulate --force" in err
 
-    def note_for(ident) -> str:
+    def note_for(ident, times: int = 1) -> str:
         (old / "dataset.json").write_text(json.dumps(ident))
-        _warn_old_simulator.cache_clear()
-        try:
-            read_manifest(old)
-        except ValueError:
-            pass
+        releases.note_once.cache_clear()
+        for _ in range(times):
+            try:
+                read_manifest(old)  # its episodes are not there: the manifest's check may refuse it, after the note
+            except ValueError:
+                pass
         return capsys.readouterr().err
 
-    ident["generator"], ident["scene"]["joint_limit_margin"] = "0.3.0", 0.05  # v0.3.0: grasps on nothing (P5)
-    err = note_for(ident)
-    assert "was made by simulator v0.3.0" in err and "grasp on nothing" in err
-    ident["generator"] = "0.3.1"  # v0.3 without joint speed limits: P5's far handovers move joint 4 too fast
-    del ident["scene"]["joint_speed_limit"]  # a field v0.3 did not have
-    err = note_for(ident)
-    assert "was made by simulator v0.3.1" in err and "speed limit" in err
+    read_manifest(smoke)
+    assert "simulator" not in capsys.readouterr().err
+    err = note_for({**ident, "generator": "0.3.1", "commit": None}, times=2)
+    assert err.count("was made by simulator v0.3.1") == 1 and str(old.resolve()) in err
+    assert releases.RELEASES["0.3.1"][:12] in err and "simulate --force" in err and f"v{__version__}" in err
+    err = note_for({**ident, "generator": "0.2.0", "commit": "0123456789abcdef"})
+    assert "simulator v0.2.0 (commit 0123456789ab" in err and "git checkout 0123456789ab" in err
+    assert note_for(ident) == ""
 
 
 def test_episodes_whose_physics_contradicts_their_label_are_listed(tmp_path):

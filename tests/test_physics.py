@@ -185,100 +185,82 @@ def test_normal_twin_runs_the_whole_script():
     assert rec.frame_t[-1] > rec.info["planned_end_s"] - 0.1
 
 
-# the simulator's motion as each version made it: (joint_limit_margin, joint_speed_limit)
-MOTION = {"v0.2": (0.0, 0.0), "v0.3": (0.05, 0.0), "v0.4": (0.05, 0.95)}
-
-
-def _as(spec, version: str):
-    import dataclasses
-    margin, speed = MOTION[version]
-    return dataclasses.replace(spec, scene=dataclasses.replace(spec.scene, joint_limit_margin=margin,
-                                                               joint_speed_limit=speed))
-
-
-def _p5(trial: int, version: str = "v0.4"):
-    """P5's normal default-profile trial, its frames small (they do not change the physics), as `version` moved."""
+def _p5(trial: int):
+    """P5's normal default-profile trial, its frames small (they do not change the physics)."""
     import dataclasses
     spec = [s for s in plan_episodes("default", 0) if s.participant.pid == "P5" and s.anomaly is None][trial]
-    return _as(dataclasses.replace(spec, width=96, height=72), version)
+    return dataclasses.replace(spec, width=96, height=72)
 
 
-def test_a_far_handover_passes_joint_4s_limit_in_v02_and_stays_inside_it_with_a_joint_limit_margin():
-    """P5 hands over further out than the arm reaches inside its limits: in v0.2 (margin 0) joint 4 goes past its
-    limit with its motor saturated, in a recording labelled normal (a real Panda stops there). With a margin the
-    handover point moves towards the robot until it is reachable, and the same trial runs its whole script with
-    every joint inside its limits and no torque near saturation."""
+def test_a_far_handover_is_moved_within_reach_and_the_arm_stays_inside_its_joint_limits():
+    """P5 hands over further out than the arm reaches inside its limits (a real Panda stops at them). The handover
+    point moves towards the robot until it is reachable, and the trial runs its whole script with every joint
+    inside its limits and no torque near saturation."""
     from madri_core.sim.world import JOINT_LOWER, JOINT_UPPER, MAX_TORQUE
     lo, hi = np.array(JOINT_LOWER), np.array(JOINT_UPPER)
-    before, after = simulate(_p5(0, "v0.2"), lambda rgb: None), simulate(_p5(0), lambda rgb: None)
-    q0, tau0 = np.asarray(before.q), np.asarray(before.tau)
-    assert (q0[:, 3] > hi[3]).any() and np.abs(tau0[:, 3]).max() >= 0.99 * MAX_TORQUE[3]
-    q1, tau1 = np.asarray(after.q), np.asarray(after.tau)
-    assert ((q1 >= lo) & (q1 <= hi)).all() and np.abs(tau1[:, 3]).max() < 0.5 * MAX_TORQUE[3]
-    assert [g["ok"] for g in after.info["grasps"]] == [True, True] and after.anomaly_onset_t is None
-    assert after.frame_t[-1] > after.info["planned_end_s"] - 0.1 and 0 < max(after.info["handover_moved_in_m"]) < 0.1
+    rec = simulate(_p5(0), lambda rgb: None)
+    q, tau = np.asarray(rec.q), np.asarray(rec.tau)
+    assert ((q >= lo) & (q <= hi)).all() and np.abs(tau[:, 3]).max() < 0.5 * MAX_TORQUE[3]
+    assert [g["ok"] for g in rec.info["grasps"]] == [True, True] and rec.anomaly_onset_t is None
+    assert rec.frame_t[-1] > rec.info["planned_end_s"] - 0.1 and 0 < max(rec.info["handover_moved_in_m"]) < 0.1
 
 
 def test_a_handover_point_within_reach_is_left_where_it_is():
     from madri_core.sim.episode import Episode
-    eps = [Episode(_p5(1, v)) for v in ("v0.2", "v0.4")]
+    ep = Episode(_p5(1))
     try:
-        assert np.array_equal(eps[0].hp, eps[1].hp) and np.array_equal(eps[0].hp2, eps[1].hp2)
-        assert eps[1].rec.info["handover_moved_in_m"] == [0.0, 0.0] and "handover_moved_in_m" not in eps[0].rec.info
-    finally:
-        for ep in eps:
-            ep.world.close()
-
-
-def test_the_arm_goes_home_in_joint_space_from_a_far_hand_back_inside_its_limits():
-    """P9 (study profile) takes the cup back far out. In v0.2 the warm-started inverse kinematics of the move home
-    follows a branch with the elbow stretched against joint 4's limit: the arm passes it, saturated, and stops
-    0.2 m short of home, in a recording labelled normal. v0.3 (the default margin) goes home in joint space."""
-    import dataclasses
-    from madri_core.sim.episode import joint_limit_excursion
-    spec = next(s for s in plan_episodes("study", 0) if s.episode == "p9_t04")
-    assert spec.anomaly is None and spec.scene.joint_limit_margin == 0.05  # v0.3's default
-    spec = dataclasses.replace(spec, width=96, height=72)
-    v02, v03 = (simulate(_as(spec, v), lambda rgb: None) for v in ("v0.2", "v0.4"))
-    home = np.asarray(v03.info["grasp_point_final"])
-    for rec in (v02, v03):
-        assert rec.info["joint_limit_excursion_rad"] == joint_limit_excursion(rec.q).round(4).tolist()
-    assert v02.info["joint_limit_excursion_rad"][3] > 0.05
-    assert np.linalg.norm(np.asarray(v02.info["grasp_point_final"]) - home) > 0.15
-    assert max(v03.info["joint_limit_excursion_rad"]) == 0.0
-    from madri_core.sim.episode import Episode
-    ep = Episode(spec)
-    try:
-        assert np.linalg.norm(home - ep.home) < 0.01  # v0.3 ends where it started
+        assert ep.rec.info["handover_moved_in_m"] == [0.0, 0.0]
     finally:
         ep.world.close()
 
 
-def test_a_handover_the_warm_started_ik_would_miss_is_grasped_in_v03_and_v04():
-    """P5 (default profile) hands over far out. In v0.3.0 the inverse kinematics, warm-started from the arm's
-    posture, took the branch with the elbow stretched against joint 4's limit: clipped to the margin, the arm
-    stood 7 cm short of the cup and the handover grasp of `p5_t12`, a normal recording, closed on nothing. v0.3.1
-    solves again from home when the warm start leaves the limits (kept: `joint_speed_limit` 0), but that solve's
-    targets jump: the arm passes a joint's speed limit. v0.4 warm-starts from its last command and stays on its branch
-    inside the limits; its speed limits hold the command where the plan asks for more."""
+def test_the_joint_limit_margin_and_the_speed_share_must_be_positive():
+    """Both hold the arm to what a Panda can do; there is no setting that turns them off."""
+    import dataclasses
+    from madri_core.sim.config import SceneConfig
+    for field, bad in (("joint_limit_margin", 0.0), ("joint_limit_margin", 0.4), ("joint_speed_limit", 0.0),
+                       ("joint_speed_limit", 1.5)):
+        with pytest.raises(ValueError, match=field):
+            dataclasses.replace(SceneConfig(), **{field: bad}).validate()
+
+
+def test_the_arm_goes_home_in_joint_space_from_a_far_hand_back_inside_its_limits():
+    """P9 (study profile) takes the cup back far out; a move home solved by inverse kinematics from there can follow
+    a branch with the elbow stretched against joint 4's limit and stop short. The arm goes home in joint space: it
+    ends where it started, every joint inside its limits."""
+    import dataclasses
+    from madri_core.sim.episode import Episode, joint_limit_excursion
+    spec = next(s for s in plan_episodes("study", 0) if s.episode == "p9_t04")
+    assert spec.anomaly is None and spec.scene.joint_limit_margin == 0.05
+    spec = dataclasses.replace(spec, width=96, height=72)
+    rec = simulate(spec, lambda rgb: None)
+    assert rec.info["joint_limit_excursion_rad"] == joint_limit_excursion(rec.q).round(4).tolist()
+    assert max(rec.info["joint_limit_excursion_rad"]) == 0.0
+    ep = Episode(spec)
+    try:
+        assert np.linalg.norm(np.asarray(rec.info["grasp_point_final"]) - ep.home) < 0.01
+    finally:
+        ep.world.close()
+
+
+def test_a_handover_the_warm_started_ik_would_miss_is_solved_from_home_and_grasped():
+    """P5 (default profile) hands over far out: in `p5_t12`, a normal recording, a solution warm-started from the last
+    command leaves the narrowed limits and is solved again from home (counted in `ik_from_home`, or the speed
+    limiter engages); both grasps hold, no joint passes a limit, and the speed limits hold the command where the plan
+    asks for more."""
     import dataclasses
     spec = next(s for s in plan_episodes("default", 0) if s.episode == "p5_t12")
     assert spec.anomaly is None and spec.scene.joint_limit_margin == 0.05
-    v03, v04 = (simulate(_as(dataclasses.replace(spec, width=96, height=72), v), lambda rgb: None)
-                for v in ("v0.3", "v0.4"))
-    assert v03.info.get("ik_from_home", 0) > 0  # the warm start did leave the limits here
-    assert max(v03.info["joint_speed_ratio"]) > 1.0
-    for rec in (v03, v04):
-        assert [g["ok"] for g in rec.info["grasps"]] == [True, True]  # the handover, and the pick from the box
-        assert max(rec.info["joint_limit_excursion_rad"]) == 0.0
-    assert v04.info["speed_limited_updates"] > 0 and max(v04.info["joint_speed_ratio"]) <= 1.0
+    rec = simulate(dataclasses.replace(spec, width=96, height=72), lambda rgb: None)
+    assert [g["ok"] for g in rec.info["grasps"]] == [True, True]  # the handover, and the pick from the box
+    assert max(rec.info["joint_limit_excursion_rad"]) == 0.0
+    assert rec.info["speed_limited_updates"] > 0 and max(rec.info["joint_speed_ratio"]) <= 1.0
 
 
 def test_the_ik_solved_from_a_given_posture_converges_and_leaves_the_arm_as_it_was():
-    """v0.4 solves from the home posture (and warm-starts from the last command) by setting the arm there for the
-    solve: it reaches the point, and the simulation's arm state, velocities included, is as before. v0.3's solve
-    through PyBullet's `currentPositions` (kept for `joint_speed_limit` 0) seeds only the first iteration and ends
-    far from it: its targets made the arm lurch."""
+    """The solve from the home posture (and the warm start from the last command) sets the arm there for the solve
+    (PyBullet's `currentPositions` seeds only the first iteration and does not converge): it reaches the point, and
+    the simulation's arm state, velocities included, is as before."""
     import pybullet as pb
     from madri_core.sim.episode import Episode
     from madri_core.sim.world import ARM_JOINTS, HOME
@@ -290,28 +272,26 @@ def test_the_ik_solved_from_a_given_posture_converges_and_leaves_the_arm_as_it_w
             pb.resetJointState(r, j, HOME[j] + 0.1, 0.2 * (j + 1), physicsClientId=c)
         before = [pb.getJointState(r, j, physicsClientId=c)[:2] for j in ARM_JOINTS]
         goal = ep.home + np.array([0.05, -0.2, -0.1])
-        q, q_v03 = ep._solve_ik(goal, HOME, 500), ep._solve_ik_v03(goal, HOME, 500)
+        q = ep._solve_ik(goal, HOME, 500)
         after = [pb.getJointState(r, j, physicsClientId=c)[:2] for j in ARM_JOINTS]
         np.testing.assert_allclose(np.array(after), np.array(before), atol=1e-9)
         assert np.linalg.norm(ep._fk_grasp_point(q) - goal) < 1e-3
-        assert np.linalg.norm(ep._fk_grasp_point(q_v03) - goal) > 0.05
     finally:
         ep.world.close()
 
 
-def test_a_far_handover_passes_joint_4s_speed_limit_in_v03_and_stays_within_it_in_v04():
-    """P5 hands over far out, near the stretched elbow: the inverse kinematics asks joint 4 to move faster than a
-    Panda can (v0.3, `joint_speed_limit` 0: 2.2 times its limit, in a recording labelled normal; a real Panda stops
-    with joint_velocity_violation). v0.4 holds the command within 0.95 of the limits: the move runs late, catches up,
-    and the same trial runs its whole script, both grasps holding."""
+def test_a_far_handover_stays_within_the_joint_speed_limits_and_a_lower_share_holds_the_arm_to_it():
+    """P5 hands over far out, near the stretched elbow, where the inverse kinematics asks joint 4 for more than a Panda
+    can (a real Panda stops with joint_velocity_violation). The command is held within 0.95 of the limits: the move
+    runs late, catches up, and the trial runs its whole script, both grasps holding. At half the limits the limiter,
+    not the plan, bounds the speed."""
     import dataclasses
-    assert plan_episodes("default", 0)[0].scene.joint_speed_limit == MOTION["v0.4"][1]  # v0.4 is the default
-    v03, v04 = (simulate(_p5(0, v), lambda rgb: None) for v in ("v0.3", "v0.4"))
-    assert v03.info["joint_speed_ratio"][3] > 1.5 and "speed_limited_updates" not in v03.info
-    assert max(v04.info["joint_speed_ratio"]) <= 1.0
-    assert [g["ok"] for g in v04.info["grasps"]] == [True, True] and v04.anomaly_onset_t is None
-    assert v04.frame_t[-1] > v04.info["planned_end_s"] - 0.1 and max(v04.info["joint_limit_excursion_rad"]) == 0.0
-    half = _p5(0)  # a lower share holds the arm to it: the limiter, not the plan, bounds the speed
+    assert plan_episodes("default", 0)[0].scene.joint_speed_limit == 0.95
+    rec = simulate(_p5(0), lambda rgb: None)
+    assert max(rec.info["joint_speed_ratio"]) <= 1.0
+    assert [g["ok"] for g in rec.info["grasps"]] == [True, True] and rec.anomaly_onset_t is None
+    assert rec.frame_t[-1] > rec.info["planned_end_s"] - 0.1 and max(rec.info["joint_limit_excursion_rad"]) == 0.0
+    half = _p5(0)
     half = dataclasses.replace(half, scene=dataclasses.replace(half.scene, joint_speed_limit=0.5))
     slow = simulate(half, lambda rgb: None)
     assert max(slow.info["joint_speed_ratio"]) < 0.6 and slow.info["speed_limited_updates"] > 0  # the arm's tracking

@@ -1,4 +1,4 @@
-"""The data contract, defined once: what a dataset folder holds (README, "bring your own recordings").
+"""The data contract, defined once: what a dataset folder holds (docs/data-contract.md).
 The simulator writes it (sim/writers.py, sim/dataset.py) and everything downstream reads it (ingest/)."""
 from __future__ import annotations
 

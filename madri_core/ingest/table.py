@@ -14,9 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import sys
 from dataclasses import dataclass, field
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +22,7 @@ import pandas as pd
 from tqdm.auto import tqdm
 
 from .. import paths
+from ..sim import releases
 from ..vocab import ACTIONS
 from .contract import MANIFEST, MANIFEST_NUMERIC, MANIFEST_OPTIONAL, MANIFEST_REQUIRED
 from .clips import ClipSpec, VideoError, clip_windows, frame_times, resample
@@ -65,40 +64,12 @@ class ClipTable:
             df.to_parquet(tmp, index=False)
 
 
-@lru_cache(maxsize=None)
-def _warn_old_simulator(root: Path) -> None:
-    """Say once per process when a simulated dataset comes from a simulator with a known defect in recordings
-    labelled normal: before v0.3 the far handovers hold the arm past its joint limits (`--joint-limit-margin 0
-    --joint-speed-limit 0` keeps v0.2); v0.3.0's far handovers can close the grasp on nothing; v0.3's far handovers
-    move the arm faster than its joint speed limits (`--joint-speed-limit 0` keeps v0.3). `simulate --force` makes
-    it again."""
-    try:
-        ident = json.loads((root / "dataset.json").read_text())
-        version = tuple(int(x) for x in str(ident["generator"]).split(".")[:3])
-        margin = float(ident.get("scene", {}).get("joint_limit_margin", 0.0))
-        speed = float(ident.get("scene", {}).get("joint_speed_limit", 0.0))
-    except (OSError, ValueError, KeyError, TypeError, AttributeError):
-        return  # not a simulated dataset, or not one this check can read: nothing to say
-    if version[:2] < (0, 3) and margin == 0:
-        print(f"madri: note: {root} was made by simulator v{version[0]}.{version[1]}, whose far handovers hold the arm "
-              "past joint 4's limit in recordings labelled normal; `madri simulate --force` makes it again as v0.3",
-              file=sys.stderr)
-    elif version == (0, 3, 0) and margin > 0:
-        print(f"madri: note: {root} was made by simulator v0.3.0, whose far handovers can close the grasp on nothing "
-              "in recordings labelled normal (P5's); `madri simulate --force` makes it again as v0.4",
-              file=sys.stderr)
-    elif version[:2] == (0, 3) and margin > 0 and speed == 0:
-        print(f"madri: note: {root} was made by simulator v{version[0]}.{version[1]}.{version[2]}, whose far handovers "
-              "move the arm at up to 4.5 times a joint's speed limit in recordings labelled normal (P5's); "
-              "`madri simulate --force` makes it again as v0.4", file=sys.stderr)
-
-
 def read_manifest(root: Path) -> pd.DataFrame:
     root = Path(root)
     path = root / MANIFEST
     if not path.exists():
-        raise FileNotFoundError(f"{path}: no {MANIFEST} in the dataset folder (see the README's data contract)")
-    _warn_old_simulator(root.resolve())
+        raise FileNotFoundError(f"{path}: no {MANIFEST} in the dataset folder (see docs/data-contract.md)")
+    releases.note_once(root.resolve())
     m = pd.read_csv(path, keep_default_na=False, dtype=str)
     missing = [c for c in MANIFEST_REQUIRED if c not in m.columns]
     if missing:

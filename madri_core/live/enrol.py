@@ -3,7 +3,7 @@ calibration's scale.
 
 Why: the calibration participants fix the p-values, and a person unlike all of them (another stance, another
 reach, slower reactions) raises false alarms in normal work that no threshold can remove without silencing
-the detector for everyone (README, "Live monitoring": one test participant raised nearly all of them). A
+the detector for everyone (docs/live-monitoring.md). A
 cell commissioned for a new operator records a few of their handovers, confirmed normal; from those:
 
 - every bundled detector scores the enrolment clips (cut at the monitor's stride, each detector on the

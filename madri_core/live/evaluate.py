@@ -283,5 +283,10 @@ def main_eval(args) -> int:
                          f"(0 events would need {upper_rate(0, 1.0) / target:.0f} min)",
            "above": "the estimate exceeds it"}[verdict]
     print(f"  target {target:g} false alarms/min: {verdict.upper() if verdict == 'met' else verdict} ({why})")
+    import json
+    with paths.atomic_write(out / "verdict.json") as tmp:  # what `report-docs` shows beside the tables
+        tmp.write_text(json.dumps({"target_per_min": target, "false_alarm_events": n_fa, "normal_min": round(minutes, 2),
+                                   "upper95_per_min": upper_rate(n_fa, minutes), "verdict": verdict,
+                                   "rule": meta["detectors"][meta["model"]]["rule"]}, indent=1))
     print(f"  decision latency p95 (worst recording): {1000 * summary.latency_p95_s.iloc[0]:.0f} ms -> {out}")
     return 0

@@ -14,7 +14,9 @@ from pathlib import Path
 
 from ..params import read_mapping
 
-# Sample-to-sample noise of a real Panda's tau_J (the authors' log, shared/reference/anchors.md), Nm
+# Sample-to-sample noise of a real Panda's tau_J, Nm: the robust spread of first differences / sqrt(2) in the normal
+# pick-and-place log (29.4 Hz) of the MADRI authors' public release (Ribeiro et al., "Multimodal Anomaly Detection for
+# Human-Robot Interaction"; CITATION.cff)
 REAL_TAU_J_NOISE = (0.13, 0.27, 0.11, 0.18, 0.02, 0.035, 0.027)
 
 
@@ -50,22 +52,17 @@ class SceneConfig:
     # after a joint fault's safety stop the video goes on this long while the arm's topics stop (the paper's robot
     # shut down; its Fig. 5 has fewer multimodal than vision clips)
     fault_video_tail_s: float = 5.0
-    # the share of joint faults that drive a joint against its limit (the rest lose torque; 0: as in v0.2)
+    # the share of joint faults that drive a joint against its limit (the rest lose torque; 0: every fault a torque loss)
     joint_limit_share: float = 0.0
-    # keep the arm inside its joint limits by this margin (rad) in normal work: a handover point the arm cannot
-    # reach within them is moved towards the robot until it can (the person hands over there), no joint is
-    # commanded past them, and the arm goes home in joint space. v0.3: 0.05. 0 recreates v0.2, where a far
-    # handover (P5's) drives joint 4 past its limit with its torque saturated, and a return home from a far
-    # hand-back can stop short on a stretched elbow: states a real Panda stops in
-    # (joint_position_limits_violation), recorded as normal
+    # keep the arm inside its joint limits by this margin (rad, in (0, 0.3]) in normal work: a handover point the
+    # arm cannot reach within them is moved towards the robot until it can (the person hands over there) and no
+    # joint is commanded past them. A real Panda stops at its limits (joint_position_limits_violation); a recording
+    # labelled normal must never hold such a state
     joint_limit_margin: float = 0.05
-    # the arm's commanded joint motion keeps within this share of the Panda's joint speed limits (2.175 rad/s on
-    # joints 1-4, 2.61 on 5-7), as libfranka's rate limiter holds a motion generator's commands: a move whose
-    # inverse kinematics asks for more (near a stretched elbow, P5's far handovers) runs late and catches up in the
-    # next; the IK warm-starts from the last command. v0.4: 0.95. 0 recreates v0.3 (and, with `joint_limit_margin`
-    # 0, v0.2): warm-started from the arm's posture, its solve from home did not converge, and in recordings
-    # labelled normal the arm lurched at up to 4.5 times a joint's limit (a real Panda stops:
-    # joint_velocity_violation)
+    # the arm's commanded joint motion keeps within this share (in (0, 1]) of the Panda's joint speed limits
+    # (2.175 rad/s on joints 1-4, 2.61 on 5-7, Franka's datasheet), as libfranka's rate limiter holds a motion
+    # generator's commands: a move whose inverse kinematics asks for more (near a stretched elbow, P5's far
+    # handovers) runs late and catches up in the next. A real Panda stops past them (joint_velocity_violation)
     joint_speed_limit: float = 0.95
     # the scene-graph generator (sim/scene_graph.py, GeneratorNoise): each true relation is missed at the
     # stationary rate `sg_miss_rate` in runs of `sg_miss_run` frames on average; an object's track drops out
@@ -79,7 +76,7 @@ class SceneConfig:
     sg_confuse_rate: float = 0.05
     sg_confuse_run: float = 45.0
     # two objects' tracks exchange identities (a tracker's ID switch): each pair of objects related in a frame
-    # is swapped at stationary rate `sg_swap_rate`, in runs of `sg_swap_run` frames (0: off, as in v0.2 datasets)
+    # is swapped at stationary rate `sg_swap_rate`, in runs of `sg_swap_run` frames (0: off, the default)
     sg_swap_rate: float = 0.0
     sg_swap_run: float = 30.0
     sg_false_rate: float = 1.0
@@ -128,11 +125,11 @@ class SceneConfig:
                 err(f.name, f"must be > 0, got {v}")
             if v < 0:
                 err(f.name, f"must be >= 0, got {v}")
-        if not 0 <= self.joint_speed_limit <= 1:
-            err("joint_speed_limit", f"must lie in [0, 1] (a share of the Panda's joint speed limits), got "
+        if not 0 < self.joint_speed_limit <= 1:
+            err("joint_speed_limit", f"must lie in (0, 1] (a share of the Panda's joint speed limits), got "
                 f"{self.joint_speed_limit}")
-        if self.joint_limit_margin > 0.3:
-            err("joint_limit_margin", f"must lie in [0, 0.3] rad, got {self.joint_limit_margin}")
+        if not 0 < self.joint_limit_margin <= 0.3:
+            err("joint_limit_margin", f"must lie in (0, 0.3] rad, got {self.joint_limit_margin}")
         if self.sg_false_score > 1:
             err("sg_false_score", f"is a confidence in [0, 1], got {self.sg_false_score}")
         if not 0.5 <= self.person_height_scale <= 1.5:

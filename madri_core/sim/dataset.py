@@ -1,4 +1,4 @@
-"""Generate a simulated dataset in the layout of real recordings (see the README's data contract).
+"""Generate a simulated dataset in the layout of real recordings (see docs/data-contract.md).
 
     <root>/manifest.csv                      one row per episode
     <root>/dataset.json                      profile, seed, options, generator version
@@ -248,8 +248,8 @@ def suspect_episodes(root: Path) -> dict[str, str]:
     whose arm passed a joint limit or moved faster than a joint's speed limit (a real Panda stops there:
     joint_position_limits_violation, joint_velocity_violation) or whose grasp closed
     on nothing (its script aborted), and a failure episode whose failure never happened (no onset: its frames are
-    all labelled normal, so the pipeline counts it as a normal recording). Generators before v0.3 record no
-    joint-limit excursion, before v0.4 no joint speed: only what they record is checked."""
+    all labelled normal, so the pipeline counts it as a normal recording). Only what an episode's info.json records
+    is checked."""
     out = {}
     for info_file in sorted(Path(root).glob(f"episodes/*/{SIM_INFO}")):
         info, why = json.loads(info_file.read_text()), []

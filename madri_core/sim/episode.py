@@ -153,13 +153,13 @@ class Episode:
         self.pace = rng.uniform(0.92, 1.08) / S.robot_speed  # the robot's duration scaling this trial
         self.cup_hand = None  # constraint that keeps the cup on the person's palm
         self.cup_robot = None  # weld between the gripper and the cup after a successful grasp
-        self.q_plan = None  # with the speed limits (v0.4): the last commanded arm posture, the IK's warm start
+        self.q_plan = None  # the last commanded arm posture: the IK's warm start
         self.rec = Recording()
-        if S.joint_limit_margin > 0:  # where the cup changes hands must lie within the arm's reach
-            far = (self.hp, self.hp2)
-            self.hp, self.hp2 = self._reachable(self.hp), self._reachable(self.hp2)
-            self.rec.info["handover_moved_in_m"] = [round(float(np.linalg.norm(a - b)), 4)
-                                                   for a, b in zip(far, (self.hp, self.hp2))]
+        # where the cup changes hands must lie within the arm's reach inside its narrowed joint limits
+        far = (self.hp, self.hp2)
+        self.hp, self.hp2 = self._reachable(self.hp), self._reachable(self.hp2)
+        self.rec.info["handover_moved_in_m"] = [round(float(np.linalg.norm(a - b)), 4)
+                                               for a, b in zip(far, (self.hp, self.hp2))]
         self._build_plan()
         self.failure = failures.make(spec.anomaly)
         self.failure.plan(self)  # the failure, if any: its times, objects and planned onset
@@ -246,22 +246,18 @@ class Episode:
         return pos
 
     def _ik(self, pos):
-        """The joint target that puts the grasp point at `pos`. With a joint-limit margin (v0.3), a solution past the
-        narrowed limits is solved again from the home posture, as `_reachable` solves it (v0.3.0: P5's handovers
-        stopped 7 cm short of the cup on the branch with the elbow stretched against its limit, the grasp closing on
-        nothing), and then clipped to them: PyBullet's null-space limits are soft, a target out of reach comes back
-        past them. v0.4 (the joint speed limits) warm-starts from the last command, the plan's own continuation; v0.3
-        from the arm's present posture, and its solve from home (PyBullet's `currentPositions`) did not converge: the
-        target jumped to a posture 0.3 m off for an update, the arm lurching at up to 4.5 times a joint's speed limit."""
-        v04 = self.spec.scene.joint_speed_limit > 0
-        q = np.array(self._solve_ik(pos, self.q_plan if v04 else None, 60))
-        if self.spec.scene.joint_limit_margin > 0:
-            lo, hi = self._margin_limits()
-            if not ((q >= lo).all() and (q <= hi).all()):
-                q = np.array(self._solve_ik(pos, HOME, 500) if v04 else self._solve_ik_v03(pos, HOME, 500))
-                self.rec.info["ik_from_home"] = self.rec.info.get("ik_from_home", 0) + 1
-            q = np.clip(q, lo, hi)
-        return q
+        """The joint target that puts the grasp point at `pos`, warm-started from the last command (the plan's own
+        continuation: the arm's posture lags the command, and near a stretched elbow a solution from it moves faster
+        than the plan). A solution past the narrowed joint limits is solved again from the home posture, as
+        `_reachable` solves it (warm-started, the solver can take the branch with the elbow stretched against its
+        limit and stop short of the cup), and then clipped to them: PyBullet's null-space limits are soft, a target
+        out of reach comes back past them."""
+        q = np.array(self._solve_ik(pos, self.q_plan, 60))
+        lo, hi = self._margin_limits()
+        if not ((q >= lo).all() and (q <= hi).all()):
+            q = np.array(self._solve_ik(pos, HOME, 500))
+            self.rec.info["ik_from_home"] = self.rec.info.get("ik_from_home", 0) + 1
+        return np.clip(q, lo, hi)
 
     def _solve_ik(self, pos, start, iterations: int):
         """PyBullet's inverse kinematics for the grasp point at `pos`, iterated from the arm's present posture (`start`
@@ -280,16 +276,6 @@ class Episode:
         finally:
             for j, (v, dv) in zip(ARM_JOINTS, saved or ()):
                 pb.resetJointState(r, j, v, dv, physicsClientId=c)
-        return q[:7]
-
-    def _solve_ik_v03(self, pos, start, iterations: int):
-        """v0.3's solve from the posture `start` through PyBullet's `currentPositions`, kept to make v0.3 datasets
-        again (`joint_speed_limit` 0): it seeds only the first iteration and can end far from `pos`."""
-        fingers = [pb.getJointState(self.world.robot, j, physicsClientId=self.c)[0] for j in FINGER_JOINTS]
-        q = pb.calculateInverseKinematics(self.world.robot, GRASP_LINK, list(pos), GRASP_ORN, list(JOINT_LOWER),
-                                          list(JOINT_UPPER), JOINT_RANGES, list(HOME), maxNumIterations=iterations,
-                                          residualThreshold=1e-5, currentPositions=list(start) + fingers,
-                                          physicsClientId=self.c)
         return q[:7]
 
     def _margin_limits(self) -> tuple[np.ndarray, np.ndarray]:
@@ -417,19 +403,18 @@ class Episode:
         self._attach_cup_to_hand(hand)
         idx, move_start_pos, resolved = 0, self.home.copy(), None
         self.q_target = q_target = self.q_home = self._settle()
-        # with a joint-limit margin (v0.3) the arm goes home in joint space, as a Panda's joint motion generator
-        # does: the inverse kinematics, warm-started from a far reach, can follow a branch with the elbow
-        # stretched against its limit and stop short of home (v0.2: P9's hand-backs, 0.24 m short)
-        joint_space, move_start_q = spec.scene.joint_limit_margin > 0, None
+        # the arm goes home in joint space, as a Panda's joint motion generator does: the inverse kinematics,
+        # warm-started from a far reach, can follow a branch with the elbow stretched against its limit and stop
+        # short of home
+        move_start_q = None
         self.braked = False
         self.brake_end = None
         self.sensors_end = None
         self.dq_target = np.zeros(7)
         # the planned motion before a failure changes it, and the most it moves per IK update under the speed limits
-        limited, step = 0, None
-        if spec.scene.joint_speed_limit > 0:
-            step = spec.scene.joint_speed_limit * np.array(MAX_JOINT_SPEED) * IK_EVERY * self.dt
-            self.q_plan = q_target.copy()
+        limited = 0
+        step = spec.scene.joint_speed_limit * np.array(MAX_JOINT_SPEED) * IK_EVERY * self.dt
+        self.q_plan = q_target.copy()
         k = 0
         while True:
             t = k * self.dt
@@ -459,16 +444,16 @@ class Episode:
                 self.prev_target = resolved
             if not self.braked and k % IK_EVERY == 0:
                 frac = _minjerk((t - a) / max(b - a, 1e-6))
-                if joint_space and m.target is self.home:  # home in joint space, from where the move began
+                if m.target is self.home:  # home in joint space, from where the move began
                     if move_start_q is None:
                         move_start_q = q_target.copy()
                     q_goal = move_start_q + frac * (self.q_home - move_start_q)
                 else:
                     q_goal = self._ik(move_start_pos + frac * (resolved - move_start_pos))
-                if step is not None:  # v0.4: the Panda's joint speed limits hold the command (libfranka's limitRate)
-                    d = q_goal - self.q_plan
-                    limited += bool(np.any(np.abs(d) > step))
-                    self.q_plan = q_goal = self.q_plan + np.clip(d, -step, step)
+                # the Panda's joint speed limits hold the command, as libfranka's limitRate does
+                d = q_goal - self.q_plan
+                limited += bool(np.any(np.abs(d) > step))
+                self.q_plan = q_goal = self.q_plan + np.clip(d, -step, step)
                 q_new = self.failure.arm_target(self, t, q_goal)
                 dq_target = (q_new - q_target) / (IK_EVERY * self.dt) if k > 0 else np.zeros(7)
                 self.q_target = q_target = q_new
@@ -499,8 +484,7 @@ class Episode:
             if k >= offset and (k - offset) % frame_every == 0:
                 self._sample_frame(t, frame_sink, self._label(idx))
         rec.info.update(self._final_state())
-        if step is not None:
-            rec.info["speed_limited_updates"] = limited
+        rec.info["speed_limited_updates"] = limited
         w.close()
         return rec
 

@@ -1,0 +1,204 @@
+"""The product's text: a short README, no development diary in the product, no path outside the repository,
+every make target the README names, and results that are generated from `results/` under their stamp."""
+import json
+import re
+import shutil
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from madri_core import __version__, docs_report, provenance
+
+ROOT = Path(__file__).resolve().parent.parent
+README = ROOT / "README.md"
+# what the product is made of: every text file of these, docs/archive/ aside (it keeps superseded pages as written)
+PRODUCT = ["README.md", "CHANGELOG.md", "Makefile", "pyproject.toml", "docs", "params", "madri_core", "notebooks",
+           "bench", "tools", ".ci"]
+PROCESS_WORDS = re.compile(r"\b(session|issue|stop)s? \d+", re.I)
+TEXT_SUFFIXES = {".md", ".py", ".yaml", ".yml", ".toml", ".ipynb", ".txt", ".cff", ""}
+
+
+def product_files():
+    for entry in PRODUCT:
+        path = ROOT / entry
+        files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+        for f in files:
+            rel = f.relative_to(ROOT)
+            if rel.parts[:2] == ("docs", "archive") or "__pycache__" in rel.parts or f.suffix not in TEXT_SUFFIXES:
+                continue
+            yield rel, f.read_text(errors="replace")
+
+
+def test_the_readme_is_under_15_kb():
+    assert README.stat().st_size <= 15_000, f"README.md is {README.stat().st_size} bytes: move detail to docs/"
+
+
+def test_the_product_speaks_of_the_product_not_of_its_development():
+    found = [f"{rel}:{text[:m.start()].count(chr(10)) + 1}: {m.group(0)!r}"
+             for rel, text in product_files() for m in PROCESS_WORDS.finditer(text)]
+    assert not found, "development-diary words in the product (they belong in the issue notes):\n" + "\n".join(found)
+
+
+def test_no_path_outside_the_repository():
+    found = [str(rel) for rel, text in product_files() if "../shared" in text or "shared/reference" in text]
+    assert not found, f"paths outside the repository (a user's clone has none): {found}"
+
+
+def test_the_word_checks_find_what_they_look_for():
+    """The two checks above would see a diary line and an outside path (they are not vacuous)."""
+    assert PROCESS_WORDS.search("measured in Session 22") and PROCESS_WORDS.search("for issue 14's budget")
+    assert not PROCESS_WORDS.search("a test session's smoke dataset, once a session")
+    assert any(rel == Path("README.md") for rel, _ in product_files())
+    assert any(rel.parts[0] == "madri_core" for rel, _ in product_files())
+    assert not any(rel.parts[:2] == ("docs", "archive") for rel, _ in product_files())
+
+
+def makefile_targets() -> set[str]:
+    return {m.group(1) for m in re.finditer(r"^([\w.-]+):", (ROOT / "Makefile").read_text(), re.M)}
+
+
+def test_every_make_target_the_readme_names_exists():
+    named = set(re.findall(r"`make ([\w-]+)", README.read_text())) | \
+        set(re.findall(r"^make ([\w-]+)", README.read_text(), re.M))
+    assert {"ablation", "test", "docs"} <= named
+    missing = sorted(named - makefile_targets())
+    assert not missing, f"the README names make targets the Makefile lacks: {missing}"
+
+
+def test_the_shown_results_are_of_the_simulator_make_ablation_generates_today():
+    """docs/results.md's single split is stamped with this checkout's simulator version, and so is every
+    stamp the README shows."""
+    page = (ROOT / "docs" / "results.md").read_text()
+    section = page.split("## The single split", 1)[1].split("\n## ", 1)[0]
+    stamp = re.search(r"`simulator ([\w.]+) · commit ", section)
+    assert stamp, "docs/results.md: the single split carries no stamp (run make ablation, then make docs)"
+    assert stamp.group(1) == __version__, (f"docs/results.md shows simulator {stamp.group(1)}'s single split; "
+                                           f"make ablation generates {__version__}")
+    readme_stamps = re.findall(r"`simulator ([\w.]+) · commit ", README.read_text())
+    assert readme_stamps and set(readme_stamps) == {__version__}
+    assert docs_report.GENERATED in page
+
+
+# --- the renderer, on the smoke sweep's real outputs ----------------------------------------------------------
+def _results_from_sweep(tmp_path: Path) -> Path:
+    from madri_core import paths
+    root = tmp_path / "results"
+    shutil.copytree(paths.run_dir("smoke"), root / "default", ignore=shutil.ignore_patterns(".*", "*.ipynb"))
+    return root
+
+
+def _readme(tmp_path: Path) -> Path:
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# title\n\nbefore\n\n{docs_report.RESULTS_BEGIN}\nold table\n{docs_report.RESULTS_END}\n\nafter\n")
+    return readme
+
+
+def _eval_folder(folder: Path, fa_events: int, minutes: float, detected: int, failures: int = 2) -> None:
+    """A monitor-eval folder as `monitor-eval` writes it (summary.csv, recordings.csv, verdict.json)."""
+    from madri_core.live.calibrate import target_verdict, upper_rate
+    folder.mkdir(parents=True)
+    rate = fa_events / minutes
+    pd.DataFrame([{"kind": "false alarms", "videos": 3 + failures, "value": rate,
+                   "detail": f"{fa_events} events in {minutes:.1f} min of normal video"},
+                  {"kind": "collision", "videos": failures, "value": detected / failures,
+                   "detail": f"detected {detected}/{failures}, median delay 0.80 s; chance at this false-alarm rate 0.01"},
+                  {"kind": "all failures", "videos": failures, "value": detected / failures,
+                   "detail": f"detected {detected}/{failures}, median delay 0.80 s; chance 0.01"}]).to_csv(
+        folder / "summary.csv", index=False)
+    pd.DataFrame({"episode": ["a", "b", "c", "d", "e"], "participant": ["P4", "P5", "P6", "P4", "P5"],
+                  "false_alarms": [fa_events, 0, 0, 0, 0]}).to_csv(folder / "recordings.csv", index=False)
+    (folder / "verdict.json").write_text(json.dumps({
+        "target_per_min": 0.1, "false_alarm_events": fa_events, "normal_min": minutes,
+        "upper95_per_min": upper_rate(fa_events, minutes), "verdict": target_verdict(fa_events, minutes, 0.1),
+        "rule": {"k": 2, "n": 2, "alpha": 0.005}}))
+    provenance.write(folder, "madri monitor-eval --bundle all")
+
+
+def test_report_docs_renders_the_smoke_sweep_under_its_stamp(sweep, tmp_path):
+    root = _results_from_sweep(tmp_path)
+    stamp = provenance.read(root / "default")
+    assert stamp["simulator"] == __version__ and stamp["commit"] == provenance.commit()
+    assert stamp["command"].startswith("madri ablate") and stamp["machine"]
+    readme = _readme(tmp_path)
+    docs_report.write(root, tmp_path / "docs", readme)
+    page = (tmp_path / "docs" / "results.md").read_text()
+    line = f"`simulator {__version__} · commit {stamp['commit']} · {stamp['date']} · {stamp['machine']}"
+    assert line in page
+    metrics = pd.read_csv(root / "default" / "metrics.csv")
+    detection = page.split("**Detection**", 1)[1].split("**Per failure kind**", 1)[0]
+    for model in metrics.model.unique():  # every model of the sweep, with its matched AUROC as metrics.csv has it
+        row = metrics[(metrics.model == model) & (metrics.kind == "all") & (metrics.eval_set == "full")].iloc[0]
+        shown = re.search(rf"\| \*?{re.escape(model)}\*? \| ([\d.–]+) \|", detection)
+        assert shown and shown.group(1) == docs_report._f(row.auroc_matched), model
+    assert "`make confirm` makes them" in page and "`make study` makes them" in page  # not run: says which command
+    text = readme.read_text()
+    assert text.startswith("# title\n\nbefore") and text.endswith("after\n") and "old table" not in text
+    assert line in text and "| vision |" in text
+    bench = (tmp_path / "docs" / "benchmarks.md").read_text()
+    assert "`make bench` makes them" in bench
+    again = page
+    docs_report.write(root, tmp_path / "docs", readme)
+    assert (tmp_path / "docs" / "results.md").read_text() == again  # the same results give the same page
+
+
+def test_notes_are_kept_and_flagged_once_their_tables_come_from_other_results(sweep, tmp_path):
+    root = _results_from_sweep(tmp_path)
+    docs = tmp_path / "docs"
+    docs_report.write(root, docs, _readme(tmp_path))
+    page = (docs / "results.md").read_text()
+    stamp = provenance.read(root / "default")
+    mine = f"*Written for simulator {__version__} · commit {stamp['commit']}.*\nvision leads here.\n"
+    page = re.sub(r"(<!-- note:single-split -->\n).*?(<!-- /note -->)", lambda m: m.group(1) + mine + m.group(2),
+                  page, flags=re.S)
+    (docs / "results.md").write_text(page)
+    docs_report.write(root, docs, tmp_path / "README.md")
+    page = (docs / "results.md").read_text()
+    assert "vision leads here." in page and docs_report.STALE not in page
+    (root / "default" / "provenance.json").write_text(json.dumps({**stamp, "commit": "0123456789ab"}))
+    for _ in range(2):  # flagged, and once only however often it is regenerated
+        docs_report.write(root, docs, tmp_path / "README.md")
+    page = (docs / "results.md").read_text()
+    assert "vision leads here." in page and page.count(docs_report.STALE) == 1
+    assert f"commit {stamp['commit']}, against the tables' simulator {__version__} · commit 0123456789ab" in page
+
+
+def test_results_of_another_simulator_version_are_marked_as_such(sweep, tmp_path):
+    root = _results_from_sweep(tmp_path)
+    stamp = provenance.read(root / "default")
+    (root / "default" / "provenance.json").write_text(json.dumps({**stamp, "simulator": "0.3.1"}))
+    docs_report.write(root, tmp_path / "docs", _readme(tmp_path))
+    for text in ((tmp_path / "docs" / "results.md").read_text(), (tmp_path / "README.md").read_text()):
+        assert f"From simulator 0.3.1, not this checkout's {__version__}" in text
+
+
+def test_the_confirmation_and_benchmark_tables_come_from_their_files(tmp_path):
+    from madri_core import paths
+    root = tmp_path / "results"
+    base = root / "default" / "monitor"
+    _eval_folder(base / "holdout_all", 0, 40.0, 2)
+    _eval_folder(base / "holdout_all_pooled", 48, 40.0, 1)
+    (base / "holdout_compare").mkdir()
+    pd.DataFrame([{"arm": "chosen", "against": "pooled", "false_alarms": 0, "reference_false_alarms": 48,
+                   "false_alarm_p": 1e-6, "detected": 2, "reference_detected": 1, "failures": 2,
+                   "detection_p": 1.0}]).to_csv(base / "holdout_compare" / "tests.csv", index=False)
+    bench = root / "bench" / "monitor.csv"
+    bench.parent.mkdir(parents=True)
+    pd.DataFrame([{"stride": 8, "latency_p95_ms": 57.25}]).to_csv(bench, index=False)
+    provenance.write_sidecar(bench, "python bench/bench_monitor.py")
+    docs_report.write(root, tmp_path / "docs", _readme(tmp_path))
+    page = (tmp_path / "docs" / "results.md").read_text()
+    conf = page.split("## The confirmation set", 1)[1].split("\n## ", 1)[0]
+    assert "0.00 (0 events in 40.0 min; 95 % bound 0.07)" in conf and "**met**" in conf
+    assert "1.20 (48 events in 40.0 min" in conf and "**above**" in conf
+    assert "false alarms 0 against 48" in conf and "P4 0 / P5 0 / P6 0" in conf
+    assert "`make ablation` makes them" in page  # no single split in these results
+    text = (tmp_path / "docs" / "benchmarks.md").read_text()
+    assert "| 8 | 57.25 |" in text and "python bench/bench_monitor.py" in text
+    assert paths.results_dir() != root  # nothing of the project's own results was touched
+
+
+def test_a_readme_without_the_results_markers_is_refused(tmp_path):
+    (tmp_path / "README.md").write_text("# no markers\n")
+    with pytest.raises(ValueError, match="results:begin"):
+        docs_report.write(tmp_path / "results", tmp_path / "docs", tmp_path / "README.md")
