@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from madri_core.live.calibrate import (AlarmRule, AlarmState, Calibration, choose_rule, events,
+from madri_core.live.calibrate import (AlarmRule, AlarmState, Calibration, DetectorWindows, choose_rule, events,
                                       leave_one_out_pvalues, pvalues, target_verdict, upper_rate)
 
 CLIP_S = 8 / 15  # stride 8 at 15 FPS
@@ -77,6 +77,22 @@ def test_k_of_n_alarms_and_events_by_hand():
     assert events(np.array([1, 1, 0, 1, 0, 0, 1], bool)) == 3
     live = AlarmState(r)
     np.testing.assert_array_equal([live.step(x) for x in p], r.alarms(p))
+
+
+def test_a_k_of_n_window_never_mixes_two_detectors_p_values():
+    """A stream scored by `all`, then (the arm silent) by `vision+scene_graph`, then by `all` again: each window
+    holds the consecutive p-values of the detector deciding, under its own rule. Mixed, the second detector's first
+    clip would alarm on the first detector's suspicious p-values."""
+    strict, loose = AlarmRule(alpha=0.01, k=2, n=2), AlarmRule(alpha=0.05, k=2, n=3)
+    stream = [("all", strict, 0.005), ("all", strict, 0.5), ("vsg", loose, 0.04), ("vsg", loose, 0.5),
+              ("vsg", loose, 0.03), ("all", strict, 0.005), ("all", strict, 0.008)]
+    w = DetectorWindows()
+    got = [w.step(name, rule, p) for name, rule, p in stream]
+    #   all: 0.005 0.5 -> no, no; vsg (its own window): 0.04 no, 0.5 no, 0.03 -> 2 of 3 <= 0.05: alarm;
+    #   all again, from an empty window: 0.005 no, 0.008 -> 2 of 2 <= 0.01: alarm
+    assert got == [False, False, False, False, True, False, True]
+    mixed = AlarmRule(alpha=0.05, k=2, n=3).alarms(np.array([p for _, _, p in stream]))
+    assert bool(mixed[2])  # one window over both detectors would have alarmed at the first vsg clip
 
 
 def _ar1_streams(rng, n, length, phi=0.8):

@@ -92,7 +92,7 @@ class AlarmRule:
 
 
 class AlarmState:
-    """The rule applied one decision at a time (what the live monitor keeps)."""
+    """The rule applied one decision at a time."""
 
     def __init__(self, rule: AlarmRule):
         self.rule, self.recent = rule, []
@@ -100,6 +100,21 @@ class AlarmState:
     def step(self, p: float) -> bool:
         self.recent = (self.recent + [p <= self.rule.alpha])[-self.rule.n:]
         return sum(self.recent) >= self.rule.k
+
+
+class DetectorWindows:
+    """The k-of-n state of one stream whose clips are scored by several detectors in turn (a modality falls
+    silent, another detector takes over): each decision's window holds only the p-values of the consecutive
+    decisions its own detector made, under that detector's rule. A window never mixes two detectors' p-values,
+    which are calibrated on different scores. What the live monitor keeps."""
+
+    def __init__(self):
+        self.detector, self.state = None, None
+
+    def step(self, detector: str, rule: AlarmRule, p: float) -> bool:
+        if detector != self.detector:
+            self.detector, self.state = detector, AlarmState(rule)
+        return self.state.step(p)
 
 
 def events(alarms: np.ndarray) -> int:

@@ -27,6 +27,7 @@ import numpy as np
 
 from ..ingest.clips import ClipCutter, ClipSpec
 from ..ingest.sensors import Stream, _clean, parse_channels, sensor_block
+from .calibrate import DetectorWindows
 
 SILENT_S = 0.5  # a stream with no message for this long (recording clock) is reported silent
 
@@ -125,7 +126,7 @@ class Monitor:
         self.sg_keep = pre["clip_frames"] / pre["fps"] + 1.0
         self.cutter = ClipCutter(self.spec)
         self.n_clips = 0
-        self.p_history: deque = deque(maxlen=max(d.rule.n for d in bundle.detectors.values()))
+        self.windows = DetectorWindows()  # the k-of-n window, restarted when another detector takes over
         # online action: one forward filter per clip phase (start mod the trained stride), so each filter
         # sees the non-overlapping clip sequence the grammar was fitted on
         self.phases = max(1, pre["trained_clip_stride"] // self.stride)
@@ -284,8 +285,7 @@ class Monitor:
         a = int(self.bundle.grammar.action_posterior(self.beliefs[phase]).argmax())
         action = self.classes[a]
         p = float(det.pvalue([s_cal], [a])[0])
-        self.p_history.append(p)
-        alarm = bool(det.rule.alarms(np.asarray(self.p_history))[-1])
+        alarm = bool(self.windows.step(det.name, det.rule, p))
         errs = det.detector.block_errors(X)
         tot = sum(float(errs[b][0]) * w for b, w in det.blocks.items()) or 1.0
         shares = {b: float(errs[b][0]) * w / tot for b, w in det.blocks.items()}
