@@ -229,8 +229,81 @@ def _mlflow_server(args) -> int:
 
 
 def _monitor(args) -> int:
-    from .live.replay import main_monitor
-    return main_monitor(args)
+    import json
+
+    from .live import bundle as B
+    from .live.monitor import Monitor
+    from .live.replay import bag_messages, bag_topics, episode_paths, find_video_start, replay, write_outputs
+    try:
+        b = B.load(args.bundle)
+    except (B.BundleError, FileNotFoundError) as e:
+        print(f"madri monitor: error: {e}", file=sys.stderr)
+        return 2
+    if args.episode:
+        try:
+            ep = episode_paths(Path(args.data), args.episode)
+        except (FileNotFoundError, ValueError) as e:
+            print(f"madri monitor: error: {e}", file=sys.stderr)
+            return 2
+        args.video, args.bag, args.scene_graph = ep["video"], args.bag or ep["bag"], args.scene_graph or ep["scene_graph"]
+    if not args.video:
+        print("madri monitor: error: give --video FILE (or --data DIR --episode NAME)", file=sys.stderr)
+        return 2
+    video = Path(args.video)
+    found = find_video_start(video)
+    if args.video_start_s is not None:
+        start = args.video_start_s
+    elif found is not None:
+        start = found[0]
+    elif args.bag:
+        start = None
+    else:
+        start = 0.0
+    if start is None:  # no manifest: the video starts at the bag's first message
+        first = next(bag_messages(Path(args.bag), bag_topics(Path(args.bag)), []), None)
+        start = first[0] if first else 0.0
+        print(f"video_start_s not given and no manifest lists {video}: taking the bag's first stamp {start:.3f} s",
+              file=sys.stderr)
+    onset = args.onset_s
+    if onset is None and found is not None and found[1].get("anomaly_onset_s"):
+        onset = float(found[1]["anomaly_onset_s"])
+    enrolment = None
+    if getattr(args, "enrolment", None):
+        from .live.enrol import EnrolmentError, load as load_enrolment
+        try:
+            enrolment = load_enrolment(args.enrolment, b)
+        except (EnrolmentError, FileNotFoundError) as e:
+            print(f"madri monitor: error: {e}", file=sys.stderr)
+            return 2
+    m = Monitor(b, stride=args.stride, video_start_s=start, enrolment=enrolment)
+    quiet = args.quiet
+    if enrolment is not None and not quiet:
+        print(f"enrolment of {enrolment.operator} ({', '.join(enrolment.recordings)}): their scores mapped onto the "
+              f"calibration's ({enrolment.describe(b.model)})", flush=True)
+
+    def show(o):
+        if quiet:
+            return
+        print(o.line() if hasattr(o, "line") else f"          EVENT  {o['message']}", flush=True)
+
+    try:
+        res = replay(m, video, Path(args.bag) if args.bag else None, Path(args.scene_graph) if args.scene_graph else None,
+                     realtime=args.realtime, on_output=show)
+    except ValueError as e:
+        print(f"madri monitor: error: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else paths.monitor_dir(b.meta["params"]["name"], video.parent.name)
+    s = write_outputs(out, res, m, f"{b.model} on {video.parent.name}/{video.name}", onset)
+    for p in s["problems"]:
+        print(f"note: {p}", file=sys.stderr)
+    d = "" if s["delay_s"] is None else f", delay {s['delay_s']:.2f} s after the onset"
+    first = "none" if s["first_alarm_s"] is None else f"first at {s['first_alarm_s']:.2f} s{d}"
+    print(f"{s['clips']} clips, {s['alarm_events']} alarm event(s) ({first}); latency "
+          f"p50 {1000 * (s['latency_p50_s'] or 0):.0f} ms, p95 {1000 * (s['latency_p95_s'] or 0):.0f} ms"
+          + (f"; max lag behind real time {s['max_lag_s']:.2f} s" if s["max_lag_s"] is not None else "") + f" -> {out}")
+    with paths.atomic_write(out / "summary.json") as tmp:
+        tmp.write_text(json.dumps(s, indent=1))
+    return 0
 
 
 def _enrol(args) -> int:

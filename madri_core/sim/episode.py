@@ -17,20 +17,18 @@ import pybullet as pb
 from . import failures
 from .config import SceneConfig
 from .franka import ROBOT_MODE_MOVE, ROBOT_MODE_REFLEX
+from .motion import CLOSED, GRASP_DEPTH, OPEN, minjerk
 from .scene_graph import Scene, relations
-from .world import (ARM_JOINTS, CUP_HEIGHT, FINGER_FORCE, FINGER_SPEED, FINGER_JOINTS, GRASP_LINK, GRASP_YAW, HOME,
+from .world import (ARM_JOINTS, FINGER_FORCE, FINGER_SPEED, FINGER_JOINTS, GRASP_LINK, GRASP_YAW, HOME,
                     JOINT_LOWER, JOINT_UPPER, MAX_JOINT_SPEED, MAX_TORQUE, TABLE_TOP, Camera, Person, World)
 
 PHYSICS_HZ = 240
 IK_EVERY = 4  # steps between IK solutions (60 Hz)
-OPEN, CLOSED = 0.04, 0.0
-GRASP_DEPTH = 0.6 * CUP_HEIGHT  # grasp point above the cup's base
 HAND_TO_CUP = np.array([0.0, 0.0, 0.045])  # the cup stands on the person's palm
 
 KP = 0.03  # position gain of the joint motors: soft enough for Panda-like torques
 KV = 1.0
 HAND_FORCE = 5.0  # N: a person holds the cup compliantly
-REFLEX_ERROR = 0.03  # rad of tracking error on a joint that triggers the robot's safety stop
 SENSOR_TAIL_S = 0.1  # after a safety stop the arm's topics go on this long (robot_mode REFLEX), then stop;
 # the video goes on for the scene's `fault_video_tail_s`
 GRASP_ORN = pb.getQuaternionFromEuler([math.pi, 0, GRASP_YAW])  # fingers down, closing across the cup
@@ -108,11 +106,6 @@ class Recording:
     anomaly_onset_t: float | None = None
     truncated: bool = False
     info: dict = field(default_factory=dict)
-
-
-def _minjerk(u: float) -> float:
-    u = min(max(u, 0.0), 1.0)
-    return u**3 * (10 - 15 * u + 6 * u * u)
 
 
 class Episode:
@@ -324,18 +317,18 @@ class Episode:
         hand_hp = self.hp - HAND_TO_CUP
         hand = rest
         if t >= e0:
-            hand = rest + _minjerk((t - e0) / (e1 - e0)) * (hand_hp - rest)
+            hand = rest + minjerk((t - e0) / (e1 - e0)) * (hand_hp - rest)
         g = self.grasp_done_t if self.grasp_done_t is not None else self.failed_grasp_t
         if g is not None:  # after letting go of the cup: back to rest over 1 s
-            hand = hand_hp + _minjerk((t - g - 0.15) / 1.0) * (rest - hand_hp)
+            hand = hand_hp + minjerk((t - g - 0.15) / 1.0) * (rest - hand_hp)
         # reaching out again to take the cup back
         r0 = self.phase_t("carry_back")[0] + 0.6 if self.has_phase("offer") else math.inf
         r1 = self.phase_t("offer")[0] + 0.5 if self.has_phase("offer") else math.inf
         hand_hp2 = self.hp2 - HAND_TO_CUP
         if t >= r0 and self.grasp_done_t is not None and self.failure.person_takes_cup_back(self):
-            hand = rest + _minjerk((t - r0) / (r1 - r0)) * (hand_hp2 - rest)
+            hand = rest + minjerk((t - r0) / (r1 - r0)) * (hand_hp2 - rest)
             if self.taken_back_t is not None:
-                hand = hand_hp2 + _minjerk((t - self.taken_back_t - 0.5) / 1.2) * (rest - hand_hp2)
+                hand = hand_hp2 + minjerk((t - self.taken_back_t - 0.5) / 1.2) * (rest - hand_hp2)
         hand = self.failure.person_hand(self, t, hand)
         amp = P.tremor_mm / 1000.0
         w = 2 * math.pi * P.tremor_hz * t
@@ -443,7 +436,7 @@ class Episode:
                     resolved = np.asarray(m.target, float)
                 self.prev_target = resolved
             if not self.braked and k % IK_EVERY == 0:
-                frac = _minjerk((t - a) / max(b - a, 1e-6))
+                frac = minjerk((t - a) / max(b - a, 1e-6))
                 if m.target is self.home:  # home in joint space, from where the move began
                     if move_start_q is None:
                         move_start_q = q_target.copy()

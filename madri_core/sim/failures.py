@@ -26,6 +26,7 @@ import numpy as np
 import pybullet as pb
 
 from ..vocab import AnomalyKind
+from .motion import GRASP_DEPTH, OPEN, REFLEX_ERROR, minjerk
 from .world import JOINT_LOWER, JOINT_UPPER, MAX_TORQUE, TABLE_TOP, Person
 
 REGISTRY: dict[str, type["Failure"]] = {}
@@ -105,7 +106,6 @@ class DropCup(Failure):
             ep.set_onset(t)
 
     def grip(self, ep, move, grip):
-        from .episode import OPEN
         return OPEN if self.dropped_in_move == move else grip
 
 
@@ -117,13 +117,12 @@ class Collision(Failure):
     def plan(self, ep):
         """Stand the lamp mid-way on the cup's path, where the cup's bottom passes below the lamp's top, and
         off the path's centre line by up to 3 cm: squarely in the way (the arm pushes into it) or a glance."""
-        from .episode import GRASP_DEPTH, _minjerk
         w = ep.world
         a = ep.phase_move("lift_from_hand").target
         b = ep.phase_move("carry_to_box").target
         top = TABLE_TOP + 2 * w.clutter_half[2]
         us = np.linspace(0.35, 0.7, 36)
-        pts = [a + _minjerk(u) * (b - a) for u in us]
+        pts = [a + minjerk(u) * (b - a) for u in us]
         low = [p for p in pts if p[2] - GRASP_DEPTH < top - 0.07]
         p = low[int(ep.rng.integers(0, max(1, min(len(low), 8))))] if low else pts[-1]
         d = (b - a)[:2] / max(np.linalg.norm((b - a)[:2]), 1e-6)
@@ -224,7 +223,6 @@ class JointFault(Failure):
         return q
 
     def after_step(self, ep, t):
-        from .episode import REFLEX_ERROR
         if ep.braked or t < self.t:
             return
         q, _, tau = ep.world.arm_state()[:3]
@@ -260,10 +258,9 @@ class FailedGrasp(Failure):
         ep.rec.info["grasp_drift_scale"] = round(float(scale), 4)
 
     def person_hand(self, ep, t, hand):
-        from .episode import _minjerk
         a, b, off = self.drift
         if t >= a and ep.grasp_done_t is None and ep.failed_grasp_t is None:
-            hand = hand + _minjerk((t - a) / (b - a)) * off
+            hand = hand + minjerk((t - a) / (b - a)) * off
         return hand
 
 
@@ -320,5 +317,4 @@ class FailedHandover(Failure):
             ep.set_onset(t)
 
     def grip(self, ep, move, grip):
-        from .episode import OPEN
         return OPEN if self.released_in_move is not None and move >= self.released_in_move else grip
