@@ -98,36 +98,3 @@ def figure(table: pd.DataFrame, target: float = 0.1):
     ax.legend(fontsize=8)
     fig.tight_layout()
     return fig
-
-
-def main(args) -> int:
-    import sys
-
-    from .. import paths
-    names = args.names or [Path(f).resolve().parent.parent.name if Path(f).name.startswith("eval_") else Path(f).name
-                           for f in args.evals]
-    if len(names) != len(args.evals) or len(set(names)) != len(names):
-        print("madri monitor-compare: error: --names needs one distinct name per folder", file=sys.stderr)
-        return 2
-    try:
-        table, tests = compare(dict(zip(names, map(Path, args.evals))))
-    except (FileNotFoundError, ValueError) as e:
-        print(f"madri monitor-compare: error: {e}", file=sys.stderr)
-        return 2
-    out = Path(args.out)
-    for name, df in (("participants.csv", table), ("tests.csv", tests)):
-        with paths.atomic_write(out / name) as tmp:
-            df.to_csv(tmp, index=False)
-    with paths.atomic_write(out / "false_alarms.png") as tmp:
-        figure(table).savefig(tmp, dpi=110)
-    for arm, g in table.groupby("arm", sort=False):
-        print(f"{arm}:")
-        for r in g.itertuples():
-            print(f"  {r.participant:4s} {r.false_alarms:3d} false alarms in {r.normal_min:5.1f} min = {r.per_min:.2f}/min "
-                  f"(95 % bound {r.upper95_per_min:.2f}); failures detected {r.detected}/{r.failures}")
-    for r in tests.itertuples():
-        print(f"{r.arm} against {r.against}, the same recordings: false alarms {r.false_alarms} against "
-              f"{r.reference_false_alarms}, exact conditional test p = {r.false_alarm_p:.3f}; failures detected "
-              f"{r.detected} against {r.reference_detected} of {r.failures}, exact McNemar p = {r.detection_p:.3f}")
-    print(f"-> {out}")
-    return 0

@@ -218,26 +218,3 @@ def manifest_recordings(data: Path, episodes: list[str]) -> list[dict]:
         out.append({"name": ep, "participant": r.participant, "video_start_s": float(r.video_start_s),
                     **{k: (str(Path(data) / r[k]) if r[k] else None) for k in ("video", "bag", "scene_graph")}})
     return out
-
-
-def main_enrol(args) -> int:
-    """`python -m madri_core enrol` (see cli.py)."""
-    import sys
-
-    from .. import paths
-    from . import bundle as B
-    try:
-        b = B.load(args.bundle)
-        recs = manifest_recordings(Path(args.data), args.episode)
-        who = args.operator or "+".join(sorted({r["participant"] for r in recs}))
-        e = enrol(b, recs, who, args.stride, args.min_clips, progress=not args.quiet)
-    except (B.BundleError, EnrolmentError, FileNotFoundError, ValueError) as e:
-        print(f"madri enrol: error: {e}", file=sys.stderr)
-        return 2
-    out = Path(args.out) if args.out else paths.enrolment_file(b.meta["params"]["name"], Path(args.bundle).resolve().name, who)
-    save_with_figure(e, b, out)
-    print(f"enrolled {who} for the {b.model} bundle on {len(recs)} recording(s), {e.maps[b.model]['clips']} clips: "
-          f"{e.describe(b.model)}"
-          + (f"; unmapped: {', '.join(f'{k} ({v})' for k, v in e.unmapped.items())}" if e.unmapped else "")
-          + f" -> {out} (and {out.with_suffix('.png').name})")
-    return 0

@@ -7,13 +7,13 @@ import sys
 from contextlib import contextmanager
 from pathlib import Path
 
-from . import paths, resources
+from .. import paths, resources
 
 
 def _simulate(args) -> int:
-    from .sim.dataset import Options, generate_dataset
+    from ..sim.dataset import Options, generate_dataset
 
-    from .sim.config import load_scene
+    from ..sim.config import load_scene
 
     out = Path(args.out) if args.out else paths.sim_dataset(args.profile, args.seed)
     try:
@@ -42,10 +42,10 @@ def _simulate(args) -> int:
 
 
 def _overview(args) -> int:
-    from .notebook import run_notebook
+    from ..notebook import run_notebook
 
     data = Path(args.data) if args.data else paths.sim_dataset("default")
-    from .ingest.contract import MANIFEST
+    from ..ingest.contract import MANIFEST
     if not (data / MANIFEST).exists():
         print(f"madri overview: error: {data} holds no {MANIFEST}; run `python -m madri_core simulate` first",
               file=sys.stderr)
@@ -56,7 +56,7 @@ def _overview(args) -> int:
 
 
 def _prepare(args) -> int:
-    from .ingest import table as tables
+    from ..ingest import table as tables
     p = _params_or_exit(args, "prepare")
     data = Path(args.data)
     try:
@@ -72,7 +72,7 @@ def _prepare(args) -> int:
 
 
 def _params_or_exit(args, cmd):
-    from .params import ParamsError, load, with_overrides
+    from ..params import ParamsError, load, with_overrides
     try:
         p = load(args.params)
         if getattr(args, "data", None):
@@ -106,8 +106,8 @@ def _distributed():
 
 
 def _finetune(args) -> int:
-    from . import tracking
-    from .pipeline import finetune
+    from .. import tracking
+    from ..pipeline import finetune
     p = _params_or_exit(args, "finetune")
     with _distributed() as (rank, world):
         if rank == 0:
@@ -122,8 +122,8 @@ def _finetune(args) -> int:
 
 
 def _extract(args) -> int:
-    from . import tracking
-    from .pipeline import extract
+    from .. import tracking
+    from ..pipeline import extract
     p = _params_or_exit(args, "extract")
     with _distributed() as (rank, world):
         if rank == 0:
@@ -136,8 +136,8 @@ def _extract(args) -> int:
 
 
 def _ablate(args) -> int:
-    from .params import ParamsError
-    from .sweep import ablate
+    from ..params import ParamsError
+    from ..sweep import ablate
     try:
         return ablate(args.params, args.data)
     except (ParamsError, FileNotFoundError) as e:
@@ -146,15 +146,15 @@ def _ablate(args) -> int:
 
 
 def _study(args) -> int:
-    from . import study
-    from .notebook import run_notebook
-    from .params import ParamsError
+    from .. import study
+    from ..notebook import run_notebook
+    from ..params import ParamsError
     try:
         rc = study.run(args.params, args.data, progress=not args.quiet)
     except (ParamsError, FileNotFoundError, ValueError) as e:
         print(f"madri study: error: {e}", file=sys.stderr)
         return 2
-    from . import params as P
+    from .. import params as P
     p = P.load(args.params)
     if not (paths.run_dir(p["name"]) / "claims.csv").exists():
         print(f"madri study: no pooled analysis in {paths.run_dir(p['name'])}: nothing to report", file=sys.stderr)
@@ -167,7 +167,7 @@ def _study(args) -> int:
 
 
 def _export(args) -> int:
-    from .live import bundle
+    from ..live import bundle
     p = _params_or_exit(args, "export")
     try:
         out = bundle.export(p, args.model, Path(args.out) if args.out else None, stride=args.stride,
@@ -186,14 +186,14 @@ def _export(args) -> int:
                  if d.get("per_phase") else ""))
     print(f"bundle: {out}")
     if args.register:
-        from .live import pyfunc
+        from ..live import pyfunc
         uri = pyfunc.log_and_register(out, args.register)
         print(f"registered: {uri}")
     return 0
 
 
 def _report_docs(args) -> int:
-    from . import docs_report
+    from .. import docs_report
     try:
         written = docs_report.write(args.results, args.docs, args.readme)
     except ValueError as e:
@@ -207,7 +207,7 @@ def _report_docs(args) -> int:
 def _runs(args) -> int:
     import pandas as pd
 
-    from . import tracking
+    from .. import tracking
     try:
         table, differ = tracking.recent_sweeps(args.last, args.metric, args.name)
     except LookupError as e:
@@ -224,100 +224,27 @@ def _runs(args) -> int:
 
 
 def _mlflow_server(args) -> int:
-    from .server import serve
+    from ..server import serve
     return serve(Path(args.root), args.port)
 
 
 def _monitor(args) -> int:
-    import json
-
-    from .live import bundle as B
-    from .live.monitor import Monitor
-    from .live.replay import bag_messages, bag_topics, episode_paths, find_video_start, replay, write_outputs
-    try:
-        b = B.load(args.bundle)
-    except (B.BundleError, FileNotFoundError) as e:
-        print(f"madri monitor: error: {e}", file=sys.stderr)
-        return 2
-    if args.episode:
-        try:
-            ep = episode_paths(Path(args.data), args.episode)
-        except (FileNotFoundError, ValueError) as e:
-            print(f"madri monitor: error: {e}", file=sys.stderr)
-            return 2
-        args.video, args.bag, args.scene_graph = ep["video"], args.bag or ep["bag"], args.scene_graph or ep["scene_graph"]
-    if not args.video:
-        print("madri monitor: error: give --video FILE (or --data DIR --episode NAME)", file=sys.stderr)
-        return 2
-    video = Path(args.video)
-    found = find_video_start(video)
-    if args.video_start_s is not None:
-        start = args.video_start_s
-    elif found is not None:
-        start = found[0]
-    elif args.bag:
-        start = None
-    else:
-        start = 0.0
-    if start is None:  # no manifest: the video starts at the bag's first message
-        first = next(bag_messages(Path(args.bag), bag_topics(Path(args.bag)), []), None)
-        start = first[0] if first else 0.0
-        print(f"video_start_s not given and no manifest lists {video}: taking the bag's first stamp {start:.3f} s",
-              file=sys.stderr)
-    onset = args.onset_s
-    if onset is None and found is not None and found[1].get("anomaly_onset_s"):
-        onset = float(found[1]["anomaly_onset_s"])
-    enrolment = None
-    if getattr(args, "enrolment", None):
-        from .live.enrol import EnrolmentError, load as load_enrolment
-        try:
-            enrolment = load_enrolment(args.enrolment, b)
-        except (EnrolmentError, FileNotFoundError) as e:
-            print(f"madri monitor: error: {e}", file=sys.stderr)
-            return 2
-    m = Monitor(b, stride=args.stride, video_start_s=start, enrolment=enrolment)
-    quiet = args.quiet
-    if enrolment is not None and not quiet:
-        print(f"enrolment of {enrolment.operator} ({', '.join(enrolment.recordings)}): their scores mapped onto the "
-              f"calibration's ({enrolment.describe(b.model)})", flush=True)
-
-    def show(o):
-        if quiet:
-            return
-        print(o.line() if hasattr(o, "line") else f"          EVENT  {o['message']}", flush=True)
-
-    try:
-        res = replay(m, video, Path(args.bag) if args.bag else None, Path(args.scene_graph) if args.scene_graph else None,
-                     realtime=args.realtime, on_output=show)
-    except ValueError as e:
-        print(f"madri monitor: error: {e}", file=sys.stderr)
-        return 2
-    out = Path(args.out) if args.out else paths.monitor_dir(b.meta["params"]["name"], video.parent.name)
-    s = write_outputs(out, res, m, f"{b.model} on {video.parent.name}/{video.name}", onset)
-    for p in s["problems"]:
-        print(f"note: {p}", file=sys.stderr)
-    d = "" if s["delay_s"] is None else f", delay {s['delay_s']:.2f} s after the onset"
-    first = "none" if s["first_alarm_s"] is None else f"first at {s['first_alarm_s']:.2f} s{d}"
-    print(f"{s['clips']} clips, {s['alarm_events']} alarm event(s) ({first}); latency "
-          f"p50 {1000 * (s['latency_p50_s'] or 0):.0f} ms, p95 {1000 * (s['latency_p95_s'] or 0):.0f} ms"
-          + (f"; max lag behind real time {s['max_lag_s']:.2f} s" if s["max_lag_s"] is not None else "") + f" -> {out}")
-    with paths.atomic_write(out / "summary.json") as tmp:
-        tmp.write_text(json.dumps(s, indent=1))
-    return 0
+    from .live import run_monitor
+    return run_monitor(args)
 
 
 def _enrol(args) -> int:
-    from .live.enrol import main_enrol
-    return main_enrol(args)
+    from .live import run_enrol
+    return run_enrol(args)
 
 
 def _monitor_eval(args) -> int:
-    from .live.evaluate import main_eval
-    return main_eval(args)
+    from .live import run_eval
+    return run_eval(args)
 
 
 def _monitor_compare(args) -> int:
-    from .live.compare import main
+    from .live import run_compare as main
     return main(args)
 
 
