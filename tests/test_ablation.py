@@ -268,7 +268,7 @@ def test_runs_prints_the_last_sweeps_side_by_side_with_their_parameter_differenc
 
 
 def test_papermill_alone_reruns_models_from_the_root_and_from_notebooks_with_f_and_p(sweep, smoke, tmp_path):
-    """What the README's shell loop does: papermill's CLI on notebook 03 outside the sweep, from the
+    """What the shell loop in docs/cli.md does: papermill's CLI on notebook 03 outside the sweep, from the
     repository root and from notebooks/, the parameters from a -f YAML file and -p; same seed, same
     features -> the sweep's numbers."""
     assert sweep.returncode == 0

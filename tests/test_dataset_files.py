@@ -123,7 +123,7 @@ def test_scene_graphs_clean_and_noisy(smoke, manifest):
 
 
 def test_torques_look_like_a_real_panda(smoke, manifest):
-    """Ranges of a real Panda's normal run (shared/reference/anchors.md), with room for other motions."""
+    """Ranges of a real Panda's normal run (the MADRI authors' public release, CITATION.cff), with room for other motions."""
     for _, row in manifest[manifest["anomaly_type"] == ""].iterrows():
         _, tau = read_joint_states(smoke / row["bag"], ARM_TOPIC, "effort")
         assert -50 < tau[:, 1].mean() < -10  # joint 2 carries the arm: real mean -39 Nm

@@ -5,7 +5,7 @@ admits the version environment.txt pins, and `pip install -e .` into a fresh env
 The fresh environment borrows this one's installed packages through a .pth file (as a lab's shared
 site-packages would) and pip runs with --no-index: every declared requirement must resolve against what is
 installed, and nothing is downloaded. A fresh environment that installs everything from the registry took
-4 min here (another copy of torch); README says what that gave."""
+4 min here (another copy of torch; docs/cli.md, "Installing without make")."""
 import ast
 import os
 import re
