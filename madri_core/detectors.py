@@ -10,7 +10,8 @@
 The threshold's method and parameters are constructor arguments (`threshold`, `percentile`, `k`); the
 validation scores behind it stay on the object (`val_scores_`), saved and loaded with it. Learned
 statistics end in `_`. FeatureAEDetector is MADRI's model, PixelAEDetector the full-video baseline,
-ReferenceDetector the scikit-learn references (a Pipeline: `Standardize` then the estimator),
+FusedDetector one autoencoder per modality fused by calibrated p-values, ReferenceDetector the scikit-learn
+references (a Pipeline: `Standardize` then the estimator),
 RuleScorer the trivial references (clip time, gripper and torque rules by task phase)."""
 from __future__ import annotations
 
@@ -27,6 +28,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from . import paths
+from .modalities import COMBINERS
 from .models.autoencoder import FeatureAutoencoder
 from .models.pixel_autoencoder import PixelAutoencoder
 from .scoring import fit_threshold
@@ -480,8 +482,139 @@ class PixelAEDetector(Detector):
         return self.net_(_as_float(self._tensor(X))).numpy()
 
 
+def tail_pvalues(calibration: np.ndarray, scores: np.ndarray, tail: float = 0.1) -> np.ndarray:
+    """Conformal p-values of `scores` against the normal `calibration` scores (higher = more anomalous):
+    (1 + #{calibration >= s}) / (n + 1), interpolated between calibration scores so that ties do not pile up,
+    and beyond the top `tail` share continued by an exponential tail fitted to it (peaks over a threshold with
+    a shape of 0): a score past every calibration score gets a p-value below 1/(n + 1) that keeps falling."""
+    cal = np.sort(np.asarray(calibration, np.float64))
+    s = np.asarray(scores, np.float64)
+    n = len(cal)
+    if n < 2:
+        raise ValueError(f"need at least 2 calibration scores for p-values, got {n}")
+    # empirical survival at each calibration score: rank r (1..n) from the top has p = r / (n + 1)
+    surv = (n - np.arange(n)) / (n + 1.0)
+    p = np.interp(s, cal, surv, left=1.0, right=np.nan)
+    k = max(2, int(np.ceil(tail * n)))
+    u = cal[n - k]  # the tail's threshold: the k-th largest calibration score
+    excess = cal[n - k:] - u
+    beta = float(excess.mean()) if excess.mean() > 0 else float(np.std(cal)) or 1.0
+    p_u = k / (n + 1.0)
+    over = s >= u
+    p[over] = np.minimum(p_u * np.exp(-(s[over] - u) / beta), np.where(np.isnan(p[over]), 1.0, p[over]))
+    return np.clip(p, 1e-300, 1.0)
+
+
+def combine_pvalues(P: np.ndarray, how: str = "cauchy") -> np.ndarray:
+    """-log10 of the combined p-value of each row's per-block p-values (rows x blocks): higher = more anomalous.
+    cauchy: the Cauchy combination (Liu & Xie 2020), T = mean of tan((1/2 - p) pi), p = P(Cauchy > T); valid
+    under any dependence between the blocks and led by the smallest p (block p-values are capped at 0.99 here,
+    so a block far inside its normal range cannot cancel another block's evidence); fisher: -2 sum log p against
+    chi-square with 2B degrees of freedom (independent blocks); bonferroni: min(1, B min p). Computed in log
+    space, so evidence far past the calibration keeps its order."""
+    from scipy.stats import chi2
+    P = np.clip(np.asarray(P, np.float64), 1e-300, 1.0)
+    if how == "cauchy":
+        T = np.tan((0.5 - np.minimum(P, 0.99)) * np.pi).mean(1)
+        log_p = np.log(np.arctan2(1.0, T) / np.pi)
+    elif how == "fisher":
+        log_p = chi2.logsf(-2.0 * np.log(P).sum(1), 2 * P.shape[1])
+    elif how == "bonferroni":
+        log_p = np.minimum(0.0, np.log(P.shape[1]) + np.log(P.min(1)))
+    else:
+        raise ValueError(f"unknown combination {how!r} (known: {', '.join(COMBINERS)})")
+    return -log_p / np.log(10.0)
+
+
+class FusedDetector(Detector):
+    """One autoencoder per modality block, fused by calibrated evidence instead of one reconstruction of their
+    concatenation (where the widest block decides). Each block's autoencoder trains on its columns of the
+    normal training rows except a held-out `calibration_share` of them (seeded); its scores on those held-out
+    rows are its calibration, against which every score becomes a p-value (`tail_pvalues`); the block p-values
+    combine into one statistic (`combine`, see `combine_pvalues`), which is the score. So one modality's strong
+    signal raises the score without being diluted by the others. `block_errors` gives each block's evidence,
+    -log10 p: the block with the most is the one that fired."""
+
+    name = "fused"
+
+    def __init__(self, blocks: dict, combine: str = "cauchy", calibration_share: float = 0.3, bottleneck=32,
+                 layers=1, dropout=0.1, lr=1e-3, weight_decay=0.1, epochs=30, batch_size=32, patience=10, seed=0,
+                 progress=True, threshold="percentile", percentile=95.0, k=3.0):
+        super().__init__(threshold, percentile, k)
+        if combine not in COMBINERS:
+            raise ValueError(f"unknown combination {combine!r} (known: {', '.join(COMBINERS)})")
+        if not 0 < calibration_share < 1:
+            raise ValueError(f"calibration_share must lie in (0, 1), got {calibration_share}")
+        self.blocks, self.combine, self.calibration_share = dict(blocks), combine, calibration_share
+        self.ae = dict(bottleneck=bottleneck, enc_layers=layers, dec_layers=layers, dropout=dropout, lr=lr,
+                       weight_decay=weight_decay, epochs=epochs, batch_size=batch_size, patience=patience, seed=seed)
+        self.progress = progress
+
+    def describe(self) -> dict:
+        return {"combine": self.combine, "calibration_share": self.calibration_share,
+                **{f"block_{k}": v for k, v in self.ae.items()}, **super().describe()}
+
+    def _slices(self):
+        i = 0
+        for name, w in self.blocks.items():
+            yield name, slice(i, i + w)
+            i += w
+
+    def _fit(self, X, X_val):
+        X = _finite(X, "training features")
+        if sum(self.blocks.values()) != X.shape[1]:
+            raise ValueError(f"blocks {self.blocks} add up to {sum(self.blocks.values())}, X has {X.shape[1]} columns")
+        order = np.random.default_rng(self.ae["seed"]).permutation(len(X))
+        n_cal = int(round(self.calibration_share * len(X)))
+        if n_cal < 2 or len(X) - n_cal < 2:
+            raise ValueError(f"{len(X)} normal training rows cannot give both training and calibration rows "
+                             f"(calibration_share {self.calibration_share})")
+        cal, fit = np.sort(order[:n_cal]), np.sort(order[n_cal:])
+        self.parts_, self.calibration_ = {}, {}
+        for name, cols in self._slices():
+            det = FeatureAEDetector(**self.ae, blocks={name: cols.stop - cols.start}, progress=self.progress)
+            det._fit(X[fit, cols], None if X_val is None else np.asarray(X_val)[:, cols])
+            self.parts_[name] = det
+            self.calibration_[name] = det.decision_function(X[cal, cols])
+        self.history_ = {"train_loss": [], "val_loss": [], "blocks": {k: d.history_ for k, d in self.parts_.items()}}
+
+    def block_pvalues(self, X) -> dict[str, np.ndarray]:
+        X = _finite(X)
+        return {name: tail_pvalues(self.calibration_[name], self.parts_[name].decision_function(X[:, cols]))
+                for name, cols in self._slices()}
+
+    def decision_function(self, X):
+        return combine_pvalues(np.column_stack(list(self.block_pvalues(X).values())), self.combine)
+
+    def block_errors(self, X) -> dict[str, np.ndarray]:
+        return {name: -np.log10(p) for name, p in self.block_pvalues(X).items()}
+
+    def _state(self):
+        arrays, parts = {}, {}
+        for name, det in self.parts_.items():
+            st, arr, _ = det._state()
+            parts[name] = st
+            arrays.update({f"{name}/{k}": v for k, v in arr.items()})
+            arrays[f"{name}/calibration"] = np.asarray(self.calibration_[name], np.float64)
+        return ({"blocks": self.blocks, "combine": self.combine, "calibration_share": self.calibration_share,
+                 "ae": self.ae, "parts": parts}, arrays, None)
+
+    @classmethod
+    def _from_state(cls, st, arrays, sk):
+        det = cls(st["blocks"], st["combine"], st["calibration_share"],
+                  **{("layers" if k == "enc_layers" else k): v for k, v in st["ae"].items() if k != "dec_layers"},
+                  progress=False)
+        det.parts_, det.calibration_ = {}, {}
+        for name, part in st["parts"].items():
+            mine = {k[len(name) + 1:]: v for k, v in arrays.items() if k.startswith(f"{name}/")}
+            det.parts_[name] = FeatureAEDetector._from_state(part, mine, None)
+            det.calibration_[name] = mine["calibration"]
+        return det
+
+
 DETECTOR_FORMAT = "madri-detector/1"
-DETECTOR_CLASSES = {c.__name__: c for c in (FeatureAEDetector, ReferenceDetector, RuleScorer, PixelAEDetector)}
+DETECTOR_CLASSES = {c.__name__: c for c in (FeatureAEDetector, ReferenceDetector, RuleScorer, PixelAEDetector,
+                                            FusedDetector)}
 # the only types a detector's skops file may hold (the references' Pipeline: Standardize, then the estimator;
 # skops trusts scikit-learn's own estimators and numpy by default)
 SKOPS_TRUSTED = ("madri_core.detectors.Standardize", "sklearn.tree._tree.Tree")

@@ -12,8 +12,9 @@ class Modality(str, Enum):
 
 
 BLOCKS = tuple(m.value for m in Modality)
-# `all` is every real-world modality: the noisy graph, as a generator would give it.
-ALIASES = {"all": ("vision", "sensor", "scene_graph")}
+# `all` is every real-world modality: the noisy graph, as a generator would give it. `fused` sees the same
+# blocks through one autoencoder each, fused by calibrated p-values (detectors.FusedDetector).
+ALIASES = {"all": ("vision", "sensor", "scene_graph"), "fused": ("vision", "sensor", "scene_graph")}
 FEATURE_MODELS = ("vision", "vision+sensor", "vision+scene_graph", "vision+scene_graph_clean", "all",
                   "sensor", "scene_graph")
 REFERENCE = ("iforest", "ocsvm", "pca")  # scikit-learn detectors on the `all` features
@@ -21,8 +22,10 @@ REFERENCE = ("iforest", "ocsvm", "pca")  # scikit-learn detectors on the `all` f
 # values at the clip's phase of the task (its action)
 RULES = ("clip_time", "gripper_rule", "torque_rule")
 PIXEL = "pixel_baseline"
-MODEL_NAMES = FEATURE_MODELS + REFERENCE + RULES + (PIXEL,)
-LEARNED = FEATURE_MODELS + REFERENCE + (PIXEL,)
+FUSED = ("fused",)
+COMBINERS = ("cauchy", "fisher", "bonferroni")  # how `fused` combines its blocks' p-values (detectors.combine_pvalues)
+MODEL_NAMES = FEATURE_MODELS + FUSED + REFERENCE + RULES + (PIXEL,)
+LEARNED = FEATURE_MODELS + FUSED + REFERENCE + (PIXEL,)
 
 
 def parse(name: str) -> tuple[str, ...]:

@@ -134,6 +134,10 @@ def validate(params: dict, path: Path | str = "<params>") -> None:
          "which their Kinetics weights fit)")
     need(not params["pos_embed"] or params["stem"] in ("conv", "motion"), "pos_embed needs stem conv or motion")
     need(isinstance(params["sweep_workers"], int) and params["sweep_workers"] >= 1, "sweep_workers must be an integer >= 1")
+    from .modalities import COMBINERS
+    need(params["fused_combine"] in COMBINERS, f"fused_combine must be one of {', '.join(COMBINERS)}, got "
+         f"{params['fused_combine']!r}")
+    need(0.0 < params["fused_calibration_share"] < 1.0, "fused_calibration_share must lie in (0, 1)")
     from .modalities import MODEL_NAMES
     for m in params["models"]:
         need(m in MODEL_NAMES, f"unknown model {m!r} in models (known: {', '.join(MODEL_NAMES)})")

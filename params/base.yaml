@@ -77,6 +77,9 @@ ae_weight_decay: 0.1
 ae_epochs: 30
 ae_batch_size: 32
 ae_patience: 10               # early stopping on the normal validation loss
+# --- the fused model (`fused`: one autoencoder per block, as the one-modality models, fused by p-values) ---
+fused_combine: cauchy         # cauchy (any dependence between blocks) | fisher (independent blocks) | bonferroni (min p)
+fused_calibration_share: 0.3  # share of the normal training clips held out of each block's training: its p-values' calibration
 
 # --- full-video baseline ---
 pixel_frames: 32              # grayscale frames per clip

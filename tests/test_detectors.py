@@ -186,3 +186,63 @@ def test_detectors_save_as_json_safetensors_and_skops_and_refuse_anything_that_c
     with pytest.raises(ValueError, match="is not a MADRI detector"):
         Detector.load(tmp_path / "feature_ae")
     assert not mark.exists()
+
+
+def _blocks_with_one_anomalous(rng, n, planted: bool):
+    """Three blocks as the modalities are: a wide one (vision-like), a narrow one (sensor-like), a sparse wide
+    one; `planted` rows break only the narrow block's normal structure."""
+    wide, narrow, sparse = normal_data(n, rng, 120), normal_data(n, rng, 8), normal_data(n, rng, 160)
+    if planted:
+        narrow = narrow + rng.normal(0, 15, narrow.shape)
+    return np.hstack([wide, narrow, sparse])
+
+
+BLOCKS = {"vision": 120, "sensor": 8, "scene_graph": 160}
+
+
+def test_the_fused_detector_finds_one_modalitys_anomaly_and_names_it(tmp_path):
+    """A failure that shows in one narrow block only: each block's own autoencoder, calibrated on held-out normal
+    rows, gives that block a small p-value, and every fusion raises the score without the wide blocks diluting
+    it; the block with the most evidence is the planted one. Same contract as every detector, save/load
+    included."""
+    from madri_core.detectors import FusedDetector
+    rng = np.random.default_rng(1)
+    Xtr, Xva = _blocks_with_one_anomalous(rng, 300, False), _blocks_with_one_anomalous(rng, 80, False)
+    normal, planted = _blocks_with_one_anomalous(rng, 80, False), _blocks_with_one_anomalous(rng, 80, True)
+    det = FusedDetector(BLOCKS, "cauchy", bottleneck=4, layers=1, lr=3e-3, epochs=25, patience=25, dropout=0.0,
+                        progress=False)
+    assert det.fit(Xtr, X_val=Xva) is det
+    assert {len(c) for c in det.calibration_.values()} == {90}  # 30 % of the 300 training rows, held out
+    X, y = np.vstack([normal, planted]), np.r_[np.zeros(80), np.ones(80)]
+    s = det.decision_function(X)
+    assert np.isfinite(s).all() and roc_auc_score(y, s) > 0.95
+    for how in ("fisher", "bonferroni"):  # the same block p-values, combined otherwise
+        det.combine = how
+        assert roc_auc_score(y, det.decision_function(X)) > 0.95, how
+    det.combine = "cauchy"
+    ev = det.block_errors(planted)
+    fired = np.array(list(ev))[np.argmax(np.column_stack(list(ev.values())), 1)]
+    assert (fired == "sensor").mean() > 0.9
+    p = det.block_pvalues(normal)
+    assert all(0.2 < float(np.median(v)) < 0.8 for v in p.values())  # normal rows: p-values spread over (0, 1)
+    back = Detector.load(det.save(tmp_path / "fused"))
+    np.testing.assert_allclose(back.decision_function(X), s, rtol=1e-6)
+    assert back.threshold_ == det.threshold_ and back.combine == "cauchy"
+
+
+def test_tail_pvalues_are_conformal_inside_the_calibration_and_keep_falling_past_it():
+    from madri_core.detectors import combine_pvalues, tail_pvalues
+    cal = np.arange(1.0, 100.0)  # 99 calibration scores 1..99
+    p = tail_pvalues(cal, np.array([0.0, 50.0, 99.0, 120.0, 200.0]))
+    assert p[0] == 1.0 and p[1] == pytest.approx(50 / 100) and p[2] == pytest.approx(1 / 100)
+    assert 0 < p[4] < p[3] < p[2]  # past every calibration score the evidence still grows
+    rng = np.random.default_rng(0)
+    u = tail_pvalues(rng.normal(size=2000), rng.normal(size=2000))  # exchangeable: p-values ~ uniform
+    assert abs(float(np.mean(u <= 0.1)) - 0.1) < 0.02 and abs(float(np.mean(u <= 0.5)) - 0.5) < 0.04
+    P = np.array([[0.5, 0.5, 0.5], [1e-6, 0.9, 1.0], [1e-3, 1e-3, 1e-3]])
+    for how in ("cauchy", "fisher", "bonferroni"):
+        c = combine_pvalues(P, how)
+        assert c[1] > 3 and c[2] > c[0] and c[0] < 1  # one strong block raises the score; no evidence stays low
+    assert combine_pvalues(P[1:2], "bonferroni")[0] == pytest.approx(-np.log10(3e-6))
+    with pytest.raises(ValueError, match="unknown combination"):
+        combine_pvalues(P, "mean")

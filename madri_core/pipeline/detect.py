@@ -35,8 +35,13 @@ class DetectorResult:
 def make_detector(p: dict, model: str, blocks: dict, progress: bool = True):
     """The detector a model name stands for, configured from the parameters (one-modality autoencoders
     use ae_single_*, multimodal ones ae_multi_*, as the authors)."""
-    from ..detectors import FeatureAEDetector, ReferenceDetector, RuleScorer
+    from ..detectors import FeatureAEDetector, FusedDetector, ReferenceDetector, RuleScorer
     thr = dict(threshold="percentile", percentile=p["threshold_percentile"], k=p["threshold_k"])
+    if model in modalities.FUSED:  # each block's autoencoder as the one-modality models'
+        return FusedDetector(blocks, p["fused_combine"], p["fused_calibration_share"], bottleneck=p["ae_single_bottleneck"],
+                             layers=p["ae_single_layers"], dropout=p["ae_dropout"], lr=p["ae_single_lr"],
+                             weight_decay=p["ae_weight_decay"], epochs=p["ae_epochs"], batch_size=p["ae_batch_size"],
+                             patience=p["ae_patience"], seed=p["seed"], progress=progress, **thr)
     if model in modalities.REFERENCE:
         return ReferenceDetector(model, seed=p["seed"], **thr)
     if model in modalities.RULES:
