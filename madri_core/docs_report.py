@@ -55,6 +55,8 @@ def stamp_line(s: dict) -> str:
     sim = s.get("simulator", "")
     line = (f"`simulator {sim or '(recordings, not simulated)'} · commit {s.get('commit', 'unknown')} · "
             f"{s.get('date', '')} · {s.get('machine', '')} · {s.get('command', '')}`")
+    for u in s.get("updates", []):
+        line += f"\n`then: {u.get('command', '')} · commit {u.get('commit', 'unknown')} · {u.get('date', '')}`"
     if sim and sim != __version__:
         line += (f"\n\n> **From simulator {sim}, not this checkout's {__version__}:** these numbers are of the older "
                  f"simulator. Regenerate the data (`madri simulate --force`) and re-run the command above.")

@@ -88,6 +88,20 @@ def write(folder: Path, command: str, data_root: Path | None = None, **extra) ->
     return out
 
 
+def update(folder: Path, command: str, **extra) -> Path:
+    """Record in `folder/provenance.json` that `command` re-ran part of the result (its commit, date, machine):
+    the stamp then names both. A folder without a provenance gets one from this command alone."""
+    from . import paths
+    record = read(folder)
+    if not record:
+        return write(folder, command, **extra)
+    record.setdefault("updates", []).append(stamp(command, **extra))
+    out = Path(folder) / PROVENANCE
+    with paths.atomic_write(out) as tmp:
+        tmp.write_text(json.dumps(record, indent=1))
+    return out
+
+
 def read(folder: Path) -> dict:
     """`folder/provenance.json`, or {} when there is none."""
     return _read(Path(folder) / PROVENANCE)

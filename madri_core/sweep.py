@@ -33,7 +33,9 @@ def jobs(p: dict) -> list[tuple[str, str, dict]]:
     return out
 
 
-def ablate(params_file: str, data_dir: str | None = None, progress: bool = True) -> int:
+def ablate(params_file: str, data_dir: str | None = None, progress: bool = True, only: list[str] | None = None) -> int:
+    """The sweep of `params_file` (on `data_dir`). `only`: run just these stages (their labels: finetune, extract,
+    the model names, compare) on what the others left in results/<name>/; its provenance records the update."""
     p = P.load(params_file)
     overrides = {"data_dir": str(Path(data_dir).resolve())} if data_dir else {}
     p = P.with_overrides(p, overrides)
@@ -42,15 +44,19 @@ def ablate(params_file: str, data_dir: str | None = None, progress: bool = True)
         raise FileNotFoundError(f"{root}: no {MANIFEST}; generate it (`python -m madri_core simulate`) or point "
                                 "data_dir at your recordings")
     params_path = str(Path(params_file).resolve() if Path(params_file).exists() else paths.params_file(params_file).resolve())
+    labels = [label for label, _, _ in jobs(p)]
+    unknown = sorted(set(only or ()) - set(labels))
+    if unknown:
+        raise ValueError(f"--only: {', '.join(unknown)} is not a stage of {p['name']} (its stages: {', '.join(labels)})")
     with paths.run_lock(p["name"], "ablate") as killed:
         if killed:  # the runs the killed sweep left RUNNING in MLflow
             n = tracking.mark_killed(f"ablation {p['name']}")
             if n:
                 print(f"marked {n} MLflow run(s) of the killed sweep KILLED")
-        return _ablate(p, params_path, overrides)
+        return _ablate(p, params_path, overrides, only)
 
 
-def _ablate(p: dict, params_path: str, overrides: dict) -> int:
+def _ablate(p: dict, params_path: str, overrides: dict, only: list[str] | None = None) -> int:
     from . import report
     sweep = tracking.Sweep(p["name"], p, tags={"madri.params": params_path})
     print(f"ablation {p['name']}: {len(jobs(p))} notebooks; MLflow {tracking.tracking_uri()} (parent run {sweep.parent})")
@@ -75,9 +81,9 @@ def _ablate(p: dict, params_path: str, overrides: dict) -> int:
         timings.append({"stage": label, "notebook": out_name, "status": status, "seconds": round(dt, 1)})
         print(f"  {status.lower():8s} {label:28s} {dt:7.1f} s", flush=True)
 
-    todo = jobs(p)
+    todo = [job for job in jobs(p) if not only or job[0] in only]
     t_start = time.perf_counter()
-    first, detectors, last = todo[:2], todo[2:-1], todo[-1:]
+    first, detectors, last = (todo[:2], todo[2:-1], todo[-1:]) if not only else ([], [], todo)
     for job in first:  # fine-tuning, then extraction: everything after needs both
         one(*job)
     if p["sweep_workers"] > 1 and len(detectors) > 1:
@@ -103,13 +109,20 @@ def _ablate(p: dict, params_path: str, overrides: dict) -> int:
             one(*job)
     for job in last:
         one(*job)
-    order = {label: i for i, (label, _, _) in enumerate(todo)}
+    order = {label: i for i, (label, _, _) in enumerate(jobs(p))}
+    if only and paths.timings_csv(p["name"]).exists():  # the stages not re-run keep their times
+        kept = pd.read_csv(paths.timings_csv(p["name"])).to_dict("records")
+        timings += [t for t in kept if t["stage"] not in only and t["stage"] in order]
     timings.sort(key=lambda t: order[t["stage"]])
     with paths.atomic_write(paths.timings_csv(p["name"])) as tmp:
         pd.DataFrame(timings).to_csv(tmp, index=False)
     total = time.perf_counter() - t_start  # wall time (notebooks may overlap)
-    provenance.write(paths.run_dir(p["name"]), f"madri ablate --params {Path(params_path).name}",
-                     paths.ROOT / p["data_dir"], failed=failed, sweep_min=round(total / 60, 1))
+    command = f"madri ablate --params {Path(params_path).name}"
+    if only:
+        provenance.update(paths.run_dir(p["name"]), f"{command} --only {' '.join(only)}", failed=failed)
+    else:
+        provenance.write(paths.run_dir(p["name"]), command, paths.ROOT / p["data_dir"], failed=failed,
+                         sweep_min=round(total / 60, 1))
     sweep.log_metric("sweep_s", total)
     sweep.end(sweep.parent, failed=bool(failed))
     metrics = paths.metrics_csv(p["name"])

@@ -139,8 +139,8 @@ def _ablate(args) -> int:
     from ..params import ParamsError
     from ..sweep import ablate
     try:
-        return ablate(args.params, args.data)
-    except (ParamsError, FileNotFoundError) as e:
+        return ablate(args.params, args.data, only=args.only)
+    except (ParamsError, FileNotFoundError, ValueError) as e:
         print(f"madri ablate: error: {e}", file=sys.stderr)
         return 2
 
@@ -304,6 +304,9 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run notebooks 01-05 through papermill over every model of the parameter set.")
     a.add_argument("--params", default="default.yaml", help="parameter set (params/<name>.yaml)")
     a.add_argument("--data", help="dataset folder (overrides data_dir)")
+    a.add_argument("--only", nargs="+", metavar="STAGE", help="run only these stages of the sweep (finetune, extract, "
+                   "a model name, compare), on the outputs the others left, e.g. `--only fused compare` after adding a "
+                   "model; the run's provenance records the update")
     a.set_defaults(func=_ablate)
     st = sub.add_parser("study", help="the participant-cross-validated study: folds x seeds, paired tests, claims",
                         description="Every fold fine-tunes, extracts and fits every model over several seeds; the "
