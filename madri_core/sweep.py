@@ -59,7 +59,8 @@ def ablate(params_file: str, data_dir: str | None = None, progress: bool = True,
 def _ablate(p: dict, params_path: str, overrides: dict, only: list[str] | None = None) -> int:
     from . import report
     sweep = tracking.Sweep(p["name"], p, tags={"madri.params": params_path})
-    print(f"ablation {p['name']}: {len(jobs(p))} notebooks; MLflow {tracking.tracking_uri()} (parent run {sweep.parent})")
+    todo = [job for job in jobs(p) if not only or job[0] in only]
+    print(f"ablation {p['name']}: {len(todo)} notebooks; MLflow {tracking.tracking_uri()} (parent run {sweep.parent})")
     timings, failed = [], []
 
     def one(label: str, nb: str, extra: dict) -> None:
@@ -81,7 +82,6 @@ def _ablate(p: dict, params_path: str, overrides: dict, only: list[str] | None =
         timings.append({"stage": label, "notebook": out_name, "status": status, "seconds": round(dt, 1)})
         print(f"  {status.lower():8s} {label:28s} {dt:7.1f} s", flush=True)
 
-    todo = [job for job in jobs(p) if not only or job[0] in only]
     t_start = time.perf_counter()
     first, detectors, last = (todo[:2], todo[2:-1], todo[-1:]) if not only else ([], [], todo)
     for job in first:  # fine-tuning, then extraction: everything after needs both

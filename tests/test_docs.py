@@ -1,5 +1,6 @@
 """The product's text: a short README, no development diary in the product, no path outside the repository,
 every make target the README names, and results that are generated from `results/` under their stamp."""
+import io
 import json
 import re
 import shutil
@@ -202,3 +203,28 @@ def test_a_readme_without_the_results_markers_is_refused(tmp_path):
     (tmp_path / "README.md").write_text("# no markers\n")
     with pytest.raises(ValueError, match="results:begin"):
         docs_report.write(tmp_path / "results", tmp_path / "docs", tmp_path / "README.md")
+
+
+def test_a_sweep_updated_with_only_keeps_the_rest_and_its_stamp_names_the_update(sweep, smoke, tmp_path, monkeypatch):
+    """`ablate --only compare` on a finished sweep re-runs just the comparison: the metrics come out the same,
+    the other stages keep their times, and provenance.json (so the stamp) records the update beside the run."""
+    from madri_core import paths, sweep as S
+    src = paths.run_dir("smoke")  # the sweep's outputs, before this test points the results elsewhere
+    monkeypatch.setenv("MADRI_RESULTS", str(tmp_path / "results"))
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    shutil.copytree(src, paths.run_dir("smoke"), ignore=shutil.ignore_patterns(".*"))
+    before = {n: (paths.run_dir("smoke") / n).read_bytes() for n in ("metrics.csv", "timings.csv")}
+    with pytest.raises(ValueError, match="not a stage"):
+        S.ablate("smoke.yaml", str(smoke), progress=False, only=["nonsense"])
+    assert S.ablate("smoke.yaml", str(smoke), progress=False, only=["compare"]) == 0
+    assert (paths.run_dir("smoke") / "metrics.csv").read_bytes() == before["metrics.csv"]
+    old = pd.read_csv(io.BytesIO(before["timings.csv"]))
+    new = pd.read_csv(paths.run_dir("smoke") / "timings.csv")
+    assert list(new.stage) == list(old.stage)  # every stage still there, in order
+    keep = new.stage != "compare"
+    assert new[keep].seconds.tolist() == old[keep].seconds.tolist()
+    rec = provenance.read(paths.run_dir("smoke"))
+    assert rec["command"] == "madri ablate --params smoke.yaml" and len(rec["updates"]) == 1
+    assert rec["updates"][0]["command"] == "madri ablate --params smoke.yaml --only compare"
+    line = docs_report.stamp_line(rec)
+    assert "`then: madri ablate --params smoke.yaml --only compare · commit " in line
