@@ -205,25 +205,31 @@ def test_a_readme_without_the_results_markers_is_refused(tmp_path):
         docs_report.write(tmp_path / "results", tmp_path / "docs", tmp_path / "README.md")
 
 
-def test_a_sweep_updated_with_only_keeps_the_rest_and_its_stamp_names_the_update(sweep, smoke, tmp_path, monkeypatch):
-    """`ablate --only compare` on a finished sweep re-runs just the comparison: the metrics come out the same,
-    the other stages keep their times, and provenance.json (so the stamp) records the update beside the run."""
-    from madri_core import paths, sweep as S
-    src = paths.run_dir("smoke")  # the sweep's outputs, before this test points the results elsewhere
-    monkeypatch.setenv("MADRI_RESULTS", str(tmp_path / "results"))
-    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
-    shutil.copytree(src, paths.run_dir("smoke"), ignore=shutil.ignore_patterns(".*"))
-    before = {n: (paths.run_dir("smoke") / n).read_bytes() for n in ("metrics.csv", "timings.csv")}
-    with pytest.raises(ValueError, match="not a stage"):
-        S.ablate("smoke.yaml", str(smoke), progress=False, only=["nonsense"])
-    assert S.ablate("smoke.yaml", str(smoke), progress=False, only=["compare"]) == 0
-    assert (paths.run_dir("smoke") / "metrics.csv").read_bytes() == before["metrics.csv"]
+def test_a_sweep_updated_with_only_keeps_the_rest_and_its_stamp_names_the_update(sweep, smoke, tmp_path):
+    """`madri ablate --only compare` on a finished sweep re-runs just the comparison: the metrics come out the
+    same, the other stages keep their times, and provenance.json (so the stamp) records the update beside the
+    run. In a process of its own, on a copy of the sweep's outputs, with a tracking store of its own."""
+    import os
+    import subprocess
+    import sys
+    from madri_core import paths
+    results = tmp_path / "results"
+    shutil.copytree(paths.run_dir("smoke"), results / "smoke", ignore=shutil.ignore_patterns(".*"))
+    before = {n: (results / "smoke" / n).read_bytes() for n in ("metrics.csv", "timings.csv")}
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
+    env["MADRI_RESULTS"] = str(results)
+    cmd = [sys.executable, "-m", "madri_core", "ablate", "--params", "smoke.yaml", "--data", str(smoke), "--only"]
+    bad = subprocess.run(cmd + ["nonsense"], capture_output=True, text=True, env=env)
+    assert bad.returncode == 2 and "not a stage" in bad.stderr and "compare" in bad.stderr
+    r = subprocess.run(cmd + ["compare"], capture_output=True, text=True, env=env)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert (results / "smoke" / "metrics.csv").read_bytes() == before["metrics.csv"]
     old = pd.read_csv(io.BytesIO(before["timings.csv"]))
-    new = pd.read_csv(paths.run_dir("smoke") / "timings.csv")
+    new = pd.read_csv(results / "smoke" / "timings.csv")
     assert list(new.stage) == list(old.stage)  # every stage still there, in order
     keep = new.stage != "compare"
     assert new[keep].seconds.tolist() == old[keep].seconds.tolist()
-    rec = provenance.read(paths.run_dir("smoke"))
+    rec = provenance.read(results / "smoke")
     assert rec["command"] == "madri ablate --params smoke.yaml" and len(rec["updates"]) == 1
     assert rec["updates"][0]["command"] == "madri ablate --params smoke.yaml --only compare"
     line = docs_report.stamp_line(rec)
