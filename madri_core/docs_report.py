@@ -221,8 +221,9 @@ def confirmation(root: Path) -> Section:
     title = "The confirmation set (`make confirm`)"
     if not (base / "holdout_all" / "summary.csv").exists():
         return Section("confirm", title, {}, _missing("the confirmation set", "make confirm"))
-    body = ("120 new recordings of the test participants, simulated after the calibration was chosen and read first "
-            "by this evaluation (the protocol: docs/protocols.md):\n\n"
+    body = ("The `holdout` profile's 120 recordings of the test participants, from a random stream of their own, "
+            "replayed through `make monitor`'s bundle and the pooled calibration's, under the protocol in "
+            "docs/protocols.md:\n\n"
             + _md(confirmation_table(base / "holdout_all", base / "holdout_all_pooled", base / "holdout_compare")))
     return Section("confirm", title, provenance.read(base / "holdout_all"), body)
 
