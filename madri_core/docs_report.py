@@ -25,6 +25,7 @@ import numpy as np
 import pandas as pd
 
 from . import __version__, paths, provenance
+from .study import read_claims
 
 RESULTS_BEGIN, RESULTS_END = "<!-- results:begin -->", "<!-- results:end -->"
 NOTE = re.compile(r"<!-- note:(?P<key>[\w-]+) -->\n(?P<body>.*?)<!-- /note -->", re.S)
@@ -252,12 +253,6 @@ def pooled_table(pooled: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def _claims(folder: Path) -> pd.DataFrame:
-    c = pd.read_csv(folder / "claims.csv", dtype={"paper": str})
-    c["paper"] = c.paper.fillna("")
-    return c
-
-
 def study(root: Path) -> Section:
     folder = root / "study"
     title = "The cross-validated study (`make study`)"
@@ -269,7 +264,7 @@ def study(root: Path) -> Section:
         parts.append("**Pooled over folds and seeds** (`results/study/pooled.csv`; chance 0.50 for both matched "
                      "AUROCs):\n\n" + _md(pooled_table(pd.read_csv(folder / "pooled.csv"))))
     parts.append("**Claims** (`results/study/claims.csv`; the paired bootstrap over videos):\n\n"
-                 + _md(claims_table(_claims(folder))))
+                 + _md(claims_table(read_claims(folder / "claims.csv"))))
     return Section("study", title, provenance.read(folder), "\n\n".join(parts))
 
 
@@ -342,7 +337,7 @@ def readme_block(root: Path) -> str:
         parts.append("**The single split:** " + _missing("the single split", "make ablation"))
     st = study(root)
     if st.stamp:
-        c = claims_table(_claims(root / "study")).head(5)
+        c = claims_table(read_claims(root / "study" / "claims.csv")).head(5)
         parts.append(f"**The study's claims** (the paper's four and one more; `make study`)\n\n{st.stamp_line()}\n\n{_md(c)}")
     else:
         parts.append("**The study's claims:** " + st.body)

@@ -88,11 +88,8 @@ def run_monitor(args) -> int:
 
 def run_enrol(args) -> int:
     """`madri enrol`: a new operator's enrolment from a few of their normal recordings."""
-    from ..live.enrol import EnrolmentError, enrol, manifest_recordings, save_with_figure
-    import sys
-
-    from .. import paths
     from ..live import bundle as B
+    from ..live.enrol import EnrolmentError, enrol, manifest_recordings, save_with_figure
     try:
         b = B.load(args.bundle)
         recs = manifest_recordings(Path(args.data), args.episode)
@@ -112,13 +109,9 @@ def run_enrol(args) -> int:
 
 def run_eval(args) -> int:
     """`madri monitor-eval`: every recording of some participants through a bundle."""
-    from ..live.evaluate import evaluate, paired_events
-    import sys
-    from pathlib import Path
-
-    from .. import paths
     from ..live import bundle as B
     from ..live.calibrate import target_verdict, upper_rate
+    from ..live.evaluate import evaluate, paired_events
     try:
         b = B.load(args.bundle)
         per, summary = evaluate(b, Path(args.data), args.participants, args.stride, not args.quiet,
@@ -205,9 +198,7 @@ def run_eval(args) -> int:
 def run_compare(args) -> int:
     """`madri monitor-compare`: evaluations of the same recordings side by side."""
     from ..live.compare import compare, figure
-    import sys
 
-    from .. import paths
     names = args.names or [Path(f).resolve().parent.parent.name if Path(f).name.startswith("eval_") else Path(f).name
                            for f in args.evals]
     if len(names) != len(args.evals) or len(set(names)) != len(names):
