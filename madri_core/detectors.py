@@ -1,14 +1,19 @@
 """One contract for every detector, the way PyOD and scikit-learn users expect it:
 
-    det.fit(X, y=None, *, X_val=None) -> det   trained on normal rows only; the alarm threshold is learnt
-                                               from the normal validation rows X_val (`threshold_`)
+    det.fit(X, y=None, *, X_val=None, X_cal=None, groups=None) -> det
+                                               trained on normal rows only (`groups`: each row's recording,
+                                               where a detector holds rows out); X_val: normal validation rows
+                                               for early stopping; the alarm threshold (`threshold_`) is learnt
+                                               from the normal calibration rows X_cal (X_val where none is given)
     det.decision_function(X) -> (n,) scores    higher = more anomalous
     det.predict(X) -> (n,) 0/1                 1 where the score exceeds `threshold_`
     det.save(folder); Detector.load(folder)   detector.json + weights.safetensors (+ pipeline.skops for the
                                                scikit-learn references): no pickle, loading runs no code
 
 The threshold's method and parameters are constructor arguments (`threshold`, `percentile`, `k`); the
-validation scores behind it stay on the object (`val_scores_`), saved and loaded with it. Learned
+calibration scores behind it stay on the object (`val_scores_`), saved and loaded with it. The pipeline passes
+X_val and X_cal from disjoint recordings (`pipeline.data.validation_parts`), so the threshold is never fitted on
+the scores that picked the epoch. Learned
 statistics end in `_`. FeatureAEDetector is MADRI's model, PixelAEDetector the full-video baseline,
 FusedDetector one autoencoder per modality fused by calibrated p-values, ReferenceDetector the scikit-learn
 references (a Pipeline: `Standardize` then the estimator),
@@ -49,18 +54,21 @@ class Detector:
         self.threshold, self.percentile, self.k = threshold, percentile, k
         self.history_: dict = {"train_loss": [], "val_loss": []}
 
-    def fit(self, X, y=None, *, X_val=None) -> "Detector":
-        """Train on the normal rows X (y is ignored: the detectors are unsupervised); with X_val (normal
-        validation rows, at least 2), learn `threshold_` from their scores."""
-        self._fit(X, X_val)
+    def fit(self, X, y=None, *, X_val=None, X_cal=None, groups=None) -> "Detector":
+        """Train on the normal rows X (y is ignored: the detectors are unsupervised; `groups`: the recording of
+        each row, for detectors that hold rows of their own out); X_val: normal validation rows for early
+        stopping; learn `threshold_` from the scores of the normal calibration rows X_cal (without X_cal: of
+        X_val, at least 2 rows)."""
+        self._fit(X, X_val, groups)
         self.threshold_ = None
         self.val_scores_ = None
-        if X_val is not None and len(X_val):
-            self.val_scores_ = self.decision_function(X_val)
+        cal = X_cal if X_cal is not None else X_val
+        if cal is not None and len(cal):
+            self.val_scores_ = self.decision_function(cal)
             self.threshold_ = fit_threshold(self.val_scores_, self.threshold, self.percentile, self.k)
         return self
 
-    def _fit(self, X, X_val) -> None:
+    def _fit(self, X, X_val, groups=None) -> None:
         raise NotImplementedError
 
     def decision_function(self, X) -> np.ndarray:
@@ -269,7 +277,7 @@ class FeatureAEDetector(Detector):
     def _std(self, X):
         return torch.from_numpy(self.scaler_.transform(X))
 
-    def _fit(self, X, X_val):
+    def _fit(self, X, X_val, groups=None):
         X = _finite(X, "training features")
         if len(X) < 2:
             raise ValueError(f"need at least 2 normal training rows, got {len(X)}")
@@ -336,7 +344,7 @@ class ReferenceDetector(Detector):
         super().__init__(threshold, percentile, k)
         self.kind, self.seed, self.name = kind, seed, kind
 
-    def _fit(self, X, X_val):
+    def _fit(self, X, X_val, groups=None):
         X = _finite(X, "training features")
         self.pipeline_ = Pipeline([("scale", Standardize()),
                                    ("model", _reference_estimator(self.kind, len(X), self.seed))]).fit(X)
@@ -378,7 +386,7 @@ class RuleScorer(Detector):
         super().__init__(threshold, percentile, k)
         self.kind, self.name = kind, kind
 
-    def _fit(self, X, X_val):
+    def _fit(self, X, X_val, groups=None):
         X = _finite(X, "training inputs")
         if self.kind == "clip_time":
             return
@@ -447,7 +455,7 @@ class PixelAEDetector(Detector):
             raise ValueError(f"pixel clips must be shaped (clips, channels, T, H, W), got {tuple(X.shape)}")
         return X
 
-    def _fit(self, X, X_val):
+    def _fit(self, X, X_val, groups=None):
         X = self._tensor(X)
         torch.manual_seed(self.train_cfg.seed)
         self.net_ = self._net(X.shape[1], self.channels)
@@ -482,11 +490,12 @@ class PixelAEDetector(Detector):
         return self.net_(_as_float(self._tensor(X))).numpy()
 
 
-def tail_pvalues(calibration: np.ndarray, scores: np.ndarray, tail: float = 0.1) -> np.ndarray:
+def tail_pvalues(calibration: np.ndarray, scores: np.ndarray, tail: float = 0.1, min_scale: float = 0.0) -> np.ndarray:
     """Conformal p-values of `scores` against the normal `calibration` scores (higher = more anomalous):
     (1 + #{calibration >= s}) / (n + 1), interpolated between calibration scores so that ties do not pile up,
     and beyond the top `tail` share continued by an exponential tail fitted to it (peaks over a threshold with
-    a shape of 0): a score past every calibration score gets a p-value below 1/(n + 1) that keeps falling."""
+    a shape of 0; its scale at least `min_scale`): a score past every calibration score gets a p-value below
+    1/(n + 1) that keeps falling."""
     cal = np.sort(np.asarray(calibration, np.float64))
     s = np.asarray(scores, np.float64)
     n = len(cal)
@@ -497,12 +506,14 @@ def tail_pvalues(calibration: np.ndarray, scores: np.ndarray, tail: float = 0.1)
     p = np.interp(s, cal, surv, left=1.0, right=np.nan)
     k = max(2, int(np.ceil(tail * n)))
     u = cal[n - k]  # the tail's threshold: the k-th largest calibration score
-    excess = cal[n - k:] - u
-    beta = float(excess.mean()) if excess.mean() > 0 else float(np.std(cal)) or 1.0
+    beta = float((cal[n - k:] - u).mean())
+    if beta <= 0:
+        beta = float(np.std(cal))
+    beta = max(beta, min_scale) or 1.0
     p_u = k / (n + 1.0)
     over = s >= u
     p[over] = np.minimum(p_u * np.exp(-(s[over] - u) / beta), np.where(np.isnan(p[over]), 1.0, p[over]))
-    return np.clip(p, 1e-300, 1.0)
+    return np.where(np.isnan(s), np.nan, np.clip(p, 1e-300, 1.0))
 
 
 def combine_pvalues(P: np.ndarray, how: str = "cauchy") -> np.ndarray:
@@ -511,47 +522,252 @@ def combine_pvalues(P: np.ndarray, how: str = "cauchy") -> np.ndarray:
     under any dependence between the blocks and led by the smallest p (block p-values are capped at 0.99 here,
     so a block far inside its normal range cannot cancel another block's evidence); fisher: -2 sum log p against
     chi-square with 2B degrees of freedom (independent blocks); bonferroni: min(1, B min p). Computed in log
-    space, so evidence far past the calibration keeps its order."""
+    space, so evidence far past the calibration keeps its order. A NaN is a block without data in that row
+    (a modality that went silent): the row combines the blocks it has (B of them); a row with none is NaN."""
     from scipy.stats import chi2
-    P = np.clip(np.asarray(P, np.float64), 1e-300, 1.0)
+    if how not in COMBINERS:
+        raise ValueError(f"unknown combination {how!r} (known: {', '.join(COMBINERS)})")
+    P = np.asarray(P, np.float64)
+    have = np.isfinite(P)
+    n = np.maximum(have.sum(1), 1)
+    P = np.clip(np.where(have, P, 1.0), 1e-300, 1.0)
     if how == "cauchy":
-        T = np.tan((0.5 - np.minimum(P, 0.99)) * np.pi).mean(1)
+        T = np.where(have, np.tan((0.5 - np.minimum(P, 0.99)) * np.pi), 0.0).sum(1) / n
         log_p = np.log(np.arctan2(1.0, T) / np.pi)
     elif how == "fisher":
-        log_p = chi2.logsf(-2.0 * np.log(P).sum(1), 2 * P.shape[1])
-    elif how == "bonferroni":
-        log_p = np.minimum(0.0, np.log(P.shape[1]) + np.log(P.min(1)))
+        log_p = chi2.logsf(-2.0 * np.log(P).sum(1), 2 * n)
     else:
-        raise ValueError(f"unknown combination {how!r} (known: {', '.join(COMBINERS)})")
-    return -log_p / np.log(10.0)
+        log_p = np.minimum(0.0, np.log(n) + np.log(P.min(1)))
+    return np.where(have.any(1), -log_p / np.log(10.0), np.nan)
+
+
+def _phase_groups(phase: np.ndarray):
+    for ph in np.unique(phase):
+        yield int(ph), np.flatnonzero(phase == ph)
+
+
+class _Scaled:
+    """Standardised columns with a floor on each column's scale (a tenth of the median scale of the columns
+    that vary), so a column that is almost constant in normal data cannot dominate a distance."""
+
+    def fit(self, V):
+        self.std_ = Standardize().fit(V)
+        varying = self.std_.scale_[self.std_.scale_ != 1.0]
+        floor = 0.1 * float(np.median(varying)) if len(varying) else 0.0
+        self.std_.scale_ = np.maximum(self.std_.scale_, np.float32(floor))
+        return self
+
+    def transform(self, V):
+        return self.std_.transform(V).astype(np.float64)
+
+    def arrays(self) -> dict:
+        return {"mean": self.std_.mean_, "scale": self.std_.scale_}
+
+    @classmethod
+    def from_arrays(cls, a: dict) -> "_Scaled":
+        out = cls()
+        out.std_ = Standardize()
+        out.std_.mean_, out.std_.scale_ = a["mean"], a["scale"]
+        return out
+
+
+class PhaseKNN:
+    """A block's distance to normal clips of the same decoded phase: the mean distance (standardised columns)
+    to its k nearest neighbours in the phase's memory bank of normal training clips, over that bank's own
+    typical (leave-one-out) k-NN distance, so phases of different spread share one scale. A phase with fewer
+    than k + 1 clips in the bank uses the whole bank."""
+
+    def __init__(self, k: int = 3):
+        self.k = k
+
+    def _bank(self, ph: int) -> np.ndarray:
+        rows = np.flatnonzero(self.bank_phase_ == ph)
+        return rows if len(rows) > self.k else np.arange(len(self.bank_))
+
+    def _knn(self, Z, bank_rows, skip_self=False):
+        B = self.bank_[bank_rows]
+        d2 = np.maximum((Z ** 2).sum(1)[:, None] + (B ** 2).sum(1)[None] - 2 * Z @ B.T, 0.0)
+        d = np.sort(np.sqrt(d2), axis=1)
+        d = d[:, 1:] if skip_self else d
+        return d[:, :min(self.k, d.shape[1])].mean(1)
+
+    def fit(self, V, phase):
+        self.scaler_ = _Scaled().fit(V)
+        self.bank_, self.bank_phase_ = self.scaler_.transform(V), phase.astype(np.int64)
+        loo = self._knn(self.bank_, np.arange(len(self.bank_)), skip_self=True)
+        self.global_scale_ = float(np.median(loo)) or 1.0
+        self.scale_ = {}
+        for ph, rows in _phase_groups(self.bank_phase_):
+            if len(rows) > self.k:
+                self.scale_[ph] = float(np.median(self._knn(self.bank_[rows], rows, skip_self=True))) or self.global_scale_
+        return self
+
+    def score(self, V, phase):
+        Z, phase = self.scaler_.transform(V), phase.astype(np.int64)
+        out = np.zeros(len(Z))
+        for ph, rows in _phase_groups(phase):
+            out[rows] = self._knn(Z[rows], self._bank(ph)) / self.scale_.get(ph, self.global_scale_)
+        return out
+
+    def state(self):
+        phases = sorted(self.scale_)
+        return ({"k": self.k, "phases": phases, "global_scale": self.global_scale_},
+                {**{f"scaler.{k}": v for k, v in self.scaler_.arrays().items()}, "bank": self.bank_,
+                 "bank_phase": self.bank_phase_, "phase_scale": np.array([self.scale_[p] for p in phases], np.float64)})
+
+    @classmethod
+    def from_state(cls, st, a):
+        out = cls(st["k"])
+        out.scaler_ = _Scaled.from_arrays({"mean": a["scaler.mean"], "scale": a["scaler.scale"]})
+        out.bank_, out.bank_phase_, out.global_scale_ = a["bank"], a["bank_phase"], st["global_scale"]
+        out.scale_ = dict(zip(st["phases"], a["phase_scale"].tolist()))
+        return out
+
+
+class PhaseGauss:
+    """A block against a Gaussian of normal clips of the same decoded phase: the standardised columns projected
+    on the normal training clips' first `components` principal axes, where the score is the phase's Mahalanobis
+    distance (Ledoit-Wolf shrunk covariance) per component, plus the squared residual off those axes over its
+    normal mean (what the axes cannot show: a relation or a value normal clips never had). A phase with fewer
+    than 5 clips uses the pooled Gaussian."""
+
+    MIN_CLIPS = 5
+
+    def __init__(self, components: int = 16):
+        self.components = components
+
+    def _gauss(self, Y):
+        from sklearn.covariance import LedoitWolf
+        return Y.mean(0), LedoitWolf().fit(Y).precision_
+
+    def fit(self, V, phase):
+        self.scaler_ = _Scaled().fit(V)
+        Z = self.scaler_.transform(V)
+        k = max(1, min(self.components, Z.shape[1], len(Z) - 1))
+        _, _, Vt = np.linalg.svd(Z - Z.mean(0), full_matrices=False)
+        self.center_, self.axes_ = Z.mean(0), Vt[:k]
+        Y, R = self._project(Z)
+        self.spe_ = float(R.mean()) or 1.0
+        self.global_ = self._gauss(Y)
+        self.phase_ = {ph: self._gauss(Y[rows]) for ph, rows in _phase_groups(phase.astype(np.int64))
+                       if len(rows) >= self.MIN_CLIPS}
+        return self
+
+    def _project(self, Z):
+        C = Z - self.center_
+        Y = C @ self.axes_.T
+        return Y, ((C - Y @ self.axes_) ** 2).sum(1)
+
+    def score(self, V, phase):
+        Y, R = self._project(self.scaler_.transform(V))
+        out = np.zeros(len(Y))
+        for ph, rows in _phase_groups(phase.astype(np.int64)):
+            mu, prec = self.phase_.get(ph, self.global_)
+            D = Y[rows] - mu
+            out[rows] = np.einsum("ij,jk,ik->i", D, prec, D) / len(mu)
+        return out + R / self.spe_
+
+    def state(self):
+        phases = sorted(self.phase_)
+        arrays = {**{f"scaler.{k}": v for k, v in self.scaler_.arrays().items()}, "center": self.center_,
+                  "axes": self.axes_, "global.mean": self.global_[0], "global.precision": self.global_[1]}
+        for ph in phases:
+            arrays[f"phase{ph}.mean"], arrays[f"phase{ph}.precision"] = self.phase_[ph]
+        return {"components": self.components, "phases": phases, "spe": self.spe_}, arrays
+
+    @classmethod
+    def from_state(cls, st, a):
+        out = cls(st["components"])
+        out.scaler_ = _Scaled.from_arrays({"mean": a["scaler.mean"], "scale": a["scaler.scale"]})
+        out.center_, out.axes_, out.spe_ = a["center"], a["axes"], st["spe"]
+        out.global_ = (a["global.mean"], a["global.precision"])
+        out.phase_ = {ph: (a[f"phase{ph}.mean"], a[f"phase{ph}.precision"]) for ph in st["phases"]}
+        return out
+
+
+class Watchdog:
+    """Silence as evidence: each stream's longest gap (a `silence` column, seconds) against the gaps of normal
+    clips, as a conformal p-value whose exponential tail falls at least as fast as one typical gap per
+    e-fold (so a stream silent for a second where it publishes every 10 ms gets a vanishing p-value, and a
+    late message or two little evidence); the block's p-value is the smallest over its streams times their
+    number (Bonferroni). A stream normal clips never had (all NaN) is left out."""
+
+    def fit(self, G):
+        self.calibration_ = {}
+        for c in range(G.shape[1]):
+            g = G[:, c][np.isfinite(G[:, c])].astype(np.float64)
+            if len(g) >= 2:
+                self.calibration_[c] = g
+        if not self.calibration_:
+            raise ValueError("silence: no stream with at least 2 normal gap values to calibrate the watchdog on")
+        return self
+
+    def stream_pvalues(self, G) -> np.ndarray:
+        P = np.full(G.shape, np.nan)
+        for c, g in self.calibration_.items():
+            P[:, c] = tail_pvalues(g, G[:, c], min_scale=float(np.median(g)))
+        return P
+
+    def pvalues(self, G):
+        P = self.stream_pvalues(G)
+        have = np.isfinite(P)
+        m = have.sum(1)
+        p = np.minimum(1.0, m * np.where(have, P, 1.0).min(1))
+        return np.where(m > 0, p, np.nan)
+
+    def state(self):
+        cols = sorted(self.calibration_)
+        return {"streams": cols}, {f"stream{c}": self.calibration_[c] for c in cols}
+
+    @classmethod
+    def from_state(cls, st, a):
+        out = cls()
+        out.calibration_ = {int(c): a[f"stream{c}"] for c in st["streams"]}
+        return out
 
 
 class FusedDetector(Detector):
-    """One autoencoder per modality block, fused by calibrated evidence instead of one reconstruction of their
-    concatenation (where the widest block decides). Each block's autoencoder trains on its columns of the
-    normal training rows except a held-out `calibration_share` of them (seeded); its scores on those held-out
-    rows are its calibration, against which every score becomes a p-value (`tail_pvalues`); the block p-values
-    combine into one statistic (`combine`, see `combine_pvalues`), which is the score. So one modality's strong
-    signal raises the score without being diluted by the others. `block_errors` gives each block's evidence,
-    -log10 p: the block with the most is the one that fired."""
+    """One detector per modality block, fused by calibrated evidence instead of one reconstruction of their
+    concatenation (where the widest block decides). `blocks` (name -> width, in column order) may hold:
+
+    - `phase`: the online-decoded action (one column): not scored; the `knn` and `gauss` scorers compare each
+      block with normal clips of the same phase;
+    - `silence`: each stream's longest gap, scored by the `Watchdog` (no training, calibrated on every normal
+      training row);
+    - any other block (vision, sensor, scene_graph, context): scored by `scorer` — `ae` (an autoencoder, as the
+      one-modality models), `knn` (`PhaseKNN`) or `gauss` (`PhaseGauss`) — trained on the normal training rows
+      of all but a held-out `calibration_share` of the recordings (`groups`; without groups, of the rows;
+      seeded), whose scores are its calibration: every score becomes a p-value against them (`tail_pvalues`).
+
+    The block p-values combine into one statistic (`combine`, see `combine_pvalues`), the score, so one
+    modality's strong signal raises it without being diluted. A block without data in a row (NaN: the arm's
+    topics stopped) is left out of that row's combination, never the row: the watchdog speaks for it. Each
+    block is trained and calibrated on the rows where it is complete. `block_errors` gives each block's
+    evidence, -log10 p: the block with the most is the one that fired."""
 
     name = "fused"
+    SCORERS = ("ae", "knn", "gauss")
 
-    def __init__(self, blocks: dict, combine: str = "cauchy", calibration_share: float = 0.3, bottleneck=32,
-                 layers=1, dropout=0.1, lr=1e-3, weight_decay=0.1, epochs=30, batch_size=32, patience=10, seed=0,
-                 progress=True, threshold="percentile", percentile=95.0, k=3.0):
+    def __init__(self, blocks: dict, combine: str = "cauchy", calibration_share: float = 0.3, scorer: str = "ae",
+                 neighbours: int = 3, components: int = 16, bottleneck=32, layers=1, dropout=0.1, lr=1e-3,
+                 weight_decay=0.1, epochs=30, batch_size=32, patience=10, seed=0, progress=True,
+                 threshold="percentile", percentile=95.0, k=3.0):
         super().__init__(threshold, percentile, k)
         if combine not in COMBINERS:
             raise ValueError(f"unknown combination {combine!r} (known: {', '.join(COMBINERS)})")
+        if scorer not in self.SCORERS:
+            raise ValueError(f"unknown block scorer {scorer!r} (known: {', '.join(self.SCORERS)})")
         if not 0 < calibration_share < 1:
             raise ValueError(f"calibration_share must lie in (0, 1), got {calibration_share}")
         self.blocks, self.combine, self.calibration_share = dict(blocks), combine, calibration_share
+        self.scorer, self.neighbours, self.components = scorer, neighbours, components
         self.ae = dict(bottleneck=bottleneck, enc_layers=layers, dec_layers=layers, dropout=dropout, lr=lr,
                        weight_decay=weight_decay, epochs=epochs, batch_size=batch_size, patience=patience, seed=seed)
         self.progress = progress
 
     def describe(self) -> dict:
-        return {"combine": self.combine, "calibration_share": self.calibration_share,
+        return {"combine": self.combine, "calibration_share": self.calibration_share, "scorer": self.scorer,
+                "neighbours": self.neighbours, "components": self.components,
                 **{f"block_{k}": v for k, v in self.ae.items()}, **super().describe()}
 
     def _slices(self):
@@ -560,28 +776,87 @@ class FusedDetector(Detector):
             yield name, slice(i, i + w)
             i += w
 
-    def _fit(self, X, X_val):
-        X = _finite(X, "training features")
-        if sum(self.blocks.values()) != X.shape[1]:
-            raise ValueError(f"blocks {self.blocks} add up to {sum(self.blocks.values())}, X has {X.shape[1]} columns")
-        order = np.random.default_rng(self.ae["seed"]).permutation(len(X))
-        n_cal = int(round(self.calibration_share * len(X)))
-        if n_cal < 2 or len(X) - n_cal < 2:
-            raise ValueError(f"{len(X)} normal training rows cannot give both training and calibration rows "
-                             f"(calibration_share {self.calibration_share})")
-        cal, fit = np.sort(order[:n_cal]), np.sort(order[n_cal:])
+    def scored_blocks(self) -> list[str]:
+        return [b for b in self.blocks if b != "phase"]
+
+    def _phase(self, X):
+        for name, cols in self._slices():
+            if name == "phase":
+                ph = X[:, cols.start]
+                if not np.isfinite(ph).all():
+                    raise ValueError("the phase column holds NaN: every clip needs its decoded phase")
+                return ph.astype(np.int64)
+        return np.zeros(len(X), np.int64)
+
+    def _holdout(self, n: int, groups) -> np.ndarray:
+        """True for the calibration rows: a seeded `calibration_share` of the recordings (or rows)."""
+        rng = np.random.default_rng(self.ae["seed"])
+        if groups is None:
+            units, of_row = np.arange(n), np.arange(n)
+        else:
+            units, of_row = np.unique(np.asarray(groups).astype(str), return_inverse=True)
+        n_cal = int(round(self.calibration_share * len(units)))
+        if n_cal < 1 or len(units) - n_cal < 1:
+            raise ValueError(f"{len(units)} normal training {'recordings' if groups is not None else 'rows'} cannot "
+                             f"give both training and calibration ones (calibration_share {self.calibration_share})")
+        cal_units = rng.permutation(len(units))[:n_cal]
+        return np.isin(of_row, cal_units)
+
+    def _fit(self, X, X_val, groups=None):
+        X = np.asarray(X, np.float32)
+        if X.ndim != 2 or sum(self.blocks.values()) != X.shape[1]:
+            raise ValueError(f"blocks {self.blocks} add up to {sum(self.blocks.values())}, X has shape {X.shape}")
+        phase = self._phase(X)
+        cal = self._holdout(len(X), groups)
+        V = None if X_val is None else np.asarray(X_val, np.float32)
         self.parts_, self.calibration_ = {}, {}
         for name, cols in self._slices():
-            det = FeatureAEDetector(**self.ae, blocks={name: cols.stop - cols.start}, progress=self.progress)
-            det._fit(X[fit, cols], None if X_val is None else np.asarray(X_val)[:, cols])
-            self.parts_[name] = det
-            self.calibration_[name] = det.decision_function(X[cal, cols])
-        self.history_ = {"train_loss": [], "val_loss": [], "blocks": {k: d.history_ for k, d in self.parts_.items()}}
+            if name == "phase":
+                continue
+            B = X[:, cols]
+            if name == "silence":
+                self.parts_[name] = Watchdog().fit(B)
+                continue
+            ok = np.isfinite(B).all(1)
+            fit, hold = ok & ~cal, ok & cal
+            if fit.sum() < 2 or hold.sum() < 2:
+                raise ValueError(f"{name}: {int(fit.sum())} training and {int(hold.sum())} calibration rows with "
+                                 "complete values; each needs at least 2")
+            if self.scorer == "ae":
+                part = FeatureAEDetector(**self.ae, blocks={name: B.shape[1]}, progress=self.progress)
+                Vb = None if V is None else V[:, cols][np.isfinite(V[:, cols]).all(1)]
+                part._fit(B[fit], Vb)
+            else:
+                part = (PhaseKNN(self.neighbours) if self.scorer == "knn" else PhaseGauss(self.components)).fit(
+                    B[fit].astype(np.float64), phase[fit])
+            self.parts_[name] = part
+            self.calibration_[name] = self._score(name, part, B[hold], phase[hold])
+        self.history_ = {"train_loss": [], "val_loss": [],
+                         "blocks": {k: d.history_ for k, d in self.parts_.items() if isinstance(d, Detector)}}
+
+    def _score(self, name, part, B, phase):
+        if isinstance(part, FeatureAEDetector):
+            return part.decision_function(B)
+        return part.score(B.astype(np.float64), phase)
 
     def block_pvalues(self, X) -> dict[str, np.ndarray]:
-        X = _finite(X)
-        return {name: tail_pvalues(self.calibration_[name], self.parts_[name].decision_function(X[:, cols]))
-                for name, cols in self._slices()}
+        """Each scored block's p-value per row (NaN where the block has no data in that row)."""
+        X = np.asarray(X, np.float32)
+        phase = self._phase(X)
+        out = {}
+        for name, cols in self._slices():
+            if name == "phase":
+                continue
+            B, part = X[:, cols], self.parts_[name]
+            if name == "silence":
+                out[name] = part.pvalues(B)
+                continue
+            ok = np.isfinite(B).all(1)
+            p = np.full(len(X), np.nan)
+            if ok.any():
+                p[ok] = tail_pvalues(self.calibration_[name], self._score(name, part, B[ok], phase[ok]))
+            out[name] = p
+        return out
 
     def decision_function(self, X):
         return combine_pvalues(np.column_stack(list(self.block_pvalues(X).values())), self.combine)
@@ -591,24 +866,36 @@ class FusedDetector(Detector):
 
     def _state(self):
         arrays, parts = {}, {}
-        for name, det in self.parts_.items():
-            st, arr, _ = det._state()
+        for name, part in self.parts_.items():
+            if isinstance(part, FeatureAEDetector):
+                st, arr, _ = part._state()
+            else:
+                st, arr = part.state()
             parts[name] = st
             arrays.update({f"{name}/{k}": v for k, v in arr.items()})
-            arrays[f"{name}/calibration"] = np.asarray(self.calibration_[name], np.float64)
+            if name in self.calibration_:
+                arrays[f"{name}/calibration"] = np.asarray(self.calibration_[name], np.float64)
         return ({"blocks": self.blocks, "combine": self.combine, "calibration_share": self.calibration_share,
+                 "scorer": self.scorer, "neighbours": self.neighbours, "components": self.components,
                  "ae": self.ae, "parts": parts}, arrays, None)
 
     @classmethod
     def _from_state(cls, st, arrays, sk):
-        det = cls(st["blocks"], st["combine"], st["calibration_share"],
+        det = cls(st["blocks"], st["combine"], st["calibration_share"], st.get("scorer", "ae"),
+                  st.get("neighbours", 3), st.get("components", 16),
                   **{("layers" if k == "enc_layers" else k): v for k, v in st["ae"].items() if k != "dec_layers"},
                   progress=False)
         det.parts_, det.calibration_ = {}, {}
         for name, part in st["parts"].items():
             mine = {k[len(name) + 1:]: v for k, v in arrays.items() if k.startswith(f"{name}/")}
-            det.parts_[name] = FeatureAEDetector._from_state(part, mine, None)
-            det.calibration_[name] = mine["calibration"]
+            if name == "silence":
+                det.parts_[name] = Watchdog.from_state(part, mine)
+            elif det.scorer == "ae":
+                det.parts_[name] = FeatureAEDetector._from_state(part, mine, None)
+            else:
+                det.parts_[name] = (PhaseKNN if det.scorer == "knn" else PhaseGauss).from_state(part, mine)
+            if "calibration" in mine:
+                det.calibration_[name] = mine["calibration"]
         return det
 
 

@@ -201,7 +201,8 @@ def file_sha(path: Path) -> str:
     return h.hexdigest()
 
 
-FEATURES_VERSION = "global-mean/2"  # what `models.swin.features` computes; a change invalidates cached features
+FEATURES_VERSION = "global-mean/3"  # what `models.swin.features` computes, and the logits beside them; a change
+# invalidates cached features
 
 
 def cache_path(ckpt: Path, pre: Preprocess, table: ClipTable, mode: str) -> Path:
@@ -233,9 +234,10 @@ def preprocess_of(ck: dict, params: dict, ckpt: Path) -> Preprocess:
     return Preprocess(pre["resize"], pre["crop"], pre["frames_kept"], pre.get("grayscale", False), pre.get("normalize", True))
 
 
-def save_features(path: Path, clip_ids, feats: np.ndarray, info: dict) -> None:
+def save_features(path: Path, clip_ids, feats: np.ndarray, info: dict, logits: np.ndarray) -> None:
+    """Features and the classifier's logits of the same clips (the online-decoded action: `phase_blocks`)."""
     with paths.atomic_write(path) as tmp:
-        np.savez(tmp, clip_id=np.asarray(clip_ids, dtype=str), features=feats, info=json.dumps(info))
+        np.savez(tmp, clip_id=np.asarray(clip_ids, dtype=str), features=feats, logits=logits, info=json.dumps(info))
 
 
 def merge_shards(out: Path, table: ClipTable, world: int, info: dict) -> None:
@@ -244,23 +246,25 @@ def merge_shards(out: Path, table: ClipTable, world: int, info: dict) -> None:
     missing = [s for s in shards if not s.exists()]
     if missing:
         raise FileNotFoundError(f"feature shard(s) missing: {missing}")
-    ids, feats = [], []
+    ids, feats, logits = [], [], []
     for s in shards:
         z = np.load(s)
         ids += list(z["clip_id"])
         feats.append(z["features"])
+        logits.append(z["logits"])
     index = {c: i for i, c in enumerate(ids)}
-    merged = np.concatenate(feats)[[index[c] for c in table.clips.clip_id]]
-    save_features(out, table.clips.clip_id, merged, info)
+    order = [index[c] for c in table.clips.clip_id]
+    save_features(out, table.clips.clip_id, np.concatenate(feats)[order], info, np.concatenate(logits)[order])
     for s in shards:
         s.unlink()
 
 
-def load_features(path: Path, table: ClipTable) -> np.ndarray:
-    """Features aligned to the table's rows; an error if a clip is missing."""
+def load_features(path: Path, table: ClipTable, what: str = "features") -> np.ndarray:
+    """Features (or, `what="logits"`, the classifier's logits) aligned to the table's rows; an error if a clip
+    is missing."""
     z = np.load(path)
     index = {c: i for i, c in enumerate(z["clip_id"])}
     missing = [c for c in table.clips.clip_id if c not in index]
     if missing:
         raise ValueError(f"{path}: no features for {len(missing)} clips (e.g. {missing[0]}); re-run extraction")
-    return z["features"][[index[c] for c in table.clips.clip_id]]
+    return z[what][[index[c] for c in table.clips.clip_id]]

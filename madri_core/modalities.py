@@ -11,10 +11,17 @@ class Modality(str, Enum):
     SCENE_GRAPH_CLEAN = "scene_graph_clean"  # the simulator's true relations (simulated data only)
 
 
-BLOCKS = tuple(m.value for m in Modality)
-# `all` is every real-world modality: the noisy graph, as a generator would give it. `fused` sees the same
-# blocks through one autoencoder each, fused by calibrated p-values (detectors.FusedDetector).
-ALIASES = {"all": ("vision", "sensor", "scene_graph"), "fused": ("vision", "sensor", "scene_graph")}
+# blocks derived from the recording rather than sensed: the online-decoded action (`phase`, what the fused models
+# condition on), the seconds spent in it (`context`) and each stream's longest gap (`silence`, a watchdog)
+PHASE, CONTEXT, SILENCE = "phase", "context", "silence"
+BLOCKS = tuple(m.value for m in Modality) + (PHASE, CONTEXT, SILENCE)
+# `all` is every real-world modality: the noisy graph, as a generator would give it. The fused models see the
+# same blocks, each scored on its own and turned into a calibrated p-value, combined (detectors.FusedDetector):
+# `fused` by one autoencoder a block, `phase_knn` / `phase_gauss` by the distance to normal clips of the same
+# decoded phase (k nearest neighbours / a Gaussian), with the time in phase; every one with the watchdog.
+ALIASES = {"all": ("vision", "sensor", "scene_graph"), "fused": ("vision", "sensor", "scene_graph", SILENCE),
+           "phase_knn": (PHASE, "vision", "sensor", "scene_graph", CONTEXT, SILENCE),
+           "phase_gauss": (PHASE, "vision", "sensor", "scene_graph", CONTEXT, SILENCE)}
 FEATURE_MODELS = ("vision", "vision+sensor", "vision+scene_graph", "vision+scene_graph_clean", "all",
                   "sensor", "scene_graph")
 REFERENCE = ("iforest", "ocsvm", "pca")  # scikit-learn detectors on the `all` features
@@ -22,7 +29,8 @@ REFERENCE = ("iforest", "ocsvm", "pca")  # scikit-learn detectors on the `all` f
 # values at the clip's phase of the task (its action)
 RULES = ("clip_time", "gripper_rule", "torque_rule")
 PIXEL = "pixel_baseline"
-FUSED = ("fused",)
+FUSED = ("fused", "phase_knn", "phase_gauss")
+SCORERS = {"fused": "ae", "phase_knn": "knn", "phase_gauss": "gauss"}  # how each fused model scores a block
 COMBINERS = ("cauchy", "fisher", "bonferroni")  # how `fused` combines its blocks' p-values (detectors.combine_pvalues)
 MODEL_NAMES = FEATURE_MODELS + FUSED + REFERENCE + RULES + (PIXEL,)
 LEARNED = FEATURE_MODELS + FUSED + REFERENCE + (PIXEL,)

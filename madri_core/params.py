@@ -138,6 +138,10 @@ def validate(params: dict, path: Path | str = "<params>") -> None:
     need(params["fused_combine"] in COMBINERS, f"fused_combine must be one of {', '.join(COMBINERS)}, got "
          f"{params['fused_combine']!r}")
     need(0.0 < params["fused_calibration_share"] < 1.0, "fused_calibration_share must lie in (0, 1)")
+    need(isinstance(params["fused_neighbours"], int) and params["fused_neighbours"] >= 1, "fused_neighbours must be "
+         f"an integer >= 1, got {params['fused_neighbours']!r}")
+    need(isinstance(params["fused_components"], int) and params["fused_components"] >= 1, "fused_components must be "
+         f"an integer >= 1, got {params['fused_components']!r}")
     from .modalities import MODEL_NAMES
     for m in params["models"]:
         need(m in MODEL_NAMES, f"unknown model {m!r} in models (known: {', '.join(MODEL_NAMES)})")

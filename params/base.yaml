@@ -79,7 +79,9 @@ ae_batch_size: 32
 ae_patience: 10               # early stopping on the normal validation loss
 # --- the fused model (`fused`: one autoencoder per block, as the one-modality models, fused by p-values) ---
 fused_combine: cauchy         # cauchy (any dependence between blocks) | fisher (independent blocks) | bonferroni (min p)
-fused_calibration_share: 0.3  # share of the normal training clips held out of each block's training: its p-values' calibration
+fused_calibration_share: 0.3  # share of the normal training recordings held out of each block's training: its p-values' calibration
+fused_neighbours: 3           # phase_knn: neighbours in the phase's memory bank of normal clips
+fused_components: 16          # phase_gauss: principal axes a block is projected on (its Gaussian per phase lives there)
 
 # --- full-video baseline ---
 pixel_frames: 32              # grayscale frames per clip
@@ -96,7 +98,7 @@ threshold_k: 3.0              # deployable: mean + k std of normal validation er
 bootstrap: 1000               # resamples of test videos for the confidence intervals
 
 # --- the sweep ---
-models: [vision, vision+sensor, vision+scene_graph, vision+scene_graph_clean, all, fused, sensor, scene_graph, iforest, ocsvm, pca, clip_time, gripper_rule, torque_rule, pixel_baseline]
+models: [vision, vision+sensor, vision+scene_graph, vision+scene_graph_clean, all, fused, phase_knn, phase_gauss, sensor, scene_graph, iforest, ocsvm, pca, clip_time, gripper_rule, torque_rule, pixel_baseline]
 # (clip_time, gripper_rule, torque_rule: the trivial reference scorers a learned model must beat)
 sweep_workers: 1              # notebooks 03/04 side by side once features exist, each kernel on cores / workers threads
 

@@ -1,7 +1,8 @@
 """The clip table: every clip of a dataset with its labels and modality blocks, cached on disk.
 
 Rows are clips; `blocks` holds one (clips, width) array per modality (`sensor`, `scene_graph`,
-`scene_graph_clean`; `vision` joins after feature extraction) plus `frames`, the source frame index
+`scene_graph_clean`; `vision` joins after feature extraction), `silence` (the longest gap of each stream the
+clip's end can see, `gaps.silence_columns`) plus `frames`, the source frame index
 at each tick, and `actions`, the fraction of the clip's frames labelled with each of the 7 actions
 (its soft label; `action` is the majority). Problems are recorded in `issues` (episode, file, kind, modality, reason):
   error      a broken input (unreadable file, a bag from another recording, a frame without a label): fix it;
@@ -26,10 +27,11 @@ from ..sim import releases
 from ..vocab import ACTIONS
 from .contract import MANIFEST, MANIFEST_NUMERIC, MANIFEST_OPTIONAL, MANIFEST_REQUIRED
 from .clips import ClipSpec, VideoError, clip_windows, frame_times, resample
+from .gaps import longest_gap
 from .graphs import GraphError, frame_matrices, graph_block
 from .sensors import SensorError, read_streams, sensor_block, time_range
 
-VERSION = "clip-table/3"
+VERSION = "clip-table/4"
 PATH_COLUMNS = ("video", "bag", "labels", "scene_graph", "scene_graph_clean")
 ALLOW_OUTSIDE = "MADRI_ALLOW_PATHS_OUTSIDE_DATA"  # "1": a manifest may name files outside its folder
 TABLE_PARAMS = ("fps", "clip_frames", "clip_stride", "partial_clip", "anomaly_fraction", "sensor_channels",
@@ -197,7 +199,9 @@ def _episode(root: Path, row, params: dict, spec: ClipSpec, issues: list) -> tup
                 note("error", root / row[col], col, str(e))
         elif col == "scene_graph":
             note("exclusion", row["video"], col, "no scene graph in the manifest")
-    rows, blocks = [], {"frames": [], "actions": [], "sensor": [], "scene_graph": [], "scene_graph_clean": []}
+    rows, blocks = [], {"frames": [], "actions": [], "sensor": [], "scene_graph": [], "scene_graph_clean": [],
+                        "silence": []}
+    video_t = times - t_first
     for i, w in enumerate(windows):
         src = ticks[w]
         real = len(np.unique(w))  # ticks that are not padding
@@ -227,6 +231,11 @@ def _episode(root: Path, row, params: dict, spec: ClipSpec, issues: list) -> tup
             v, ok = None, False
         blocks["sensor"].append(v)
         r["sensor_ok"] = ok
+        gaps = [longest_gap(video_t, start_s, end_s)]
+        gaps += [longest_gap(s.stamps, r["t0_clock"], r["t1_clock"]) for s in streams] if streams is not None \
+            else [np.nan] * len(params["sensor_channels"])
+        gaps.append(longest_gap(graphs["scene_graph"][0], start_s, end_s) if "scene_graph" in graphs else np.nan)
+        blocks["silence"].append(np.asarray(gaps, np.float32))
         for col in ("scene_graph", "scene_graph_clean"):
             if col in graphs:
                 g, gok = graph_block(*graphs[col], start_s, end_s)
@@ -252,7 +261,8 @@ def build(root: Path, params: dict, progress: bool = True) -> ClipTable:
     root = Path(root).resolve()
     m = read_manifest(root)
     spec = ClipSpec.from_params(params)
-    rows, parts, issues = [], {"frames": [], "actions": [], "sensor": [], "scene_graph": [], "scene_graph_clean": []}, []
+    rows, parts, issues = [], {"frames": [], "actions": [], "sensor": [], "scene_graph": [], "scene_graph_clean": [],
+                               "silence": []}, []
     for _, row in tqdm(list(m.iterrows()), desc="clip table", unit="recording", disable=not progress):
         got = _episode(root, row, params, spec, issues)
         if got is None:
@@ -264,6 +274,7 @@ def build(root: Path, params: dict, progress: bool = True) -> ClipTable:
     clips = pd.DataFrame(rows)
     blocks = {"frames": np.stack(parts["frames"]).astype(np.int32) if rows else np.zeros((0, spec.length), np.int32),
               "actions": np.stack(parts["actions"]) if rows else np.zeros((0, len(ACTIONS)), np.float32)}
+    blocks["silence"] = np.stack(parts["silence"]) if rows else np.zeros((0, len(params["sensor_channels"]) + 2), np.float32)
     for k in ("sensor", "scene_graph", "scene_graph_clean"):
         width = next((len(p) for p in parts[k] if p is not None), None)
         if width is not None:

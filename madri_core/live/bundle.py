@@ -96,7 +96,7 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
     from .. import finetune as ft
     from ..detectors import Detector, FeatureAEDetector
     from ..grammar import Grammar
-    from ..pipeline.data import clip_table, split_of
+    from ..pipeline.data import clip_table, split_of, validation_parts
     from ..vocab import AG_OBJECTS, AG_PREDICATES
 
     sub_models(model, [])  # only the feature autoencoders: says so before anything is loaded
@@ -116,17 +116,20 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
     subs = sub_models(model, trained)
     if stride < 1 or stride > p["clip_frames"]:
         raise BundleError(f"stride must be 1..{p['clip_frames']} frames, got {stride}")
-    # calibration clips: normal videos of the validation participants, cut at the monitor's stride
+    # calibration clips: the calibration part of the validation participants' normal videos (never the part
+    # that picked the detectors' epochs), cut at the monitor's stride
     t = clip_table({**p, "clip_stride": stride}, progress)
     split = split_of(t.clips, p)
     normal = (t.clips.anomaly_type == "").to_numpy()
-    if not ((split == "val") & normal).any():
-        raise BundleError(f"no normal clips of the validation participants {p['val_participants']} to calibrate on")
+    try:
+        _, cal_part = validation_parts(t.clips, p)
+    except ValueError as e:
+        raise BundleError(str(e)) from e
     held_out = sorted(set(t.clips.participant.astype(str)[(split == "train") & normal])) if cross else []
     if cross and len(held_out) < 2:
         raise BundleError(f"cross-calibration refits each detector without one training participant: it needs at "
                           f"least 2 with normal videos, the run has {held_out}")
-    rows = np.flatnonzero(np.isin(split, ["val", "train"] if cross else ["val"]) & normal)
+    rows = np.flatnonzero(cal_part | ((split == "train") & normal & cross))
     mode = "fp32" if p["extract_mode"] == "auto" else p["extract_mode"]
     feats, info = fx.extract(backbone, t, pre, p["extract_batch"], mode, rows, progress, logits=True)
     blocks_all = {"vision": feats, **{b: t.blocks[b][rows] for b in modalities.BLOCKS if b in t.blocks and b != "vision"}}

@@ -41,6 +41,22 @@ def split_of(clips: pd.DataFrame, p: dict) -> np.ndarray:
     return s
 
 
+def validation_parts(clips: pd.DataFrame, p: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(early stopping, calibration): two disjoint masks over `clips`, splitting the normal recordings of the
+    validation participants by recording (seeded): an autoencoder picks its epoch on the first, and thresholds,
+    p-values and alarm rules are fitted on the second, never on the scores that chose the epoch. The
+    calibration part gets half the recordings (rounded up); at least 2 normal validation recordings are needed."""
+    val = (split_of(clips, p) == "val") & (clips.anomaly_type.fillna("") == "").to_numpy()
+    episodes = np.array(sorted(set(clips.episode[val].astype(str))), dtype=object)
+    if len(episodes) < 2:
+        raise ValueError(f"the validation participants {p['val_participants']} have {len(episodes)} normal "
+                         "recording(s): early stopping and calibration need at least 2, one of each")
+    order = np.random.default_rng(p["seed"]).permutation(len(episodes))
+    cal = set(episodes[order[:(len(episodes) + 1) // 2]])
+    in_cal = clips.episode.astype(str).isin(cal).to_numpy()
+    return val & ~in_cal, val & in_cal
+
+
 def publish(fig, path: Path) -> Path:
     """A figure into the run's folder (atomically) and into the active MLflow run, under its file name."""
     with paths.atomic_write(path) as tmp:

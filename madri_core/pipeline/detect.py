@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 
 from .. import modalities, paths, tracking
-from .data import SCORED, SPLITS, split_of
+from .data import SCORED, SPLITS, split_of, validation_parts
 from .extract import feature_table
 
 SCORE_COLUMNS = ["clip_id", "episode", "participant", "anomaly_type", "clip", "start_s", "end_s", "onset_s", "anomaly",
@@ -22,7 +22,7 @@ LOGGED = ("auroc", "auroc_matched", "auroc_clip_time", "aupr", "prevalence", "f1
 @dataclass
 class DetectorResult:
     model: str
-    threshold: float          # the detector's own (learnt at fit time from normal validation clips)
+    threshold: float          # the detector's own (learnt at fit time from the normal calibration clips)
     fit_s: float
     metrics: pd.DataFrame     # one row per evaluation set x anomaly kind
     auroc_paper: float
@@ -38,7 +38,8 @@ def make_detector(p: dict, model: str, blocks: dict, progress: bool = True):
     from ..detectors import FeatureAEDetector, FusedDetector, ReferenceDetector, RuleScorer
     thr = dict(threshold="percentile", percentile=p["threshold_percentile"], k=p["threshold_k"])
     if model in modalities.FUSED:  # each block's autoencoder as the one-modality models'
-        return FusedDetector(blocks, p["fused_combine"], p["fused_calibration_share"], bottleneck=p["ae_single_bottleneck"],
+        return FusedDetector(blocks, p["fused_combine"], p["fused_calibration_share"], modalities.SCORERS[model],
+                             p["fused_neighbours"], p["fused_components"], bottleneck=p["ae_single_bottleneck"],
                              layers=p["ae_single_layers"], dropout=p["ae_dropout"], lr=p["ae_single_lr"],
                              weight_decay=p["ae_weight_decay"], epochs=p["ae_epochs"], batch_size=p["ae_batch_size"],
                              patience=p["ae_patience"], seed=p["seed"], progress=progress, **thr)
@@ -90,8 +91,9 @@ def rule_inputs(model: str, t, p: dict) -> np.ndarray:
 
 
 def design(p: dict, model: str, t) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(X, ok, split, normal_video) of one model on the feature table: its input columns, which clips have
-    every one of them, each clip's split and whether it belongs to a normal video."""
+    """(X, ok, split, normal_video) of one model on the feature table: its input columns, which clips it can
+    score (every column; a fused model: any block with data, since it combines the blocks a clip has), each
+    clip's split and whether it belongs to a normal video."""
     names = modalities.parse(model)
     missing = [b for b in names if b not in t.blocks]
     if missing:
@@ -102,7 +104,13 @@ def design(p: dict, model: str, t) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
             X = np.where(np.isfinite(t.blocks["sensor"]).all(1, keepdims=True), X, np.nan)
     else:
         X = np.hstack([t.blocks[b] for b in names])
-    return X, np.isfinite(X).all(1), split_of(t.clips, p), (t.clips.anomaly_type == "").to_numpy()
+    if model in modalities.FUSED:
+        scored = [b for b in names if b != modalities.PHASE]
+        ok = np.column_stack([np.isfinite(t.blocks[b]).any(1) if b == modalities.SILENCE else
+                              np.isfinite(t.blocks[b]).all(1) for b in scored]).any(1)
+    else:
+        ok = np.isfinite(X).all(1)
+    return X, ok, split_of(t.clips, p), (t.clips.anomaly_type == "").to_numpy()
 
 
 def fit_without(p: dict, model: str, t, participant: str):
@@ -110,11 +118,12 @@ def fit_without(p: dict, model: str, t, participant: str):
     what the bundle's cross-calibration scores that participant with."""
     X, ok, split, normal_video = design(p, model, t)
     tr = ok & (split == "train") & normal_video & (t.clips.participant.astype(str) != participant).to_numpy()
-    va = ok & (split == "val") & normal_video
+    stop, cal = validation_parts(t.clips, p)
     if not tr.any():
         raise ValueError(f"{model}: no normal training clip is left without participant {participant}")
     names = modalities.parse(model)
-    return make_detector(p, model, {b: t.blocks[b].shape[1] for b in names}, False).fit(X[tr], X_val=X[va])
+    return make_detector(p, model, {b: t.blocks[b].shape[1] for b in names}, False).fit(
+        X[tr], X_val=X[ok & stop], X_cal=X[ok & cal], groups=t.clips.episode.to_numpy()[tr])
 
 
 def run(p: dict, model: str, progress: bool = True, table=None) -> DetectorResult:
@@ -128,13 +137,15 @@ def run(p: dict, model: str, progress: bool = True, table=None) -> DetectorResul
     if sum(excluded.values()) and progress:
         print(f"left out (incomplete {'+'.join(names)}): {excluded}")
     tr = ok & (split == "train") & normal_video
-    va = ok & (split == "val") & normal_video
+    stop, cal = validation_parts(t.clips, p)
+    stop, cal = stop & ok, cal & ok
     det = make_detector(p, model, {b: t.blocks[b].shape[1] for b in names}, progress)
-    tracking.log_params({"model": model, "input_dim": X.shape[1], "train_clips": int(tr.sum()), "val_clips": int(va.sum()),
+    tracking.log_params({"model": model, "input_dim": X.shape[1], "train_clips": int(tr.sum()),
+                         "val_clips": int(stop.sum()), "calibration_clips": int(cal.sum()),
                          "unlabelled_clips": unlabelled, **{f"excluded_{s}": v for s, v in excluded.items()},
                          **det.describe()})
     t0 = time.perf_counter()
-    det.fit(X[tr], X_val=X[va])
+    det.fit(X[tr], X_val=X[stop], X_cal=X[cal], groups=t.clips.episode.to_numpy()[tr])
     fit_s = time.perf_counter() - t0
     keep = ok & np.isin(split, SCORED)
     log_history(det.history_)

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import paths, tracking
+from ..grammar import Grammar
 from ..ingest import table as tables
 from .data import clip_table
 
@@ -51,13 +52,14 @@ def run(p: dict, progress: bool = True, rank: int = 0, world: int = 1) -> Extrac
         mode = choice["mode"]
         print("inference modes (s per clip, min cosine to fp32): " + ", ".join(
             f"{m} {v['s_per_clip']:.4f} / {v['min_cosine']:.5f}" for m, v in choice["timings"].items()) + f" -> {mode}")
-    feats, timing = fx.extract(model, t, pre, p["extract_batch"], mode, rows, progress)
+    feats, timing = fx.extract(model, t, pre, p["extract_batch"], mode, rows, progress, logits=True)
+    logits = timing.pop("logits")
     info = {**timing, "shard_clips": timing["clips"], "mode": mode, "clips": len(t), "dim": int(feats.shape[1]),
             "world": world, "mode_timings": choice["timings"] if choice else {}}
     if world == 1:
-        fx.save_features(out, t.clips.clip_id, feats, info)
+        fx.save_features(out, t.clips.clip_id, feats, info, logits)
     else:
-        fx.save_features(paths.feature_shard(out, rank, world), t.clips.clip_id.iloc[rows], feats, info)
+        fx.save_features(paths.feature_shard(out, rank, world), t.clips.clip_id.iloc[rows], feats, info, logits)
         if torch.distributed.is_initialized():
             torch.distributed.barrier()
         if rank == 0:
@@ -82,7 +84,8 @@ def _first_clips(t: tables.ClipTable, n: int):
 
 
 def feature_table(p: dict, progress: bool = False) -> tables.ClipTable:
-    """The clip table with the `vision` block from the feature cache."""
+    """The clip table with the `vision` block from the feature cache, and the `phase` and `context` blocks
+    from the classifier's logits decoded online by the run's task grammar (`phase_blocks`)."""
     from .. import features as fx
     from .. import finetune as ft
     ckpt = paths.checkpoint(p["name"])
@@ -92,4 +95,25 @@ def feature_table(p: dict, progress: bool = False) -> tables.ClipTable:
     if not path.exists():
         raise FileNotFoundError(f"{path}: no features for this checkpoint and clip table; run notebook 02 first")
     t.blocks["vision"] = fx.load_features(path, t)
+    gpath = paths.grammar_file(p["name"])
+    if not gpath.exists():
+        raise FileNotFoundError(f"{gpath}: no task grammar beside the checkpoint; run notebook 01 first")
+    t.blocks.update(phase_blocks(t.clips, fx.load_features(path, t, "logits"), Grammar.load(gpath)))
     return t
+
+
+def phase_blocks(clips, logits: np.ndarray, grammar: Grammar) -> dict[str, np.ndarray]:
+    """`phase`: each clip's action decoded online (from this clip and the ones before it in its recording, as
+    the monitor decodes it; never the label), as its index; `context`: the seconds the recording has been in
+    that decoded phase at the clip's end (a handover that never completes shows as a phase that lasts)."""
+    phase = grammar.decode(clips, logits, "online").astype(np.float32)
+    context = np.zeros(len(clips), np.float32)
+    order, start, end = clips["clip"].to_numpy(), clips.start_s.to_numpy(float), clips.end_s.to_numpy(float)
+    for idx in clips.groupby("episode", sort=False).indices.values():
+        idx = idx[np.argsort(order[idx], kind="stable")]
+        run_start = start[idx[0]]
+        for k, i in enumerate(idx):
+            if k and phase[i] != phase[idx[k - 1]]:
+                run_start = start[i]
+            context[i] = end[i] - run_start
+    return {"phase": phase[:, None], "context": context[:, None]}

@@ -8,7 +8,7 @@ import numpy as np
 from .. import tracking
 from ..ingest.preprocess import Preprocess
 from ..modalities import PIXEL
-from .data import SCORED, SPLITS, UNLABELLED, clip_table, split_of
+from .data import SCORED, SPLITS, UNLABELLED, clip_table, split_of, validation_parts
 from .detect import DetectorResult, finish, log_history
 
 
@@ -25,14 +25,16 @@ def run(p: dict, progress: bool = True) -> DetectorResult:
     use = np.isin(split, SPLITS + (UNLABELLED,))
     X = clip_tensors(t.subset(use), pre, progress, "decode pixel clips", dtype=torch.uint8)
     split, normal_video, clips = split[use], normal_video[use], t.clips[use].reset_index(drop=True)
-    tr, va = (split == "train") & normal_video, (split == "val") & normal_video
+    tr = (split == "train") & normal_video
+    stop, cal = validation_parts(clips, p)
     det = PixelAEDetector(p["pixel_channels"], p["pixel_lr"], p["pixel_epochs"], p["pixel_batch_size"],
                           p["ae_patience"], p["seed"], progress=progress, threshold="percentile",
                           percentile=p["threshold_percentile"], k=p["threshold_k"])
     tracking.log_params({"model": PIXEL, "input": f"1x{p['pixel_frames']}x{p['pixel_size']}x{p['pixel_size']}",
-                         "train_clips": int(tr.sum()), "val_clips": int(va.sum()), **det.describe()})
+                         "train_clips": int(tr.sum()), "val_clips": int(stop.sum()), "calibration_clips": int(cal.sum()),
+                         **det.describe()})
     t0 = time.perf_counter()
-    det.fit(X[torch.from_numpy(tr)], X_val=X[torch.from_numpy(va)])
+    det.fit(X[torch.from_numpy(tr)], X_val=X[torch.from_numpy(stop)], X_cal=X[torch.from_numpy(cal)])
     fit_s = time.perf_counter() - t0
     log_history(det.history_)
     keep = np.isin(split, SCORED)

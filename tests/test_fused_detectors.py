@@ -1,0 +1,153 @@
+"""The fused detectors' parts: the watchdog (silence is evidence), phase-conditioned normality (k-NN and
+Gaussian), missing blocks, the fusion's false-alarm rate under the null, and calibration on data of its own."""
+import numpy as np
+import pandas as pd
+import pytest
+from scipy.stats import binomtest
+from sklearn.metrics import roc_auc_score
+
+from madri_core.detectors import Detector, FusedDetector, combine_pvalues
+from madri_core.ingest.gaps import longest_gap, silence_columns
+
+# rows: [phase | vision 12 | sensor 6 | silence 3 (video, arm, gripper)]
+BLOCKS = {"phase": 1, "vision": 12, "sensor": 6, "silence": 3}
+PHASE_MEANS = np.random.default_rng(5).normal(0, 3, (4, 6))  # each phase has its own normal sensor values
+
+
+def rows(rng, n, phase=None, wrong_phase=False, silent=False):
+    """Normal rows of four phases; `wrong_phase`: sensors normal for another phase (normal overall, wrong here);
+    `silent`: the arm's topic stopped (its gap grows, its sensor values are missing)."""
+    ph = rng.integers(0, 4, n) if phase is None else np.full(n, phase)
+    vis = rng.normal(size=(n, 12))
+    sens_of = (ph + 2) % 4 if wrong_phase else ph
+    sens = PHASE_MEANS[sens_of] + 0.3 * rng.normal(size=(n, 6))
+    gaps = np.column_stack([1 / 15 + 0.002 * rng.random(n), 0.01 + 0.001 * rng.random(n), 0.02 + 0.002 * rng.random(n)])
+    if silent:
+        sens[:] = np.nan
+        gaps[:, 1] = rng.uniform(0.8, 2.0, n)
+    return np.column_stack([ph, vis, sens, gaps]).astype(np.float32)
+
+
+def fit(scorer, rng, **kw):
+    X = rows(rng, 400)
+    groups = np.repeat(np.arange(40), 10)  # 40 recordings of 10 clips
+    det = FusedDetector(BLOCKS, "cauchy", scorer=scorer, bottleneck=4, layers=1, lr=3e-3, epochs=20, patience=20,
+                        dropout=0.0, progress=False, **kw)
+    return det.fit(X, X_val=rows(rng, 60), X_cal=rows(rng, 100), groups=groups)
+
+
+@pytest.mark.parametrize("scorer", ["knn", "gauss"])
+def test_phase_conditioned_scorers_catch_values_normal_elsewhere_but_wrong_in_this_phase(scorer, tmp_path):
+    """Sensor values that are normal for another phase are anomalous in this one: k-NN to the phase's memory
+    bank and the phase's Gaussian both see it (the sensor block fires); same contract and save/load as every
+    detector; the held-out calibration is whole recordings."""
+    rng = np.random.default_rng(0)
+    det = fit(scorer, rng)
+    assert det.threshold_ == pytest.approx(np.percentile(det.val_scores_, 95)) and len(det.val_scores_) == 100
+    assert {len(c) for c in det.calibration_.values()} == {120}  # 12 of the 40 recordings, whole
+    normal, wrong = rows(rng, 200), rows(rng, 200, wrong_phase=True)
+    X, y = np.vstack([normal, wrong]), np.r_[np.zeros(200), np.ones(200)]
+    s = det.decision_function(X)
+    assert np.isfinite(s).all() and roc_auc_score(y, s) > 0.95
+    ev = det.block_errors(wrong)
+    assert (np.nanargmax(np.column_stack([ev[b] for b in ("vision", "sensor", "silence")]), 1) == 1).mean() > 0.9
+    assert (s[:200] > det.threshold_).mean() < 0.12  # the calibrated threshold holds on new normal rows
+    back = Detector.load(det.save(tmp_path / scorer))
+    np.testing.assert_allclose(back.decision_function(X), s, rtol=1e-6)
+    assert back.scorer == scorer and back.threshold_ == det.threshold_
+
+
+def test_phase_conditioning_is_what_catches_them():
+    """The same rows with every clip given one phase: the pooled normal data cover the wrong-phase values, so
+    the detection falls to chance-like levels (the phase column is what the scorer conditions on)."""
+    rng = np.random.default_rng(1)
+    det = fit("knn", rng)
+    normal, wrong = rows(rng, 200), rows(rng, 200, wrong_phase=True)
+    y = np.r_[np.zeros(200), np.ones(200)]
+    conditioned = roc_auc_score(y, det.decision_function(np.vstack([normal, wrong])))
+    flat = np.vstack([normal, wrong]).copy()
+    flat[:, 0] = 9  # a phase the bank never saw: the whole bank
+    pooled = roc_auc_score(y, det.decision_function(flat))
+    assert conditioned > 0.95 and pooled < conditioned - 0.2
+
+
+@pytest.mark.parametrize("scorer", ["ae", "knn", "gauss"])
+def test_a_stopped_topic_is_the_loudest_signal_and_the_clip_is_never_dropped(scorer):
+    """The arm's topic stopped: the sensor block is missing (left out of the combination, not the row) and the
+    watchdog's p-value for the arm's gap is tiny, so the clip scores above every normal clip and 'silence' fired."""
+    rng = np.random.default_rng(2)
+    det = fit(scorer, rng)
+    normal, silent = rows(rng, 200), rows(rng, 50, silent=True)
+    s_norm, s_sil = det.decision_function(normal), det.decision_function(silent)
+    assert np.isfinite(s_sil).all() and s_sil.min() > s_norm.max()
+    ev = det.block_errors(silent)
+    assert np.isnan(ev["sensor"]).all() and (ev["silence"] > 5).all()
+    P = det.parts_["silence"].stream_pvalues(silent[:, -3:])
+    assert (P[:, 1] < 1e-6).all() and (P[:, 0] > 1e-3).all()  # the arm's stream, not the video's
+
+
+def test_the_watchdog_gives_little_evidence_for_a_message_a_little_late():
+    rng = np.random.default_rng(3)
+    det = fit("knn", rng)
+    late = rows(rng, 50)
+    late[:, -2] = 0.011 + 0.01  # one arm message missed (one extra period)
+    p = det.parts_["silence"].stream_pvalues(late[:, -3:])[:, 1]
+    assert (p > 1e-3).all()
+
+
+@pytest.mark.parametrize("how", ["cauchy", "fisher", "bonferroni"])
+def test_the_fusions_false_alarm_rate_under_the_null_matches_its_nominal_level(how):
+    """Independent uniform block p-values (the null: every block normal), some missing: the combined p-value is
+    below alpha in a share of rows within the binomial 99.9 % interval of alpha (Bonferroni: at most alpha)."""
+    rng = np.random.default_rng(4)
+    n, alpha = 20000, 0.05
+    P = rng.random((n, 4))
+    P[rng.random((n, 4)) < 0.2] = np.nan
+    P[np.isnan(P).all(1), 0] = rng.random(int(np.isnan(P).all(1).sum()))
+    combined = 10.0 ** -combine_pvalues(P, how)
+    k = int((combined <= alpha).sum())
+    lo, hi = binomtest(int(alpha * n), n, alpha).proportion_ci(0.999)
+    if how == "bonferroni":
+        assert k / n <= hi
+    else:
+        assert lo <= k / n <= hi, (how, k / n)
+    assert np.isnan(combine_pvalues(np.full((2, 3), np.nan), how)).all()  # no block: no score, never a zero
+
+
+def test_longest_gap_counts_the_silence_a_clips_end_can_see():
+    s = np.arange(0, 10.0, 0.01)  # 100 Hz for 10 s, then nothing
+    assert longest_gap(s, 2.0, 4.0) == pytest.approx(0.01)
+    assert longest_gap(s, 9.5, 11.5) == pytest.approx(11.5 - s[-1])  # the stream stopped: the gap runs to the end
+    assert longest_gap(s[s < 3.0], 4.0, 5.0) == pytest.approx(5.0 - s[s < 3.0][-1])  # silent since before the clip
+    assert longest_gap(np.array([]), 1.0, 3.0) == pytest.approx(2.0)
+    assert silence_columns(["/a:x|/b:y", "/c:z"]) == ["video", "sensor:/a:x", "sensor:/c:z", "scene_graph"]
+
+
+def test_validation_parts_are_disjoint_recordings():
+    """Early stopping and calibration: disjoint normal recordings of the validation participants, together all
+    of them, the same for the same seed."""
+    from madri_core.pipeline.data import validation_parts
+    clips = pd.DataFrame({"episode": np.repeat([f"e{i}" for i in range(9)], 5),
+                          "participant": np.repeat(["P1", "P1", "P1", "P2", "P2", "P2", "P2", "P2", "P3"], 5),
+                          "anomaly_type": np.repeat(["", "", "", "", "", "drop_cup", "", "", ""], 5)})
+    clips["clip_id"] = clips.episode + "/" + (clips.groupby("episode").cumcount()).astype(str)
+    p = {"train_participants": ["P1"], "val_participants": ["P2"], "test_participants": ["P3"], "seed": 0}
+    stop, cal = validation_parts(clips, p)
+    assert not set(clips.clip_id[stop]) & set(clips.clip_id[cal])
+    assert not set(clips.episode[stop]) & set(clips.episode[cal])
+    assert set(clips.episode[stop | cal]) == {"e3", "e4", "e6", "e7"}
+    assert clips.episode[cal].nunique() == 2
+    again = validation_parts(clips, p)
+    assert (again[0] == stop).all() and (again[1] == cal).all()
+    with pytest.raises(ValueError, match="at least 2"):
+        validation_parts(clips, {**p, "val_participants": ["P3"]})
+
+
+def test_the_threshold_comes_from_the_calibration_rows_not_the_early_stopping_rows():
+    from madri_core.detectors import FeatureAEDetector
+    rng = np.random.default_rng(6)
+    X, V, C = rng.normal(size=(200, 8)), rng.normal(size=(50, 8)), rng.normal(3, 1, size=(50, 8))
+    det = FeatureAEDetector(bottleneck=2, enc_layers=1, dec_layers=1, epochs=3, progress=False)
+    det.fit(X, X_val=V, X_cal=C)
+    assert det.threshold_ == pytest.approx(np.percentile(det.decision_function(C), 95))
+    assert det.threshold_ > np.percentile(det.decision_function(V), 95)
