@@ -117,11 +117,35 @@ class Grammar:
     def filter_step(self, belief: np.ndarray | None, logits_row: np.ndarray) -> np.ndarray:
         """One step of the forward filter: the state posterior given this clip and the clips before it
         (`belief`: the previous step's posterior, None at an episode's start). `online` is this, clip by clip."""
+        return self.step(belief, logits_row)[0]
+
+    def step(self, belief: np.ndarray | None, logits_row: np.ndarray) -> tuple[np.ndarray, float]:
+        """(the filter's state posterior, the clip's surprise): the surprise is -log of the probability the
+        script's prediction from the clips before (the prior over states) gives the classifier's output,
+        sum over states of prior x softmax(action of the state): near 0 where the clip does what the script
+        expects next, large where the classifier sees an action the script does not expect here."""
         e = self._emissions(np.atleast_2d(logits_row))[0]
         prior = self.startprob if belief is None else belief @ self.transmat
         a = np.log(np.maximum(prior, 1e-300)) + e
-        a = np.exp(a - a.max())
-        return a / a.sum()
+        top = a.max()
+        w = np.exp(a - top)
+        return w / w.sum(), float(-(top + np.log(w.sum())))
+
+    def track(self, logits: np.ndarray, interleave: int = 1) -> dict[str, np.ndarray]:
+        """One recording's clips in order, decoded online as the monitor decodes them (`interleave` forward
+        filters, clip n feeding filter n mod interleave, each over the non-overlapping clip sequence the
+        grammar knows): per clip its `action`, its `state` (the script position: argmax of the posterior)
+        and its `surprise` (`step`)."""
+        beliefs: dict = {}
+        out = {"action": [], "state": [], "surprise": []}
+        for n, row in enumerate(np.asarray(logits)):
+            f = n % max(1, interleave)
+            beliefs[f], surprise = self.step(beliefs.get(f), row)
+            out["action"].append(int(self.action_posterior(beliefs[f]).argmax()))
+            out["state"].append(int(beliefs[f].argmax()))
+            out["surprise"].append(surprise)
+        return {"action": np.asarray(out["action"], int), "state": np.asarray(out["state"], int),
+                "surprise": np.asarray(out["surprise"], np.float64)}
 
     def action_posterior(self, belief: np.ndarray) -> np.ndarray:
         """(actions,) probabilities from a state posterior."""

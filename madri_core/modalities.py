@@ -19,6 +19,8 @@ BLOCKS = tuple(m.value for m in Modality) + (PHASE, CONTEXT, SILENCE)
 # same blocks, each scored on its own and turned into a calibrated p-value, combined (detectors.FusedDetector):
 # `fused` by one autoencoder a block, `phase_knn` / `phase_gauss` by the distance to normal clips of the same
 # decoded phase (k nearest neighbours / a Gaussian), with the time in phase; every one with the watchdog.
+# A fused model sees the sensor block as one block per channel group of `sensor_channels` (`sensor.0` joint
+# torques, `sensor.1` finger positions by default; `fused_blocks`), each its own evidence.
 ALIASES = {"all": ("vision", "sensor", "scene_graph"), "fused": ("vision", "sensor", "scene_graph", SILENCE),
            "phase_knn": (PHASE, "vision", "sensor", "scene_graph", CONTEXT, SILENCE),
            "phase_gauss": (PHASE, "vision", "sensor", "scene_graph", CONTEXT, SILENCE)}
@@ -56,3 +58,16 @@ def parse(name: str) -> tuple[str, ...]:
 def metric_name(model: str) -> str:
     """MLflow refuses '+' in metric names: 'vision+sensor' -> 'vision-sensor'."""
     return model.replace("+", "-")
+
+
+def sensor_group(i: int) -> str:
+    """The name of the sensor block of channel group i (of `sensor_channels`) as the fused models see it."""
+    return f"sensor.{i}"
+
+
+def fused_blocks(names, sensor_groups: int) -> list[str]:
+    """A fused model's blocks with `sensor` split into its channel groups."""
+    out = []
+    for b in names:
+        out += [sensor_group(i) for i in range(sensor_groups)] if b == Modality.SENSOR.value else [b]
+    return out

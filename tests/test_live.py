@@ -214,6 +214,70 @@ def test_an_arm_stream_that_stops_switches_to_the_remaining_modalities_and_back(
     assert 4.0 <= silent["t"] <= 4.0 + 0.5 + 0.2
 
 
+@pytest.fixture(scope="module")
+def fused_bundle_dir(sweep, smoke, tmp_path_factory):
+    assert sweep.returncode == 0, sweep.stderr[-2000:]
+    out = tmp_path_factory.mktemp("bundle") / "phase_knn"
+    r = _cli("export", "--params", "smoke.yaml", "--data", str(smoke), "--model", "phase_knn", "--out", str(out),
+             "--stride", str(STRIDE), "--quiet")
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    return out
+
+
+def _batch_fused_scores(b, run_params, episode) -> pd.DataFrame:
+    """The batch pipeline's scores of one recording cut at the monitor's stride for a fused bundle: the clip
+    table's blocks (its `silence` gaps), the phase decoded online as the bundle's calibration decodes it and
+    the seconds in it; a block the clip lacks left NaN."""
+    from madri_core import features as fx
+    from madri_core.ingest import table as tables
+    from madri_core.ingest.preprocess import Preprocess
+    from madri_core.pipeline.extract import phase_blocks
+    q = {**run_params, "clip_stride": STRIDE}
+    t = tables.load(Path(q["data_dir"]), q, progress=False)
+    rows = np.flatnonzero((t.clips.episode == episode).to_numpy())
+    pre = b.meta["preprocess"]
+    feats, info = fx.extract(b.backbone, t, Preprocess(pre["resize"], pre["crop"], pre["frames_kept"]), 8, "fp32",
+                             rows, progress=False, logits=True)
+    from madri_core.ingest.sensors import group_blocks
+    from madri_core.pipeline.detect import sensor_groups
+    clips = t.clips.iloc[rows].reset_index(drop=True)
+    blocks = {"vision": feats, **phase_blocks(clips, info["logits"], b.grammar, run_params["clip_stride"] // STRIDE),
+              "silence": t.blocks["silence"][rows], "scene_graph": t.blocks["scene_graph"][rows],
+              **{f"sensor.{i}": v for i, v in enumerate(group_blocks(t.blocks["sensor"][rows], sensor_groups(t, q),
+                                                                     run_params["sensor_bins"]))}}
+    d = b.detectors[b.model]
+    X = np.hstack([blocks[k] for k in d.blocks])
+    return pd.DataFrame({"start_s": clips.start_s, "score": d.score(X)})
+
+
+def test_a_fused_bundle_streams_the_batch_scores_and_a_stopped_arm_is_evidence_not_a_fallback(
+        fused_bundle_dir, run_params, smoke):
+    """The joint fault's arm topics stop after the safety stop: the fused bundle keeps scoring every clip with
+    the blocks it has (never dropping to another detector), the watchdog's evidence is what fires after the
+    stop, and the clips after it score above every clip before the fault; live = batch clip for clip."""
+    from madri_core.live.monitor import Decision, Monitor
+    from madri_core.live.replay import replay
+    meta = json.loads((fused_bundle_dir / "bundle.json").read_text())
+    assert set(meta["detectors"]) == {"phase_knn"} and meta["detectors"]["phase_knn"]["class"] == "FusedDetector"
+    ep = _episode(smoke, "joint_fault")
+    b = B.load(fused_bundle_dir)
+    res = replay(Monitor(b, video_start_s=ep["video_start_s"]), ep["video"], ep["bag"], ep["scene_graph"])
+    dec = [d for d in res["outputs"] if isinstance(d, Decision)]
+    live = pd.DataFrame([{"start_s": d.start_s, "score": d.score, "fired": d.fired, "missing": d.missing,
+                          "detector": d.detector} for d in dec])
+    batch = _batch_fused_scores(b, run_params, ep["episode"])
+    assert len(live) == len(batch) > 5 and set(live.detector) == {"phase_knn"}
+    np.testing.assert_allclose(live.start_s, batch.start_s, atol=1e-9)
+    np.testing.assert_allclose(live.score, batch.score, rtol=1e-4, atol=1e-6)
+    info = json.loads((Path(ep["video"]).with_name("info.json")).read_text())
+    stopped = live.start_s > info["sensor_end_s"] + 0.5
+    assert stopped.sum() >= 2 and all("sensor" in m for m in live.missing[stopped])
+    assert (live.fired[stopped] == "silence").all()
+    onset = float(pd.read_csv(smoke / "manifest.csv", keep_default_na=False).set_index("episode")
+                  .loc[ep["episode"], "anomaly_onset_s"])
+    assert live.score[stopped].min() > live.score[live.start_s + 32 / 15 < onset].max()
+
+
 def _cut_video(src_path: Path, dst: Path, keep: float) -> Path:
     """A recording cut off mid-write: the video remuxed to Matroska (readable while it grows), truncated."""
     import av

@@ -16,12 +16,13 @@ import argparse
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
-from madri_core import modalities, params as P, report
+from madri_core import params as P, report
 from madri_core.pipeline import extract
 from madri_core.pipeline.data import validation_parts
-from madri_core.pipeline.detect import design, make_detector
+from madri_core.pipeline.detect import design, make_detector, model_blocks
 
 
 def eval_table(p: dict, data: str | None):
@@ -40,6 +41,7 @@ def main() -> None:
     ap.add_argument("--params", default="default.yaml")
     ap.add_argument("--models", nargs="+", default=["all", "fused", "phase_knn", "phase_gauss"])
     ap.add_argument("--eval-data", help="a development dataset: score every recording of it")
+    ap.add_argument("--blocks", action="store_true", help="fused models: also each block's evidence on its own")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=YAML", help="parameter overrides")
     a = ap.parse_args()
     p = P.load(a.params)
@@ -53,7 +55,7 @@ def main() -> None:
         X, ok, split, normal_video = design(p, model, t)
         tr = ok & (split == "train") & normal_video
         stop, cal = validation_parts(t.clips, p)
-        det = make_detector(p, model, {b: t.blocks[b].shape[1] for b in modalities.parse(model)}, progress=False)
+        det = make_detector(p, model, {b: v.shape[1] for b, v in model_blocks(p, model, t).items()}, progress=False)
         t0 = time.perf_counter()
         det.fit(X[tr], X_val=X[ok & stop], X_cal=X[ok & cal], groups=t.clips.episode.to_numpy()[tr])
         fit_s = time.perf_counter() - t0
@@ -74,6 +76,12 @@ def main() -> None:
                "fa_share": round(float((normal_rows.score > det.threshold_).mean()), 3)}
         rows.append(row)
         print(pd.DataFrame([row]).to_string(index=False), flush=True)
+        if a.blocks and hasattr(det, "block_pvalues"):  # each block's evidence as a scorer of its own
+            for b, ev in det.block_errors(Xs[keep]).items():
+                dfb = df.assign(score=np.nan_to_num(ev, nan=0.0))
+                mb = report.model_metrics({**p, "bootstrap": 50}, f"{model}:{b}", dfb, 1.0, 1.0)
+                fb = mb[mb.eval_set == "full"].set_index("kind")
+                rows.append({"model": f"  {model}:{b}", **fb.auroc_matched.round(2).to_dict()})
     print(pd.DataFrame(rows).to_string(index=False))
 
 

@@ -177,3 +177,15 @@ def sensor_block(streams: list[Stream], t0: float, t1: float, bins: int = 8,
         cols.append(out)
     block = np.concatenate(cols, axis=1)
     return block.reshape(-1).astype(np.float32), bool(np.isfinite(block).all())
+
+
+def group_blocks(block: np.ndarray, widths: list[int], bins: int) -> list[np.ndarray]:
+    """The (clips, bins x channels) sensor block split into one (clips, bins x width) block per channel group of
+    `sensor_channels` (bin-major, as `sensor_block` lays each out): what `sensor_block` gives each group's
+    stream on its own, so a group that published stays whole when another went silent."""
+    block = np.asarray(block)
+    if sum(widths) * bins != block.shape[1]:
+        raise ValueError(f"channel widths {widths} x {bins} bins do not match the sensor block's {block.shape[1]} columns")
+    B = block.reshape(len(block), bins, sum(widths))
+    edges = np.cumsum([0, *widths])
+    return [B[:, :, a:b].reshape(len(block), -1) for a, b in zip(edges[:-1], edges[1:])]

@@ -52,12 +52,18 @@ def _jsonable(v):
     return v
 
 
+EXPORTABLE = modalities.FEATURE_MODELS + modalities.FUSED
+
+
 def sub_models(model: str, available: list[str]) -> dict[tuple, str]:
-    """blocks -> model name for the model and each of its modality subsets among `available` names."""
-    if model not in modalities.FEATURE_MODELS:
-        raise BundleError(f"{model!r}: only the feature autoencoders can be exported "
-                          f"({', '.join(modalities.FEATURE_MODELS)})")
+    """blocks -> model name for the model and each of its modality subsets among `available` names (a fused
+    model: itself alone, since it scores a clip with whichever of its blocks the clip has)."""
+    if model not in EXPORTABLE:
+        raise BundleError(f"{model!r}: only the feature autoencoders and the fused models can be exported "
+                          f"({', '.join(EXPORTABLE)})")
     names = modalities.parse(model)
+    if model in modalities.FUSED:
+        return {names: model} if model in available else {}
     by_blocks = {modalities.parse(m): m for m in modalities.FEATURE_MODELS if m in available}
     out = {}
     for r in range(len(names), 0, -1):
@@ -68,17 +74,6 @@ def sub_models(model: str, available: list[str]) -> dict[tuple, str]:
 
 
 # ---------------------------------------------------------------------------------------------- export
-def online_actions(grammar, logits: np.ndarray, interleave: int) -> np.ndarray:
-    """The monitor's online action of each clip of one stream (clip order): `interleave` forward filters
-    (clip n feeds filter n mod interleave), each over the non-overlapping clip sequence the grammar knows."""
-    beliefs, out = {}, []
-    for n, row in enumerate(np.asarray(logits)):
-        ph = n % interleave
-        beliefs[ph] = grammar.filter_step(beliefs.get(ph), row)
-        out.append(int(grammar.action_posterior(beliefs[ph]).argmax()))
-    return np.asarray(out, int)
-
-
 def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target_per_min: float = 0.1,
            progress: bool = True, per_phase: bool = False, cross: bool = False) -> Path:
     """Write the bundle of `model` from the run `p` (fine-tuning, grammar and detectors must exist).
@@ -94,9 +89,10 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
 
     from .. import features as fx
     from .. import finetune as ft
-    from ..detectors import Detector, FeatureAEDetector
+    from ..detectors import Detector, FeatureAEDetector, FusedDetector
     from ..grammar import Grammar
     from ..pipeline.data import clip_table, split_of, validation_parts
+    from ..pipeline.extract import phase_blocks
     from ..vocab import AG_OBJECTS, AG_PREDICATES
 
     sub_models(model, [])  # only the feature autoencoders: says so before anything is loaded
@@ -109,7 +105,7 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
     if not gpath.exists():
         raise FileNotFoundError(f"{gpath}: no task grammar (run the fine-tuning stage first)")
     grammar = Grammar.load(gpath)
-    trained = [m for m in modalities.FEATURE_MODELS if paths.detector_file(p["name"], m).exists()]
+    trained = [m for m in EXPORTABLE if paths.detector_file(p["name"], m).exists()]
     if model not in trained:
         raise FileNotFoundError(f"{paths.detector_file(p['name'], model)}: no fitted {model!r} detector in the run "
                                 f"{p['name']!r} (run `python -m madri_core ablate` first)")
@@ -146,22 +142,37 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
     cal["phase"] = -1
     for idx in cal.groupby("episode", sort=True).indices.values():
         idx = idx[np.argsort(cal["clip"].to_numpy()[idx])]
-        cal.loc[idx, "phase"] = online_actions(grammar, logits[idx], interleave)
+        cal.loc[idx, "phase"] = grammar.track(logits[idx], interleave)["action"]
+    if "sensor" in blocks_all:  # the fused models' sensor blocks: one per channel group
+        from ..ingest.sensors import group_blocks
+        from ..pipeline.detect import sensor_groups
+        for i, v in enumerate(group_blocks(blocks_all["sensor"], sensor_groups(t, p), p["sensor_bins"])):
+            blocks_all[modalities.sensor_group(i)] = v
+    blocks_all.update(phase_blocks(cal, logits, grammar, interleave))  # the fused models' script position
     tmp_files: dict[str, dict] = {}
     dets = {}
     for blocks, name in subs.items():
+        if name in modalities.FUSED:
+            blocks = modalities.fused_blocks(blocks, len(p["sensor_channels"]))
         det = Detector.load(paths.detector_file(p["name"], name))  # our own run's file
-        if not isinstance(det, FeatureAEDetector):
+        if not isinstance(det, (FeatureAEDetector, FusedDetector)):
             raise BundleError(f"{name}: a {type(det).__name__} cannot be exported")
         X = np.hstack([blocks_all[b] for b in blocks])
-        ok = np.isfinite(X).all(1)
+        ok = np.ones(len(X), bool) if isinstance(det, FusedDetector) else np.isfinite(X).all(1)
         s_all = np.full(len(X), np.nan)
         val = ok & (cal_split == "val")
         s_all[val] = det.decision_function(X[val])
+        if progress and cross:
+            print(f"{name}: calibration on the validation recordings scored; refitting without each of "
+                  f"{', '.join(held_out)} (cross-calibration)", flush=True)
         for q in held_out:  # a training participant: scored by the detector that never saw them
             m = ok & (by == q)
             if m.any():
+                t_fit = time.perf_counter()
                 s_all[m] = fit_without(p, name, train_table, q).decision_function(X[m])
+                if progress:
+                    print(f"  {name} without {q}: refitted and scored {int(m.sum())} clips in "
+                          f"{time.perf_counter() - t_fit:.0f} s", flush=True)
         ok = np.isfinite(s_all)
         s = s_all[ok]
         c = cal[ok]
@@ -173,15 +184,14 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
         rule, summary = choose_rule(streams, mins, target_per_min, phases=[ph[i] for i in in_order] if per_phase else None)
         calib = Calibration(s, ph if per_phase else None)
         fname = f"detector-{name.replace('+', '-')}.safetensors"
-        tensors = {f"net.{k}": v.detach().contiguous() for k, v in det.net_.state_dict().items()}
-        tensors["scaler.mean"] = torch.from_numpy(np.asarray(det.scaler_.mean_, np.float32))
-        tensors["scaler.scale"] = torch.from_numpy(np.asarray(det.scaler_.scale_, np.float32))
+        state, arrays, _ = det._state()  # the detector's own state, as its save() writes it
+        tensors = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
         tensors["calibration.scores"] = torch.from_numpy(calib.pooled)
         for a, v in calib.by_phase.items():
             tensors[f"calibration.phase.{int(a)}"] = torch.from_numpy(v)
         tmp_files[fname] = tensors
         dets[name] = {"blocks": {b: int(blocks_all[b].shape[1]) for b in blocks}, "file": fname,
-                      "config": det.config, "input_dim": int(X.shape[1]), "threshold_": float(det.threshold_),
+                      "class": type(det).__name__, "state": state, "threshold_": float(det.threshold_),
                       "rule": rule.to_dict(), "calibration": summary,
                       "per_phase": {"min_per_phase": MIN_PER_PHASE, "phases": {
                           ck["meta"]["classes"][int(a)]: int(v.size) for a, v in calib.by_phase.items()}} if per_phase else None,
@@ -224,13 +234,43 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
 class BundledDetector:
     name: str
     blocks: dict          # block -> width, in column order
-    detector: object      # a FeatureAEDetector (the batch pipeline's scoring code)
+    detector: object      # a FeatureAEDetector or FusedDetector (the batch pipeline's scoring code)
     calibration: Calibration
     rule: AlarmRule
     info: dict
 
+    @property
+    def fused(self) -> bool:
+        return self.name in modalities.FUSED
+
+    def required(self) -> set:
+        """The blocks a clip must have: every one for an autoencoder; for a fused model the phase and the
+        watchdog (it scores the other blocks a clip has and leaves out those it lacks)."""
+        if not self.fused:
+            return set(self.blocks)
+        return {b for b in self.blocks if b in (modalities.PHASE, modalities.CONTEXT, modalities.SILENCE)}
+
+    def can_score(self, have: dict) -> bool:
+        return self.required() <= set(have)
+
+    def row(self, have: dict) -> np.ndarray:
+        """The detector's input row from a clip's blocks (a missing block of a fused model: NaN)."""
+        return np.concatenate([have[b] if b in have else np.full(w, np.nan, np.float32)
+                               for b, w in self.blocks.items()])[None].astype(np.float32)
+
     def score(self, X: np.ndarray) -> np.ndarray:
         return self.detector.decision_function(X)
+
+    def evidence(self, X: np.ndarray) -> tuple[dict, dict]:
+        """(each block's share, each block's value): of the reconstruction error, weighted by the block's width
+        (an autoencoder), or of the evidence -log10 p (a fused model; blocks the clip lacks left out)."""
+        errs = {b: float(v[0]) for b, v in self.detector.block_errors(X).items()}
+        if self.fused:
+            have = {b: v for b, v in errs.items() if np.isfinite(v)}
+            tot = sum(have.values()) or 1.0
+            return {b: v / tot for b, v in have.items()}, errs
+        tot = sum(errs[b] * w for b, w in self.blocks.items()) or 1.0
+        return {b: errs[b] * w / tot for b, w in self.blocks.items()}, errs
 
     def pvalue(self, scores, phases=None) -> np.ndarray:
         """Conformal p-values (against the clips of the same phase, the online action's index, when the
@@ -254,7 +294,7 @@ class Bundle:
         """The bundled detector with the most modalities among those `have` (the main model first)."""
         best = None
         for d in self.detectors.values():
-            if set(d.blocks) <= set(have) and (best is None or len(d.blocks) > len(best.blocks)):
+            if d.can_score(have) and (best is None or len(d.blocks) > len(best.blocks)):
                 best = d
         return best
 
@@ -330,6 +370,14 @@ def load(path: Path) -> Bundle:
     dets = {}
     for name, d in meta["detectors"].items():
         tens = _read_tensors(path / d["file"])
+        if "class" in d:
+            det = _detector_from_state(path / d["file"], name, d, tens)
+            calib = Calibration(tens["calibration.scores"].numpy())
+            calib.by_phase = {int(k.rsplit(".", 1)[1]): v.numpy() for k, v in tens.items()
+                              if k.startswith("calibration.phase.")}
+            dets[name] = BundledDetector(name, d["blocks"], det, calib, AlarmRule(**d["rule"]), d)
+            continue
+        # a bundle written before detectors carried their own state: the autoencoder's tensors by name
         det = FeatureAEDetector(**d["config"], blocks=d["blocks"], progress=False)
         net = FeatureAutoencoder(d["input_dim"], **d["config"])
         try:
@@ -344,3 +392,19 @@ def load(path: Path) -> Bundle:
         calib.by_phase = {int(k.rsplit(".", 1)[1]): v.numpy() for k, v in tens.items() if k.startswith("calibration.phase.")}
         dets[name] = BundledDetector(name, d["blocks"], det, calib, AlarmRule(**d["rule"]), d)
     return Bundle(path, meta, backbone, dets, Grammar.from_dict(meta["grammar"]))
+
+
+def _detector_from_state(file: Path, name: str, d: dict, tens: dict):
+    """A bundled detector from the state its own `_state()` gave (JSON in the manifest, arrays in its file)."""
+    from ..detectors import FeatureAEDetector, FusedDetector
+    classes = {c.__name__: c for c in (FeatureAEDetector, FusedDetector)}
+    if d["class"] not in classes:
+        raise BundleError(f"{file}: {name} is a {d['class']!r}; a bundle holds {' or '.join(classes)}")
+    arrays = {k: v.numpy() for k, v in tens.items() if not k.startswith("calibration.")}
+    try:
+        det = classes[d["class"]]._from_state(d["state"], arrays, None)
+    except (KeyError, RuntimeError, ValueError, TypeError) as e:
+        raise BundleError(f"{file}: does not fit the {name} detector described in {MANIFEST} "
+                          f"({type(e).__name__}: {e})") from e
+    det.threshold_ = d["threshold_"]
+    return det

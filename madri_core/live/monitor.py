@@ -11,7 +11,9 @@ Clips are cut causally (ingest.clips.ClipCutter) with the bundle's stride: a cli
 the frame after its last tick arrives (one frame period later). Each decision scores the clip with the
 bundled detector of the modalities it has: the arm's streams count when every sensor bin of the clip has
 a sample (the batch rule, ingest.sensors.sensor_block), the scene graph when a frame of it falls in the
-clip. Its features are computed by the same code as the batch pipeline, so a recording monitored at
+clip. Every clip also carries its `silence` block (each stream's longest gap its end can see, ingest.gaps),
+its decoded `phase` and the seconds spent in it (`context`): a fused bundle scores every clip with the blocks
+it has, and a stream that stopped is evidence, not a fallback. Its features are computed by the same code as the batch pipeline, so a recording monitored at
 stride S gives the clip scores of the batch pipeline on a clip table cut at stride S.
 
 Times: frames and scene graphs on the video's clock (seconds since its first frame), sensor messages on
@@ -26,7 +28,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..ingest.clips import ClipCutter, ClipSpec
+from ..ingest.gaps import longest_gap
 from ..ingest.sensors import Stream, _clean, parse_channels, sensor_block
+from ..modalities import sensor_group
 from .calibrate import DetectorWindows
 
 SILENT_S = 0.5  # a stream with no message for this long (recording clock) is reported silent
@@ -42,9 +46,9 @@ class Decision:
     alarm: bool
     detector: str             # the bundled detector that scored it (its modalities)
     missing: list             # the bundle's modalities this clip lacked
-    fired: str                # the modality with the largest share of the reconstruction error
-    shares: dict              # modality -> share of the error
-    errors: dict              # modality -> mean absolute reconstruction error of its block
+    fired: str                # the modality with the largest share of the reconstruction error (fused: of the evidence)
+    shares: dict              # modality -> share of the error (fused: of the evidence, -log10 p)
+    errors: dict              # modality -> mean absolute reconstruction error of its block (fused: -log10 p)
     action: str               # the online-decoded action
     latency_s: float          # wall time from the frame that completed the clip to the decision
     rule: dict = field(default_factory=dict)
@@ -67,6 +71,7 @@ class _Buffer:
 
     def __init__(self, keep_s: float):
         self.stamps, self.values, self.keep_s = deque(), deque(), keep_s
+        self.last_dropped: float | None = None  # the newest stamp trimmed away: where a silence began
 
     def add(self, t: float, v) -> None:
         self.stamps.append(float(t))
@@ -74,8 +79,15 @@ class _Buffer:
 
     def trim(self, now: float) -> None:
         while self.stamps and self.stamps[0] < now - self.keep_s:
-            self.stamps.popleft()
+            self.last_dropped = self.stamps.popleft()
             self.values.popleft()
+
+    def gap(self, t0: float, t1: float) -> float:
+        """The stream's longest gap in [t0, t1] (ingest.gaps.longest_gap); NaN if it never published."""
+        if not self.stamps and self.last_dropped is None:
+            return float("nan")
+        s = ([] if self.last_dropped is None else [self.last_dropped]) + list(self.stamps)
+        return longest_gap(np.sort(np.asarray(s)), t0, t1)
 
     def stream(self, name: str) -> Stream | None:
         if not self.stamps:
@@ -124,6 +136,8 @@ class Monitor:
         self.oi, self.pi = {o: i for i, o in enumerate(objs)}, {p: i for i, p in enumerate(preds)}
         self.sg_t, self.sg_m = deque(), deque()
         self.sg_keep = pre["clip_frames"] / pre["fps"] + 1.0
+        self.sg_times, self.frame_times = _Buffer(self.sg_keep), _Buffer(self.sg_keep)  # video clock, for gaps
+        self.run_state, self.run_start = None, 0.0  # the decoded script position and where its run of clips began
         self.cutter = ClipCutter(self.spec)
         self.n_clips = 0
         self.windows = DetectorWindows()  # the k-of-n window, restarted when another detector takes over
@@ -184,6 +198,7 @@ class Monitor:
     def push_scene_graph_matrix(self, t: float, m: np.ndarray) -> None:
         self.sg_t.append(float(t))
         self.sg_m.append(np.asarray(m, np.float32))
+        self.sg_times.add(t, 0.0)
         self.last_seen["scene_graph"] = self.video_start_s + float(t)
 
     def push_frame(self, t: float, frame) -> list:
@@ -193,6 +208,7 @@ class Monitor:
             frame = frame.to_ndarray(format="rgb24")
         self._t_push = time.perf_counter()
         out = self._watch(self.video_start_s + float(t))
+        self.frame_times.add(t, 0.0)
         for start, frames in self.cutter.push(float(t), frame):
             out.append(self._decide(start, frames))
         return out
@@ -239,11 +255,21 @@ class Monitor:
             v, ok = sensor_block(streams, t0, t1, self.bins, self.max_gap)
             if ok:
                 have["sensor"] = v
+        for g, st in enumerate(streams):  # each channel group on its own (the fused models' sensor blocks)
+            if st is not None:
+                v, ok = sensor_block([st], t0, t1, self.bins, self.max_gap)
+                if ok:
+                    have[sensor_group(g)] = v
         if self.sg_t:
             from ..ingest.graphs import graph_block
             g, ok = graph_block(np.asarray(self.sg_t), np.stack(self.sg_m), start_s, end_s)
             if ok:
                 have["scene_graph"] = g
+        self.frame_times.trim(start_s)
+        self.sg_times.trim(start_s)
+        gaps = [self.frame_times.gap(start_s, end_s), *(b.gap(t0, t1) for b in self.buffers),
+                self.sg_times.gap(start_s, end_s)]
+        have["silence"] = np.asarray(gaps, np.float32)
         return have
 
     def _features(self, frames: list) -> tuple[np.ndarray, np.ndarray]:
@@ -264,34 +290,35 @@ class Monitor:
         start_s = start_tick / fps
         end_s = (start_tick + (real or self.spec.length)) / fps
         feats, logits = self._features(frames)
-        have = {"vision": feats, **self._blocks(start_s, end_s)}
+        filt = self.n_clips % self.phases
+        self.beliefs[filt], surprise = self.bundle.grammar.step(self.beliefs.get(filt), logits)
+        a = int(self.bundle.grammar.action_posterior(self.beliefs[filt]).argmax())
+        action = self.classes[a]
+        state = int(self.beliefs[filt].argmax())  # the script position (pipeline.extract.phase_blocks)
+        if state != self.run_state:
+            self.run_state, self.run_start = state, start_s
+        have = {"vision": feats, **self._blocks(start_s, end_s), "phase": np.array([state], np.float32),
+                "context": np.array([end_s - self.run_start, surprise], np.float32)}
         det = self.bundle.detector_for(set(have))
         if det is None:  # e.g. a sensor-only bundle while the arm is silent
             self.n_clips += 1
             return {"type": "event", "event": "unscored", "t": end_s, "start_s": start_s, "end_s": end_s,
                     "message": f"clip {start_s:.2f}-{end_s:.2f} s unscored: no bundled detector for "
                                f"{'+'.join(sorted(have))}"}
-        X = np.concatenate([have[b] for b in det.blocks])[None].astype(np.float32)
+        X = det.row(have)
         score = float(det.score(X)[0])
         if self.score_all:
             for name, d in self.bundle.detectors.items():
-                if set(d.blocks) <= set(have):
-                    self.all_scores[name].append(score if d is det else float(
-                        d.score(np.concatenate([have[b] for b in d.blocks])[None].astype(np.float32))[0]))
+                if d.can_score(have):
+                    self.all_scores[name].append(score if d is det else float(d.score(d.row(have))[0]))
         enrolled = self.enrolment is not None and det.name in self.enrolment.maps
         s_cal = float(self.enrolment.map(det.name, [score])[0]) if enrolled else score
-        phase = self.n_clips % self.phases
-        self.beliefs[phase] = self.bundle.grammar.filter_step(self.beliefs.get(phase), logits)
-        a = int(self.bundle.grammar.action_posterior(self.beliefs[phase]).argmax())
-        action = self.classes[a]
         p = float(det.pvalue([s_cal], [a])[0])
         alarm = bool(self.windows.step(det.name, det.rule, p))
-        errs = det.detector.block_errors(X)
-        tot = sum(float(errs[b][0]) * w for b, w in det.blocks.items()) or 1.0
-        shares = {b: float(errs[b][0]) * w / tot for b, w in det.blocks.items()}
+        shares, errors = det.evidence(X)
         fired = max(shares, key=shares.get)
-        d = Decision(self.n_clips, start_s, end_s, score, p, alarm, det.name, sorted(self.main_blocks - set(det.blocks)),
-                     fired, shares, {b: float(errs[b][0]) for b in det.blocks}, action,
+        missing = sorted(self.main_blocks - set(have))
+        d = Decision(self.n_clips, start_s, end_s, score, p, alarm, det.name, missing, fired, shares, errors, action,
                      time.perf_counter() - self._t_push, det.rule.to_dict(), enrolled)
         self.n_clips += 1
         return d

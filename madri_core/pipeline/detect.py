@@ -10,6 +10,7 @@ import numpy as np
 import pandas as pd
 
 from .. import modalities, paths, tracking
+from ..ingest.sensors import group_blocks
 from .data import SCORED, SPLITS, split_of, validation_parts
 from .extract import feature_table
 
@@ -90,24 +91,34 @@ def rule_inputs(model: str, t, p: dict) -> np.ndarray:
     return np.hstack([t.clips.action_idx.to_numpy(float)[:, None], V])
 
 
-def design(p: dict, model: str, t) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(X, ok, split, normal_video) of one model on the feature table: its input columns, which clips it can
-    score (every column; a fused model: any block with data, since it combines the blocks a clip has), each
-    clip's split and whether it belongs to a normal video."""
+def model_blocks(p: dict, model: str, t) -> dict[str, np.ndarray]:
+    """name -> (clips, width) array of each input block of a model, in column order (a fused model's sensor
+    block split into its channel groups, `modalities.fused_blocks`)."""
     names = modalities.parse(model)
     missing = [b for b in names if b not in t.blocks]
     if missing:
         raise ValueError(f"model {model!r} needs the {missing[0]!r} block, which this dataset lacks")
+    if model not in modalities.FUSED or "sensor" not in names:
+        return {b: t.blocks[b] for b in names}
+    groups = dict(zip((modalities.sensor_group(i) for i in range(len(p["sensor_channels"]))),
+                      group_blocks(t.blocks["sensor"], sensor_groups(t, p), p["sensor_bins"])))
+    return {b: groups[b] if b in groups else t.blocks[b] for b in modalities.fused_blocks(names, len(groups))}
+
+
+def design(p: dict, model: str, t) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(X, ok, split, normal_video) of one model on the feature table: its input columns, which clips it can
+    score (every column; a fused model: any block with data, since it combines the blocks a clip has), each
+    clip's split and whether it belongs to a normal video."""
+    blocks = model_blocks(p, model, t)
     if model in modalities.RULES:
         X = rule_inputs(model, t, p)
-        if names:  # a clip without complete sensors gets no sensor rule score
+        if blocks:  # a clip without complete sensors gets no sensor rule score
             X = np.where(np.isfinite(t.blocks["sensor"]).all(1, keepdims=True), X, np.nan)
     else:
-        X = np.hstack([t.blocks[b] for b in names])
+        X = np.hstack(list(blocks.values()))
     if model in modalities.FUSED:
-        scored = [b for b in names if b != modalities.PHASE]
-        ok = np.column_stack([np.isfinite(t.blocks[b]).any(1) if b == modalities.SILENCE else
-                              np.isfinite(t.blocks[b]).all(1) for b in scored]).any(1)
+        ok = np.column_stack([np.isfinite(v).any(1) if b == modalities.SILENCE else np.isfinite(v).all(1)
+                              for b, v in blocks.items() if b != modalities.PHASE]).any(1)
     else:
         ok = np.isfinite(X).all(1)
     return X, ok, split_of(t.clips, p), (t.clips.anomaly_type == "").to_numpy()
@@ -121,8 +132,8 @@ def fit_without(p: dict, model: str, t, participant: str):
     stop, cal = validation_parts(t.clips, p)
     if not tr.any():
         raise ValueError(f"{model}: no normal training clip is left without participant {participant}")
-    names = modalities.parse(model)
-    return make_detector(p, model, {b: t.blocks[b].shape[1] for b in names}, False).fit(
+    widths = {b: v.shape[1] for b, v in model_blocks(p, model, t).items()}
+    return make_detector(p, model, widths, False).fit(
         X[tr], X_val=X[ok & stop], X_cal=X[ok & cal], groups=t.clips.episode.to_numpy()[tr])
 
 
@@ -139,7 +150,7 @@ def run(p: dict, model: str, progress: bool = True, table=None) -> DetectorResul
     tr = ok & (split == "train") & normal_video
     stop, cal = validation_parts(t.clips, p)
     stop, cal = stop & ok, cal & ok
-    det = make_detector(p, model, {b: t.blocks[b].shape[1] for b in names}, progress)
+    det = make_detector(p, model, {b: v.shape[1] for b, v in model_blocks(p, model, t).items()}, progress)
     tracking.log_params({"model": model, "input_dim": X.shape[1], "train_clips": int(tr.sum()),
                          "val_clips": int(stop.sum()), "calibration_clips": int(cal.sum()),
                          "unlabelled_clips": unlabelled, **{f"excluded_{s}": v for s, v in excluded.items()},

@@ -102,18 +102,33 @@ def feature_table(p: dict, progress: bool = False) -> tables.ClipTable:
     return t
 
 
-def phase_blocks(clips, logits: np.ndarray, grammar: Grammar) -> dict[str, np.ndarray]:
-    """`phase`: each clip's action decoded online (from this clip and the ones before it in its recording, as
-    the monitor decodes it; never the label), as its index; `context`: the seconds the recording has been in
-    that decoded phase at the clip's end (a handover that never completes shows as a phase that lasts)."""
-    phase = grammar.decode(clips, logits, "online").astype(np.float32)
-    context = np.zeros(len(clips), np.float32)
+def phase_blocks(clips, logits: np.ndarray, grammar: Grammar, interleave: int = 1) -> dict[str, np.ndarray]:
+    """Where in the task each clip is, decoded online from the classifier's logits of its recording's clips up
+    to it (as the monitor decodes them, `Grammar.track`; never the label): `phase`, the script position (the
+    grammar's state: the second "Move with Cup" of a handover is not the first); `context`, the seconds the
+    recording has been in that position at the clip's end (a handover that never completes shows as a position
+    that lasts) and the clip's surprise under the script (an action the script does not expect next)."""
+    phase = np.zeros(len(clips), np.float32)
+    surprise = np.zeros(len(clips), np.float32)
+    order = clips["clip"].to_numpy()
+    for idx in clips.groupby("episode", sort=False).indices.values():
+        idx = idx[np.argsort(order[idx], kind="stable")]
+        tr = grammar.track(logits[idx], interleave)
+        phase[idx], surprise[idx] = tr["state"], tr["surprise"]
+    return {"phase": phase[:, None], "context": np.column_stack([seconds_in_phase(clips, phase), surprise])}
+
+
+def seconds_in_phase(clips, phase: np.ndarray) -> np.ndarray:
+    """Per clip: its end minus the start of the run of consecutive clips (its recording, clip order) decoded as
+    the same phase: what the monitor counts clip by clip (`live.monitor.PhaseClock`)."""
+    out = np.zeros(len(clips), np.float32)
     order, start, end = clips["clip"].to_numpy(), clips.start_s.to_numpy(float), clips.end_s.to_numpy(float)
+    phase = np.asarray(phase)
     for idx in clips.groupby("episode", sort=False).indices.values():
         idx = idx[np.argsort(order[idx], kind="stable")]
         run_start = start[idx[0]]
         for k, i in enumerate(idx):
             if k and phase[i] != phase[idx[k - 1]]:
                 run_start = start[i]
-            context[i] = end[i] - run_start
-    return {"phase": phase[:, None], "context": context[:, None]}
+            out[i] = end[i] - run_start
+    return out
