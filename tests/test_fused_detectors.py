@@ -151,3 +151,45 @@ def test_the_threshold_comes_from_the_calibration_rows_not_the_early_stopping_ro
     det.fit(X, X_val=V, X_cal=C)
     assert det.threshold_ == pytest.approx(np.percentile(det.decision_function(C), 95))
     assert det.threshold_ > np.percentile(det.decision_function(V), 95)
+
+
+def _script_grammar():
+    from madri_core.grammar import Grammar
+    return Grammar.fit([[0, 0, 1, 2, 2, 3]] * 5, n_actions=4, smoothing=0.05)
+
+
+def test_the_phase_is_the_decoded_script_position_never_the_label():
+    """`phase_blocks` decodes the classifier's logits online: the labels of the clips do not enter; the second
+    stretch of an action is a state of its own; time in phase counts the run; the surprise is high where the
+    classifier sees an action the script does not expect next."""
+    from madri_core.pipeline.extract import phase_blocks
+    g = _script_grammar()
+    seq = [0, 0, 1, 2, 2, 3]
+    logits = np.full((6, 4), -4.0)
+    logits[np.arange(6), seq] = 4.0
+    clips = pd.DataFrame({"episode": "e", "clip": np.arange(6), "start_s": np.arange(6) * 2.0,
+                          "end_s": np.arange(6) * 2.0 + 2.0, "action": ["x"] * 6})
+    out = phase_blocks(clips, logits, g)
+    shuffled = phase_blocks(clips.assign(action=list("abcdef")), logits, g)
+    np.testing.assert_array_equal(out["phase"], shuffled["phase"])
+    states = [g.states[int(s)] for s in out["phase"][:, 0]]
+    assert [a for a, _ in states] == seq
+    np.testing.assert_allclose(out["context"][:, 0], [2, 4, 2, 2, 4, 2])
+    wrong = logits.copy()
+    wrong[3] = -4.0
+    wrong[3, 0] = 4.0  # "idle" where the script expects the second action's continuation
+    surprise = phase_blocks(clips, wrong, g)["context"][:, 1]
+    assert surprise[3] > 3 * max(out["context"][1:, 1].max(), 0.05)
+
+
+def test_grammar_track_interleaves_filters_as_the_monitor_does():
+    g = _script_grammar()
+    rng = np.random.default_rng(0)
+    logits = rng.normal(size=(9, 4))
+    tr = g.track(logits, interleave=3)
+    b = {}
+    for n, row in enumerate(logits):
+        b[n % 3] = g.filter_step(b.get(n % 3), row)
+        assert tr["state"][n] == int(b[n % 3].argmax())
+        assert tr["action"][n] == int(g.action_posterior(b[n % 3]).argmax())
+    assert (tr["surprise"] >= 0).all()

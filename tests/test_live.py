@@ -73,6 +73,25 @@ def test_the_bundle_is_json_and_safetensors_and_scores_as_the_detectors_do(bundl
         assert np.all(np.diff(d.calibration.pooled) >= 0) and len(d.calibration.pooled) == d.info["calibration"]["calibration_clips"]
 
 
+def test_a_bundle_written_before_detectors_carried_their_state_still_loads_and_scores_the_same(bundle_dir, tmp_path):
+    """Bundles of the earlier layout describe each autoencoder by `config` and `input_dim` (no `class` and
+    `state`); the tensors are the same: such a bundle loads and scores as the new one does."""
+    old = tmp_path / "old"
+    shutil.copytree(bundle_dir, old)
+    meta = json.loads((old / "bundle.json").read_text())
+    for d in meta["detectors"].values():
+        st = d.pop("state")
+        assert d.pop("class") == "FeatureAEDetector"
+        d["config"], d["input_dim"] = st["config"], st["input_dim"]
+    (old / "bundle.json").write_text(json.dumps(meta))
+    new, before = B.load(bundle_dir), B.load(old)
+    rng = np.random.default_rng(0)
+    for name, d in new.detectors.items():
+        X = rng.normal(size=(4, sum(d.blocks.values()))).astype(np.float32)
+        np.testing.assert_array_equal(before.detectors[name].score(X), d.score(X))
+        assert before.detectors[name].detector.threshold_ == d.detector.threshold_
+
+
 class _Boom:
     def __reduce__(self):
         return (os.system, (f"touch {os.environ.get('BOOM_MARK', '/tmp/madri-boom')}",))

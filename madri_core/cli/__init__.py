@@ -322,7 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "finished run; --register also logs it as an MLflow pyfunc model and registers it.")
     e.add_argument("--params", default="default.yaml", help="the run's parameter set")
     e.add_argument("--data", help="dataset folder (overrides data_dir; calibration videos come from it)")
-    e.add_argument("--model", default="all", help="a feature autoencoder (all, vision+sensor, ...; default all)")
+    e.add_argument("--model", default="all", help="a feature autoencoder (all, vision+sensor, ...) or a fused model "
+                   "(fused, phase_knn, phase_gauss); default all")
     e.add_argument("--out", help="bundle folder (default results/<name>/bundles/<model>)")
     e.add_argument("--stride", type=int, default=8, help="the monitor's clip stride in frames (8 = 0.53 s at 15 FPS)")
     e.add_argument("--target-fa-per-min", type=float, default=0.1,
