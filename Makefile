@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 DATA ?= data/sim_default_seed0
 
-.PHONY: ablation study monitor confirm coverage docs test test-fast lab dataset bench bench-resources mlflow-ui mlflow-server clean-venv
+.PHONY: ablation study monitor confirm confirm-detectors coverage docs test test-fast lab dataset bench bench-resources mlflow-ui mlflow-server clean-venv
 
 $(STAMP): environment.txt pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -70,6 +70,18 @@ confirm: $(STAMP)
 	  $(PY) -m madri_core monitor-eval --bundle results/default/bundles/all_pooled --data $(HOLDOUT_DATA) --out results/default/monitor/holdout_all_pooled && \
 	  $(PY) -m madri_core monitor-compare results/default/monitor/holdout_all_pooled results/default/monitor/holdout_all --names pooled chosen --out results/default/monitor/holdout_compare; \
 	fi
+
+# The detectors' confirmation (docs/protocols.md), after `make ablation`: the fused model CONFIRM_MODEL exported with
+# cross-calibration, then 144 new recordings of P4, P5, P6 with 42 failures, 6 of each kind (`--profile confirm`,
+# seed 2; generated when absent, ~20 min), streamed through it (~30 min on 2 cores)
+CONFIRM_SEED ?= 2
+CONFIRM_DATA ?= data/sim_confirm_seed$(CONFIRM_SEED)
+CONFIRM_MODEL ?= phase_gauss
+confirm-detectors: $(STAMP)
+	test -f results/default/models/$(CONFIRM_MODEL)/detector/detector.json || { echo "make confirm-detectors: run make ablation first (its $(CONFIRM_MODEL) detector)"; exit 2; }
+	test -f results/default/bundles/$(CONFIRM_MODEL)/bundle.json || $(PY) -m madri_core export --params params/default.yaml --data $(DATA) --model $(CONFIRM_MODEL) --cross-calibration
+	test -f $(CONFIRM_DATA)/manifest.csv || $(PY) -m madri_core simulate --profile confirm --seed $(CONFIRM_SEED) --out $(CONFIRM_DATA)
+	$(PY) -m madri_core monitor-eval --bundle results/default/bundles/$(CONFIRM_MODEL) --data $(CONFIRM_DATA) --out results/default/monitor/confirm_$(CONFIRM_MODEL)
 
 # docs/results.md, docs/benchmarks.md and the README's results at a glance, regenerated from results/ (seconds)
 docs: $(STAMP)

@@ -35,7 +35,7 @@ from .folds import Fold, make_folds
 BEST_PAIR, BEST_RULE = "best two-modality model", "best reference scorer"
 CLAIMS = [("vision", modalities.PIXEL, 0.06), ("vision+sensor", "vision", 0.08),
           ("vision+scene_graph", "vision", -0.10), ("vision+scene_graph_clean", "vision+scene_graph", None),
-          ("all", BEST_PAIR, 0.01), ("fused", "all", None)]
+          ("all", BEST_PAIR, 0.01), ("fused", "all", None), ("phase_knn", "all", None), ("phase_gauss", "all", None)]
 PAIRS = ("vision+sensor", "vision+scene_graph", "vision+scene_graph_clean")
 KEEP = ["clip_id", "episode", "participant", "anomaly_type", "clip", "start_s", "end_s", "onset_s", "anomaly",
         "action", "split", "score", "alarm"]

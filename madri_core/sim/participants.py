@@ -40,6 +40,10 @@ PROFILES = {
     # from a random stream of its own, so that no episode repeats one of the default dataset's (same seed)
     "holdout": {"first": 3, "participants": 3, "trials": 40, "failures": 14, "width": 192, "height": 144,
                 "stream": 1},
+    # a confirmation set that can measure a detection rate: new recordings of P4, P5, P6 (3 x 48 = 144 episodes,
+    # 42 failures: 6 of each kind; about 34 minutes of normal video), from a random stream of its own
+    "confirm": {"first": 3, "participants": 3, "trials": 48, "failures": 42, "width": 192, "height": 144,
+                "stream": 2},
 }
 
 
