@@ -102,9 +102,9 @@ def _eval_folder(folder: Path, fa_events: int, minutes: float, detected: int, fa
     rate = fa_events / minutes
     pd.DataFrame([{"kind": "false alarms", "videos": 3 + failures, "value": rate,
                    "detail": f"{fa_events} events in {minutes:.1f} min of normal video"},
-                  {"kind": "collision", "videos": failures, "value": detected / failures,
+                  {"kind": "collision", "videos": failures, "value": detected / failures, "median_delay_s": 0.8,
                    "detail": f"detected {detected}/{failures}, median delay 0.80 s; chance at this false-alarm rate 0.01"},
-                  {"kind": "all failures", "videos": failures, "value": detected / failures,
+                  {"kind": "all failures", "videos": failures, "value": detected / failures, "median_delay_s": 0.8,
                    "detail": f"detected {detected}/{failures}, median delay 0.80 s; chance 0.01"}]).to_csv(
         folder / "summary.csv", index=False)
     pd.DataFrame({"episode": ["a", "b", "c", "d", "e"], "participant": ["P4", "P5", "P6", "P4", "P5"],
@@ -197,6 +197,23 @@ def test_the_confirmation_and_benchmark_tables_come_from_their_files(tmp_path):
     text = (tmp_path / "docs" / "benchmarks.md").read_text()
     assert "| 8 | 57.25 |" in text and "python bench/bench_monitor.py" in text
     assert paths.results_dir() != root  # nothing of the project's own results was touched
+
+
+def test_the_detectors_confirmation_leads_the_readme_with_each_target_met_or_not(tmp_path):
+    """A `confirm_<model>` monitor-eval folder: its targets table (bound, detected share, median delay, every
+    kind) says met / not met from the numbers, and the README's results block starts with it."""
+    root = tmp_path / "results"
+    _eval_folder(root / "default" / "monitor" / "confirm_phase_gauss", 1, 40.0, 9, failures=10)
+    docs_report.write(root, tmp_path / "docs", _readme(tmp_path))
+    page = (tmp_path / "docs" / "results.md").read_text()
+    sec = page.split("## The detectors' confirmation set", 1)[1].split("\n## ", 1)[0]
+    rows = {line.split("|")[1].strip(): line for line in sec.splitlines() if line.startswith("| ")}
+    fa = rows["false alarms: 95 % bound per minute ≤ 0.1"]
+    assert "0.12" in fa and "not met" in fa and "**met**" not in fa  # 1 event in 40 min: the bound is 0.119
+    assert "90 %" in rows["failures detected ≥ 85 %"] and "**met**" in rows["failures detected ≥ 85 %"]
+    assert "**met**" in rows["median delay onset → alarm ≤ 1.0 s"]
+    block = (tmp_path / "README.md").read_text().split("<!-- results:begin -->", 1)[1]
+    assert block.lstrip().startswith("**The detectors' targets, the confirmation set** (`phase_gauss`")
 
 
 def test_a_readme_without_the_results_markers_is_refused(tmp_path):
