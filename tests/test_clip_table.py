@@ -35,6 +35,14 @@ def test_table_of_the_smoke_dataset(smoke, manifest):
     assert gone.sum() >= 2 and (~c.sensor_ok[gone]).all() and c.sensor_ok[~gone].all()
     assert np.isfinite(t.blocks["sensor"][~gone.to_numpy()]).all() and np.isnan(t.blocks["sensor"][gone.to_numpy()]).any(1).all()
     assert list(t.issues.episode) == [jf.episode] and (t.issues.kind == "note").all()
+    # the watchdog's view: after the stop the arm's gap grows past anything a normal clip shows; the video and
+    # the scene graph keep publishing
+    gaps = t.blocks["silence"]
+    assert gaps.shape == (len(c), 2 + len(PARAMS["sensor_channels"])) and np.isfinite(gaps).all()
+    normal = (c.anomaly_type == "").to_numpy()
+    after = gone.to_numpy()
+    assert gaps[after, 1].min() > 2 * gaps[normal, 1].max() and gaps[after, 1].min() > 0.5
+    assert gaps[after, 0].max() <= gaps[normal, 0].max() + 1e-6 and gaps[after, -1].max() <= gaps[normal, -1].max() + 1e-6
     for ep, g in c.groupby("episode"):
         row = manifest[manifest.episode == ep].iloc[0]
         lab = pd.read_csv(smoke / row["labels"], keep_default_na=False)

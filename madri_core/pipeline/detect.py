@@ -97,7 +97,9 @@ def model_blocks(p: dict, model: str, t) -> dict[str, np.ndarray]:
     names = modalities.parse(model)
     missing = [b for b in names if b not in t.blocks]
     if missing:
-        raise ValueError(f"model {model!r} needs the {missing[0]!r} block, which this dataset lacks")
+        why = ("the phase decoded by the run's task grammar (finetune/grammar.json, written by notebook 01)"
+               if missing[0] in (modalities.PHASE, modalities.CONTEXT) else "which this dataset lacks")
+        raise ValueError(f"model {model!r} needs the {missing[0]!r} block: {why}")
     if model not in modalities.FUSED or "sensor" not in names:
         return {b: t.blocks[b] for b in names}
     groups = dict(zip((modalities.sensor_group(i) for i in range(len(p["sensor_channels"]))),

@@ -85,7 +85,8 @@ def _first_clips(t: tables.ClipTable, n: int):
 
 def feature_table(p: dict, progress: bool = False) -> tables.ClipTable:
     """The clip table with the `vision` block from the feature cache, and the `phase` and `context` blocks
-    from the classifier's logits decoded online by the run's task grammar (`phase_blocks`)."""
+    from the classifier's logits decoded online by the run's task grammar (`phase_blocks`; where the run has
+    a grammar)."""
     from .. import features as fx
     from .. import finetune as ft
     ckpt = paths.checkpoint(p["name"])
@@ -96,9 +97,8 @@ def feature_table(p: dict, progress: bool = False) -> tables.ClipTable:
         raise FileNotFoundError(f"{path}: no features for this checkpoint and clip table; run notebook 02 first")
     t.blocks["vision"] = fx.load_features(path, t)
     gpath = paths.grammar_file(p["name"])
-    if not gpath.exists():
-        raise FileNotFoundError(f"{gpath}: no task grammar beside the checkpoint; run notebook 01 first")
-    t.blocks.update(phase_blocks(t.clips, fx.load_features(path, t, "logits"), Grammar.load(gpath)))
+    if gpath.exists():  # (notebook 01 writes it beside the checkpoint; without it the table has no phase blocks)
+        t.blocks.update(phase_blocks(t.clips, fx.load_features(path, t, "logits"), Grammar.load(gpath)))
     return t
 
 
