@@ -46,7 +46,7 @@ CHANNELS_LAST = torch.channels_last_3d
 
 class Detector:
     """The shared half of the contract: thresholds, predict, save/load. A subclass implements
-    `_fit(X, X_val)` and `decision_function(X)`."""
+    `_fit(X, X_val, groups)`, `decision_function(X)` and its state (`to_state` / `from_state`)."""
 
     name = "detector"
 
@@ -89,12 +89,14 @@ class Detector:
         return {}
 
     # ---- persistence: JSON + safetensors (+ skops for scikit-learn), never pickle
-    def _state(self) -> tuple[dict, dict, object]:
-        """(JSON-able settings, {name: array} of learned arrays, a scikit-learn object or None)."""
+    def to_state(self) -> tuple[dict, dict, object]:
+        """(JSON-able settings, {name: array} of learned arrays, a scikit-learn object or None): the one
+        description of a fitted detector, written by `save` and by a live bundle (`live/bundle.py`)."""
         raise NotImplementedError
 
     @classmethod
-    def _from_state(cls, meta: dict, arrays: dict, sk) -> "Detector":
+    def from_state(cls, meta: dict, arrays: dict, sk) -> "Detector":
+        """The detector `to_state` described (its threshold is set by the caller)."""
         raise NotImplementedError
 
     def save(self, path: Path) -> Path:
@@ -102,7 +104,7 @@ class Detector:
         estimator is part of it (written whole or not at all)."""
         from safetensors.numpy import save_file
         path = Path(path)
-        state, arrays, sk = self._state()
+        state, arrays, sk = self.to_state()
         if getattr(self, "val_scores_", None) is not None:
             arrays["val_scores"] = np.asarray(self.val_scores_, np.float64)
         meta = {"format": DETECTOR_FORMAT, "class": type(self).__name__, "threshold": self.threshold,
@@ -146,7 +148,7 @@ class Detector:
             if untrusted:
                 raise ValueError(f"{f}: refused: holds types outside the trusted list ({', '.join(untrusted)})")
             sk = sio.load(f, trusted=list(SKOPS_TRUSTED))
-        det = DETECTOR_CLASSES[meta["class"]]._from_state(meta["state"], arrays, sk)
+        det = DETECTOR_CLASSES[meta["class"]].from_state(meta["state"], arrays, sk)
         det.threshold, det.percentile, det.k = meta["threshold"], meta["percentile"], meta["k"]
         det.threshold_, det.history_ = meta["threshold_"], meta["history_"]
         det.val_scores_ = arrays.get("val_scores")
@@ -292,14 +294,14 @@ class FeatureAEDetector(Detector):
     def decision_function(self, X):
         return _recon_error(self.net_, self._std(X), 256).numpy().astype(np.float64)
 
-    def _state(self):
+    def to_state(self):
         from dataclasses import asdict
         return ({"config": self.config, "train": asdict(self.train_cfg), "blocks": self.blocks,
                  "input_dim": int(self.scaler_.mean_.shape[0])},
                 {**_net_arrays(self.net_), "scaler.mean": self.scaler_.mean_, "scaler.scale": self.scaler_.scale_}, None)
 
     @classmethod
-    def _from_state(cls, st, arrays, sk):
+    def from_state(cls, st, arrays, sk):
         tr = st["train"]
         det = cls(**st["config"], lr=tr["lr"], weight_decay=tr["weight_decay"], epochs=tr["epochs"],
                   batch_size=tr["batch_size"], patience=tr["patience"], seed=tr["seed"], blocks=st["blocks"],
@@ -357,11 +359,11 @@ class ReferenceDetector(Detector):
             return np.abs(Z - pca.inverse_transform(pca.transform(Z))).mean(1)
         return -self.pipeline_.score_samples(X)
 
-    def _state(self):
+    def to_state(self):
         return {"kind": self.kind, "seed": self.seed}, {}, self.pipeline_
 
     @classmethod
-    def _from_state(cls, st, arrays, sk):
+    def from_state(cls, st, arrays, sk):
         det = cls(st["kind"], st["seed"])
         det.pipeline_ = sk
         return det
@@ -409,7 +411,7 @@ class RuleScorer(Detector):
         sd = np.stack([self.stats_.get(int(ph), self.global_)[1] for ph in phase])
         return (np.abs(V - mu) / np.maximum(sd, self.floor_)).max(1)
 
-    def _state(self):
+    def to_state(self):
         if self.kind == "clip_time":
             return {"kind": self.kind, "phases": []}, {}, None
         arrays = {"global.mean": self.global_[0], "global.sd": self.global_[1], "floor": self.floor_}
@@ -418,7 +420,7 @@ class RuleScorer(Detector):
         return {"kind": self.kind, "phases": sorted(self.stats_)}, arrays, None
 
     @classmethod
-    def _from_state(cls, st, arrays, sk):
+    def from_state(cls, st, arrays, sk):
         det = cls(st["kind"])
         if st["kind"] != "clip_time":
             det.global_ = (arrays["global.mean"], arrays["global.sd"])
@@ -470,13 +472,13 @@ class PixelAEDetector(Detector):
             raise ValueError(f"clips shaped {tuple(X.shape[1:])}, the detector was trained on {self.input_shape_}")
         return _recon_error(self.net_, X, self.train_cfg.batch_size).numpy().astype(np.float64)
 
-    def _state(self):
+    def to_state(self):
         from dataclasses import asdict
         return {"channels": list(self.channels), "train": asdict(self.train_cfg),
                 "input_shape_": list(self.input_shape_)}, _net_arrays(self.net_), None
 
     @classmethod
-    def _from_state(cls, st, arrays, sk):
+    def from_state(cls, st, arrays, sk):
         tr = st["train"]
         det = cls(channels=tuple(st["channels"]), lr=tr["lr"], epochs=tr["epochs"], batch_size=tr["batch_size"],
                   patience=tr["patience"], seed=tr["seed"], weight_decay=tr["weight_decay"], progress=False)
@@ -864,11 +866,11 @@ class FusedDetector(Detector):
     def block_errors(self, X) -> dict[str, np.ndarray]:
         return {name: -np.log10(p) for name, p in self.block_pvalues(X).items()}
 
-    def _state(self):
+    def to_state(self):
         arrays, parts = {}, {}
         for name, part in self.parts_.items():
             if isinstance(part, FeatureAEDetector):
-                st, arr, _ = part._state()
+                st, arr, _ = part.to_state()
             else:
                 st, arr = part.state()
             parts[name] = st
@@ -880,7 +882,7 @@ class FusedDetector(Detector):
                  "ae": self.ae, "parts": parts}, arrays, None)
 
     @classmethod
-    def _from_state(cls, st, arrays, sk):
+    def from_state(cls, st, arrays, sk):
         det = cls(st["blocks"], st["combine"], st["calibration_share"], st.get("scorer", "ae"),
                   st.get("neighbours", 3), st.get("components", 16),
                   **{("layers" if k == "enc_layers" else k): v for k, v in st["ae"].items() if k != "dec_layers"},
@@ -891,7 +893,7 @@ class FusedDetector(Detector):
             if name == "silence":
                 det.parts_[name] = Watchdog.from_state(part, mine)
             elif det.scorer == "ae":
-                det.parts_[name] = FeatureAEDetector._from_state(part, mine, None)
+                det.parts_[name] = FeatureAEDetector.from_state(part, mine, None)
             else:
                 det.parts_[name] = (PhaseKNN if det.scorer == "knn" else PhaseGauss).from_state(part, mine)
             if "calibration" in mine:

@@ -184,7 +184,7 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
         rule, summary = choose_rule(streams, mins, target_per_min, phases=[ph[i] for i in in_order] if per_phase else None)
         calib = Calibration(s, ph if per_phase else None)
         fname = f"detector-{name.replace('+', '-')}.safetensors"
-        state, arrays, _ = det._state()  # the detector's own state, as its save() writes it
+        state, arrays, _ = det.to_state()  # the detector's own state, as its save() writes it
         tensors = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
         tensors["calibration.scores"] = torch.from_numpy(calib.pooled)
         for a, v in calib.by_phase.items():
@@ -402,7 +402,7 @@ def _detector_from_state(file: Path, name: str, d: dict, tens: dict):
         raise BundleError(f"{file}: {name} is a {d['class']!r}; a bundle holds {' or '.join(classes)}")
     arrays = {k: v.numpy() for k, v in tens.items() if not k.startswith("calibration.")}
     try:
-        det = classes[d["class"]]._from_state(d["state"], arrays, None)
+        det = classes[d["class"]].from_state(d["state"], arrays, None)
     except (KeyError, RuntimeError, ValueError, TypeError) as e:
         raise BundleError(f"{file}: does not fit the {name} detector described in {MANIFEST} "
                           f"({type(e).__name__}: {e})") from e
