@@ -28,15 +28,19 @@ def _cli(*args, **kw):
     return subprocess.run([sys.executable, "-m", "madri_core", *args], capture_output=True, text=True, **kw)
 
 
-@pytest.fixture(scope="module")
-def bundle_dir(sweep, smoke, tmp_path_factory):
+def _export(sweep, smoke, tmp_path_factory, model: str) -> Path:
     assert sweep.returncode == 0, sweep.stderr[-2000:]
-    out = tmp_path_factory.mktemp("bundle") / "all"
-    r = _cli("export", "--params", "smoke.yaml", "--data", str(smoke), "--model", "all", "--out", str(out),
+    out = tmp_path_factory.mktemp("bundle") / model
+    r = _cli("export", "--params", "smoke.yaml", "--data", str(smoke), "--model", model, "--out", str(out),
              "--stride", str(STRIDE), "--quiet")
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     assert "alarm when" in r.stdout
     return out
+
+
+@pytest.fixture(scope="module")
+def bundle_dir(sweep, smoke, tmp_path_factory):
+    return _export(sweep, smoke, tmp_path_factory, "all")
 
 
 @pytest.fixture(scope="module")
@@ -235,12 +239,7 @@ def test_an_arm_stream_that_stops_switches_to_the_remaining_modalities_and_back(
 
 @pytest.fixture(scope="module")
 def fused_bundle_dir(sweep, smoke, tmp_path_factory):
-    assert sweep.returncode == 0, sweep.stderr[-2000:]
-    out = tmp_path_factory.mktemp("bundle") / "phase_knn"
-    r = _cli("export", "--params", "smoke.yaml", "--data", str(smoke), "--model", "phase_knn", "--out", str(out),
-             "--stride", str(STRIDE), "--quiet")
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
-    return out
+    return _export(sweep, smoke, tmp_path_factory, "phase_knn")
 
 
 def _batch_fused_scores(b, run_params, episode) -> pd.DataFrame:
