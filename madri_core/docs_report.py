@@ -321,16 +321,18 @@ def _notes(text: str) -> dict[str, str]:
 
 def _note_block(key: str, body: str | None, stamp: dict) -> str:
     """The note for `key` as kept (flagged when written for other results), or an empty one for a new section."""
+    # the tables' last change: the newest partial re-run's commit where there is one (`ablate --only`)
+    commit = ((stamp.get("updates") or [{}])[-1].get("commit") or stamp.get("commit", "unknown")) if stamp else ""
     if body is None:
         if not stamp:
             return ""
-        body = (f"*Written for simulator {stamp.get('simulator', '-')} · commit {stamp.get('commit', 'unknown')}.*\n"
+        body = (f"*Written for simulator {stamp.get('simulator', '-')} · commit {commit}.*\n"
                 "(no interpretation written yet)\n")
     body = "\n".join(line for line in body.splitlines() if not line.startswith(STALE)) + "\n"
     m = WRITTEN_FOR.search(body)
-    if stamp and m and (m["sim"] != stamp.get("simulator", "-") or m["commit"] != stamp.get("commit", "unknown")):
+    if stamp and m and (m["sim"] != stamp.get("simulator", "-") or m["commit"] != commit):
         body = (f"{STALE}: simulator {m['sim']} · commit {m['commit']}, against the tables' simulator "
-                f"{stamp.get('simulator', '-')} · commit {stamp.get('commit', 'unknown')}. Re-read it against the "
+                f"{stamp.get('simulator', '-')} · commit {commit}. Re-read it against the "
                 f"numbers before trusting it.**\n" + body)
     return f"<!-- note:{key} -->\n{body}<!-- /note -->"
 

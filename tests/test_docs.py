@@ -162,6 +162,11 @@ def test_notes_are_kept_and_flagged_once_their_tables_come_from_other_results(sw
     page = (docs / "results.md").read_text()
     assert "vision leads here." in page and page.count(docs_report.STALE) == 1
     assert f"commit {stamp['commit']}, against the tables' simulator {__version__} · commit 0123456789ab" in page
+    # a partial re-run (`ablate --only`) at another commit changes the tables: the note written before is flagged
+    (root / "default" / "provenance.json").write_text(json.dumps({**stamp, "updates": [{"commit": "fedcba987654"}]}))
+    docs_report.write(root, docs, tmp_path / "README.md")
+    page = (docs / "results.md").read_text()
+    assert page.count(docs_report.STALE) == 1 and "against the tables' simulator" in page and "commit fedcba987654" in page
 
 
 def test_results_of_another_simulator_version_are_marked_as_such(sweep, tmp_path):
