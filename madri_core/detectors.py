@@ -791,8 +791,11 @@ class FusedDetector(Detector):
         return np.zeros(len(X), np.int64)
 
     def _holdout(self, n: int, groups) -> np.ndarray:
-        """True for the calibration rows: a seeded `calibration_share` of the recordings (or rows)."""
+        """True for the calibration rows: a seeded `calibration_share` of the recordings (or rows: without
+        groups, or with a single recording to hold rows out of)."""
         rng = np.random.default_rng(self.ae["seed"])
+        if groups is not None and len(set(np.asarray(groups).astype(str))) < 2:
+            groups = None
         if groups is None:
             units, of_row = np.arange(n), np.arange(n)
         else:

@@ -123,24 +123,35 @@ def test_longest_gap_counts_the_silence_a_clips_end_can_see():
     assert silence_columns(["/a:x|/b:y", "/c:z"]) == ["video", "sensor:/a:x", "sensor:/c:z", "scene_graph"]
 
 
-def test_validation_parts_are_disjoint_recordings():
-    """Early stopping and calibration: disjoint normal recordings of the validation participants, together all
-    of them, the same for the same seed."""
+def test_validation_parts_are_disjoint_recordings_or_disjoint_halves_in_time():
+    """Early stopping and calibration: disjoint normal recordings of the validation participants (at least 4),
+    together all of them, the same for the same seed; with fewer, each recording's first and second half in
+    time, at any stride (no clip of one part overlaps a clip of the other)."""
     from madri_core.pipeline.data import validation_parts
-    clips = pd.DataFrame({"episode": np.repeat([f"e{i}" for i in range(9)], 5),
-                          "participant": np.repeat(["P1", "P1", "P1", "P2", "P2", "P2", "P2", "P2", "P3"], 5),
+    eps = [f"e{i}" for i in range(9)]
+    clips = pd.DataFrame({"episode": np.repeat(eps, 5), "clip": np.tile(np.arange(5), 9),
+                          "participant": np.repeat(["P1", "P1", "P1", "P2", "P2", "P2", "P2", "P2", "P2"], 5),
                           "anomaly_type": np.repeat(["", "", "", "", "", "drop_cup", "", "", ""], 5)})
-    clips["clip_id"] = clips.episode + "/" + (clips.groupby("episode").cumcount()).astype(str)
-    p = {"train_participants": ["P1"], "val_participants": ["P2"], "test_participants": ["P3"], "seed": 0}
+    clips["start_s"], clips["end_s"] = clips["clip"] * 2.0, clips["clip"] * 2.0 + 2.0
+    clips["clip_id"] = clips.episode + "/" + clips["clip"].astype(str)
+    p = {"train_participants": ["P1"], "val_participants": ["P2"], "test_participants": [], "seed": 0}
     stop, cal = validation_parts(clips, p)
     assert not set(clips.clip_id[stop]) & set(clips.clip_id[cal])
     assert not set(clips.episode[stop]) & set(clips.episode[cal])
-    assert set(clips.episode[stop | cal]) == {"e3", "e4", "e6", "e7"}
-    assert clips.episode[cal].nunique() == 2
+    assert set(clips.episode[stop | cal]) == {"e3", "e4", "e6", "e7", "e8"} and clips.episode[cal].nunique() == 3
     again = validation_parts(clips, p)
     assert (again[0] == stop).all() and (again[1] == cal).all()
-    with pytest.raises(ValueError, match="at least 2"):
-        validation_parts(clips, {**p, "val_participants": ["P3"]})
+    # two validation recordings, cut at a stride of a quarter clip: halves in time
+    few = clips[clips.episode.isin(["e3", "e4", "e0"])]
+    fine = few.assign(start_s=few.start_s / 4, end_s=few.start_s / 4 + 2.0)  # overlapping clips, quarter stride
+    for c in (few, fine):
+        stop, cal = validation_parts(c, p)
+        assert stop.any() and cal.any() and set(c.episode[stop]) == set(c.episode[cal]) == {"e3", "e4"}
+        for ep in ("e3", "e4"):
+            mine = (c.episode == ep).to_numpy()
+            assert c.end_s[stop & mine].max() <= c.start_s[cal & mine].min()
+    with pytest.raises(ValueError, match="no normal recording"):
+        validation_parts(clips, {**p, "val_participants": ["P9"]})
 
 
 def test_the_threshold_comes_from_the_calibration_rows_not_the_early_stopping_rows():
@@ -193,3 +204,10 @@ def test_grammar_track_interleaves_filters_as_the_monitor_does():
         assert tr["state"][n] == int(b[n % 3].argmax())
         assert tr["action"][n] == int(g.action_posterior(b[n % 3]).argmax())
     assert (tr["surprise"] >= 0).all()
+
+
+def test_a_single_training_recording_holds_out_rows_instead_of_recordings():
+    rng = np.random.default_rng(7)
+    det = FusedDetector(BLOCKS, "cauchy", scorer="gauss", progress=False)
+    det.fit(rows(rng, 100), X_cal=rows(rng, 30), groups=np.zeros(100))
+    assert {len(c) for c in det.calibration_.values()} == {30}  # 30 % of the rows

@@ -459,7 +459,7 @@ def test_cross_calibration_scores_each_training_participant_with_the_detector_re
     refit that never saw them; with one training participant it is refused with a clear error."""
     from madri_core import paths
     from madri_core.detectors import Detector
-    from madri_core.pipeline.data import clip_table
+    from madri_core.pipeline.data import clip_table, validation_parts
     from madri_core.pipeline.detect import fit_without
     from madri_core.pipeline.extract import feature_table
     p = {**run_params, "train_participants": ["P1", "P3"], "test_participants": []}
@@ -475,7 +475,8 @@ def test_cross_calibration_scores_each_training_participant_with_the_detector_re
     X = t.blocks["sensor"]
     ok = np.isfinite(X).all(1)
     train = feature_table(p)
-    parts = [Detector.load(paths.detector_file(p["name"], "sensor")).decision_function(X[ok & normal & (who == "P2")])]
+    _, cal_part = validation_parts(t.clips, p)  # the calibration part of P2's normal videos, never early stopping's
+    parts = [Detector.load(paths.detector_file(p["name"], "sensor")).decision_function(X[ok & cal_part])]
     for q in ("P1", "P3"):
         parts.append(fit_without(p, "sensor", train, q).decision_function(X[ok & normal & (who == q)]))
     det = b.detectors["sensor"]

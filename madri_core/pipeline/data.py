@@ -42,19 +42,24 @@ def split_of(clips: pd.DataFrame, p: dict) -> np.ndarray:
 
 
 def validation_parts(clips: pd.DataFrame, p: dict) -> tuple[np.ndarray, np.ndarray]:
-    """(early stopping, calibration): two disjoint masks over `clips`, splitting the normal recordings of the
-    validation participants by recording (seeded): an autoencoder picks its epoch on the first, and thresholds,
-    p-values and alarm rules are fitted on the second, never on the scores that chose the epoch. The
-    calibration part gets half the recordings (rounded up); at least 2 normal validation recordings are needed."""
+    """(early stopping, calibration): two disjoint masks over `clips` from the normal recordings of the
+    validation participants: an autoencoder picks its epoch on the first, and thresholds, p-values and alarm
+    rules are fitted on the second, never on the scores that chose the epoch. With at least 4 such recordings
+    they split by recording (seeded; calibration gets half, rounded up); with 1 to 3 each recording splits in
+    time: the clips ending by its midpoint stop early, those starting from it calibrate (a clip across the
+    midpoint is in neither), so the parts stay disjoint in time at any clip stride."""
     val = (split_of(clips, p) == "val") & (clips.anomaly_type.fillna("") == "").to_numpy()
     episodes = np.array(sorted(set(clips.episode[val].astype(str))), dtype=object)
-    if len(episodes) < 2:
-        raise ValueError(f"the validation participants {p['val_participants']} have {len(episodes)} normal "
-                         "recording(s): early stopping and calibration need at least 2, one of each")
-    order = np.random.default_rng(p["seed"]).permutation(len(episodes))
-    cal = set(episodes[order[:(len(episodes) + 1) // 2]])
-    in_cal = clips.episode.astype(str).isin(cal).to_numpy()
-    return val & ~in_cal, val & in_cal
+    if not len(episodes):
+        raise ValueError(f"the validation participants {p['val_participants']} have no normal recording: early "
+                         "stopping and calibration need at least one")
+    if len(episodes) >= 4:
+        order = np.random.default_rng(p["seed"]).permutation(len(episodes))
+        in_cal = clips.episode.astype(str).isin(set(episodes[order[:(len(episodes) + 1) // 2]])).to_numpy()
+        return val & ~in_cal, val & in_cal
+    start, end = clips.start_s.to_numpy(float), clips.end_s.to_numpy(float)
+    mid = (clips.groupby("episode").end_s.transform("max") / 2.0).to_numpy(float)
+    return val & (end <= mid + 1e-9), val & (start >= mid - 1e-9)
 
 
 def publish(fig, path: Path) -> Path:
