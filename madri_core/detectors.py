@@ -534,8 +534,13 @@ def combine_pvalues(P: np.ndarray, how: str = "cauchy") -> np.ndarray:
     n = np.maximum(have.sum(1), 1)
     P = np.clip(np.where(have, P, 1.0), 1e-300, 1.0)
     if how == "cauchy":
-        T = np.where(have, np.tan((0.5 - np.minimum(P, 0.99)) * np.pi), 0.0).sum(1) / n
-        log_p = np.log(np.arctan2(1.0, T) / np.pi)
+        # tan((1/2 - p) pi) is 1 / (pi p) for small p, where float64 rounds 1/2 - p to 1/2 (p < 1e-16) and would
+        # cap every stronger evidence at the same value; likewise P(Cauchy > T) = 1 / (pi T) for large T
+        tiny = P < 1e-8
+        t = np.where(tiny, 1.0 / (np.pi * np.where(tiny, P, 1.0)), np.tan((0.5 - np.minimum(P, 0.99)) * np.pi))
+        T = np.where(have, t, 0.0).sum(1) / n
+        big = T > 1e8
+        log_p = np.where(big, -np.log(np.pi * np.where(big, T, 1.0)), np.log(np.arctan2(1.0, np.where(big, 1.0, T)) / np.pi))
     elif how == "fisher":
         log_p = chi2.logsf(-2.0 * np.log(P).sum(1), 2 * n)
     else:

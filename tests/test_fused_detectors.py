@@ -211,3 +211,14 @@ def test_a_single_training_recording_holds_out_rows_instead_of_recordings():
     det = FusedDetector(BLOCKS, "cauchy", scorer="gauss", progress=False)
     det.fit(rows(rng, 100), X_cal=rows(rng, 30), groups=np.zeros(100))
     assert {len(c) for c in det.calibration_.values()} == {30}  # 30 % of the rows
+
+
+def test_the_cauchy_combination_keeps_the_order_of_evidence_far_past_float_precision():
+    """A block p-value of 1e-20 and one of 1e-200 must not tie (float64 rounds 1/2 - p to 1/2 below 1e-16):
+    the combined evidence keeps growing, close to -log10 of the smallest p times the number of blocks."""
+    P = np.array([[1e-20, 0.5, 0.5], [1e-200, 0.5, 0.5], [1e-6, 0.5, 0.5], [1e-9, 0.5, 0.5]])
+    c = combine_pvalues(P, "cauchy")
+    assert c[1] > c[0] > c[3] > c[2]
+    assert c[1] == pytest.approx(200 - np.log10(3), abs=0.01) and c[0] == pytest.approx(20 - np.log10(3), abs=0.01)
+    below, above = combine_pvalues(np.array([[0.999e-8, 0.5], [1.001e-8, 0.5]]), "cauchy")  # across the switch
+    assert below == pytest.approx(above, abs=1e-3)
