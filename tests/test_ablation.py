@@ -126,7 +126,7 @@ def test_the_mlflow_ui_shows_the_sweep_its_model_runs_their_comparison_and_the_r
     eid, base = parent.info.experiment_id, sweep.tracking_uri
     shots = paths.results_dir() / "screenshots"
     n_runs = len(client.search_runs([eid], max_results=1000))
-    models = [m for m in params.load("smoke.yaml")["models"]][:4]
+    models = [m for m in params.load("smoke.yaml")["models"] if m != "pixel_baseline"][-4:]  # the newest: on the first page
     with chromium() as d:
         d.get(f"{base}/#/experiments/{eid}/runs")
         wait_for_text(d, "ablation smoke", f"{n_runs} matching runs")

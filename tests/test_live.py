@@ -289,7 +289,7 @@ def test_a_fused_bundle_streams_the_batch_scores_and_a_stopped_arm_is_evidence_n
     np.testing.assert_allclose(live.score, batch.score, rtol=1e-4, atol=1e-6)
     info = json.loads((Path(ep["video"]).with_name("info.json")).read_text())
     stopped = live.start_s > info["sensor_end_s"] + 0.5
-    assert stopped.sum() >= 2 and all("sensor" in m for m in live.missing[stopped])
+    assert stopped.sum() >= 2 and all({"sensor.0", "sensor.1"} <= set(m) for m in live.missing[stopped])
     assert (live.fired[stopped] == "silence").all()
     onset = float(pd.read_csv(smoke / "manifest.csv", keep_default_na=False).set_index("episode")
                   .loc[ep["episode"], "anomaly_onset_s"])
@@ -422,15 +422,14 @@ def test_monitor_eval_reports_the_trade_off_consistently(bundle_dir, smoke, tmp_
 
 
 def test_a_per_phase_bundle_takes_each_clips_p_value_against_the_calibration_clips_of_its_action(
-        sweep, smoke, tmp_path):
+        sweep, smoke, run_params, tmp_path):
+    """Exported with cross-calibration as if P1 and P3 were the training participants (the calibration half
+    of P2's two smoke recordings alone gives no phase its 20 clips)."""
     from madri_core.live.calibrate import pvalues
     from madri_core.live.monitor import Decision, Monitor
     from madri_core.live.replay import replay
-    out = tmp_path / "phase"
-    r = _cli("export", "--params", "smoke.yaml", "--data", str(smoke), "--model", "all", "--out", str(out),
-             "--stride", str(STRIDE), "--per-phase", "--quiet")
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert "per phase: " in r.stdout
+    p = {**run_params, "train_participants": ["P1", "P3"], "test_participants": []}
+    out = B.export(p, "all", tmp_path / "phase", stride=STRIDE, progress=False, per_phase=True, cross=True)
     b = B.load(out)
     meta = b.meta["detectors"]["all"]["per_phase"]
     classes = b.meta["backbone"]["classes"]
