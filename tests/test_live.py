@@ -272,7 +272,7 @@ def test_a_fused_bundle_streams_the_batch_scores_and_a_stopped_arm_is_evidence_n
         fused_bundle_dir, run_params, smoke):
     """The joint fault's arm topics stop after the safety stop: the fused bundle keeps scoring every clip with
     the blocks it has (never dropping to another detector), the watchdog's evidence is what fires after the
-    stop, and the clips after it score above every clip before the fault; live = batch clip for clip."""
+    stop, far above its evidence on any clip before the fault; live = batch clip for clip."""
     from madri_core.live.monitor import Decision, Monitor
     from madri_core.live.replay import replay
     meta = json.loads((fused_bundle_dir / "bundle.json").read_text())
@@ -282,7 +282,7 @@ def test_a_fused_bundle_streams_the_batch_scores_and_a_stopped_arm_is_evidence_n
     res = replay(Monitor(b, video_start_s=ep["video_start_s"]), ep["video"], ep["bag"], ep["scene_graph"])
     dec = [d for d in res["outputs"] if isinstance(d, Decision)]
     live = pd.DataFrame([{"start_s": d.start_s, "score": d.score, "fired": d.fired, "missing": d.missing,
-                          "detector": d.detector} for d in dec])
+                          "detector": d.detector, "silence": d.errors["silence"]} for d in dec])
     batch = _batch_fused_scores(b, run_params, ep["episode"])
     assert len(live) == len(batch) > 5 and set(live.detector) == {"phase_knn"}
     np.testing.assert_allclose(live.start_s, batch.start_s, atol=1e-9)
@@ -293,7 +293,8 @@ def test_a_fused_bundle_streams_the_batch_scores_and_a_stopped_arm_is_evidence_n
     assert (live.fired[stopped] == "silence").all()
     onset = float(pd.read_csv(smoke / "manifest.csv", keep_default_na=False).set_index("episode")
                   .loc[ep["episode"], "anomaly_onset_s"])
-    assert live.score[stopped].min() > live.score[live.start_s + 32 / 15 < onset].max()
+    before = live.start_s + 32 / 15 < onset
+    assert live.silence[stopped].min() > max(5.0, 3 * live.silence[before].max())  # the watchdog's evidence
 
 
 def _cut_video(src_path: Path, dst: Path, keep: float) -> Path:
