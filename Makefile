@@ -73,8 +73,8 @@ confirm: $(STAMP)
 
 # The detectors' confirmation (docs/protocols.md), after `make ablation`: the fused model CONFIRM_MODEL exported with
 # cross-calibration, then 144 new recordings of P4, P5, P6 with 42 failures, 6 of each kind (`--profile confirm`,
-# seed 2; generated when absent, ~20 min), streamed through it (~30 min on 2 cores)
-CONFIRM_SEED ?= 2
+# seed 3; generated when absent, ~25 min), streamed through it (~30 min on 2 cores)
+CONFIRM_SEED ?= 3
 CONFIRM_DATA ?= data/sim_confirm_seed$(CONFIRM_SEED)
 CONFIRM_MODEL ?= phase_gauss
 confirm-detectors: $(STAMP)

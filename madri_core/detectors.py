@@ -33,7 +33,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from . import paths
-from .modalities import COMBINERS
+from .modalities import COMBINERS, UNSCORED
 from .models.autoencoder import FeatureAutoencoder
 from .models.pixel_autoencoder import PixelAutoencoder
 from .scoring import fit_threshold
@@ -492,28 +492,36 @@ class PixelAEDetector(Detector):
         return self.net_(_as_float(self._tensor(X))).numpy()
 
 
-def tail_pvalues(calibration: np.ndarray, scores: np.ndarray, tail: float = 0.1, min_scale: float = 0.0) -> np.ndarray:
+def tail_pvalues(calibration: np.ndarray, scores: np.ndarray, tail: float = 0.1, min_scale: float = 0.0,
+                 log: bool = False) -> np.ndarray:
     """Conformal p-values of `scores` against the normal `calibration` scores (higher = more anomalous):
     (1 + #{calibration >= s}) / (n + 1), interpolated between calibration scores so that ties do not pile up,
     and beyond the top `tail` share continued by an exponential tail fitted to it (peaks over a threshold with
     a shape of 0; its scale at least `min_scale`): a score past every calibration score gets a p-value below
-    1/(n + 1) that keeps falling."""
+    1/(n + 1) that keeps falling. `log`: the tail is fitted to the logarithm of the (non-negative) scores, a
+    power law (Hill's estimator), for scores whose normal tail is heavy (a distance, a reconstruction error):
+    a score ten times the normal tail's is strong evidence, not astronomical evidence."""
     cal = np.sort(np.asarray(calibration, np.float64))
     s = np.asarray(scores, np.float64)
+    if log:
+        floor = max(float(cal[cal > 0].min()) if (cal > 0).any() else 1e-12, 1e-12) / 2
+        cal, s = np.log(np.maximum(cal, floor)), np.where(np.isnan(s), np.nan, np.log(np.maximum(s, floor)))
     n = len(cal)
     if n < 2:
         raise ValueError(f"need at least 2 calibration scores for p-values, got {n}")
-    # empirical survival at each calibration score: rank r (1..n) from the top has p = r / (n + 1)
-    surv = (n - np.arange(n)) / (n + 1.0)
-    p = np.interp(s, cal, surv, left=1.0, right=np.nan)
+    # the conformal survival at each distinct calibration score, ties counted: (1 + #{cal >= x}) / (n + 1), so
+    # a score equal to every calibration score gets 1, not the smallest p-value
+    xs = np.unique(cal)
+    surv = (1.0 + n - np.searchsorted(cal, xs, side="left")) / (n + 1.0)
+    p = np.interp(s, xs, surv, left=1.0, right=np.nan)
     k = max(2, int(np.ceil(tail * n)))
     u = cal[n - k]  # the tail's threshold: the k-th largest calibration score
     beta = float((cal[n - k:] - u).mean())
     if beta <= 0:
         beta = float(np.std(cal))
     beta = max(beta, min_scale) or 1.0
-    p_u = k / (n + 1.0)
-    over = s >= u
+    p_u = float(surv[np.searchsorted(xs, u)])
+    over = s > u
     p[over] = np.minimum(p_u * np.exp(-(s[over] - u) / beta), np.where(np.isnan(p[over]), 1.0, p[over]))
     return np.where(np.isnan(s), np.nan, np.clip(p, 1e-300, 1.0))
 
@@ -582,10 +590,12 @@ class PhaseKNN:
     """A block's distance to normal clips of the same decoded phase: the mean distance (standardised columns)
     to its k nearest neighbours in the phase's memory bank of normal training clips, over that bank's own
     typical (leave-one-out) k-NN distance, so phases of different spread share one scale. A phase with fewer
-    than k + 1 clips in the bank uses the whole bank."""
+    than k + 1 clips in the bank uses the whole bank. A phase's scale is at least `spread_floor` times the whole
+    bank's: a phase whose normal clips are nearly identical (fingers open, the arm at rest) must not turn the
+    smallest difference into overwhelming evidence."""
 
-    def __init__(self, k: int = 3):
-        self.k = k
+    def __init__(self, k: int = 3, spread_floor: float = 0.0):
+        self.k, self.spread_floor = k, spread_floor
 
     def _bank(self, ph: int) -> np.ndarray:
         rows = np.flatnonzero(self.bank_phase_ == ph)
@@ -606,7 +616,8 @@ class PhaseKNN:
         self.scale_ = {}
         for ph, rows in _phase_groups(self.bank_phase_):
             if len(rows) > self.k:
-                self.scale_[ph] = float(np.median(self._knn(self.bank_[rows], rows, skip_self=True))) or self.global_scale_
+                own = float(np.median(self._knn(self.bank_[rows], rows, skip_self=True)))
+                self.scale_[ph] = max(own, self.spread_floor * self.global_scale_) or self.global_scale_
         return self
 
     def score(self, V, phase):
@@ -618,13 +629,13 @@ class PhaseKNN:
 
     def state(self):
         phases = sorted(self.scale_)
-        return ({"k": self.k, "phases": phases, "global_scale": self.global_scale_},
+        return ({"k": self.k, "spread_floor": self.spread_floor, "phases": phases, "global_scale": self.global_scale_},
                 {**{f"scaler.{k}": v for k, v in self.scaler_.arrays().items()}, "bank": self.bank_,
                  "bank_phase": self.bank_phase_, "phase_scale": np.array([self.scale_[p] for p in phases], np.float64)})
 
     @classmethod
     def from_state(cls, st, a):
-        out = cls(st["k"])
+        out = cls(st["k"], st.get("spread_floor", 0.0))
         out.scaler_ = _Scaled.from_arrays({"mean": a["scaler.mean"], "scale": a["scaler.scale"]})
         out.bank_, out.bank_phase_, out.global_scale_ = a["bank"], a["bank_phase"], st["global_scale"]
         out.scale_ = dict(zip(st["phases"], a["phase_scale"].tolist()))
@@ -636,16 +647,19 @@ class PhaseGauss:
     on the normal training clips' first `components` principal axes, where the score is the phase's Mahalanobis
     distance (Ledoit-Wolf shrunk covariance) per component, plus the squared residual off those axes over its
     normal mean (what the axes cannot show: a relation or a value normal clips never had). A phase with fewer
-    than 5 clips uses the pooled Gaussian."""
+    than 5 clips uses the pooled Gaussian. Each phase's variance along each axis is at least `spread_floor`
+    squared times the pooled one: a phase whose normal clips are nearly identical (fingers open, the first clip
+    of a recording) must not turn the smallest difference into overwhelming evidence."""
 
     MIN_CLIPS = 5
 
-    def __init__(self, components: int = 16):
-        self.components = components
+    def __init__(self, components: int = 16, spread_floor: float = 0.0):
+        self.components, self.spread_floor = components, spread_floor
 
     def _gauss(self, Y):
         from sklearn.covariance import LedoitWolf
-        return Y.mean(0), LedoitWolf().fit(Y).precision_
+        cov = LedoitWolf().fit(Y).covariance_ + np.diag(self.floor_var_)
+        return Y.mean(0), np.linalg.inv(cov)
 
     def fit(self, V, phase):
         self.scaler_ = _Scaled().fit(V)
@@ -655,6 +669,7 @@ class PhaseGauss:
         self.center_, self.axes_ = Z.mean(0), Vt[:k]
         Y, R = self._project(Z)
         self.spe_ = float(R.mean()) or 1.0
+        self.floor_var_ = self.spread_floor ** 2 * Y.var(0)
         self.global_ = self._gauss(Y)
         self.phase_ = {ph: self._gauss(Y[rows]) for ph, rows in _phase_groups(phase.astype(np.int64))
                        if len(rows) >= self.MIN_CLIPS}
@@ -680,11 +695,11 @@ class PhaseGauss:
                   "axes": self.axes_, "global.mean": self.global_[0], "global.precision": self.global_[1]}
         for ph in phases:
             arrays[f"phase{ph}.mean"], arrays[f"phase{ph}.precision"] = self.phase_[ph]
-        return {"components": self.components, "phases": phases, "spe": self.spe_}, arrays
+        return {"components": self.components, "spread_floor": self.spread_floor, "phases": phases, "spe": self.spe_}, arrays
 
     @classmethod
     def from_state(cls, st, a):
-        out = cls(st["components"])
+        out = cls(st["components"], st.get("spread_floor", 0.0))
         out.scaler_ = _Scaled.from_arrays({"mean": a["scaler.mean"], "scale": a["scaler.scale"]})
         out.center_, out.axes_, out.spe_ = a["center"], a["axes"], st["spe"]
         out.global_ = (a["global.mean"], a["global.precision"])
@@ -737,8 +752,8 @@ class FusedDetector(Detector):
     """One detector per modality block, fused by calibrated evidence instead of one reconstruction of their
     concatenation (where the widest block decides). `blocks` (name -> width, in column order) may hold:
 
-    - `phase`: the online-decoded action (one column): not scored; the `knn` and `gauss` scorers compare each
-      block with normal clips of the same phase;
+    - `phase`: the online-decoded script position (one column): not scored; the `knn` and `gauss` scorers
+      compare each block with normal clips of the same phase;
     - `silence`: each stream's longest gap, scored by the `Watchdog` (no training, calibrated on every normal
       training row);
     - any other block (vision, sensor, scene_graph, context): scored by `scorer` — `ae` (an autoencoder, as the
@@ -756,7 +771,7 @@ class FusedDetector(Detector):
     SCORERS = ("ae", "knn", "gauss")
 
     def __init__(self, blocks: dict, combine: str = "cauchy", calibration_share: float = 0.3, scorer: str = "ae",
-                 neighbours: int = 3, components: int = 16, bottleneck=32, layers=1, dropout=0.1, lr=1e-3,
+                 neighbours: int = 3, components: int = 16, spread_floor: float = 0.0, bottleneck=32, layers=1, dropout=0.1, lr=1e-3,
                  weight_decay=0.1, epochs=30, batch_size=32, patience=10, seed=0, progress=True,
                  threshold="percentile", percentile=95.0, k=3.0):
         super().__init__(threshold, percentile, k)
@@ -767,14 +782,16 @@ class FusedDetector(Detector):
         if not 0 < calibration_share < 1:
             raise ValueError(f"calibration_share must lie in (0, 1), got {calibration_share}")
         self.blocks, self.combine, self.calibration_share = dict(blocks), combine, calibration_share
-        self.scorer, self.neighbours, self.components = scorer, neighbours, components
+        if spread_floor < 0:
+            raise ValueError(f"spread_floor must be >= 0, got {spread_floor}")
+        self.scorer, self.neighbours, self.components, self.spread_floor = scorer, neighbours, components, spread_floor
         self.ae = dict(bottleneck=bottleneck, enc_layers=layers, dec_layers=layers, dropout=dropout, lr=lr,
                        weight_decay=weight_decay, epochs=epochs, batch_size=batch_size, patience=patience, seed=seed)
         self.progress = progress
 
     def describe(self) -> dict:
         return {"combine": self.combine, "calibration_share": self.calibration_share, "scorer": self.scorer,
-                "neighbours": self.neighbours, "components": self.components,
+                "neighbours": self.neighbours, "components": self.components, "spread_floor": self.spread_floor,
                 **{f"block_{k}": v for k, v in self.ae.items()}, **super().describe()}
 
     def _slices(self):
@@ -784,7 +801,7 @@ class FusedDetector(Detector):
             i += w
 
     def scored_blocks(self) -> list[str]:
-        return [b for b in self.blocks if b != "phase"]
+        return [b for b in self.blocks if b not in UNSCORED]
 
     def _phase(self, X):
         for name, cols in self._slices():
@@ -821,7 +838,7 @@ class FusedDetector(Detector):
         V = None if X_val is None else np.asarray(X_val, np.float32)
         self.parts_, self.calibration_ = {}, {}
         for name, cols in self._slices():
-            if name == "phase":
+            if name in UNSCORED:
                 continue
             B = X[:, cols]
             if name == "silence":
@@ -837,7 +854,8 @@ class FusedDetector(Detector):
                 Vb = None if V is None else V[:, cols][np.isfinite(V[:, cols]).all(1)]
                 part._fit(B[fit], Vb)
             else:
-                part = (PhaseKNN(self.neighbours) if self.scorer == "knn" else PhaseGauss(self.components)).fit(
+                part = (PhaseKNN(self.neighbours, self.spread_floor) if self.scorer == "knn"
+                        else PhaseGauss(self.components, self.spread_floor)).fit(
                     B[fit].astype(np.float64), phase[fit])
             self.parts_[name] = part
             self.calibration_[name] = self._score(name, part, B[hold], phase[hold])
@@ -855,7 +873,7 @@ class FusedDetector(Detector):
         phase = self._phase(X)
         out = {}
         for name, cols in self._slices():
-            if name == "phase":
+            if name in UNSCORED:
                 continue
             B, part = X[:, cols], self.parts_[name]
             if name == "silence":
@@ -864,7 +882,8 @@ class FusedDetector(Detector):
             ok = np.isfinite(B).all(1)
             p = np.full(len(X), np.nan)
             if ok.any():
-                p[ok] = tail_pvalues(self.calibration_[name], self._score(name, part, B[ok], phase[ok]))
+                s = self._score(name, part, B[ok], phase[ok])
+                p[ok] = tail_pvalues(self.calibration_[name], s, log=True)
             out[name] = p
         return out
 
@@ -887,12 +906,12 @@ class FusedDetector(Detector):
                 arrays[f"{name}/calibration"] = np.asarray(self.calibration_[name], np.float64)
         return ({"blocks": self.blocks, "combine": self.combine, "calibration_share": self.calibration_share,
                  "scorer": self.scorer, "neighbours": self.neighbours, "components": self.components,
-                 "ae": self.ae, "parts": parts}, arrays, None)
+                 "spread_floor": self.spread_floor, "ae": self.ae, "parts": parts}, arrays, None)
 
     @classmethod
     def from_state(cls, st, arrays, sk):
         det = cls(st["blocks"], st["combine"], st["calibration_share"], st.get("scorer", "ae"),
-                  st.get("neighbours", 3), st.get("components", 16),
+                  st.get("neighbours", 3), st.get("components", 16), st.get("spread_floor", 0.0),
                   **{("layers" if k == "enc_layers" else k): v for k, v in st["ae"].items() if k != "dec_layers"},
                   progress=False)
         det.parts_, det.calibration_ = {}, {}

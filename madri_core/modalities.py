@@ -11,19 +11,23 @@ class Modality(str, Enum):
     SCENE_GRAPH_CLEAN = "scene_graph_clean"  # the simulator's true relations (simulated data only)
 
 
-# blocks derived from the recording rather than sensed: the online-decoded action (`phase`, what the fused models
-# condition on), the seconds spent in it (`context`) and each stream's longest gap (`silence`, a watchdog)
-PHASE, CONTEXT, SILENCE = "phase", "context", "silence"
-BLOCKS = tuple(m.value for m in Modality) + (PHASE, CONTEXT, SILENCE)
+# blocks derived from the recording: the online-decoded script position (`phase`, what the fused models condition
+# on, unscored), the seconds spent in it (`context`), each stream's longest gap (`silence`, a watchdog) and each
+# sensor channel's fast motion at its own rate (`dynamics`: impacts and steps that max-pooled bins hide)
+PHASE, CONTEXT, SILENCE, DYNAMICS = "phase", "context", "silence", "dynamics"
+BLOCKS = tuple(m.value for m in Modality) + (PHASE, CONTEXT, SILENCE, DYNAMICS)
+UNSCORED = (PHASE,)  # blocks a fused model conditions on but does not score
 # `all` is every real-world modality: the noisy graph, as a generator would give it. The fused models see the
 # same blocks, each scored on its own and turned into a calibrated p-value, combined (detectors.FusedDetector):
 # `fused` by one autoencoder a block, `phase_knn` / `phase_gauss` by the distance to normal clips of the same
 # decoded phase (k nearest neighbours / a Gaussian), with the time in phase; every one with the watchdog.
-# A fused model sees the sensor block as one block per channel group of `sensor_channels` (`sensor.0` joint
-# torques, `sensor.1` finger positions by default; `fused_blocks`), each its own evidence.
-ALIASES = {"all": ("vision", "sensor", "scene_graph"), "fused": ("vision", "sensor", "scene_graph", SILENCE),
-           "phase_knn": (PHASE, "vision", "sensor", "scene_graph", CONTEXT, SILENCE),
-           "phase_gauss": (PHASE, "vision", "sensor", "scene_graph", CONTEXT, SILENCE)}
+# A fused model sees the sensor and dynamics blocks as one block per channel group of `sensor_channels`
+# (`sensor.0` / `dynamics.0` joint torques, `sensor.1` / `dynamics.1` finger positions by default;
+# `fused_blocks`), each its own evidence.
+ALIASES = {"all": ("vision", "sensor", "scene_graph"),
+           "fused": ("vision", "sensor", "scene_graph", SILENCE, DYNAMICS),
+           "phase_knn": (PHASE, "vision", "sensor", "scene_graph", CONTEXT, SILENCE, DYNAMICS),
+           "phase_gauss": (PHASE, "vision", "sensor", "scene_graph", CONTEXT, SILENCE, DYNAMICS)}
 FEATURE_MODELS = ("vision", "vision+sensor", "vision+scene_graph", "vision+scene_graph_clean", "all",
                   "sensor", "scene_graph")
 REFERENCE = ("iforest", "ocsvm", "pca")  # scikit-learn detectors on the `all` features
@@ -65,9 +69,19 @@ def sensor_group(i: int) -> str:
     return f"sensor.{i}"
 
 
+def dynamics_group(i: int) -> str:
+    """The name of the dynamics block of channel group i as the fused models see it."""
+    return f"{DYNAMICS}.{i}"
+
+
 def fused_blocks(names, sensor_groups: int) -> list[str]:
-    """A fused model's blocks with `sensor` split into its channel groups."""
+    """A fused model's blocks with `sensor` and `dynamics` split into their channel groups."""
     out = []
     for b in names:
-        out += [sensor_group(i) for i in range(sensor_groups)] if b == Modality.SENSOR.value else [b]
+        if b == Modality.SENSOR.value:
+            out += [sensor_group(i) for i in range(sensor_groups)]
+        elif b == DYNAMICS:
+            out += [dynamics_group(i) for i in range(sensor_groups)]
+        else:
+            out.append(b)
     return out

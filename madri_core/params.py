@@ -140,6 +140,8 @@ def validate(params: dict, path: Path | str = "<params>") -> None:
     need(0.0 < params["fused_calibration_share"] < 1.0, "fused_calibration_share must lie in (0, 1)")
     need(isinstance(params["fused_neighbours"], int) and params["fused_neighbours"] >= 1, "fused_neighbours must be "
          f"an integer >= 1, got {params['fused_neighbours']!r}")
+    need(isinstance(params["fused_spread_floor"], (int, float)) and 0 <= params["fused_spread_floor"] <= 1,
+         f"fused_spread_floor must be a number in [0, 1], got {params['fused_spread_floor']!r}")
     need(isinstance(params["fused_components"], int) and params["fused_components"] >= 1, "fused_components must be "
          f"an integer >= 1, got {params['fused_components']!r}")
     from .modalities import MODEL_NAMES

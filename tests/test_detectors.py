@@ -234,8 +234,17 @@ def test_tail_pvalues_are_conformal_inside_the_calibration_and_keep_falling_past
     from madri_core.detectors import combine_pvalues, tail_pvalues
     cal = np.arange(1.0, 100.0)  # 99 calibration scores 1..99
     p = tail_pvalues(cal, np.array([0.0, 50.0, 99.0, 120.0, 200.0]))
-    assert p[0] == 1.0 and p[1] == pytest.approx(50 / 100) and p[2] == pytest.approx(1 / 100)
+    # (1 + #{calibration >= s}) / (n + 1)
+    assert p[0] == 1.0 and p[1] == pytest.approx(51 / 100) and p[2] <= 2 / 100  # in the top tail: the fit
     assert 0 < p[4] < p[3] < p[2]  # past every calibration score the evidence still grows
+    # a score tied with every calibration score (a stream that publishes like clockwork) is no evidence
+    assert tail_pvalues(np.full(50, 0.0333), np.array([0.0333, 0.0666]))[0] == 1.0
+    # heavy-tailed normal scores: on the log scale (a power-law tail) ten times the top calibration score is
+    # strong evidence, far from the exponential tail's astronomical one
+    heavy = np.exp(np.random.default_rng(1).exponential(1.0, 500))
+    top = heavy.max()
+    p_log, p_exp = tail_pvalues(heavy, np.array([10 * top]), log=True)[0], tail_pvalues(heavy, np.array([10 * top]))[0]
+    assert 1e-6 < p_log < 1 / 501 and p_exp < 1e-100
     rng = np.random.default_rng(0)
     u = tail_pvalues(rng.normal(size=2000), rng.normal(size=2000))  # exchangeable: p-values ~ uniform
     assert abs(float(np.mean(u <= 0.1)) - 0.1) < 0.02 and abs(float(np.mean(u <= 0.5)) - 0.5) < 0.04

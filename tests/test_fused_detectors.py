@@ -222,3 +222,44 @@ def test_the_cauchy_combination_keeps_the_order_of_evidence_far_past_float_preci
     assert c[1] == pytest.approx(200 - np.log10(3), abs=0.01) and c[0] == pytest.approx(20 - np.log10(3), abs=0.01)
     below, above = combine_pvalues(np.array([[0.999e-8, 0.5], [1.001e-8, 0.5]]), "cauchy")  # across the switch
     assert below == pytest.approx(above, abs=1e-3)
+
+
+@pytest.mark.parametrize("scorer", ["knn", "gauss"])
+def test_a_phase_whose_normal_clips_are_all_alike_cannot_turn_a_small_difference_into_overwhelming_evidence(scorer):
+    """Fingers open all through a phase: without a floor on the phase's spread, a clip a hair away from it gets
+    an astronomical score (and the alarm level rises above every failure); with it, the score stays modest,
+    while a value another phase has is still caught."""
+    from madri_core.detectors import PhaseGauss, PhaseKNN
+    rng = np.random.default_rng(3)
+    ph = np.repeat([0, 1], 200)
+    spread = np.column_stack([rng.uniform(0.0, 0.04, 400), rng.normal(size=400)])
+    V = np.where((ph == 0)[:, None], [0.04, 0.0], spread) + 1e-6 * rng.normal(size=(400, 2))
+    make = (lambda f: PhaseKNN(3, f)) if scorer == "knn" else (lambda f: PhaseGauss(2, f))
+    near = np.array([[0.039, 0.0]])  # fingers a millimetre less open
+    far = np.array([[0.0, 0.0]])     # fingers closed: normal in phase 1, wrong in phase 0
+    bare, floored = make(0.0).fit(V, ph), make(0.3).fit(V, ph)
+
+    def ref(m):  # a typical normal score of the phase with a genuine spread
+        return float(np.median(m.score(V[ph == 1], ph[ph == 1])))
+
+    assert bare.score(near, np.array([0]))[0] > 1e3 * ref(bare)
+    assert floored.score(near, np.array([0]))[0] < 30 * ref(floored)
+    assert floored.score(far, np.array([0]))[0] > 10 * floored.score(near, np.array([0]))[0]
+
+
+def test_seconds_in_phase_at_a_finer_stride_run_per_filter_and_take_the_trained_strides_values():
+    """Cut at stride 8 (4 filters for a grammar fitted at stride 32), each filter's clips follow each other at
+    the trained stride: the seconds in phase are counted along that chain, so they take the values a stride-32
+    table has, however the filters disagree between themselves."""
+    from madri_core.pipeline.extract import seconds_in_phase
+    length, fps, n = 32, 15.0, 24
+    clips = pd.DataFrame({"episode": "e", "clip": np.arange(n), "start_s": np.arange(n) * 8 / fps,
+                          "end_s": (np.arange(n) * 8 + length) / fps})
+    phase = np.where(np.arange(n) % 4 == 1, 5, np.arange(n) // 12)  # filter 1 disagrees with the others
+    s = seconds_in_phase(clips, phase, interleave=4)
+    grid = length / fps * np.arange(1, 7)  # stride 32: 1, 2, ... clips into the run
+    on_grid = lambda v: np.abs(np.asarray(v, float)[:, None] - grid[None]).min(1) < 1e-4  # noqa: E731
+    assert on_grid(s).all()
+    assert s[1::4].tolist() == pytest.approx(grid[:6].tolist())  # filter 1 never left its phase 5
+    shared = seconds_in_phase(clips, phase)  # one chain for all: the runs break at every disagreement
+    assert not on_grid(shared).all()

@@ -103,3 +103,26 @@ def test_bad_bags_name_the_file(tmp_path):
         read_streams(junk, DEFAULT)
     with pytest.raises(SensorError, match="topic:field"):
         read_streams(only_arm, ["no_colon_here"])
+
+
+def test_dynamics_sees_an_impact_and_a_step_at_any_sample_rate():
+    """The fast-motion block in seconds, not samples: a smooth motion sampled at 30 Hz and at 1 kHz gives about
+    the same small values; an impulse raises the residual, a lost load the step; too few samples are NaN."""
+    from madri_core.ingest.sensors import Stream, dynamics_block
+
+    def stream(hz, impact=False, step=False):
+        t = np.arange(0.0, 2.0, 1.0 / hz)
+        x = 2.0 * np.sin(2 * np.pi * 0.3 * t)  # a slow arm motion
+        if impact:
+            x = x + 3.0 * np.exp(-((t - 1.0) / 0.02) ** 2)
+        if step:
+            x = x - 3.0 * (t > 1.0)
+        return Stream("/arm", "tau", t, x[:, None])
+
+    slow30, slow1k = (dynamics_block([stream(hz)], 0.0, 2.0)[0] for hz in (30, 1000))
+    assert np.abs(slow30 - slow1k).max() < 0.05 and slow30.max() < 0.5
+    hit, ok = dynamics_block([stream(1000, impact=True)], 0.0, 2.0)
+    lost = dynamics_block([stream(1000, step=True)], 0.0, 2.0)[0]
+    assert ok and hit[0] > 3 * slow1k[0] and lost[1] > 2.5 > 5 * slow1k[1]
+    v, ok = dynamics_block([stream(30)], 0.0, 0.05)  # two samples in the window
+    assert not ok and np.isnan(v).all()

@@ -6,7 +6,8 @@ kind, the share of normal clips over the calibrated threshold, and the fit time.
 The development set is either the validation participants' videos (whose normal clips also serve early stopping
 and calibration: biased in the autoencoders' favour, and the default's validation participant has 2 failure
 kinds), or, with --eval-data, every recording of a dataset of its own (e.g. `simulate --profile default --seed 7
---out data/sim_dev_seed7`), scored by the detectors fitted on the run's training participants.
+--out data/sim_dev_seed7`), scored by the detectors fitted on the run's training participants; with --stride,
+cut at the monitor's stride (the share of normal clips over the threshold is then the one the monitor sees).
 
     python tools/dev_validation.py --params default.yaml --eval-data data/sim_dev_seed7 --models all fused phase_knn
 """
@@ -25,15 +26,61 @@ from madri_core.pipeline.data import validation_parts
 from madri_core.pipeline.detect import design, make_detector, model_blocks
 
 
-def eval_table(p: dict, data: str | None):
+def table_of(q: dict, stride: int | None = None):
+    """The feature table of `q`'s dataset, its features extracted by the run's backbone where the feature cache
+    lacks them (a development dataset, or a clip table that changed since notebook 02)."""
+    try:
+        return extract.feature_table(q, stride=stride)
+    except FileNotFoundError:
+        extract.run(q if stride is None else {**q, "clip_stride": stride})
+        return extract.feature_table(q, stride=stride)
+
+
+def live_estimate(p: dict, clips, scores: np.ndarray, target_per_min: float = 0.1, seed: int = 0) -> pd.DataFrame:
+    """The live monitor's outcome estimated from clip scores (use --stride 8), in two folds: the development
+    set's normal recordings are split in halves (seeded); each half calibrates the alarm rule as `export` does
+    (`choose_rule`, conformal p-values against its clip scores) for the other half and every failure recording,
+    monitored with it (`AlarmRule.alarms`). False-alarm events per minute of normal video before any onset (both
+    halves), and per failure kind whether an alarmed clip ends past the onset and how long after it (as
+    `monitor-eval` counts; each failure once per fold)."""
+    from madri_core.live.calibrate import Calibration, choose_rule, events, upper_rate
+    df = clips.assign(score=scores)
+    streams = {ep: g.sort_values("clip") for ep, g in df.groupby("episode")}
+    normal = sorted(ep for ep, g in streams.items() if g.anomaly_type.iloc[0] == "")
+    order = list(np.random.default_rng(seed).permutation(normal))
+    halves = [set(order[:len(order) // 2]), set(order[len(order) // 2:])]
+    rows, rules = [], []
+    for fold, cal_eps in enumerate(halves):
+        cal = [streams[ep].score.to_numpy() for ep in sorted(cal_eps)]
+        minutes = float(sum(streams[ep].end_s.max() for ep in cal_eps) / 60.0)
+        rule, _ = choose_rule(cal, minutes, target_per_min)
+        rules.append(f"alpha {rule.alpha:g}, {rule.k} of {rule.n}")
+        calib = Calibration(np.concatenate(cal))
+        for ep, g in streams.items():
+            if ep in cal_eps:
+                continue
+            a = rule.alarms(calib.pvalues(g.score.to_numpy()))
+            t_end, onset = g.end_s.to_numpy(float), float(g.onset_s.iloc[0]) if g.anomaly_type.iloc[0] else np.inf
+            hits = a & (t_end > onset)
+            rows.append({"fold": fold, "kind": g.anomaly_type.iloc[0] or "normal", "false_alarms": events(a[t_end <= onset]),
+                         "normal_min": min(onset, t_end.max()) / 60.0 if ep in halves[1 - fold] else 0.0,
+                         "detected": bool(hits.any()), "delay_s": float(t_end[hits][0] - onset) if hits.any() else np.nan})
+    per = pd.DataFrame(rows)
+    counted = per[per.normal_min > 0]  # the other half's normal recordings and the failures' time before onset
+    fa, mins = int(counted.false_alarms.sum()), float(counted.normal_min.sum())
+    out = [{"kind": "false alarms / min", "value": round(fa / mins, 3), "detail": f"{fa} in {mins:.1f} min "
+            f"(upper 95 % {upper_rate(fa, mins):.2f}); rules: {'; '.join(rules)}"}]
+    f = per[per.kind != "normal"]
+    for kind, g in [*f.groupby("kind"), ("all failures", f)]:
+        out.append({"kind": kind, "value": round(float(g.detected.mean()), 2), "detail": f"{int(g.detected.sum())}/"
+                    f"{len(g)}, median delay {np.nanmedian(g.delay_s) if g.detected.any() else np.nan:.2f} s"})
+    return pd.DataFrame(out)
+
+
+def eval_table(p: dict, data: str | None, stride: int | None = None):
     if not data:
         return None
-    q = P.with_overrides(p, {"data_dir": str(Path(data).resolve())}, "--eval-data")
-    try:
-        return extract.feature_table(q)
-    except FileNotFoundError:
-        extract.run(q)  # the run's backbone on the development recordings (into the feature cache)
-        return extract.feature_table(q)
+    return table_of(P.with_overrides(p, {"data_dir": str(Path(data).resolve())}, "--eval-data"), stride)
 
 
 def main() -> None:
@@ -41,6 +88,10 @@ def main() -> None:
     ap.add_argument("--params", default="default.yaml")
     ap.add_argument("--models", nargs="+", default=["all", "fused", "phase_knn", "phase_gauss"])
     ap.add_argument("--eval-data", help="a development dataset: score every recording of it")
+    ap.add_argument("--stride", type=int, help="with --eval-data: its clips cut at this stride (frames), decoded as "
+                    "the monitor decodes them (default: the run's clip_stride)")
+    ap.add_argument("--live", action="store_true", help="with --eval-data: the live monitor's outcome estimated "
+                    "on it (`live_estimate`; use the monitor's --stride)")
     ap.add_argument("--blocks", action="store_true", help="fused models: also each block's evidence on its own")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=YAML", help="parameter overrides")
     a = ap.parse_args()
@@ -48,8 +99,8 @@ def main() -> None:
     if a.set:
         import yaml
         p = P.with_overrides(p, {k: yaml.safe_load(v) for k, v in (s.split("=", 1) for s in a.set)}, "--set")
-    t = extract.feature_table(p)
-    dev = eval_table(p, a.eval_data)
+    t = table_of(p)
+    dev = eval_table(p, a.eval_data, a.stride)
     rows = []
     for model in a.models:
         X, ok, split, normal_video = design(p, model, t)
@@ -76,6 +127,8 @@ def main() -> None:
                "fa_share": round(float((normal_rows.score > det.threshold_).mean()), 3)}
         rows.append(row)
         print(pd.DataFrame([row]).to_string(index=False), flush=True)
+        if a.live and dev is not None:
+            print(live_estimate(p, df, df.score.to_numpy()).to_string(index=False), flush=True)
         if a.blocks and hasattr(det, "block_pvalues"):  # each block's evidence as a scorer of its own
             for b, ev in det.block_errors(Xs[keep]).items():
                 dfb = df.assign(score=np.nan_to_num(ev, nan=0.0))

@@ -1,4 +1,5 @@
-"""Robot sensor windows from ROS 1 / ROS 2 bags (rosbags AnyReader): K temporal bins, max-pooled.
+"""Robot sensor windows from ROS 1 / ROS 2 bags (rosbags AnyReader): K temporal bins, max-pooled (`sensor_block`),
+and each channel's fast motion at the stream's own rate (`dynamics_block`).
 
 Rules, in order, for each stream (one topic:field):
   1. samples are ordered by their header stamp (the bag's receive time when a message has no header);
@@ -177,6 +178,54 @@ def sensor_block(streams: list[Stream], t0: float, t1: float, bins: int = 8,
         cols.append(out)
     block = np.concatenate(cols, axis=1)
     return block.reshape(-1).astype(np.float32), bool(np.isfinite(block).all())
+
+
+# the sensors at their own rate: windows in seconds, so a 30 Hz bag and a 1 kHz one describe the same motion alike
+DYNAMICS_SMOOTH_S = 0.3  # the moving average a sample is compared with (arm motions take a second or more)
+DYNAMICS_LAG_S = 0.1     # the lag of a step
+DYNAMICS_FEATURES = 2    # per channel: the residual's RMS, the peak step
+
+
+def dynamics_block(streams: list[Stream], t0: float, t1: float, smooth_s: float = DYNAMICS_SMOOTH_S,
+                   lag_s: float = DYNAMICS_LAG_S) -> tuple[np.ndarray, bool]:
+    """Each channel's fast motion in the window [t0, t1) at the stream's own rate, where max-pooled bins see
+    only levels (which the arm's pose and a drifting torque offset dominate): per stream, the root mean square
+    of x - its centred moving average over `smooth_s` (vibration, an impact, a slip: what a slow motion cannot
+    do; a mean, not a peak, so one outlying sample does not decide) of each channel, then the peak of
+    |x(t + lag_s) - x(t)| (a step: a load lost, fingers closing). Only samples inside the window count (the
+    monitor has no others); a channel with fewer than 3 valid samples there is NaN, and the block incomplete."""
+    cols = []
+    for s in streams:
+        lo, hi = np.searchsorted(s.stamps, [t0, t1], side="left")
+        T, V = s.stamps[lo:hi], s.values[lo:hi]
+        res, step = np.full(V.shape[1], np.nan), np.full(V.shape[1], np.nan)
+        for c in range(V.shape[1]):
+            ok = ~np.isnan(V[:, c])
+            t, x = T[ok], V[ok, c]
+            if len(x) < 3:
+                continue
+            a = np.searchsorted(t, t - smooth_s / 2, side="left")
+            b = np.searchsorted(t, t + smooth_s / 2, side="right")
+            cs = np.concatenate([[0.0], np.cumsum(x)])
+            inner = (t - smooth_s / 2 >= t[0]) & (t + smooth_s / 2 <= t[-1])  # a whole smoothing window of data
+            if not inner.any():
+                inner = np.ones(len(x), bool)
+            res[c] = np.sqrt(np.mean((x - (cs[b] - cs[a]) / (b - a))[inner] ** 2))
+            has = t + lag_s <= t[-1]  # the value lag_s later, interpolated between the samples around it
+            step[c] = np.abs(np.interp(t[has] + lag_s, t, x) - x[has]).max() if has.any() else 0.0
+        cols += [res, step]
+    block = np.concatenate(cols) if cols else np.zeros(0)
+    return block.astype(np.float32), bool(len(block) and np.isfinite(block).all())
+
+
+def dynamics_groups(block: np.ndarray, widths: list[int]) -> list[np.ndarray]:
+    """The (clips, 2 x channels) dynamics block split into one block per channel group (`dynamics_block`
+    lays out each stream's residuals, then its steps)."""
+    block = np.asarray(block)
+    if DYNAMICS_FEATURES * sum(widths) != block.shape[1]:
+        raise ValueError(f"channel widths {widths} do not match the dynamics block's {block.shape[1]} columns")
+    edges = np.cumsum([0, *(DYNAMICS_FEATURES * w for w in widths)])
+    return [block[:, a:b] for a, b in zip(edges[:-1], edges[1:])]
 
 
 def group_blocks(block: np.ndarray, widths: list[int], bins: int) -> list[np.ndarray]:

@@ -1,7 +1,8 @@
 """The clip table: every clip of a dataset with its labels and modality blocks, cached on disk.
 
 Rows are clips; `blocks` holds one (clips, width) array per modality (`sensor`, `scene_graph`,
-`scene_graph_clean`; `vision` joins after feature extraction), `silence` (the longest gap of each stream the
+`scene_graph_clean`; `vision` joins after feature extraction), `dynamics` (each sensor channel's fast motion at
+its own rate, `sensors.dynamics_block`), `silence` (the longest gap of each stream the
 clip's end can see, `gaps.silence_columns`) plus `frames`, the source frame index
 at each tick, and `actions`, the fraction of the clip's frames labelled with each of the 7 actions
 (its soft label; `action` is the majority). Problems are recorded in `issues` (episode, file, kind, modality, reason):
@@ -29,9 +30,9 @@ from .contract import MANIFEST, MANIFEST_NUMERIC, MANIFEST_OPTIONAL, MANIFEST_RE
 from .clips import ClipSpec, VideoError, clip_windows, frame_times, resample
 from .gaps import longest_gap
 from .graphs import GraphError, frame_matrices, graph_block
-from .sensors import SensorError, read_streams, sensor_block, time_range
+from .sensors import SensorError, dynamics_block, read_streams, sensor_block, time_range
 
-VERSION = "clip-table/4"
+VERSION = "clip-table/5"
 PATH_COLUMNS = ("video", "bag", "labels", "scene_graph", "scene_graph_clean")
 ALLOW_OUTSIDE = "MADRI_ALLOW_PATHS_OUTSIDE_DATA"  # "1": a manifest may name files outside its folder
 TABLE_PARAMS = ("fps", "clip_frames", "clip_stride", "partial_clip", "anomaly_fraction", "sensor_channels",
@@ -200,7 +201,7 @@ def _episode(root: Path, row, params: dict, spec: ClipSpec, issues: list) -> tup
         elif col == "scene_graph":
             note("exclusion", row["video"], col, "no scene graph in the manifest")
     rows, blocks = [], {"frames": [], "actions": [], "sensor": [], "scene_graph": [], "scene_graph_clean": [],
-                        "silence": []}
+                        "silence": [], "dynamics": []}
     video_t = times - t_first
     for i, w in enumerate(windows):
         src = ticks[w]
@@ -231,6 +232,7 @@ def _episode(root: Path, row, params: dict, spec: ClipSpec, issues: list) -> tup
             v, ok = None, False
         blocks["sensor"].append(v)
         r["sensor_ok"] = ok
+        blocks["dynamics"].append(dynamics_block(streams, r["t0_clock"], r["t1_clock"])[0] if streams is not None else None)
         gaps = [longest_gap(video_t, start_s, end_s)]
         gaps += [longest_gap(s.stamps, r["t0_clock"], r["t1_clock"]) for s in streams] if streams is not None \
             else [np.nan] * len(params["sensor_channels"])
@@ -262,7 +264,7 @@ def build(root: Path, params: dict, progress: bool = True) -> ClipTable:
     m = read_manifest(root)
     spec = ClipSpec.from_params(params)
     rows, parts, issues = [], {"frames": [], "actions": [], "sensor": [], "scene_graph": [], "scene_graph_clean": [],
-                               "silence": []}, []
+                               "silence": [], "dynamics": []}, []
     for _, row in tqdm(list(m.iterrows()), desc="clip table", unit="recording", disable=not progress):
         got = _episode(root, row, params, spec, issues)
         if got is None:
@@ -275,7 +277,7 @@ def build(root: Path, params: dict, progress: bool = True) -> ClipTable:
     blocks = {"frames": np.stack(parts["frames"]).astype(np.int32) if rows else np.zeros((0, spec.length), np.int32),
               "actions": np.stack(parts["actions"]) if rows else np.zeros((0, len(ACTIONS)), np.float32)}
     blocks["silence"] = np.stack(parts["silence"]) if rows else np.zeros((0, len(params["sensor_channels"]) + 2), np.float32)
-    for k in ("sensor", "scene_graph", "scene_graph_clean"):
+    for k in ("sensor", "dynamics", "scene_graph", "scene_graph_clean"):
         width = next((len(p) for p in parts[k] if p is not None), None)
         if width is not None:
             blocks[k] = _stack(parts[k], width)

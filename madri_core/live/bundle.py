@@ -143,11 +143,9 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
     for idx in cal.groupby("episode", sort=True).indices.values():
         idx = idx[np.argsort(cal["clip"].to_numpy()[idx])]
         cal.loc[idx, "phase"] = grammar.track(logits[idx], interleave)["action"]
-    if "sensor" in blocks_all:  # the fused models' sensor blocks: one per channel group
-        from ..ingest.sensors import group_blocks
-        from ..pipeline.detect import sensor_groups
-        for i, v in enumerate(group_blocks(blocks_all["sensor"], sensor_groups(t, p), p["sensor_bins"])):
-            blocks_all[modalities.sensor_group(i)] = v
+    if "sensor" in blocks_all:  # the fused models' sensor and dynamics blocks: one per channel group
+        from ..pipeline.detect import sensor_groups, split_groups
+        blocks_all.update(split_groups(blocks_all, sensor_groups(t, p), p["sensor_bins"]))
     blocks_all.update(phase_blocks(cal, logits, grammar, interleave))  # the fused models' script position
     tmp_files: dict[str, dict] = {}
     dets = {}
@@ -248,7 +246,7 @@ class BundledDetector:
         watchdog (it scores the other blocks a clip has and leaves out those it lacks)."""
         if not self.fused:
             return set(self.blocks)
-        return {b for b in self.blocks if b in (modalities.PHASE, modalities.CONTEXT, modalities.SILENCE)}
+        return {b for b in self.blocks if b in (*modalities.UNSCORED, modalities.CONTEXT, modalities.SILENCE)}
 
     def can_score(self, have: dict) -> bool:
         return self.required() <= set(have)

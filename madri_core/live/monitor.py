@@ -12,9 +12,10 @@ the frame after its last tick arrives (one frame period later). Each decision sc
 bundled detector of the modalities it has: the arm's streams count when every sensor bin of the clip has
 a sample (the batch rule, ingest.sensors.sensor_block), the scene graph when a frame of it falls in the
 clip. Every clip also carries its `silence` block (each stream's longest gap its end can see, ingest.gaps),
-its decoded `phase` and the seconds spent in it (`context`): a fused bundle scores every clip with the blocks
-it has, and a stream that stopped is evidence, not a fallback. Its features are computed by the same code as the batch pipeline, so a recording monitored at
-stride S gives the clip scores of the batch pipeline on a clip table cut at stride S.
+its `dynamics` (each sensor channel's fast motion, ingest.sensors.dynamics_block), its decoded `phase` and the
+seconds spent in it (`context`): a fused bundle scores every clip with the blocks it has, and a stream that
+stopped is evidence, not a fallback. Its features are computed by the same code as the batch pipeline, so a
+recording monitored at stride S gives the clip scores of the batch pipeline on a clip table cut at stride S.
 
 Times: frames and scene graphs on the video's clock (seconds since its first frame), sensor messages on
 the recording clock; `video_start_s` is the recording-clock time of the first frame (the manifest's
@@ -29,8 +30,8 @@ import numpy as np
 
 from ..ingest.clips import ClipCutter, ClipSpec
 from ..ingest.gaps import longest_gap
-from ..ingest.sensors import Stream, _clean, parse_channels, sensor_block
-from ..modalities import sensor_group
+from ..ingest.sensors import Stream, _clean, dynamics_block, parse_channels, sensor_block
+from ..modalities import DYNAMICS, dynamics_group, sensor_group
 from .calibrate import DetectorWindows
 
 SILENT_S = 0.5  # a stream with no message for this long (recording clock) is reported silent
@@ -137,7 +138,7 @@ class Monitor:
         self.sg_t, self.sg_m = deque(), deque()
         self.sg_keep = pre["clip_frames"] / pre["fps"] + 1.0
         self.sg_times, self.frame_times = _Buffer(self.sg_keep), _Buffer(self.sg_keep)  # video clock, for gaps
-        self.run_state, self.run_start = None, 0.0  # the decoded script position and where its run of clips began
+        self.runs: dict = {}  # per filter: the decoded script position and where its run of clips began
         self.cutter = ClipCutter(self.spec)
         self.n_clips = 0
         self.windows = DetectorWindows()  # the k-of-n window, restarted when another detector takes over
@@ -255,11 +256,17 @@ class Monitor:
             v, ok = sensor_block(streams, t0, t1, self.bins, self.max_gap)
             if ok:
                 have["sensor"] = v
+            v, ok = dynamics_block(streams, t0, t1)
+            if ok:
+                have[DYNAMICS] = v
         for g, st in enumerate(streams):  # each channel group on its own (the fused models' sensor blocks)
             if st is not None:
                 v, ok = sensor_block([st], t0, t1, self.bins, self.max_gap)
                 if ok:
                     have[sensor_group(g)] = v
+                v, ok = dynamics_block([st], t0, t1)
+                if ok:
+                    have[dynamics_group(g)] = v
         if self.sg_t:
             from ..ingest.graphs import graph_block
             g, ok = graph_block(np.asarray(self.sg_t), np.stack(self.sg_m), start_s, end_s)
@@ -295,10 +302,10 @@ class Monitor:
         a = int(self.bundle.grammar.action_posterior(self.beliefs[filt]).argmax())
         action = self.classes[a]
         state = int(self.beliefs[filt].argmax())  # the script position (pipeline.extract.phase_blocks)
-        if state != self.run_state:
-            self.run_state, self.run_start = state, start_s
+        if self.runs.get(filt, (None,))[0] != state:  # each filter's run, as `seconds_in_phase` counts it
+            self.runs[filt] = (state, start_s)
         have = {"vision": feats, **self._blocks(start_s, end_s), "phase": np.array([state], np.float32),
-                "context": np.array([end_s - self.run_start, surprise], np.float32)}
+                "context": np.array([end_s - self.runs[filt][1], surprise], np.float32)}
         det = self.bundle.detector_for(set(have))
         if det is None:  # e.g. a sensor-only bundle while the arm is silent
             self.n_clips += 1

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 
 from .. import modalities, paths, tracking
-from ..ingest.sensors import group_blocks
+from ..ingest.sensors import dynamics_groups, group_blocks
 from .data import SCORED, SPLITS, split_of, validation_parts
 from .extract import feature_table
 
@@ -40,7 +40,7 @@ def make_detector(p: dict, model: str, blocks: dict, progress: bool = True):
     thr = dict(threshold="percentile", percentile=p["threshold_percentile"], k=p["threshold_k"])
     if model in modalities.FUSED:  # each block's autoencoder as the one-modality models'
         return FusedDetector(blocks, p["fused_combine"], p["fused_calibration_share"], modalities.SCORERS[model],
-                             p["fused_neighbours"], p["fused_components"], bottleneck=p["ae_single_bottleneck"],
+                             p["fused_neighbours"], p["fused_components"], p["fused_spread_floor"], bottleneck=p["ae_single_bottleneck"],
                              layers=p["ae_single_layers"], dropout=p["ae_dropout"], lr=p["ae_single_lr"],
                              weight_decay=p["ae_weight_decay"], epochs=p["ae_epochs"], batch_size=p["ae_batch_size"],
                              patience=p["ae_patience"], seed=p["seed"], progress=progress, **thr)
@@ -100,11 +100,21 @@ def model_blocks(p: dict, model: str, t) -> dict[str, np.ndarray]:
         why = ("the phase decoded by the run's task grammar (finetune/grammar.json, written by notebook 01)"
                if missing[0] in (modalities.PHASE, modalities.CONTEXT) else "which this dataset lacks")
         raise ValueError(f"model {model!r} needs the {missing[0]!r} block: {why}")
-    if model not in modalities.FUSED or "sensor" not in names:
+    if model not in modalities.FUSED or not {"sensor", modalities.DYNAMICS} & set(names):
         return {b: t.blocks[b] for b in names}
-    groups = dict(zip((modalities.sensor_group(i) for i in range(len(p["sensor_channels"]))),
-                      group_blocks(t.blocks["sensor"], sensor_groups(t, p), p["sensor_bins"])))
-    return {b: groups[b] if b in groups else t.blocks[b] for b in modalities.fused_blocks(names, len(groups))}
+    groups = split_groups(t.blocks, sensor_groups(t, p), p["sensor_bins"])
+    return {b: groups[b] if b in groups else t.blocks[b] for b in modalities.fused_blocks(names, len(p["sensor_channels"]))}
+
+
+def split_groups(blocks: dict, widths: list[int], bins: int) -> dict[str, np.ndarray]:
+    """The fused models' per-channel-group blocks (`sensor.i`, `dynamics.i`) of the `sensor` and `dynamics`
+    blocks present in `blocks`."""
+    out = {}
+    if "sensor" in blocks:
+        out.update(zip(map(modalities.sensor_group, range(len(widths))), group_blocks(blocks["sensor"], widths, bins)))
+    if modalities.DYNAMICS in blocks:
+        out.update(zip(map(modalities.dynamics_group, range(len(widths))), dynamics_groups(blocks[modalities.DYNAMICS], widths)))
+    return out
 
 
 def design(p: dict, model: str, t) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -120,7 +130,7 @@ def design(p: dict, model: str, t) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
         X = np.hstack(list(blocks.values()))
     if model in modalities.FUSED:
         ok = np.column_stack([np.isfinite(v).any(1) if b == modalities.SILENCE else np.isfinite(v).all(1)
-                              for b, v in blocks.items() if b != modalities.PHASE]).any(1)
+                              for b, v in blocks.items() if b not in modalities.UNSCORED]).any(1)
     else:
         ok = np.isfinite(X).all(1)
     return X, ok, split_of(t.clips, p), (t.clips.anomaly_type == "").to_numpy()

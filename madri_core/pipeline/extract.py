@@ -83,14 +83,18 @@ def _first_clips(t: tables.ClipTable, n: int):
     return list(load_clip_frames(Path(first), [t.blocks["frames"][i] for i in idx]))
 
 
-def feature_table(p: dict, progress: bool = False) -> tables.ClipTable:
+def feature_table(p: dict, progress: bool = False, stride: int | None = None) -> tables.ClipTable:
     """The clip table with the `vision` block from the feature cache, and the `phase` and `context` blocks
     from the classifier's logits decoded online by the run's task grammar (`phase_blocks`; where the run has
-    a grammar)."""
+    a grammar). `stride`: the clips cut at another stride (frames; default the run's `clip_stride`), decoded
+    as the monitor decodes them at that stride (one filter per clip phase)."""
     from .. import features as fx
     from .. import finetune as ft
     ckpt = paths.checkpoint(p["name"])
     pre = fx.preprocess_of(ft.load_checkpoint(ckpt), p, ckpt)
+    interleave = 1 if stride is None else max(1, int(p["clip_stride"]) // int(stride))
+    if stride is not None:
+        p = {**p, "clip_stride": int(stride)}
     t = clip_table(p, progress)
     path = fx.cache_path(ckpt, pre, t, p["extract_mode"])
     if not path.exists():
@@ -98,7 +102,7 @@ def feature_table(p: dict, progress: bool = False) -> tables.ClipTable:
     t.blocks["vision"] = fx.load_features(path, t)
     gpath = paths.grammar_file(p["name"])
     if gpath.exists():  # (notebook 01 writes it beside the checkpoint; without it the table has no phase blocks)
-        t.blocks.update(phase_blocks(t.clips, fx.load_features(path, t, "logits"), Grammar.load(gpath)))
+        t.blocks.update(phase_blocks(t.clips, fx.load_features(path, t, "logits"), Grammar.load(gpath), interleave))
     return t
 
 
@@ -107,7 +111,10 @@ def phase_blocks(clips, logits: np.ndarray, grammar: Grammar, interleave: int = 
     to it (as the monitor decodes them, `Grammar.track`; never the label): `phase`, the script position (the
     grammar's state: the second "Move with Cup" of a handover is not the first); `context`, the seconds the
     recording has been in that position at the clip's end (a handover that never completes shows as a position
-    that lasts) and the clip's surprise under the script (an action the script does not expect next)."""
+    that lasts) and the clip's surprise under the script (an action the script does not expect next). With
+    `interleave` > 1 (clips cut at a stride finer than the grammar's), clip n belongs to filter n mod interleave,
+    and each filter keeps its own run: its clips follow each other at the trained stride, so the seconds take
+    the values they take in training."""
     phase = np.zeros(len(clips), np.float32)
     surprise = np.zeros(len(clips), np.float32)
     order = clips["clip"].to_numpy()
@@ -115,20 +122,24 @@ def phase_blocks(clips, logits: np.ndarray, grammar: Grammar, interleave: int = 
         idx = idx[np.argsort(order[idx], kind="stable")]
         tr = grammar.track(logits[idx], interleave)
         phase[idx], surprise[idx] = tr["state"], tr["surprise"]
-    return {"phase": phase[:, None], "context": np.column_stack([seconds_in_phase(clips, phase), surprise])}
+    return {"phase": phase[:, None], "context": np.column_stack([seconds_in_phase(clips, phase, interleave), surprise])}
 
 
-def seconds_in_phase(clips, phase: np.ndarray) -> np.ndarray:
-    """Per clip: its end minus the start of the run of consecutive clips (its recording, clip order) decoded as
-    the same phase: what the monitor counts clip by clip (`live.monitor.PhaseClock`)."""
+def seconds_in_phase(clips, phase: np.ndarray, interleave: int = 1) -> np.ndarray:
+    """Per clip: its end minus the start of the run of consecutive clips (its recording, clip order; with
+    `interleave`, of its filter's clips: every interleave-th) decoded as the same phase: what the monitor counts
+    clip by clip (`live.monitor.Monitor._decide`)."""
     out = np.zeros(len(clips), np.float32)
     order, start, end = clips["clip"].to_numpy(), clips.start_s.to_numpy(float), clips.end_s.to_numpy(float)
     phase = np.asarray(phase)
+    step = max(1, int(interleave))
     for idx in clips.groupby("episode", sort=False).indices.values():
         idx = idx[np.argsort(order[idx], kind="stable")]
-        run_start = start[idx[0]]
-        for k, i in enumerate(idx):
-            if k and phase[i] != phase[idx[k - 1]]:
-                run_start = start[i]
-            out[i] = end[i] - run_start
+        for f in range(step):
+            chain = idx[f::step]
+            run_start = start[chain[0]] if len(chain) else 0.0
+            for k, i in enumerate(chain):
+                if k and phase[i] != phase[chain[k - 1]]:
+                    run_start = start[i]
+                out[i] = end[i] - run_start
     return out
