@@ -79,7 +79,7 @@ CONFIRM_DATA ?= data/sim_confirm_seed$(CONFIRM_SEED)
 CONFIRM_MODEL ?= phase_gauss
 confirm-detectors: $(STAMP)
 	test -f results/default/models/$(CONFIRM_MODEL)/detector/detector.json || { echo "make confirm-detectors: run make ablation first (its $(CONFIRM_MODEL) detector)"; exit 2; }
-	test -f results/default/bundles/$(CONFIRM_MODEL)/bundle.json || $(PY) -m madri_core export --params params/default.yaml --data $(DATA) --model $(CONFIRM_MODEL) --cross-calibration
+	test results/default/bundles/$(CONFIRM_MODEL)/bundle.json -nt results/default/models/$(CONFIRM_MODEL)/detector/detector.json || $(PY) -m madri_core export --params params/default.yaml --data $(DATA) --model $(CONFIRM_MODEL) --cross-calibration
 	test -f $(CONFIRM_DATA)/manifest.csv || $(PY) -m madri_core simulate --profile confirm --seed $(CONFIRM_SEED) --out $(CONFIRM_DATA)
 	$(PY) -m madri_core monitor-eval --bundle results/default/bundles/$(CONFIRM_MODEL) --data $(CONFIRM_DATA) --out results/default/monitor/confirm_$(CONFIRM_MODEL)
 

@@ -244,7 +244,7 @@ def fused_bundle_dir(sweep, smoke, tmp_path_factory):
 
 def _batch_fused_scores(b, run_params, episode) -> pd.DataFrame:
     """The batch pipeline's scores of one recording cut at the monitor's stride for a fused bundle: the clip
-    table's blocks (its `silence` gaps), the phase decoded online as the bundle's calibration decodes it and
+    table's blocks (its `silence` gaps, its `dynamics`), the phase decoded online as the bundle's calibration decodes it and
     the seconds in it; a block the clip lacks left NaN."""
     from madri_core import features as fx
     from madri_core.ingest import table as tables
@@ -256,13 +256,12 @@ def _batch_fused_scores(b, run_params, episode) -> pd.DataFrame:
     pre = b.meta["preprocess"]
     feats, info = fx.extract(b.backbone, t, Preprocess(pre["resize"], pre["crop"], pre["frames_kept"]), 8, "fp32",
                              rows, progress=False, logits=True)
-    from madri_core.ingest.sensors import group_blocks
-    from madri_core.pipeline.detect import sensor_groups
+    from madri_core.pipeline.detect import sensor_groups, split_groups
     clips = t.clips.iloc[rows].reset_index(drop=True)
     blocks = {"vision": feats, **phase_blocks(clips, info["logits"], b.grammar, run_params["clip_stride"] // STRIDE),
               "silence": t.blocks["silence"][rows], "scene_graph": t.blocks["scene_graph"][rows],
-              **{f"sensor.{i}": v for i, v in enumerate(group_blocks(t.blocks["sensor"][rows], sensor_groups(t, q),
-                                                                     run_params["sensor_bins"]))}}
+              **split_groups({k: t.blocks[k][rows] for k in ("sensor", "dynamics")}, sensor_groups(t, q),
+                             run_params["sensor_bins"])}
     d = b.detectors[b.model]
     X = np.hstack([blocks[k] for k in d.blocks])
     return pd.DataFrame({"start_s": clips.start_s, "score": d.score(X)})
@@ -289,7 +288,8 @@ def test_a_fused_bundle_streams_the_batch_scores_and_a_stopped_arm_is_evidence_n
     np.testing.assert_allclose(live.score, batch.score, rtol=1e-4, atol=1e-6)
     info = json.loads((Path(ep["video"]).with_name("info.json")).read_text())
     stopped = live.start_s > info["sensor_end_s"] + 0.5
-    assert stopped.sum() >= 2 and all({"sensor.0", "sensor.1"} <= set(m) for m in live.missing[stopped])
+    assert stopped.sum() >= 2 and all({"sensor.0", "sensor.1", "dynamics.0", "dynamics.1"} <= set(m)
+                                      for m in live.missing[stopped])
     assert (live.fired[stopped] == "silence").all()
     onset = float(pd.read_csv(smoke / "manifest.csv", keep_default_na=False).set_index("episode")
                   .loc[ep["episode"], "anomaly_onset_s"])
