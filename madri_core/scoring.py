@@ -12,6 +12,8 @@ import numpy as np
 import pandas as pd
 from sklearn.metrics import average_precision_score, f1_score, precision_score, recall_score, roc_auc_score
 
+from .events import detection_delays, event_metrics
+
 
 def minmax_per_video(scores: np.ndarray, videos: np.ndarray) -> np.ndarray:
     """Scores scaled to [0, 1] within each video (a constant video maps to 0)."""
@@ -52,22 +54,6 @@ def fit_threshold(normal_val_scores, method: str = "percentile", percentile: flo
             raise ValueError(f"k must be > 0, got {k}")
         return float(s.mean() + k * s.std())
     raise ValueError(f"unknown threshold method {method!r}; choose percentile or mean_std")
-
-
-def detection_delays(alarms, labels, videos, end_s, onset_s) -> pd.Series:
-    """Per anomalous video: seconds from the onset to the first alarm at or after it (the end of the
-    first alarmed clip that reaches past the onset: a clip's decision is known when it completes).
-    NaN where no such alarm."""
-    df = pd.DataFrame({"a": np.asarray(alarms, bool), "y": np.asarray(labels, bool), "v": videos,
-                       "end": np.asarray(end_s, float), "onset": np.asarray(onset_s, float)})
-    out = {}
-    for v, g in df.groupby("v", sort=False):
-        if not g.y.any():
-            continue
-        onset = g.onset.iloc[0] if np.isfinite(g.onset.iloc[0]) else g.end[g.y].min()
-        hit = g[g.a & (g.end > onset)]
-        out[v] = float(hit.end.min() - onset) if len(hit) else np.nan
-    return pd.Series(out, dtype=float)
 
 
 def false_alarms_per_min(alarms, labels, videos, durations_s) -> float:
@@ -125,93 +111,6 @@ def matched_aupr(scores, labels, videos, key) -> float:
 
 
 # ---------------------------------------------------------------- events at a deployable threshold
-class Events:
-    """Video-level events of one clip table at any threshold, vectorised (the threshold curve calls it
-    hundreds of times). Consecutive alarmed clips of a video form one event (an operator is alerted once);
-    an event is true when it reaches past its video's anomaly onset (the recorded onset, else the end of the
-    first anomalous clip, as `detection_delays`)."""
-
-    def __init__(self, clips: pd.DataFrame):
-        ep, self.episodes = pd.factorize(clips.episode.to_numpy())
-        self.order = np.lexsort((clips["clip"].to_numpy(), ep))
-        self.ep = ep[self.order]
-        self.clip = clips["clip"].to_numpy()[self.order]
-        self.end = clips.end_s.to_numpy(float)[self.order]
-        self.start = clips.start_s.to_numpy(float)[self.order]
-        y = clips.anomaly.to_numpy(bool)[self.order]
-        g = len(self.episodes)
-        self.anomalous = np.zeros(g, bool)
-        np.logical_or.at(self.anomalous, self.ep, y)
-        onset = pd.Series(clips.onset_s.to_numpy(float)[self.order]).groupby(self.ep).first().reindex(range(g)).to_numpy()
-        first_end = np.full(g, np.inf)
-        np.minimum.at(first_end, self.ep[y], self.end[y])
-        self.onset = np.where(self.anomalous, np.where(np.isfinite(onset), onset, first_end), np.nan)
-        normal = ~self.anomalous[self.ep]
-        self.normal_min = float((self.end - self.start)[normal].sum() / 60.0)
-        self.new_run = np.r_[True, (self.ep[1:] != self.ep[:-1]) | (np.diff(self.clip) != 1)]
-
-    def table(self, alarms) -> pd.DataFrame:
-        """One row per event: episode, start_s, end_s, clips, true."""
-        a = np.asarray(alarms, bool)[self.order]
-        starts = a & (self.new_run | ~np.r_[False, a[:-1]])
-        eid = np.cumsum(starts) - 1
-        idx = np.flatnonzero(a)
-        if not len(idx):
-            return pd.DataFrame(columns=["episode", "start_s", "end_s", "clips", "true"])
-        ev = pd.DataFrame({"e": eid[idx], "ep": self.ep[idx], "start": self.start[idx], "end": self.end[idx]})
-        ev = ev.groupby("e").agg(ep=("ep", "first"), start_s=("start", "min"), end_s=("end", "max"), clips=("ep", "size"))
-        onset = self.onset[ev.ep.to_numpy()]
-        return pd.DataFrame({"episode": self.episodes[ev.ep.to_numpy()], "start_s": ev.start_s.to_numpy(),
-                             "end_s": ev.end_s.to_numpy(), "clips": ev.clips.to_numpy(),
-                             "true": np.isfinite(onset) & (ev.end_s.to_numpy() > np.nan_to_num(onset, nan=np.inf))})
-
-    def metrics(self, alarms) -> dict:
-        a = np.asarray(alarms, bool)[self.order]
-        starts = a & (self.new_run | ~np.r_[False, a[:-1]])
-        eid = np.cumsum(starts) - 1
-        n_ev = int(starts.sum())
-        onset = self.onset[self.ep]
-        past = a & np.isfinite(onset) & (self.end > np.nan_to_num(onset, nan=np.inf))
-        true_ev = np.zeros(max(n_ev, 1), bool)
-        true_ev[eid[past]] = True  # an event is true when any of its clips reaches past the onset
-        first = np.full(len(self.episodes), np.inf)
-        np.minimum.at(first, self.ep[past], self.end[past])
-        delays = (first - self.onset)[self.anomalous]
-        detected = np.isfinite(delays)
-        n_anom = int(self.anomalous.sum())
-        false_normal = int((starts & ~self.anomalous[self.ep]).sum())
-        return {"anomalous_videos": n_anom, "videos_detected": int(detected.sum()),
-                "detection_rate": float(detected.mean()) if n_anom else np.nan,
-                "median_delay_s": float(np.median(delays[detected])) if detected.any() else np.nan,
-                "false_events_per_min": false_normal / self.normal_min if self.normal_min > 0 else np.nan,
-                "event_precision": float(true_ev[:n_ev].mean()) if n_ev else np.nan,
-                "event_recall": float(detected.mean()) if n_anom else np.nan, "events": n_ev}
-
-
-def alarm_events(alarms, clips: pd.DataFrame) -> pd.DataFrame:
-    """The alarm events of a clip table (see `Events`)."""
-    return Events(clips).table(alarms)
-
-
-def event_metrics(alarms, clips: pd.DataFrame) -> dict:
-    """Video-level detection at one threshold: anomalous videos detected (an alarm that reaches past the
-    onset), the median delay from the onset to the end of the first such alarmed clip, false alarm events per
-    minute of normal video, event precision (true events / events) and recall (detected / anomalous videos)."""
-    return Events(clips).metrics(alarms)
-
-
-def event_curve(scores, clips: pd.DataFrame, thresholds=None, n: int = 40) -> pd.DataFrame:
-    """`event_metrics` as the threshold moves (default: `n` quantiles of the scores of normal videos, from
-    the median up, and one above the largest score): the false-alarm / detection / delay trade-off."""
-    s = np.asarray(scores, float)
-    if thresholds is None:
-        anomalous = clips.groupby("episode").anomaly.transform("any").to_numpy(bool)
-        ref = s[~anomalous] if (~anomalous).any() else s
-        thresholds = np.unique(np.r_[np.quantile(ref, np.linspace(0.5, 1.0, n)), s.max() + 1e-9])
-    ev = Events(clips)
-    return pd.DataFrame([{"threshold": float(t), **ev.metrics(s > t)} for t in thresholds])
-
-
 # ---------------------------------------------------------------- paired comparisons
 def _pair_tables(scores, labels, videos, key, fold=None):
     """Per (anomalous video, normal video): summed pair wins (ties 1/2) and pair counts, over anomalous clips

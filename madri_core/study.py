@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from . import modalities, params as P, paths, scoring, tracking
+from . import events, modalities, params as P, paths, scoring, tracking
 from .folds import Fold, make_folds
 
 # (a, b, the paper's AUROC of a minus b): the MADRI paper's ROC AUCs (Ribeiro et al., CITATION.cff; pixel 0.64,
@@ -325,7 +325,7 @@ def pooled(scores: pd.DataFrame, p: dict, split: str = "test") -> pd.DataFrame:
         s = scores[(scores.model == m) & (scores.split == split) & scores.clip_id.isin(info.clip_id)]
         row["auroc_index_seed_sd"] = _spread(s, "seed", s.backbone == p["seed"])
         row["auroc_index_backbone_sd"] = _spread(s, "backbone", s.fold.isin(p["study_backbone_folds"]))
-        ev = [scoring.event_metrics(g.alarm.to_numpy(), g) for _, g in s.groupby(["backbone", "seed"])]
+        ev = [events.event_metrics(g.alarm.to_numpy(), g) for _, g in s.groupby(["backbone", "seed"])]
         for k in ("detection_rate", "median_delay_s", "false_events_per_min", "event_precision"):
             row[k] = _mean([e[k] for e in ev])
         paper = s[s.anomaly_type != ""]
@@ -419,7 +419,7 @@ def curve(scores: pd.DataFrame, p: dict, quantiles=None) -> pd.DataFrame:
         per_run = []
         for _, g in scores[scores.model == m].groupby(["backbone", "seed"]):
             test = g[g.split == "test"]
-            ev, folds = scoring.Events(test), test.fold.to_numpy()
+            ev, folds = events.Events(test), test.fold.to_numpy()
             vals = {f: np.sort(gf[(gf.split == "val") & (gf.anomaly_type == "") & np.isfinite(gf.score)].score.to_numpy())
                     for f, gf in g.groupby("fold")}
             out = []

@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from madri_core.live.calibrate import (AlarmRule, AlarmState, Calibration, DetectorWindows, choose_rule, events,
-                                      leave_one_out_pvalues, pvalues, target_verdict, upper_rate)
+from madri_core.events import count, target_verdict, upper_rate
+from madri_core.live.calibrate import (AlarmRule, AlarmState, Calibration, DetectorWindows, choose_rule,
+                                      leave_one_out_pvalues, pvalues)
 
 CLIP_S = 8 / 15  # stride 8 at 15 FPS
 
@@ -73,8 +74,7 @@ def test_k_of_n_alarms_and_events_by_hand():
     r = AlarmRule(alpha=0.02, k=2, n=3)
     #           suspicious: 0 1 0 1 1 0 0 0 1 ; windows of 3: sums 0 1 1 2 2 2 1 0 1
     np.testing.assert_array_equal(r.alarms(p), [0, 0, 0, 1, 1, 1, 0, 0, 0])
-    assert events(r.alarms(p)) == 1
-    assert events(np.array([1, 1, 0, 1, 0, 0, 1], bool)) == 3
+    assert count(r.alarms(p)) == 1
     live = AlarmState(r)
     np.testing.assert_array_equal([live.step(x) for x in p], r.alarms(p))
 
@@ -115,7 +115,7 @@ def test_the_chosen_rule_keeps_its_false_alarm_rate_on_fresh_normal_streams():
     assert summary["met_on_calibration"] and summary["calibration_per_min"] <= target
     fresh = _ar1_streams(rng, 300, 120)
     allcal = np.concatenate(cal)
-    ev = sum(events(rule.alarms(pvalues(allcal, s))) for s in fresh)
+    ev = sum(count(rule.alarms(pvalues(allcal, s))) for s in fresh)
     rate = ev / (sum(len(s) for s in fresh) * CLIP_S / 60)
     assert rate <= 1.5 * target, (rule, rate)
     # and it is not a rule that never fires: a shifted (anomalous) stream alarms
@@ -191,6 +191,6 @@ def test_alarm_events_are_runs_of_alarmed_clips_false_before_the_onset_and_name_
     assert [r["start_s"] for r in rows] == [0.5, 2.5, 3.5]
     assert [r["false_alarm"] for r in rows] == [True, False, False]
     assert [(r["fired"], r["fired_share"]) for r in rows] == [("sensor", 0.7), ("vision", 0.8), ("vision", 0.8)]
-    assert sum(r["false_alarm"] for r in rows) == events(np.array(alarms, bool)[[d.end_s <= onset for d in dec]])
+    assert sum(r["false_alarm"] for r in rows) == count(np.array(alarms, bool)[[d.end_s <= onset for d in dec]])
     assert rows[-1]["to_recording_end_s"] == 1.0 and rows[0]["episode"] == "e"  # 6.5 - 5.5
     assert all(r["false_alarm"] for r in event_rows(dec, float("nan")))  # a normal recording: every event

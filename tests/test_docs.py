@@ -97,7 +97,7 @@ def _readme(tmp_path: Path) -> Path:
 
 def _eval_folder(folder: Path, fa_events: int, minutes: float, detected: int, failures: int = 2) -> None:
     """A monitor-eval folder as `monitor-eval` writes it (summary.csv, recordings.csv, verdict.json)."""
-    from madri_core.live.calibrate import target_verdict, upper_rate
+    from madri_core.events import target_verdict, upper_rate
     folder.mkdir(parents=True)
     rate = fa_events / minutes
     pd.DataFrame([{"kind": "false alarms", "videos": 3 + failures, "value": rate,

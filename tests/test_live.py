@@ -417,7 +417,7 @@ def test_monitor_eval_reports_the_trade_off_consistently(bundle_dir, smoke, tmp_
     assert list(ev.columns) == EVENT_COLUMNS and ev.false_alarm.sum() == per.false_alarms.sum()
     assert set(ev.episode) <= set(per.episode) and set(ev.fired) <= {"vision", "sensor", "scene_graph"}
     # the verdict on the bundle's target, from the same counts (a smoke recording is far shorter than 30 minutes)
-    from madri_core.live.calibrate import target_verdict
+    from madri_core.events import target_verdict
     verdict = target_verdict(int(per.false_alarms.sum()), float(per.normal_min.sum()), 0.1)
     assert verdict != "met" and f"target 0.1 false alarms/min: {verdict}" in r.stdout
 

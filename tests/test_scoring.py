@@ -66,17 +66,9 @@ def test_deployable_thresholds_never_use_the_minimum():
         scoring.fit_threshold([1.0], "percentile")
 
 
-def test_detection_delay_and_false_alarms():
-    # video a anomalous from 3.0 s; clips end at 2, 4, 6, 8; alarms at the clip ending 2 (before the onset:
-    # a false alarm, not a detection) and 6 -> delay 3.0 s. Video b normal, 4 clips of 2 s with 1 alarm.
-    end = np.array([2, 4, 6, 8, 2, 4, 6, 8.0])
-    df = pd.DataFrame({"a": [1, 0, 1, 0, 0, 1, 0, 0], "y": [0, 1, 1, 1, 0, 0, 0, 0], "v": list("aaaabbbb"),
-                       "onset": [3.0] * 4 + [np.nan] * 4})
-    d = scoring.detection_delays(df.a, df.y, df.v, end, df.onset)
-    assert d.to_dict() == {"a": 3.0}
+def test_false_alarms_per_min_counts_alarmed_clips_of_normal_videos():
+    df = pd.DataFrame({"a": [1, 0, 1, 0, 0, 1, 0, 0], "y": [0, 1, 1, 1, 0, 0, 0, 0], "v": list("aaaabbbb")})
     assert scoring.false_alarms_per_min(df.a, df.y, df.v, np.full(8, 2.0)) == pytest.approx(1 / (8 / 60))
-    missed = scoring.detection_delays(np.zeros(8, bool), df.y, df.v, end, df.onset)
-    assert np.isnan(missed["a"])
 
 
 def test_bootstrap_resamples_videos_and_brackets_the_estimate():
@@ -155,40 +147,6 @@ def test_matched_aupr_is_half_for_time_and_chance_and_high_for_a_scorer_that_see
     noise = rng.normal(0, 1, len(df))
     assert abs(scoring.matched_aupr(noise, y, v, k) - 0.5) < 0.08
     assert scoring.matched_aupr(noise + 4 * y, y, v, k) > 0.95
-
-
-def _event_case():
-    # video a (normal, 5 clips of 2 s): alarms at clips 1, 2 (one event) and 4 (another): 2 false events in 10 s
-    # video b (anomalous from 5.0 s, clips 0-4): alarms at clip 0 (before the onset: false) and clips 3, 4 (one
-    # true event; the first alarmed clip past the onset is clip 3, ending at 8 s: delay 3 s)
-    # video c (anomalous from 1.0 s): no alarm: missed
-    rows = []
-    for ep, onset, alarms in (("a", np.nan, [0, 1, 1, 0, 1]), ("b", 5.0, [1, 0, 0, 1, 1]), ("c", 1.0, [0, 0, 0, 0, 0])):
-        for i, a in enumerate(alarms):
-            rows.append({"episode": ep, "clip": i, "start_s": 2.0 * i, "end_s": 2.0 * i + 2, "onset_s": onset,
-                         "anomaly": bool(np.isfinite(onset) and 2.0 * i + 2 > onset), "a": bool(a)})
-    return pd.DataFrame(rows)
-
-
-def test_event_metrics_on_a_hand_computed_case():
-    df = _event_case()
-    ev = scoring.alarm_events(df.a, df)
-    assert len(ev) == 4 and ev.true.tolist() == [False, False, False, True]  # a: 2 events, b: 1 false + 1 true
-    m = scoring.event_metrics(df.a.to_numpy(), df)
-    assert m["anomalous_videos"] == 2 and m["videos_detected"] == 1 and m["detection_rate"] == 0.5
-    assert m["median_delay_s"] == pytest.approx(3.0)
-    assert m["false_events_per_min"] == pytest.approx(2 / (10 / 60))  # the false events of normal video a
-    assert m["event_precision"] == pytest.approx(1 / 4) and m["event_recall"] == 0.5 and m["events"] == 4
-
-
-def test_the_event_curve_trades_false_alarms_for_detection():
-    df = _episodes(n_anom=10, n_norm=10)
-    rng = np.random.default_rng(2)
-    s = rng.normal(0, 1, len(df)) + 2.0 * df.anomaly.to_numpy()
-    c = scoring.event_curve(s, df)
-    assert (np.diff(c.threshold) > 0).all()
-    assert (np.diff(c.detection_rate) <= 1e-12).all() and (np.diff(c.false_events_per_min) <= 1e-12).all()
-    assert c.detection_rate.iloc[-1] == 0 and c.false_events_per_min.iloc[-1] == 0  # above every score: silence
 
 
 def paired_bootstrap_loop(a, b, labels, videos, key, fold, n, seed):

@@ -43,7 +43,8 @@ def live_estimate(p: dict, clips, scores: np.ndarray, target_per_min: float = 0.
     monitored with it (`AlarmRule.alarms`). False-alarm events per minute of normal video before any onset (both
     halves), and per failure kind whether an alarmed clip ends past the onset and how long after it (as
     `monitor-eval` counts; each failure once per fold)."""
-    from madri_core.live.calibrate import Calibration, choose_rule, events, upper_rate
+    from madri_core import events
+    from madri_core.live.calibrate import Calibration, choose_rule
     df = clips.assign(score=scores)
     streams = {ep: g.sort_values("clip") for ep, g in df.groupby("episode")}
     normal = sorted(ep for ep, g in streams.items() if g.anomaly_type.iloc[0] == "")
@@ -59,17 +60,15 @@ def live_estimate(p: dict, clips, scores: np.ndarray, target_per_min: float = 0.
         for ep, g in streams.items():
             if ep in cal_eps:
                 continue
-            a = rule.alarms(calib.pvalues(g.score.to_numpy()))
-            t_end, onset = g.end_s.to_numpy(float), float(g.onset_s.iloc[0]) if g.anomaly_type.iloc[0] else np.inf
-            hits = a & (t_end > onset)
-            rows.append({"fold": fold, "kind": g.anomaly_type.iloc[0] or "normal", "false_alarms": events(a[t_end <= onset]),
-                         "normal_min": min(onset, t_end.max()) / 60.0 if ep in halves[1 - fold] else 0.0,
-                         "detected": bool(hits.any()), "delay_s": float(t_end[hits][0] - onset) if hits.any() else np.nan})
+            t_end, onset = g.end_s.to_numpy(float), float(g.onset_s.iloc[0]) if g.anomaly_type.iloc[0] else np.nan
+            rows.append({"fold": fold, "kind": g.anomaly_type.iloc[0] or "normal",
+                         "normal_min": t_end.max() / 60.0 if ep in halves[1 - fold] else 0.0,
+                         **events.recording(rule.alarms(calib.pvalues(g.score.to_numpy())), t_end, onset)})
     per = pd.DataFrame(rows)
-    counted = per[per.normal_min > 0]  # the other half's normal recordings and the failures' time before onset
+    counted = per[per.normal_min > 0]  # the normal recordings each fold monitored (not the failures before onset)
     fa, mins = int(counted.false_alarms.sum()), float(counted.normal_min.sum())
     out = [{"kind": "false alarms / min", "value": round(fa / mins, 3), "detail": f"{fa} in {mins:.1f} min "
-            f"(upper 95 % {upper_rate(fa, mins):.2f}); rules: {'; '.join(rules)}"}]
+            f"(upper 95 % {events.upper_rate(fa, mins):.2f}); rules: {'; '.join(rules)}"}]
     f = per[per.kind != "normal"]
     for kind, g in [*f.groupby("kind"), ("all failures", f)]:
         out.append({"kind": kind, "value": round(float(g.detected.mean()), 2), "detail": f"{int(g.detected.sum())}/"

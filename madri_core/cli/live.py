@@ -110,7 +110,7 @@ def run_enrol(args) -> int:
 def run_eval(args) -> int:
     """`madri monitor-eval`: every recording of some participants through a bundle."""
     from ..live import bundle as B
-    from ..live.calibrate import target_verdict, upper_rate
+    from ..events import target_verdict, upper_rate
     from ..live.evaluate import evaluate, paired_events
     try:
         b = B.load(args.bundle)

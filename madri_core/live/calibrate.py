@@ -13,12 +13,14 @@
   decoded action is a is taken against the calibration clips decoded as a (Mondrian conformal: valid within
   each phase), when at least `min_per_phase` of them exist, else against all of them.
 The calibration holds a few minutes of video: a rate of 0 events in T minutes has a 95 % upper bound of
-3/T per minute (`upper_rate`), far above a target of 1 per 10 minutes. Test participants measure it."""
+3/T per minute (`events.upper_rate`), far above a target of 1 per 10 minutes. Test participants measure it."""
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
 import numpy as np
+
+from ..events import count, upper_rate
 
 ALPHAS = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2)
 WINDOWS = ((1, 1), (2, 2), (2, 3), (3, 3), (3, 4), (4, 4), (4, 6), (5, 6), (6, 6), (6, 8), (8, 8))
@@ -117,28 +119,6 @@ class DetectorWindows:
         return self.state.step(p)
 
 
-def events(alarms: np.ndarray) -> int:
-    """Alarm events: runs of consecutive alarmed decisions."""
-    a = np.asarray(alarms, bool)
-    return int(a[0]) + int((a[1:] & ~a[:-1]).sum()) if len(a) else 0
-
-
-def upper_rate(n_events: int, minutes: float) -> float:
-    """One-sided 95 % upper bound on a Poisson rate per minute (exact, chi-square)."""
-    from scipy.stats import chi2
-    return float(chi2.ppf(0.95, 2 * (n_events + 1)) / 2 / minutes) if minutes > 0 else float("inf")
-
-
-def target_verdict(n_events: int, minutes: float, target_per_min: float) -> str:
-    """What `n_events` false-alarm events in `minutes` of normal video show about a target rate: "met" when the
-    one-sided 95 % upper bound is at most the target (0 events need 30 minutes for 0.1 per minute), "consistent"
-    when only the point estimate is, "above" when the estimate exceeds it."""
-    rate = n_events / minutes if minutes > 0 else float("inf")
-    if upper_rate(n_events, minutes) <= target_per_min:
-        return "met"
-    return "consistent" if rate <= target_per_min else "above"
-
-
 def leave_one_out_pvalues(streams: list[np.ndarray], phases: list[np.ndarray] | None = None,
                           min_per_phase: int = MIN_PER_PHASE) -> tuple[list[np.ndarray], float]:
     """Each stream's p-values against the scores of every other stream (per phase with `phases`), and the
@@ -164,7 +144,7 @@ def rule_rates(pstreams: list[np.ndarray], minutes: float, alphas=ALPHAS, window
     for a in alphas:
         for k, n in windows:
             r = AlarmRule(float(a), k, n)
-            ev = sum(events(r.alarms(p)) for p in pstreams)
+            ev = sum(count(r.alarms(p)) for p in pstreams)
             clips = sum(int(r.alarms(p).sum()) for p in pstreams)
             rows.append({**r.to_dict(), "events": ev, "per_min": ev / minutes if minutes else float("nan"),
                          "alarmed_clips": clips})

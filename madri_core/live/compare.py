@@ -40,7 +40,7 @@ def mcnemar(a: np.ndarray, b: np.ndarray) -> float:
 def compare(folders: dict[str, Path]) -> tuple[pd.DataFrame, pd.DataFrame]:
     """(per arm and participant, tests of each arm against the first). `folders`: arm name -> monitor-eval folder,
     the reference first. Refuses folders that did not replay the same recordings."""
-    from .calibrate import upper_rate
+    from ..events import upper_rate
     from .evaluate import paired_events
     if len(folders) < 2:
         raise ValueError("comparing needs at least two monitor-eval folders")

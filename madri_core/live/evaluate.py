@@ -62,7 +62,7 @@ def evaluate(bundle, data, participants=None, stride=None, progress=True, enrol:
 def _replay_all(b, m: pd.DataFrame, data, stride, progress: bool, enrolments: dict):
     """(per recording, streams, events): events has one row per alarm event (its first clip: when, which
     modality fired and its share of the error, the online action, the detector; false or after the onset)."""
-    from .calibrate import events
+    from .. import events
     from .monitor import Decision, Monitor
     from .replay import replay
     rows, streams, alarm_events = [], [], []
@@ -75,8 +75,7 @@ def _replay_all(b, m: pd.DataFrame, data, stride, progress: bool, enrolments: di
         end = max((d.end_s for d in dec), default=0.0)
         a = np.array([d.alarm for d in dec], bool)
         t_end = np.array([d.end_s for d in dec])
-        pre = t_end <= onset if np.isfinite(onset) else np.ones(len(dec), bool)
-        hits = a & (t_end > onset) if np.isfinite(onset) else np.zeros(len(dec), bool)
+        outcome = events.recording(a, t_end, onset)
         lat = [d.latency_s for d in dec]
         alarm_events += event_rows(dec, onset, episode=r.episode, participant=r.participant,
                                    kind=r.anomaly_type or "normal")
@@ -85,8 +84,7 @@ def _replay_all(b, m: pd.DataFrame, data, stride, progress: bool, enrolments: di
                      "onset_s": onset, "duration_s": end, "clips": len(dec),
                      "normal_min": (min(onset, end) if np.isfinite(onset) else end) / 60.0,
                      "after_onset_min": max(0.0, end - onset) / 60.0 if np.isfinite(onset) else 0.0,
-                     "false_alarms": events(a[pre]), "detected": bool(hits.any()),
-                     "delay_s": float(t_end[hits][0] - onset) if hits.any() else np.nan,
+                     **outcome,
                      "missing_share": float(np.mean([bool(d.missing) for d in dec])) if dec else np.nan,
                      "enrolled_share": float(np.mean([d.enrolled for d in dec])) if dec else np.nan,
                      "latency_p95_s": float(np.quantile(lat, 0.95)) if lat else np.nan,
@@ -101,19 +99,20 @@ EVENT_COLUMNS = ["episode", "participant", "kind", "start_s", "end_s", "to_recor
 def event_rows(dec: list, onset: float, **ids) -> list[dict]:
     """One row per alarm event of a recording's decisions (a run of alarmed clips), from its first clip: a
     false alarm when that clip ends at or before the onset (or the recording is normal)."""
+    from .. import events
     end = max((d.end_s for d in dec), default=0.0)
     out = []
-    for i, d in enumerate(dec):
-        if d.alarm and (i == 0 or not dec[i - 1].alarm):
-            out.append({**ids, "start_s": d.start_s, "end_s": d.end_s, "to_recording_end_s": end - d.end_s,
-                        "false_alarm": bool(not np.isfinite(onset) or d.end_s <= onset), "fired": d.fired,
-                        "fired_share": d.shares[d.fired], "action": d.action, "detector": d.detector,
-                        "p_value": d.p_value})
+    for i in np.flatnonzero(events.starts([d.alarm for d in dec])):
+        d = dec[i]
+        out.append({**ids, "start_s": d.start_s, "end_s": d.end_s, "to_recording_end_s": end - d.end_s,
+                    "false_alarm": events.is_false(d.end_s, onset), "fired": d.fired,
+                    "fired_share": d.shares[d.fired], "action": d.action, "detector": d.detector,
+                    "p_value": d.p_value})
     return out
 
 
 def _summarise(per: pd.DataFrame, streams: list, unlabelled: pd.DataFrame) -> pd.DataFrame:
-    from .calibrate import upper_rate
+    from ..events import upper_rate
     fa, minutes = int(per.false_alarms.sum()), float(per.normal_min.sum())
     rate = fa / minutes if minutes else np.nan
     out = [{"kind": "false alarms", "videos": len(per), "value": rate, "detail": f"{fa} events in {minutes:.1f} min of "
@@ -154,7 +153,8 @@ def tradeoff(streams: list[dict]) -> pd.DataFrame:
     """Every candidate alarm rule applied to the same streams of p-values: false alarms per minute of
     normal video, the share of failures detected, the median delay. On the participants it is computed
     on: a description of the trade-off there, never a way to choose the rule (calibration does that)."""
-    from .calibrate import ALPHAS, WINDOWS, AlarmRule, events
+    from .. import events
+    from .calibrate import ALPHAS, WINDOWS, AlarmRule
     minutes = sum((min(s["onset"], s["t_end"].max()) if np.isfinite(s["onset"]) else s["t_end"].max()) / 60
                   for s in streams if len(s["t_end"]))
     rows = []
@@ -165,16 +165,13 @@ def tradeoff(streams: list[dict]) -> pd.DataFrame:
             for s in streams:
                 if not len(s["p"]):
                     continue
-                al = rule.alarms(s["p"])
+                out = events.recording(rule.alarms(s["p"]), s["t_end"], s["onset"])
+                fa += out["false_alarms"]
                 if np.isfinite(s["onset"]):
                     nf += 1
-                    fa += events(al[s["t_end"] <= s["onset"]])
-                    hit = al & (s["t_end"] > s["onset"])
-                    if hit.any():
+                    if out["detected"]:
                         det += 1
-                        delays.append(float(s["t_end"][hit][0] - s["onset"]))
-                else:
-                    fa += events(al)
+                        delays.append(out["delay_s"])
             rows.append({"alpha": a, "k": k, "n": n, "false_alarms_per_min": fa / minutes if minutes else np.nan,
                          "detection_rate": det / nf if nf else np.nan,
                          "median_delay_s": float(np.median(delays)) if delays else np.nan})

@@ -215,14 +215,19 @@ def write_outputs(out: Path, result: dict, monitor: Monitor, title: str, onset_s
 
 
 def summary(decisions: list, result: dict, onset_s: float | None) -> dict:
-    from .calibrate import events
+    from .. import events
     lat = np.array([d.latency_s for d in decisions]) if decisions else np.zeros(0)
-    alarms = [d for d in decisions if d.alarm]
-    first = next((d.end_s for d in alarms if onset_s is None or not np.isfinite(onset_s) or d.end_s >= onset_s), None)
-    return {"clips": len(decisions), "alarmed_clips": len(alarms),
-            "alarm_events": events(np.array([d.alarm for d in decisions], bool)),
+    a = np.array([d.alarm for d in decisions], bool)
+    end = np.array([d.end_s for d in decisions], float)
+    onset = np.nan if onset_s is None else float(onset_s)
+    outcome = events.recording(a, end, onset)
+    # the first alarm past the onset (of a normal recording: the first alarm), and its delay
+    first = float(end[a & events.past_onset(end, onset)][0]) if outcome["detected"] else \
+        (float(end[a][0]) if a.any() and not np.isfinite(onset) else None)
+    return {"clips": len(decisions), "alarmed_clips": int(a.sum()),
+            "alarm_events": events.count(a),
             "first_alarm_s": first,
-            "delay_s": (first - onset_s) if first is not None and onset_s is not None and np.isfinite(onset_s) else None,
+            "delay_s": outcome["delay_s"] if outcome["detected"] else None,
             "latency_p50_s": float(np.median(lat)) if lat.size else None,
             "latency_p95_s": float(np.quantile(lat, 0.95)) if lat.size else None,
             "max_lag_s": float(max(result["lag_s"])) if result["lag_s"] else None,
