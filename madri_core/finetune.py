@@ -130,7 +130,8 @@ def scores(y_true, y_pred) -> dict:
 NOT_WEIGHTS = ("name", "test_participants", "grammar_smoothing", "extract_batch", "extract_mode",
                "ae_single_layers", "ae_single_bottleneck", "ae_single_lr", "ae_multi_enc_layers", "ae_multi_dec_layers",
                "ae_multi_bottleneck", "ae_multi_lr", "ae_dropout", "ae_weight_decay", "ae_epochs", "ae_batch_size",
-               "ae_patience", "fused_combine", "fused_calibration_share", "pixel_frames", "pixel_size", "pixel_channels",
+               "ae_patience", "fused_combine", "fused_calibration_share", "fused_neighbours", "fused_components",
+               "fused_spread_floor", "pixel_frames", "pixel_size", "pixel_channels",
                "pixel_epochs", "pixel_batch_size", "pixel_lr", "n_thresholds", "threshold_percentile", "threshold_k", "bootstrap", "models", "sweep_workers",
                "study_folds", "study_backbone_seeds", "study_backbone_folds", "study_detector_seeds", "study_pixel_seeds", "study_bootstrap",
                "study_share", "ft_from")

@@ -45,6 +45,8 @@ def test_parameters_that_disagree_with_the_checkpoint_stop_naming_both_values(ch
 def test_the_resume_identity_hashes_every_key_but_the_listed_ones():
     base = P.load("base.yaml")
     assert set(ft.NOT_WEIGHTS) <= set(base), "every exempt key is a real parameter"
+    detector_keys = {k for k in base if k.startswith(("ae_", "fused_", "pixel_", "threshold_"))}
+    assert detector_keys <= set(ft.NOT_WEIGHTS), "a detector's parameter must not move the fine-tuning's identity"
     ref = ft.config_id(SMOKE)
     for k, v in SMOKE.items():
         changed = {**SMOKE, k: (v + 1 if isinstance(v, (int, float)) and not isinstance(v, bool) else
