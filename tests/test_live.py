@@ -593,3 +593,38 @@ def test_a_run_with_ft_from_takes_the_other_runs_backbone_without_training_and_e
     assert 0.0 <= res.metrics["test_macro_f1_online"] <= 1.0 and res.best_epoch >= 1
     ours, theirs = extract.run(p, progress=False), extract.run(run_params, progress=False)
     assert theirs.reused and ours.reused and ours.cache == theirs.cache  # the same checkpoint bytes, clips, mode
+
+
+def test_calibration_data_of_its_own_joins_the_calibration_scored_by_the_detector_as_it_is(
+        sweep, run_params, smoke, tmp_path):
+    """`export --calibration-data`: the normal recordings of another dataset join the calibration (more
+    minutes for a stated rate), every participant's but the test participants', each clip scored by the
+    run's detector as it is; a dataset with nothing but test participants is refused, naming it."""
+    from madri_core import paths
+    from madri_core.detectors import Detector
+    from madri_core.pipeline.data import clip_table, validation_parts
+    import shutil
+    only_test = tmp_path / "only_p3"  # a dataset holding nothing but the test participant's recordings
+    m = pd.read_csv(smoke / "manifest.csv", keep_default_na=False, dtype=str)
+    m = m[m.participant == "P3"]
+    for ep in m.episode:
+        shutil.copytree(smoke / "episodes" / ep, only_test / "episodes" / ep)
+    m.to_csv(only_test / "manifest.csv", index=False)
+    shutil.copy(smoke / "dataset.json", only_test / "dataset.json")
+    with pytest.raises(B.BundleError, match=r"only_p3: no normal recording of a participant outside the test"):
+        B.export(run_params, "all", tmp_path / "none", stride=STRIDE, progress=False, calibration_data=only_test)
+    out = B.export(run_params, "all", tmp_path / "extra", stride=STRIDE, progress=False, calibration_data=smoke)
+    b = B.load(out)
+    extra = b.meta["calibration"]["extra"]
+    t = clip_table({**run_params, "clip_stride": STRIDE}, False)
+    who = t.clips.participant.astype(str).to_numpy()
+    normal = (t.clips.anomaly_type == "").to_numpy()
+    mine = normal & (who != "P3")
+    assert extra["participants"] == ["P1", "P2"] and extra["videos"] == t.clips.episode[mine].nunique()
+    X = t.blocks["sensor"]
+    ok = np.isfinite(X).all(1)
+    det = Detector.load(paths.detector_file(run_params["name"], "sensor"))
+    _, cal_part = validation_parts(t.clips, run_params)
+    expected = np.concatenate([det.decision_function(X[ok & cal_part]), det.decision_function(X[ok & mine])])
+    np.testing.assert_allclose(b.detectors["sensor"].calibration.pooled, np.sort(expected), rtol=1e-6)
+    assert b.meta["calibration"]["minutes"] > extra["minutes"] > 0

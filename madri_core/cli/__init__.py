@@ -172,7 +172,7 @@ def _export(args) -> int:
     try:
         out = bundle.export(p, args.model, Path(args.out) if args.out else None, stride=args.stride,
                             target_per_min=args.target_fa_per_min, progress=not args.quiet, per_phase=args.per_phase,
-                            cross=args.cross_calibration)
+                            cross=args.cross_calibration, calibration_data=args.calibration_data)
     except (bundle.BundleError, FileNotFoundError, ValueError) as e:
         print(f"madri export: error: {e}", file=sys.stderr)
         return 2
@@ -335,6 +335,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--cross-calibration", action="store_true",
                    help="calibrate on the training participants' normal videos too, each scored by the detector "
                         "refitted without that participant (more calibration minutes; the backbone has seen them)")
+    e.add_argument("--calibration-data", metavar="DIR",
+                   help="a dataset of its own whose normal recordings (every participant but the test participants) "
+                        "join the calibration, e.g. normal operation recorded at the cell for the purpose: a rate of "
+                        "0.1 false alarms a minute needs 30 normal minutes or more")
     e.add_argument("--register", metavar="NAME", help="log to MLflow as a pyfunc model and register it under NAME")
     e.add_argument("--quiet", action="store_true", help="no progress bars")
     e.set_defaults(func=_export)

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 
 from .. import __version__, modalities, paths
 from .calibrate import MIN_PER_PHASE, AlarmRule, Calibration, choose_rule
@@ -74,8 +75,50 @@ def sub_models(model: str, available: list[str]) -> dict[tuple, str]:
 
 
 # ---------------------------------------------------------------------------------------------- export
+def _calibration_clips(p: dict, t, rows: np.ndarray, backbone, pre, grammar, stride: int, progress: bool):
+    """(blocks, clips) of some clips of a clip table cut at the monitor's `stride`, as the monitor computes
+    them: features and logits by the bundle's backbone, the online action (`phase` column of the clips) and the
+    fused models' blocks (channel groups, script position, context)."""
+    from .. import features as fx
+    from ..pipeline.detect import sensor_groups, split_groups
+    from ..pipeline.extract import phase_blocks
+    mode = "fp32" if p["extract_mode"] == "auto" else p["extract_mode"]
+    feats, info = fx.extract(backbone, t, pre, p["extract_batch"], mode, rows, progress, logits=True)
+    blocks = {"vision": feats, **{b: t.blocks[b][rows] for b in modalities.BLOCKS if b in t.blocks and b != "vision"}}
+    clips = t.clips.iloc[rows].reset_index(drop=True)
+    logits, interleave = info["logits"], max(1, int(p["clip_stride"]) // int(stride))
+    clips["phase"] = -1
+    for idx in clips.groupby("episode", sort=True).indices.values():
+        idx = idx[np.argsort(clips["clip"].to_numpy()[idx])]
+        clips.loc[idx, "phase"] = grammar.track(logits[idx], interleave)["action"]
+    if "sensor" in blocks:  # the fused models' sensor and dynamics blocks: one per channel group
+        blocks.update(split_groups(blocks, sensor_groups(t, p), p["sensor_bins"]))
+    blocks.update(phase_blocks(clips, logits, grammar, interleave))  # the fused models' script position
+    return blocks, clips
+
+
+def _extra_calibration(p: dict, data: Path, stride: int, backbone, pre, grammar, progress: bool, width: dict):
+    """The normal recordings of a calibration dataset of their own (`export --calibration-data`): every
+    participant but the run's test participants, scored by the detector as it is (it never saw them)."""
+    from ..pipeline.data import clip_table
+    data = Path(data).resolve()
+    q = {**p, "data_dir": str(data)}
+    t = clip_table({**q, "clip_stride": stride}, progress)
+    keep = (t.clips.anomaly_type == "").to_numpy() & ~t.clips.participant.astype(str).isin(
+        [str(x) for x in p["test_participants"]]).to_numpy()
+    rows = np.flatnonzero(keep)
+    if not len(rows):
+        raise BundleError(f"{data}: no normal recording of a participant outside the test participants "
+                          f"{', '.join(map(str, p['test_participants']))} to calibrate on")
+    blocks, clips = _calibration_clips(q, t, rows, backbone, pre, grammar, stride, progress)
+    clips["episode"] = "calibration:" + clips.episode.astype(str)  # never the name of a run's recording
+    blocks = {b: blocks[b] if b in blocks else np.full((len(clips), w), np.nan, np.float32) for b, w in width.items()}
+    return blocks, clips
+
+
 def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target_per_min: float = 0.1,
-           progress: bool = True, per_phase: bool = False, cross: bool = False) -> Path:
+           progress: bool = True, per_phase: bool = False, cross: bool = False,
+           calibration_data: Path | None = None) -> Path:
     """Write the bundle of `model` from the run `p` (fine-tuning, grammar and detectors must exist).
     Calibration: every bundled detector scores the normal videos of the validation participants (held out
     from the detectors' training) cut at the monitor's `stride`; the alarm rule is chosen on them for
@@ -83,7 +126,9 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
     same online-decoded action (where a phase has MIN_PER_PHASE of them). `cross`: the normal videos of
     every training participant join the calibration, each scored by a detector refitted without that
     participant (as `ablate` fits it otherwise): more minutes and more people, at the price that the
-    backbone, unlike the detector, has seen them."""
+    backbone, unlike the detector, has seen them. `calibration_data`: a dataset of its own (normal operation
+    recorded for calibration, e.g. at the cell where the bundle will run) whose normal recordings, of every
+    participant but the test participants, join the calibration, scored by the detector as it is."""
     import torch
     from safetensors.torch import save_file
 
@@ -92,7 +137,6 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
     from ..detectors import Detector, FeatureAEDetector, FusedDetector
     from ..grammar import Grammar
     from ..pipeline.data import clip_table, split_of, validation_parts
-    from ..pipeline.extract import phase_blocks
     from ..vocab import AG_OBJECTS, AG_PREDICATES
 
     sub_models(model, [])  # only the feature autoencoders: says so before anything is loaded
@@ -127,26 +171,24 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
                           f"least 2 with normal videos, the run has {held_out}")
     rows = np.flatnonzero(cal_part | ((split == "train") & normal & cross))
     mode = "fp32" if p["extract_mode"] == "auto" else p["extract_mode"]
-    feats, info = fx.extract(backbone, t, pre, p["extract_batch"], mode, rows, progress, logits=True)
-    blocks_all = {"vision": feats, **{b: t.blocks[b][rows] for b in modalities.BLOCKS if b in t.blocks and b != "vision"}}
-    cal = t.clips.iloc[rows].reset_index(drop=True)
-    by, cal_split = cal.participant.astype(str).to_numpy(), split[rows]
+    blocks_all, cal = _calibration_clips(p, t, rows, backbone, pre, grammar, stride, progress)
+    cal_split = split[rows]
+    extra = None
+    if calibration_data is not None:
+        b2, c2 = _extra_calibration(p, calibration_data, stride, backbone, pre, grammar, progress,
+                                    {b: v.shape[1] for b, v in blocks_all.items()})
+        blocks_all = {b: np.vstack([v, b2[b]]) for b, v in blocks_all.items()}
+        cal = pd.concat([cal, c2], ignore_index=True)
+        cal_split = np.r_[cal_split, np.full(len(c2), "extra", dtype=object)]
+        extra = {"data": str(Path(calibration_data).resolve()), "videos": int(c2.episode.nunique()),
+                 "minutes": float(c2.groupby("episode").end_s.max().sum() / 60.0),
+                 "participants": sorted(set(c2.participant.astype(str)))}
+    by = cal.participant.astype(str).to_numpy()
     minutes = float(cal.groupby("episode").end_s.max().sum() / 60.0)
     if cross:
         from ..pipeline.detect import fit_without
         from ..pipeline.extract import feature_table
         train_table = feature_table(p)
-    # the online action of each calibration clip, as the monitor decodes it
-    logits = info["logits"]
-    interleave = max(1, int(p["clip_stride"]) // int(stride))
-    cal["phase"] = -1
-    for idx in cal.groupby("episode", sort=True).indices.values():
-        idx = idx[np.argsort(cal["clip"].to_numpy()[idx])]
-        cal.loc[idx, "phase"] = grammar.track(logits[idx], interleave)["action"]
-    if "sensor" in blocks_all:  # the fused models' sensor and dynamics blocks: one per channel group
-        from ..pipeline.detect import sensor_groups, split_groups
-        blocks_all.update(split_groups(blocks_all, sensor_groups(t, p), p["sensor_bins"]))
-    blocks_all.update(phase_blocks(cal, logits, grammar, interleave))  # the fused models' script position
     tmp_files: dict[str, dict] = {}
     dets = {}
     for blocks, name in subs.items():
@@ -158,13 +200,13 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
         X = np.hstack([blocks_all[b] for b in blocks])
         ok = np.ones(len(X), bool) if isinstance(det, FusedDetector) else np.isfinite(X).all(1)
         s_all = np.full(len(X), np.nan)
-        val = ok & (cal_split == "val")
+        val = ok & np.isin(cal_split, ["val", "extra"])  # recordings the detector never saw: scored as it is
         s_all[val] = det.decision_function(X[val])
         if progress and cross:
             print(f"{name}: calibration on the validation recordings scored; refitting without each of "
                   f"{', '.join(held_out)} (cross-calibration)", flush=True)
         for q in held_out:  # a training participant: scored by the detector that never saw them
-            m = ok & (by == q)
+            m = ok & (by == q) & (cal_split != "extra")
             if m.any():
                 t_fit = time.perf_counter()
                 s_all[m] = fit_without(p, name, train_table, q).decision_function(X[m])
@@ -213,6 +255,7 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
                         "clips": int(len(cal)), "minutes": minutes, "stride": int(stride),
                         "cross": {"participants": held_out, "rule": "each scored by its detector refitted without them; "
                                   "the backbone was fine-tuned with them"} if cross else None,
+                        "extra": extra,
                         "target_false_alarms_per_min": float(target_per_min)},
         "params": _jsonable({k: v for k, v in p.items()}),
     }
