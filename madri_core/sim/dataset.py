@@ -30,6 +30,7 @@ from .. import paths
 from ..ingest.contract import (BAG_FORMATS, LABEL_COLUMNS, LABELS, MANIFEST, MANIFEST_COLUMNS, SCENE_GRAPH,
                                SCENE_GRAPH_CLEAN, SIM_INFO, SIM_STATE, VIDEO, bag_path)
 from ..ingest.graphs import frame_matrices
+from ..lifetime import die_with_parent
 from . import franka
 from .config import SceneConfig
 from .episode import EpisodeSpec, Recording, simulate
@@ -222,7 +223,7 @@ def generate_dataset(out: Path, opts: Options, force: bool = False, progress: bo
             rows[row["episode"]], times[row["episode"]] = row, dt
             bar.update()
     else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        with ProcessPoolExecutor(max_workers=workers, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
             for fut in as_completed([pool.submit(_work, a) for a in todo]):
                 row, dt = fut.result()
                 rows[row["episode"]], times[row["episode"]] = row, dt
