@@ -33,7 +33,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from . import paths
-from .modalities import COMBINERS, UNSCORED
+from .modalities import COMBINERS, PHASE
 from .models.autoencoder import FeatureAutoencoder
 from .models.pixel_autoencoder import PixelAutoencoder
 from .scoring import fit_threshold
@@ -801,7 +801,7 @@ class FusedDetector(Detector):
             i += w
 
     def scored_blocks(self) -> list[str]:
-        return [b for b in self.blocks if b not in UNSCORED]
+        return [b for b in self.blocks if b != PHASE]
 
     def _phase(self, X):
         for name, cols in self._slices():
@@ -838,7 +838,7 @@ class FusedDetector(Detector):
         V = None if X_val is None else np.asarray(X_val, np.float32)
         self.parts_, self.calibration_ = {}, {}
         for name, cols in self._slices():
-            if name in UNSCORED:
+            if name == PHASE:
                 continue
             B = X[:, cols]
             if name == "silence":
@@ -873,7 +873,7 @@ class FusedDetector(Detector):
         phase = self._phase(X)
         out = {}
         for name, cols in self._slices():
-            if name in UNSCORED:
+            if name == PHASE:
                 continue
             B, part = X[:, cols], self.parts_[name]
             if name == "silence":

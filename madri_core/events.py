@@ -40,8 +40,9 @@ def recording(alarms, end_s, onset_s: float) -> dict:
     """One recording's decisions in time order: its false-alarm events (before the onset, or all of a normal
     recording), whether the failure was detected and the delay (NaN when not)."""
     a, end = np.asarray(alarms, bool), np.asarray(end_s, float)
-    hits = a & past_onset(end, onset_s)
-    return {"false_alarms": count(a[~past_onset(end, onset_s)]), "detected": bool(hits.any()),
+    past = past_onset(end, onset_s)
+    hits = a & past
+    return {"false_alarms": count(a[~past]), "detected": bool(hits.any()),
             "delay_s": float(end[hits][0] - onset_s) if hits.any() else np.nan}
 
 

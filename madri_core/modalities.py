@@ -16,7 +16,6 @@ class Modality(str, Enum):
 # sensor channel's fast motion at its own rate (`dynamics`: impacts and steps that max-pooled bins hide)
 PHASE, CONTEXT, SILENCE, DYNAMICS = "phase", "context", "silence", "dynamics"
 BLOCKS = tuple(m.value for m in Modality) + (PHASE, CONTEXT, SILENCE, DYNAMICS)
-UNSCORED = (PHASE,)  # blocks a fused model conditions on but does not score
 # `all` is every real-world modality: the noisy graph, as a generator would give it. The fused models see the
 # same blocks, each scored on its own and turned into a calibrated p-value, combined (detectors.FusedDetector):
 # `fused` by one autoencoder a block, `phase_knn` / `phase_gauss` by the distance to normal clips of the same

@@ -289,7 +289,7 @@ class BundledDetector:
         watchdog (it scores the other blocks a clip has and leaves out those it lacks)."""
         if not self.fused:
             return set(self.blocks)
-        return {b for b in self.blocks if b in (*modalities.UNSCORED, modalities.CONTEXT, modalities.SILENCE)}
+        return {b for b in self.blocks if b in (modalities.PHASE, modalities.CONTEXT, modalities.SILENCE)}
 
     def can_score(self, have: dict) -> bool:
         return self.required() <= set(have)

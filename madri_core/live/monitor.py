@@ -31,7 +31,7 @@ import numpy as np
 from ..ingest.clips import ClipCutter, ClipSpec
 from ..ingest.gaps import longest_gap
 from ..ingest.sensors import Stream, _clean, dynamics_block, parse_channels, sensor_block
-from ..modalities import DYNAMICS, dynamics_group, sensor_group
+from ..modalities import dynamics_group, sensor_group
 from .calibrate import DetectorWindows
 
 SILENT_S = 0.5  # a stream with no message for this long (recording clock) is reported silent
@@ -256,9 +256,6 @@ class Monitor:
             v, ok = sensor_block(streams, t0, t1, self.bins, self.max_gap)
             if ok:
                 have["sensor"] = v
-            v, ok = dynamics_block(streams, t0, t1)
-            if ok:
-                have[DYNAMICS] = v
         for g, st in enumerate(streams):  # each channel group on its own (the fused models' sensor blocks)
             if st is not None:
                 v, ok = sensor_block([st], t0, t1, self.bins, self.max_gap)

@@ -130,7 +130,7 @@ def design(p: dict, model: str, t) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
         X = np.hstack(list(blocks.values()))
     if model in modalities.FUSED:
         ok = np.column_stack([np.isfinite(v).any(1) if b == modalities.SILENCE else np.isfinite(v).all(1)
-                              for b, v in blocks.items() if b not in modalities.UNSCORED]).any(1)
+                              for b, v in blocks.items() if b != modalities.PHASE]).any(1)
     else:
         ok = np.isfinite(X).all(1)
     return X, ok, split_of(t.clips, p), (t.clips.anomaly_type == "").to_numpy()
