@@ -33,7 +33,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from . import paths
-from .modalities import COMBINERS, PHASE
+from .modalities import COMBINERS, PHASE, SHARED_UNIT
 from .models.autoencoder import FeatureAutoencoder
 from .models.pixel_autoencoder import PixelAutoencoder
 from .scoring import fit_threshold
@@ -563,10 +563,14 @@ def _phase_groups(phase: np.ndarray):
 
 class _Scaled:
     """Standardised columns with a floor on each column's scale (a tenth of the median scale of the columns
-    that vary), so a column that is almost constant in normal data cannot dominate a distance."""
+    that vary), so a column that is almost constant in normal data cannot dominate a distance. `standardise`
+    False: centred only, for a block whose columns share one unit (`modalities.SHARED_UNIT`)."""
 
-    def fit(self, V):
+    def fit(self, V, standardise: bool = True):
         self.std_ = Standardize().fit(V)
+        if not standardise:
+            self.std_.scale_ = np.ones_like(self.std_.scale_)
+            return self
         varying = self.std_.scale_[self.std_.scale_ != 1.0]
         floor = 0.1 * float(np.median(varying)) if len(varying) else 0.0
         self.std_.scale_ = np.maximum(self.std_.scale_, np.float32(floor))
@@ -587,8 +591,8 @@ class _Scaled:
 
 
 class PhaseKNN:
-    """A block's distance to normal clips of the same decoded phase: the mean distance (standardised columns)
-    to its k nearest neighbours in the phase's memory bank of normal training clips, over that bank's own
+    """A block's distance to normal clips of the same decoded phase: the mean distance (standardised columns;
+    centred only, `standardise` False) to its k nearest neighbours in the phase's memory bank of normal training clips, over that bank's own
     typical (leave-one-out) k-NN distance, so phases of different spread share one scale. A phase with fewer
     than k + 1 clips in the bank uses the whole bank. A phase's scale is at least `spread_floor` times the whole
     bank's: a phase whose normal clips are nearly identical (fingers open, the arm at rest) must not turn the
@@ -608,8 +612,8 @@ class PhaseKNN:
         d = d[:, 1:] if skip_self else d
         return d[:, :min(self.k, d.shape[1])].mean(1)
 
-    def fit(self, V, phase):
-        self.scaler_ = _Scaled().fit(V)
+    def fit(self, V, phase, standardise: bool = True):
+        self.scaler_ = _Scaled().fit(V, standardise)
         self.bank_, self.bank_phase_ = self.scaler_.transform(V), phase.astype(np.int64)
         loo = self._knn(self.bank_, np.arange(len(self.bank_)), skip_self=True)
         self.global_scale_ = float(np.median(loo)) or 1.0
@@ -643,8 +647,8 @@ class PhaseKNN:
 
 
 class PhaseGauss:
-    """A block against a Gaussian of normal clips of the same decoded phase: the standardised columns projected
-    on the normal training clips' first `components` principal axes, where the score is the phase's Mahalanobis
+    """A block against a Gaussian of normal clips of the same decoded phase: the standardised columns (centred
+    only, `standardise` False) projected on the normal training clips' first `components` principal axes, where the score is the phase's Mahalanobis
     distance (Ledoit-Wolf shrunk covariance) per component, plus the squared residual off those axes over its
     normal mean (what the axes cannot show: a relation or a value normal clips never had). A phase with fewer
     than 5 clips uses the pooled Gaussian. Each phase's variance along each axis is at least `spread_floor`
@@ -661,8 +665,8 @@ class PhaseGauss:
         cov = LedoitWolf().fit(Y).covariance_ + np.diag(self.floor_var_)
         return Y.mean(0), np.linalg.inv(cov)
 
-    def fit(self, V, phase):
-        self.scaler_ = _Scaled().fit(V)
+    def fit(self, V, phase, standardise: bool = True):
+        self.scaler_ = _Scaled().fit(V, standardise)
         Z = self.scaler_.transform(V)
         k = max(1, min(self.components, Z.shape[1], len(Z) - 1))
         _, _, Vt = np.linalg.svd(Z - Z.mean(0), full_matrices=False)
@@ -753,7 +757,8 @@ class FusedDetector(Detector):
     concatenation (where the widest block decides). `blocks` (name -> width, in column order) may hold:
 
     - `phase`: the online-decoded script position (one column): not scored; the `knn` and `gauss` scorers
-      compare each block with normal clips of the same phase;
+      compare each block with normal clips of the same phase, on standardised columns (a block of one unit,
+      `modalities.SHARED_UNIT`, as it is);
     - `silence`: each stream's longest gap, scored by the `Watchdog` (no training, calibrated on every normal
       training row);
     - any other block (vision, sensor, scene_graph, context): scored by `scorer` — `ae` (an autoencoder, as the
@@ -856,7 +861,7 @@ class FusedDetector(Detector):
             else:
                 part = (PhaseKNN(self.neighbours, self.spread_floor) if self.scorer == "knn"
                         else PhaseGauss(self.components, self.spread_floor)).fit(
-                    B[fit].astype(np.float64), phase[fit])
+                    B[fit].astype(np.float64), phase[fit], standardise=name not in SHARED_UNIT)
             self.parts_[name] = part
             self.calibration_[name] = self._score(name, part, B[hold], phase[hold])
         self.history_ = {"train_loss": [], "val_loss": [],

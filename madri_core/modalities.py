@@ -16,6 +16,10 @@ class Modality(str, Enum):
 # sensor channel's fast motion at its own rate (`dynamics`: impacts and steps that max-pooled bins hide)
 PHASE, CONTEXT, SILENCE, DYNAMICS = "phase", "context", "silence", "dynamics"
 BLOCKS = tuple(m.value for m in Modality) + (PHASE, CONTEXT, SILENCE, DYNAMICS)
+# blocks whose columns share one unit (a relation's confidence in [0, 1]): the phase scorers compare them as they
+# are, not standardised, so a relation that normal clips seldom show (a detector's false positive) cannot
+# outweigh many that vanish at once (the person left)
+SHARED_UNIT = (Modality.SCENE_GRAPH.value, Modality.SCENE_GRAPH_CLEAN.value)
 # `all` is every real-world modality: the noisy graph, as a generator would give it. The fused models see the
 # same blocks, each scored on its own and turned into a calibrated p-value, combined (detectors.FusedDetector):
 # `fused` by one autoencoder a block, `phase_knn` / `phase_gauss` by the distance to normal clips of the same

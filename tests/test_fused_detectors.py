@@ -247,6 +247,29 @@ def test_a_phase_whose_normal_clips_are_all_alike_cannot_turn_a_small_difference
     assert floored.score(far, np.array([0]))[0] > 10 * floored.score(near, np.array([0]))[0]
 
 
+@pytest.mark.parametrize("scorer", ["knn", "gauss"])
+def test_a_scene_graph_whose_relations_vanish_outweighs_a_few_rare_false_positives(scorer):
+    """A relation's confidence is one unit: the person leaving (every usual relation gone at once) must weigh
+    more in the scene-graph block than a few relations normal clips seldom show (a generator's false positives).
+    Standardised, the rare columns' tiny spread lets the false positives win."""
+    from madri_core.detectors import FusedDetector
+    rng = np.random.default_rng(5)
+    n, n_true, n_noise = 600, 10, 120
+    present = rng.random((n, n_true)) < 0.85  # the person's usual relations, missed now and then
+    true = np.where(present, rng.uniform(0.85, 1.0, (n, n_true)), 0.0)
+    noise = np.where(rng.random((n, n_noise)) < 0.02, rng.uniform(0.5, 0.9, (n, n_noise)), 0.0)
+    X = np.column_stack([np.zeros(n), true, noise]).astype(np.float32)  # one phase
+    groups = np.repeat(np.arange(30), n // 30)
+    det = FusedDetector({"phase": 1, "scene_graph": n_true + n_noise}, scorer=scorer, components=8,
+                        spread_floor=0.3, progress=False).fit(X, groups=groups)
+    gone = np.zeros((1, X.shape[1]), np.float32)  # nobody there: no relation of the person
+    fp = X[:1].copy()
+    fp[0, 1:1 + n_true] = 0.92
+    fp[0, 1 + n_true + rng.choice(n_noise, 4, replace=False)] = 0.85  # four false positives on a full scene
+    p = det.block_pvalues(np.vstack([gone, fp]))["scene_graph"]
+    assert p[0] < p[1] / 5
+
+
 def test_seconds_in_phase_at_a_finer_stride_run_per_filter_and_take_the_trained_strides_values():
     """Cut at stride 8 (4 filters for a grammar fitted at stride 32), each filter's clips follow each other at
     the trained stride: the seconds in phase are counted along that chain, so they take the values a stride-32

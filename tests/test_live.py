@@ -488,6 +488,36 @@ def test_cross_calibration_scores_each_training_participant_with_the_detector_re
     assert det.info["calibration"]["calibration_clips"] == sum(len(x) for x in parts)
 
 
+def test_with_cross_calibration_a_training_participants_calibration_recordings_are_scored_by_the_refit_without_them(
+        sweep, run_params, smoke, tmp_path):
+    """`export --cross-calibration --calibration-data`: a recording of the calibration dataset by a training
+    participant is scored by the detector refitted without that person, as the run's own recordings of them are
+    (the detector as it is learnt that person: their scores would run low); a validation participant's by the
+    detector as it is."""
+    from madri_core import paths
+    from madri_core.detectors import Detector
+    from madri_core.pipeline.data import clip_table, validation_parts
+    from madri_core.pipeline.detect import fit_without
+    from madri_core.pipeline.extract import feature_table
+    p = {**run_params, "train_participants": ["P1", "P3"], "test_participants": []}
+    out = B.export(p, "all", tmp_path / "cross_extra", stride=STRIDE, progress=False, cross=True, calibration_data=smoke)
+    b = B.load(out)
+    assert b.meta["calibration"]["extra"]["participants"] == ["P1", "P2", "P3"]
+    t = clip_table({**p, "clip_stride": STRIDE}, False)
+    normal = (t.clips.anomaly_type == "").to_numpy()
+    who = t.clips.participant.astype(str).to_numpy()
+    X = t.blocks["sensor"]
+    ok = np.isfinite(X).all(1)
+    train = feature_table(p)
+    _, cal_part = validation_parts(t.clips, p)
+    run_det = Detector.load(paths.detector_file(p["name"], "sensor"))
+    parts = [run_det.decision_function(X[ok & cal_part]), run_det.decision_function(X[ok & normal & (who == "P2")])]
+    for q in ("P1", "P3"):  # the run's recordings of them and the calibration dataset's (here: the same videos)
+        refit = fit_without(p, "sensor", train, q)
+        parts += [refit.decision_function(X[ok & normal & (who == q)])] * 2
+    np.testing.assert_allclose(b.detectors["sensor"].calibration.pooled, np.sort(np.concatenate(parts)), rtol=1e-6)
+
+
 def test_a_failure_that_never_happened_is_counted_as_a_normal_recording(bundle_dir, smoke, monkeypatch):
     """A recording with a failure kind but no onset (the simulator's planned failure that did not happen) has only
     normal frames: monitor-eval counts its alarms as false ones and it among the normal recordings, as the

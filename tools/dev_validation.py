@@ -76,6 +76,18 @@ def live_estimate(p: dict, clips, scores: np.ndarray, target_per_min: float = 0.
     return pd.DataFrame(out)
 
 
+def trace(df: pd.DataFrame, evidence: dict, episodes: list[str]) -> pd.DataFrame:
+    """Per clip of `episodes`: its end, the true and decoded action, whether it ends past the onset, the combined
+    score and each block's evidence; first row: the normal clips' 99th percentile of each."""
+    ev = pd.DataFrame({b: np.nan_to_num(v, nan=0.0) for b, v in evidence.items()}, index=df.index).round(1)
+    normal = (df.anomaly_type == "").to_numpy()
+    q99 = ev[normal].quantile(0.99).round(1).to_frame("normal q99").T.assign(score=round(float(np.quantile(
+        df.score[normal], 0.99)), 1))
+    cols = [c for c in ("episode", "end_s", "action", "anomaly") if c in df.columns]
+    rows = df[cols].assign(score=df.score.round(1)).join(ev)[df.episode.isin(episodes).to_numpy()]
+    return pd.concat([q99, rows.round({"end_s": 2})])
+
+
 def eval_table(p: dict, data: str | None, stride: int | None = None):
     if not data:
         return None
@@ -92,6 +104,8 @@ def main() -> None:
     ap.add_argument("--live", action="store_true", help="with --eval-data: the live monitor's outcome estimated "
                     "on it (`live_estimate`; use the monitor's --stride)")
     ap.add_argument("--blocks", action="store_true", help="fused models: also each block's evidence on its own")
+    ap.add_argument("--trace", nargs="*", default=[], metavar="EPISODE", help="fused models: each clip's block "
+                    "evidence (-log10 p) in these development recordings, beside the normal clips' 99th percentile")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=YAML", help="parameter overrides")
     a = ap.parse_args()
     p = P.load(a.params)
@@ -134,6 +148,8 @@ def main() -> None:
                 mb = report.model_metrics({**p, "bootstrap": 50}, f"{model}:{b}", dfb, 1.0, 1.0)
                 fb = mb[mb.eval_set == "full"].set_index("kind")
                 rows.append({"model": f"  {model}:{b}", **fb.auroc_matched.round(2).to_dict()})
+        if a.trace and hasattr(det, "block_errors"):
+            print(trace(df, det.block_errors(Xs[keep]), a.trace).to_string(), flush=True)
     print(pd.DataFrame(rows).to_string(index=False))
 
 

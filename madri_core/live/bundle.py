@@ -128,7 +128,9 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
     participant (as `ablate` fits it otherwise): more minutes and more people, at the price that the
     backbone, unlike the detector, has seen them. `calibration_data`: a dataset of its own (normal operation
     recorded for calibration, e.g. at the cell where the bundle will run) whose normal recordings, of every
-    participant but the test participants, join the calibration, scored by the detector as it is."""
+    participant but the test participants, join the calibration, scored by the detector as it is (with `cross`,
+    a training participant's by the detector refitted without them: the detector as it is has learnt that
+    person, and their scores would run low)."""
     import torch
     from safetensors.torch import save_file
 
@@ -200,13 +202,15 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
         X = np.hstack([blocks_all[b] for b in blocks])
         ok = np.ones(len(X), bool) if isinstance(det, FusedDetector) else np.isfinite(X).all(1)
         s_all = np.full(len(X), np.nan)
-        val = ok & np.isin(cal_split, ["val", "extra"])  # recordings the detector never saw: scored as it is
+        # recordings the detector never saw: scored as it is (with cross-calibration, a training participant's
+        # recordings of the calibration dataset are scored by the refit without that participant, below)
+        val = ok & np.isin(cal_split, ["val", "extra"]) & ~np.isin(by, held_out)
         s_all[val] = det.decision_function(X[val])
         if progress and cross:
             print(f"{name}: calibration on the validation recordings scored; refitting without each of "
                   f"{', '.join(held_out)} (cross-calibration)", flush=True)
         for q in held_out:  # a training participant: scored by the detector that never saw them
-            m = ok & (by == q) & (cal_split != "extra")
+            m = ok & (by == q)
             if m.any():
                 t_fit = time.perf_counter()
                 s_all[m] = fit_without(p, name, train_table, q).decision_function(X[m])

@@ -44,6 +44,10 @@ PROFILES = {
     # 42 failures: 6 of each kind; about 34 minutes of normal video), from a random stream of its own
     "confirm": {"first": 3, "participants": 3, "trials": 48, "failures": 42, "width": 192, "height": 144,
                 "stream": 2},
+    # normal recordings only, for a bundle's calibration (`export --calibration-data`): new recordings of the
+    # default's training and validation participants P1, P2, P3 (3 x 40 = 120 episodes, about 38 minutes), from a
+    # random stream of its own
+    "calibration": {"participants": 3, "trials": 40, "failures": 0, "width": 192, "height": 144, "stream": 3},
 }
 
 
