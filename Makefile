@@ -72,16 +72,22 @@ confirm: $(STAMP)
 	fi
 
 # The detectors' confirmation (docs/protocols.md), after `make ablation`: the fused model CONFIRM_MODEL exported with
-# cross-calibration, then 144 new recordings of P4, P5, P6 with 42 failures, 6 of each kind (`--profile confirm`,
-# seed 3; generated when absent, ~25 min), streamed through it (~30 min on 2 cores)
-CONFIRM_SEED ?= 3
+# cross-calibration and a calibration dataset of its own (`--profile calibration`: 120 normal recordings of P1, P2,
+# P3; generated when absent, ~20 min), its alarm rule aimed at CONFIRM_TARGET false alarms a minute, then 144 new
+# recordings of P4, P5, P6 with 42 failures, 6 of each kind (`--profile confirm`, seed 4; generated when absent,
+# ~25 min), streamed through it (~10 min on 2 cores)
+CONFIRM_SEED ?= 4
 CONFIRM_DATA ?= data/sim_confirm_seed$(CONFIRM_SEED)
 CONFIRM_MODEL ?= phase_gauss
+CONFIRM_TARGET ?= 0.02
+CALIBRATION_DATA ?= data/sim_calibration_seed0
+CONFIRM_BUNDLE := results/default/bundles/$(CONFIRM_MODEL)_fa$(CONFIRM_TARGET)
 confirm-detectors: $(STAMP)
 	test -f results/default/models/$(CONFIRM_MODEL)/detector/detector.json || { echo "make confirm-detectors: run make ablation first (its $(CONFIRM_MODEL) detector)"; exit 2; }
-	test results/default/bundles/$(CONFIRM_MODEL)/bundle.json -nt results/default/models/$(CONFIRM_MODEL)/detector/detector.json || $(PY) -m madri_core export --params params/default.yaml --data $(DATA) --model $(CONFIRM_MODEL) --cross-calibration
+	test -f $(CALIBRATION_DATA)/manifest.csv || $(PY) -m madri_core simulate --profile calibration --seed 0 --out $(CALIBRATION_DATA)
+	test $(CONFIRM_BUNDLE)/bundle.json -nt results/default/models/$(CONFIRM_MODEL)/detector/detector.json || $(PY) -m madri_core export --params params/default.yaml --data $(DATA) --model $(CONFIRM_MODEL) --cross-calibration --calibration-data $(CALIBRATION_DATA) --target-fa-per-min $(CONFIRM_TARGET) --out $(CONFIRM_BUNDLE)
 	test -f $(CONFIRM_DATA)/manifest.csv || $(PY) -m madri_core simulate --profile confirm --seed $(CONFIRM_SEED) --out $(CONFIRM_DATA)
-	$(PY) -m madri_core monitor-eval --bundle results/default/bundles/$(CONFIRM_MODEL) --data $(CONFIRM_DATA) --out results/default/monitor/confirm_$(CONFIRM_MODEL)
+	$(PY) -m madri_core monitor-eval --bundle $(CONFIRM_BUNDLE) --data $(CONFIRM_DATA) --out results/default/monitor/confirm_$(CONFIRM_MODEL)
 
 # docs/results.md, docs/benchmarks.md and the README's results at a glance, regenerated from results/ (seconds)
 docs: $(STAMP)
