@@ -166,6 +166,21 @@ def paired_bootstrap(scores_a, scores_b, labels, videos, key, fold=None, n: int 
     return {"auroc_a": float(a), "auroc_b": float(b), "diff": float(a - b), "lo": float(lo), "hi": float(hi)}
 
 
+def matched_auroc_over_runs(scores, labels, videos, key, fold=None, n: int = 2000, seed: int = 0) -> dict:
+    """Matched AUROC of one model over its runs (runs x clips, NaN where a run did not score a clip: another
+    fold's), pairs only within a key and fold, the mean over the runs that scored both clips of a pair, with a
+    95 % interval from resampling whole videos with replacement (as `paired_bootstrap`). Returns auroc, lo, hi."""
+    C, M, g = _pair_tables(scores, labels, videos, key, fold)
+    if M.sum() == 0:
+        return {"auroc": np.nan, "lo": np.nan, "hi": np.nan}
+    w = resample_weights(g, n, seed)
+    den = np.einsum("ri,ij,rj->r", w, M, w)
+    ok = den > 0
+    a = np.einsum("ri,ij,rj->r", w, C, w)[ok] / den[ok]
+    lo, hi = (np.percentile(a, [2.5, 97.5]) if len(a) >= max(10, n // 10) else (np.nan, np.nan))
+    return {"auroc": float(C.sum() / M.sum()), "lo": float(lo), "hi": float(hi)}
+
+
 def verdict(lo: float, hi: float, expected: float = 1.0) -> str:
     """A claim that a beats b (expected > 0; < 0: b beats a) against the interval of a - b."""
     if not (np.isfinite(lo) and np.isfinite(hi)):
@@ -178,7 +193,8 @@ def verdict(lo: float, hi: float, expected: float = 1.0) -> str:
     return "not shown"
 
 
-def _auroc(y, s) -> float:
+def auroc(y, s) -> float:
+    """The clip AUROC of scores `s` for labels `y`; NaN when `y` holds one class only."""
     return float(roc_auc_score(y, s)) if 0 < np.sum(y) < len(y) else np.nan
 
 
@@ -220,9 +236,9 @@ def evaluate(scores, clips: pd.DataFrame, threshold: float, threshold_k: float |
     lo, hi = bootstrap_auroc(s, y, v, n_boot, seed)
     delays = detection_delays(alarms, y, v, clips.end_s, clips.onset_s)
     out = {"n_clips": len(s), "n_videos": len(pd.unique(v)), "n_anomalous_clips": int(y.sum()),
-           "auroc": _auroc(y, s), "auroc_lo": lo, "auroc_hi": hi,
+           "auroc": auroc(y, s), "auroc_lo": lo, "auroc_hi": hi,
            "aupr": float(average_precision_score(y, s)) if y.any() else np.nan,
-           "auroc_norm": _auroc(y, paper["normalised"]), "f1_paper": paper["f1"], "thr_paper": paper["threshold"],
+           "auroc_norm": auroc(y, paper["normalised"]), "f1_paper": paper["f1"], "thr_paper": paper["threshold"],
            "threshold": threshold,
            "precision_deploy": float(precision_score(y, alarms, zero_division=0.0)),
            "recall_deploy": float(recall_score(y, alarms, zero_division=0.0)),
@@ -237,7 +253,7 @@ def evaluate(scores, clips: pd.DataFrame, threshold: float, threshold_k: float |
     start = clips.start_s.to_numpy(float)
     out.update({"prevalence": p,  # the anomalous fraction: the AUPR of a random scorer
                 "f1_flag_all": 2 * p / (1 + p) if p == p else np.nan,  # the F1 of flagging every clip
-                "auroc_clip_time": _auroc(y, start)})  # the clip's start time as the score
+                "auroc_clip_time": auroc(y, start)})  # the clip's start time as the score
     if "clip" in clips:
         k = clips["clip"].to_numpy()
         out["auroc_matched"], out["n_matched_anomalous"] = matched_auroc(s, y, v, k)

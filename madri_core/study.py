@@ -292,14 +292,17 @@ def common_clips(scores: pd.DataFrame, models, split: str = "test") -> pd.Index:
 
 
 def _matched(W, info: pd.DataFrame, key: str, n: int, seed: int, kind: str | None = None, W_b=None) -> dict:
+    """Matched AUROC of the runs W over `info`'s clips (`scoring.matched_auroc_over_runs`), or with W_b, the
+    paired difference against them (`scoring.paired_bootstrap`); `kind`: one failure kind's videos against every
+    normal video; `videos`: anomalous videos counted (the interval is NaN with fewer than 2)."""
     y = info.anomaly.to_numpy(bool)
     if kind is not None:  # one failure kind: its videos' anomalous clips against every normal video
         keep = (info.anomaly_type == kind).to_numpy() | scoring.normal_video(y, info.episode.to_numpy())
         W, info, y = W[:, keep], info[keep], y[keep]
         W_b = None if W_b is None else W_b[:, keep]
     k = info["clip"].to_numpy() if key == "index" else info.action.to_numpy()
-    b = np.full_like(W, 0.0) if W_b is None else W_b  # a constant b: every pair a tie, AUROC 0.5
-    r = scoring.paired_bootstrap(W, b, y, info.episode.to_numpy(), k, info.fold.to_numpy(), n, seed)
+    args = (y, info.episode.to_numpy(), k, info.fold.to_numpy(), n, seed)
+    r = scoring.matched_auroc_over_runs(W, *args) if W_b is None else scoring.paired_bootstrap(W, W_b, *args)
     r["videos"] = int(info[info.anomaly].episode.nunique())
     if r["videos"] < 2:  # one anomalous video: resampling says nothing about other videos of its kind
         r["lo"] = r["hi"] = np.nan
@@ -319,9 +322,8 @@ def pooled(scores: pd.DataFrame, p: dict, split: str = "test") -> pd.DataFrame:
                "normal_videos": int(info[~info.episode.map(info.groupby("episode").anomaly.any())].episode.nunique())}
         for key in ("index", "phase"):
             r = _matched(W, info, key, p["study_bootstrap"], p["seed"])
-            row.update({f"auroc_{key}": r["diff"] + 0.5, f"auroc_{key}_lo": r["lo"] + 0.5, f"auroc_{key}_hi": r["hi"] + 0.5})
-            t = _matched(info.start_s.to_numpy(float)[None, :], info, key, 10, p["seed"])
-            row[f"auroc_{key}_clip_time"] = t["diff"] + 0.5
+            row.update({f"auroc_{key}": r["auroc"], f"auroc_{key}_lo": r["lo"], f"auroc_{key}_hi": r["hi"]})
+            row[f"auroc_{key}_clip_time"] = _matched(info.start_s.to_numpy(float)[None, :], info, key, 10, p["seed"])["auroc"]
         s = scores[(scores.model == m) & (scores.split == split) & scores.clip_id.isin(info.clip_id)]
         row["auroc_index_seed_sd"] = _spread(s, "seed", s.backbone == p["seed"])
         row["auroc_index_backbone_sd"] = _spread(s, "backbone", s.fold.isin(p["study_backbone_folds"]))
@@ -329,9 +331,9 @@ def pooled(scores: pd.DataFrame, p: dict, split: str = "test") -> pd.DataFrame:
         for k in ("detection_rate", "median_delay_s", "false_events_per_min", "event_precision"):
             row[k] = _mean([e[k] for e in ev])
         paper = s[s.anomaly_type != ""]
-        aucs = [scoring._auroc(g.anomaly.to_numpy(), g.score.to_numpy()) for _, g in paper.groupby(["fold", "backbone", "seed"])]
+        aucs = [scoring.auroc(g.anomaly.to_numpy(), g.score.to_numpy()) for _, g in paper.groupby(["fold", "backbone", "seed"])]
         row["auroc_paper_protocol"] = _mean(aucs)
-        row["auroc_paper_clip_time"] = _mean([scoring._auroc(g.anomaly.to_numpy(), g.start_s.to_numpy())
+        row["auroc_paper_clip_time"] = _mean([scoring.auroc(g.anomaly.to_numpy(), g.start_s.to_numpy())
                                                          for _, g in paper.groupby("fold")])
         rows.append(row)
     return pd.DataFrame(rows)
@@ -365,8 +367,8 @@ def by_kind(scores: pd.DataFrame, p: dict) -> pd.DataFrame:
             if not ((info.anomaly_type == kind) & info.anomaly).any():
                 continue
             r = _matched(W, info, "index", p["study_bootstrap"], p["seed"], kind)
-            rows.append({"model": m, "kind": kind, "videos": r["videos"], "auroc_index": r["diff"] + 0.5,
-                         "lo": r["lo"] + 0.5, "hi": r["hi"] + 0.5})
+            rows.append({"model": m, "kind": kind, "videos": r["videos"], "auroc_index": r["auroc"],
+                         "lo": r["lo"], "hi": r["hi"]})
     return pd.DataFrame(rows)
 
 

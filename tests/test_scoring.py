@@ -15,7 +15,7 @@ def bootstrap_auroc_loop(scores, labels, videos, n: int = 1000, seed: int = 0) -
     vals = []
     for d in draws:
         idx = np.concatenate([groups[i] for i in d])
-        a = scoring._auroc(labels[idx], scores[idx])
+        a = scoring.auroc(labels[idx], scores[idx])
         if np.isfinite(a):
             vals.append(a)
     if len(vals) < max(10, n // 10):
@@ -40,7 +40,7 @@ def test_paper_sweep_on_a_hand_computed_case():
     assert r["f1"] == pytest.approx(1.0)
     assert 0.5 < r["threshold"] <= 2 / 3 + 1e-9
     # on raw scores no single threshold is perfect (video b's normal 20 > video a's anomalous 3, 4)
-    assert scoring._auroc(y, s) == pytest.approx(8 / 12)  # pairs (anomalous > normal): 3:2, 4:2, 30:4 of 3 x 4
+    assert scoring.auroc(y, s) == pytest.approx(8 / 12)  # pairs (anomalous > normal): 3:2, 4:2, 30:4 of 3 x 4
 
 
 def test_auroc_and_aupr_by_hand():
@@ -77,7 +77,7 @@ def test_bootstrap_resamples_videos_and_brackets_the_estimate():
     y = rng.random(200) < 0.3
     s = y * 1.0 + rng.normal(0, 0.8, 200)
     lo, hi = scoring.bootstrap_auroc(s, y, v, n=300, seed=1)
-    a = scoring._auroc(y, s)
+    a = scoring.auroc(y, s)
     assert lo < a < hi and hi - lo < 0.3
     assert scoring.bootstrap_auroc(s, y, v, n=300, seed=1) == (lo, hi)  # same seed, same interval
     # the all-resamples-at-once computation equals resampling one at a time, ties and uneven videos included
@@ -206,6 +206,22 @@ def test_paired_runs_average_like_their_aurocs_and_nan_runs_skip_other_folds():
     C1 = np.mean([scoring.matched_auroc(s[f1], y[f1], v[f1], kk[f1])[0] for s in S2[:2]])
     pairs0, pairs1 = 2 * 2 * 2, 2 * 2 * 2  # clip indices 2 and 3: 2 anomalous x 2 normal clips each, per fold
     assert r2["auroc_a"] == pytest.approx((C0 * pairs0 + C1 * pairs1) / (pairs0 + pairs1))
+
+
+def test_one_models_matched_auroc_over_runs_is_the_mean_of_its_runs_with_a_video_resampled_interval():
+    """`matched_auroc_over_runs`: the pooled matched AUROC of one model's runs (what the study reports per model),
+    the mean of the runs' matched AUROCs where every run scored every clip, the paired comparison's AUROC of a,
+    and an interval that holds it; the same seed gives the same interval."""
+    df = _episodes(n_anom=6, n_norm=6, clips=4, onset=2)
+    rng = np.random.default_rng(8)
+    y, v, k = df.anomaly.to_numpy(), df.episode.to_numpy(), df["clip"].to_numpy()
+    S = rng.normal(0, 1, (3, len(df))) + 0.8 * y
+    r = scoring.matched_auroc_over_runs(S, y, v, k, n=200, seed=2)
+    assert r["auroc"] == pytest.approx(np.mean([scoring.matched_auroc(s, y, v, k)[0] for s in S]))
+    assert r["auroc"] == pytest.approx(scoring.paired_bootstrap(S, np.zeros(len(df)), y, v, k, n=200, seed=2)["auroc_a"])
+    assert r["lo"] < r["auroc"] < r["hi"] and r == scoring.matched_auroc_over_runs(S, y, v, k, n=200, seed=2)
+    flat = scoring.matched_auroc_over_runs(np.zeros((2, len(df))), y, v, k, n=200)
+    assert flat["auroc"] == 0.5 and flat["lo"] == flat["hi"] == 0.5  # every pair a tie
 
 
 @pytest.mark.parametrize("lo,hi,expected,v", [(0.01, 0.2, 0.06, "holds"), (-0.2, -0.01, 0.06, "reversed"),
