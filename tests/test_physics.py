@@ -229,7 +229,8 @@ def test_the_arm_goes_home_in_joint_space_from_a_far_hand_back_inside_its_limits
     a branch with the elbow stretched against joint 4's limit and stop short. The arm goes home in joint space: it
     ends where it started, every joint inside its limits."""
     import dataclasses
-    from madri_core.sim.episode import Episode, joint_limit_excursion
+    from madri_core.sim.episode import Episode
+    from madri_core.sim.recording import joint_limit_excursion
     spec = next(s for s in plan_episodes("study", 0) if s.episode == "p9_t04")
     assert spec.anomaly is None and spec.scene.joint_limit_margin == 0.05
     spec = dataclasses.replace(spec, width=96, height=72)
@@ -266,16 +267,16 @@ def test_the_ik_solved_from_a_given_posture_converges_and_leaves_the_arm_as_it_w
     from madri_core.sim.world import ARM_JOINTS, HOME
     ep = Episode(_p5(0))
     try:
-        ep._settle()
+        ep.world.settle_arm(ep._ik(ep.home), 0.03, 1.0)
         r, c = ep.world.robot, ep.c
         for j in ARM_JOINTS:  # a moving arm away from home
             pb.resetJointState(r, j, HOME[j] + 0.1, 0.2 * (j + 1), physicsClientId=c)
         before = [pb.getJointState(r, j, physicsClientId=c)[:2] for j in ARM_JOINTS]
         goal = ep.home + np.array([0.05, -0.2, -0.1])
-        q = ep._solve_ik(goal, HOME, 500)
+        q = ep.arm.solve(goal, HOME, 500)
         after = [pb.getJointState(r, j, physicsClientId=c)[:2] for j in ARM_JOINTS]
         np.testing.assert_allclose(np.array(after), np.array(before), atol=1e-9)
-        assert np.linalg.norm(ep._fk_grasp_point(q) - goal) < 1e-3
+        assert np.linalg.norm(ep.arm.grasp_point(q) - goal) < 1e-3
     finally:
         ep.world.close()
 

@@ -1,10 +1,12 @@
 """A failure kind is one class in sim/failures.py: a new one, written here, runs through the simulator
-with nothing else changed; the task's phases have names; the scene graph reads a snapshot."""
+with nothing else changed, seeing the episode only through `failures.EpisodeView`; the task's phases have names;
+the scene graph reads a snapshot."""
 import numpy as np
 import pytest
 
 from madri_core.sim import failures
-from madri_core.sim.episode import PHASE, PHASES, Episode, simulate
+from madri_core.sim.episode import Episode, simulate
+from madri_core.sim.spec import PHASE, PHASES
 from madri_core.sim.participants import plan_episodes, with_anomaly
 from madri_core.sim.world import MAX_TORQUE
 from madri_core.vocab import ANOMALY_KINDS
@@ -25,9 +27,36 @@ class SlowArm(failures.Failure):
         return [f * 0.3 for f in forces] if t >= self.t else forces
 
     def step(self, ep, t):
-        if t >= self.t and ep.cup_robot is not None and ep.idx == PHASE["carry_to_box"]:
+        if t >= self.t and ep.robot_holds_cup and ep.move == PHASE["carry_to_box"]:
             ep.release_from_robot()
-            ep.rec.info.setdefault("let_go_t", t)
+            if not ep.noted("let_go_t"):
+                ep.note(let_go_t=t)
+
+
+def test_a_failure_sees_the_episode_through_a_narrow_view(spec):
+    """The hooks get an `EpisodeView`: the script, the world and the commands a failure may give, never the
+    episode's own state (its recording, its moves, its welds), and nothing can be set on it."""
+    seen = []
+
+    class Peek(failures.Failure):
+        def plan(self, ep):
+            seen.append(ep)
+
+    ep = Episode(with_anomaly(spec, None))
+    try:
+        Peek().plan(ep.view)
+        view = seen[0]
+        assert isinstance(view, failures.EpisodeView) and view.phase_t("offer") == ep.phase_t("offer")
+        assert view.robot_holds_cup is False and view.person_holds_cup is False and view.onset is None  # before the run
+        for private in ("rec", "moves", "cup_robot", "cup_hand", "failure"):
+            with pytest.raises(AttributeError):
+                getattr(view, private)
+        with pytest.raises(AttributeError):
+            view.cup_robot = 1
+        view.note(peeked=True)
+        assert view.noted("peeked") and ep.rec.info["peeked"] is True
+    finally:
+        ep.world.close()
 
 
 @pytest.fixture(scope="module")

@@ -33,7 +33,9 @@ from ..ingest.graphs import frame_matrices
 from ..lifetime import die_with_parent
 from . import franka
 from .config import SceneConfig
-from .episode import EpisodeSpec, Recording, simulate
+from .episode import simulate
+from .recording import Recording
+from .spec import EpisodeSpec
 from .participants import PROFILES, plan_episodes
 from .scene_graph import GeneratorNoise, clip_distance
 from .writers import VideoWriter, write_csv, write_robot_bag, write_scene_graph

@@ -5,7 +5,8 @@ runs one written in the test). Onsets come from the plan or, for contacts and vi
 A kind is a family: severity and timing are drawn per episode from the episode's own random stream and
 recorded in its info.json (`rec.info`).
 
-Hooks (all optional; `ep` is the running `episode.Episode`, `t` seconds of sim time):
+Hooks (all optional; `ep` is an `EpisodeView`, what a failure may read and command of the running episode; `t`
+seconds of sim time):
     plan(ep)                    after the task plan is built: choose times, place objects, set a planned onset
     person_base(ep, t, base, yaw) -> base, yaw      where the person stands and faces
     person_hand(ep, t, hand) -> hand                the person's hand before tremor
@@ -30,6 +31,63 @@ from .motion import GRASP_DEPTH, OPEN, REFLEX_ERROR, minjerk
 from .world import JOINT_LOWER, JOINT_UPPER, MAX_TORQUE, TABLE_TOP, Person
 
 REGISTRY: dict[str, type["Failure"]] = {}
+
+
+class EpisodeView:
+    """What a failure sees of the running episode (`episode.Episode`): its random stream, specification, script
+    and world to read; the onset, a safety stop, letting go of the cup and notes in info.json to command."""
+
+    __slots__ = ("_ep",)  # nothing else can be set on it
+
+    def __init__(self, episode):
+        self._ep = episode
+
+    # --- read: the episode's draws, specification and script
+    rng = property(lambda self: self._ep.rng)
+    spec = property(lambda self: self._ep.spec)
+    dt = property(lambda self: self._ep.dt)
+    t_end = property(lambda self: self._ep.t_end)  # the script's planned end, s
+
+    def phase_t(self, name: str) -> tuple[float, float]:
+        return self._ep.phase_t(name)
+
+    def phase_move(self, name: str):
+        return self._ep.phase_move(name)
+
+    # --- read: the world and who is in it
+    world = property(lambda self: self._ep.world)
+    c = property(lambda self: self._ep.c)  # the physics client
+    camera = property(lambda self: self._ep.camera)
+    person = property(lambda self: self._ep.person)  # the participant's body
+    stand = property(lambda self: self._ep.stand)  # where the participant stands
+    move = property(lambda self: self._ep.idx)  # the robot's move now (an index into the script)
+    q_target = property(lambda self: self._ep.q_target)  # the arm's joint targets
+    braked = property(lambda self: self._ep.braked)  # the safety stop happened
+    robot_holds_cup = property(lambda self: self._ep.cup_robot is not None)
+    person_holds_cup = property(lambda self: self._ep.cup_hand is not None)
+    grasp_done_t = property(lambda self: self._ep.grasp_done_t)  # the robot took the cup from the person
+    failed_grasp_t = property(lambda self: self._ep.failed_grasp_t)  # the handover's grasp closed on nothing
+    onset = property(lambda self: self._ep.rec.anomaly_onset_t)
+
+    def noted(self, key: str) -> bool:
+        return key in self._ep.rec.info
+
+    # --- command
+    def set_onset(self, t: float) -> None:
+        """The failure's onset (the first one set counts)."""
+        self._ep.set_onset(t)
+
+    def brake(self, t: float) -> None:
+        """The robot's safety stop."""
+        self._ep.brake(t)
+
+    def release_from_robot(self) -> None:
+        """The gripper lets go of the cup."""
+        self._ep.release_from_robot()
+
+    def note(self, **values) -> None:
+        """Record values in the episode's info.json."""
+        self._ep.rec.info.update(values)
 
 
 class Failure:
@@ -96,13 +154,13 @@ class DropCup(Failure):
         a, b = ep.phase_t(carry)
         self.drop_t = a + u * (b - a)
         self.dropped_in_move = None
-        ep.rec.info.update(drop_carry=carry, drop_fraction=round(float(u), 4))
+        ep.note(drop_carry=carry, drop_fraction=round(float(u), 4))
 
     def step(self, ep, t):
-        if ep.cup_robot is not None and t >= self.drop_t and "dropped_t" not in ep.rec.info:
+        if ep.robot_holds_cup and t >= self.drop_t and not ep.noted("dropped_t"):
             ep.release_from_robot()  # the fingers spring open: a gripper fault
-            self.dropped_in_move = ep.idx
-            ep.rec.info["dropped_t"] = t
+            self.dropped_in_move = ep.move
+            ep.note(dropped_t=t)
             ep.set_onset(t)
 
     def grip(self, ep, move, grip):
@@ -128,14 +186,14 @@ class Collision(Failure):
         d = (b - a)[:2] / max(np.linalg.norm((b - a)[:2]), 1e-6)
         offset = float(ep.rng.uniform(-0.03, 0.03))
         p = np.r_[p[:2] + offset * np.array([-d[1], d[0]]), p[2]]
-        ep.rec.info["collision_offset_m"] = round(offset, 4)
+        ep.note(collision_offset_m=round(offset, 4))
         pb.resetBasePositionAndOrientation(w.clutter, [p[0], p[1], TABLE_TOP + w.clutter_half[2]],
                                            pb.getQuaternionFromEuler([0, 0, ep.rng.uniform(-0.3, 0.3)]),
                                            physicsClientId=ep.c)
 
     def after_step(self, ep, t):
         w = ep.world
-        if ep.rec.anomaly_onset_t is None and (w.contacts(w.robot, w.clutter) or w.contacts(w.cup, w.clutter)):
+        if ep.onset is None and (w.contacts(w.robot, w.clutter) or w.contacts(w.cup, w.clutter)):
             ep.set_onset(t)
 
 
@@ -150,7 +208,7 @@ class ExtraPerson(Failure):
                              rng.uniform(1.6, 1.85))
         self.t = rng.uniform(0.2, 0.65) * ep.t_end
         self.walk_s = rng.uniform(2.0, 4.5)  # how fast they walk in
-        ep.rec.info["intruder_walk_s"] = round(float(self.walk_s), 3)
+        ep.note(intruder_walk_s=round(float(self.walk_s), 3))
         # walks in behind the robot, from outside the camera's view
         self.to = np.array([rng.uniform(-0.45, -0.2), rng.uniform(-0.55, -0.15), 0.0])
         side = np.cross(ep.camera.target - ep.camera.eye, [0, 0, 1.0])
@@ -163,7 +221,7 @@ class ExtraPerson(Failure):
         u = min(max((t - self.t) / self.walk_s, 0.0), 1.0)
         base = self.start + u * (self.to - self.start)
         self.person.place_at_rest(base, 0.0 if u >= 1 else math.atan2(*(self.to - self.start)[1::-1]))
-        if ep.rec.anomaly_onset_t is None and ep.camera.in_view(self.person.base + np.array([0, 0, 1.2]), margin=-0.08):
+        if ep.onset is None and ep.camera.in_view(self.person.base + np.array([0, 0, 1.2]), margin=-0.08):
             ep.set_onset(t)
 
     def others_in_scene(self, ep):
@@ -196,9 +254,9 @@ class JointFault(Failure):
             self.travel_s = float(ep.rng.uniform(1.5, 3.0))  # from the wrong command to the limit
         self.q0, self.saturated_s = None, 0.0
         ep.set_onset(self.t)
-        ep.rec.info.update(fault_joint=self.joint + 1, fault_keep=round(self.keep, 4))
+        ep.note(fault_joint=self.joint + 1, fault_keep=round(self.keep, 4))
         if self.variant == "joint_limit":
-            ep.rec.info.update(fault_variant=self.variant)
+            ep.note(fault_variant=self.variant)
 
     def motor_forces(self, ep, t, forces):
         if t >= self.t:
@@ -215,7 +273,7 @@ class JointFault(Failure):
             self.limit = hi if self.sign > 0 else lo
             self.q0 = float(q[j])
             self.speed = max(abs(self.limit - self.q0), 0.1) / self.travel_s
-            ep.rec.info.update(fault_limit_rad=self.limit, fault_speed_rad_s=round(self.speed, 4))
+            ep.note(fault_limit_rad=self.limit, fault_speed_rad_s=round(self.speed, 4))
         q = np.array(q, float)
         goal = self.q0 + self.sign * self.speed * (t - self.t)
         beyond = self.limit + self.sign * 0.5
@@ -240,9 +298,9 @@ class JointFault(Failure):
             why = "tracking" if abs(q[j] - ep.q_target[j]) > REFLEX_ERROR else None
         if why:
             ep.brake(t)
-            ep.rec.info["reflex_t"] = t
+            ep.note(reflex_t=t)
             if self.variant == "joint_limit":
-                ep.rec.info["fault_reflex"] = why
+                ep.note(fault_reflex=why)
 
 
 class FailedGrasp(Failure):
@@ -255,7 +313,7 @@ class FailedGrasp(Failure):
         scale = ep.rng.uniform(0.8, 1.5)  # how far the cup drifts away from the closing fingers
         self.drift = (a, a + 0.7 * (b - a), scale * np.array([0.0, -0.03, -0.09]) + ep.rng.normal(0, 0.01, 3))
         ep.set_onset(a)
-        ep.rec.info["grasp_drift_scale"] = round(float(scale), 4)
+        ep.note(grasp_drift_scale=round(float(scale), 4))
 
     def person_hand(self, ep, t, hand):
         a, b, off = self.drift
@@ -304,16 +362,16 @@ class FailedHandover(Failure):
         else:
             self.release_t = ep.phase_t("release_to_person")[0] + ep.rng.uniform(0.0, 0.3)
         self.released_in_move = None
-        ep.rec.info["handover_failure"] = self.variant
+        ep.note(handover_failure=self.variant)
 
     def person_takes_cup_back(self, ep):
         return self.variant != "not_taken"
 
     def step(self, ep, t):
-        if t >= self.release_t and ep.cup_robot is not None and ep.cup_hand is None and "released_t" not in ep.rec.info:
+        if t >= self.release_t and ep.robot_holds_cup and not ep.person_holds_cup and not ep.noted("released_t"):
             ep.release_from_robot()
-            self.released_in_move = ep.idx
-            ep.rec.info["released_t"] = t
+            self.released_in_move = ep.move
+            ep.note(released_t=t)
             ep.set_onset(t)
 
     def grip(self, ep, move, grip):

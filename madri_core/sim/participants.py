@@ -7,7 +7,7 @@ import numpy as np
 
 from ..vocab import AnomalyKind
 from .config import SceneConfig
-from .episode import EpisodeSpec, Participant
+from .spec import EpisodeSpec, Participant
 
 # Persistent behaviour: where each person stands, how high and far they hand over, how fast they
 # walk and react, how much their hand shakes. Differences are of the size seen between people.

@@ -127,6 +127,22 @@ class Camera:
     ambient: float
     diffuse: float
 
+    @classmethod
+    def drawn(cls, rng, scene, width: int, height: int) -> "Camera":
+        """The episode's camera and light: the scene's, jittered per trial by `rng` (the scene's own light and
+        material values win over the draws, which are made all the same, so a trial's other draws stay put)."""
+        j = scene.camera_jitter
+        eye = np.array(scene.camera_eye, float) + j * rng.normal(0, 0.03, 3)
+        target = np.array(scene.camera_target, float) + j * rng.normal(0, 0.02, 3)
+        fov = scene.fov + j * rng.uniform(-2, 2)
+        light = (rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(1.5, 2.5))
+        color = tuple(np.clip(1 - rng.uniform(0, 0.15, 3), 0, 1))
+        ambient, diffuse = rng.uniform(0.5, 0.7), rng.uniform(0.4, 0.6)
+        return cls(eye=eye, target=target, fov=fov, width=width, height=height,
+                   light_direction=tuple(scene.light_direction or light), light_color=tuple(scene.light_color or color),
+                   ambient=ambient if scene.ambient is None else scene.ambient,
+                   diffuse=diffuse if scene.diffuse is None else scene.diffuse)
+
     def matrices(self, shake=np.zeros(3)):
         view = pb.computeViewMatrix(list(self.eye + shake), list(self.target), [0, 0, 1])
         proj = pb.computeProjectionMatrixFOV(self.fov, self.width / self.height, 0.1, 10.0)
@@ -266,6 +282,41 @@ class World:
         dq = np.array([s[1] for s in st])
         tau = np.array([s[3] for s in st])  # the motor torque PyBullet applied this step
         return q, dq, tau, np.array([s[0] for s in fg]), np.array([s[1] for s in fg]), np.array([s[3] for s in fg])
+
+    def settle_arm(self, q0, kp: float, kv: float, steps: int = 120):
+        """The arm put at `q0` and held there by its position motors for `steps` physics steps, so that a recording
+        does not begin with the motors catching the arm; returns `q0`."""
+        for j, v in enumerate(q0):
+            pb.resetJointState(self.robot, j, v, physicsClientId=self.c)
+        pb.setJointMotorControlArray(self.robot, list(ARM_JOINTS), pb.POSITION_CONTROL, targetPositions=list(q0),
+                                     positionGains=[kp] * 7, velocityGains=[kv] * 7, forces=list(MAX_TORQUE),
+                                     physicsClientId=self.c)
+        for _ in range(steps):
+            pb.stepSimulation(physicsClientId=self.c)
+        return q0
+
+    def weld_cup_to_gripper(self):
+        """The weld that holds the cup in the gripper where it is now, if both fingers touch it (else None)."""
+        if not all(self.contacts(self.robot, self.cup, link_a=j) for j in FINGER_JOINTS):
+            return None
+        gp, go = self.pose(self.robot, GRASP_LINK)
+        cp, co = self.pose(self.cup)
+        inv_p, inv_o = pb.invertTransform(gp, go)
+        rel_p, rel_o = pb.multiplyTransforms(inv_p, inv_o, cp, co)
+        weld = pb.createConstraint(self.robot, GRASP_LINK, self.cup, -1, pb.JOINT_FIXED, [0, 0, 0], rel_p, [0, 0, 0],
+                                   rel_o, physicsClientId=self.c)
+        pb.changeConstraint(weld, maxForce=60, physicsClientId=self.c)
+        return weld
+
+    def hold_cup_in_hand(self, hand):
+        """(constraint, offset from the hand, orientation): the cup kept where it is relative to a person's hand."""
+        cup_pos, cup_orn = self.pose(self.cup)
+        held = pb.createConstraint(self.cup, -1, -1, -1, pb.JOINT_FIXED, [0, 0, 0], [0, 0, 0], list(cup_pos),
+                                   childFrameOrientation=list(cup_orn), physicsClientId=self.c)
+        return held, cup_pos - hand, cup_orn
+
+    def remove(self, constraint) -> None:
+        pb.removeConstraint(constraint, physicsClientId=self.c)
 
     def contacts(self, a, b, link_a=None) -> bool:
         kw = {} if link_a is None else {"linkIndexA": link_a}
