@@ -9,6 +9,7 @@ from pathlib import Path
 import pandas as pd
 
 from . import modalities, params as P, paths, provenance, tracking
+from .stages import Stages
 from .ingest.contract import MANIFEST
 from .notebook import run_notebook
 
@@ -61,26 +62,16 @@ def _ablate(p: dict, params_path: str, overrides: dict, only: list[str] | None =
     sweep = tracking.Sweep(p["name"], p, tags={"madri.params": params_path})
     todo = [job for job in jobs(p) if not only or job[0] in only]
     print(f"ablation {p['name']}: {len(todo)} notebooks; MLflow {tracking.tracking_uri()} (parent run {sweep.parent})")
-    timings, failed = [], []
+    stages = Stages(sweep, width=28)
+    timings, failed = stages.timings, stages.failed
 
     def one(label: str, nb: str, extra: dict) -> None:
-        cid = sweep.child(label, nb.split("_")[0])
         out_name = nb if not extra else nb.replace(".ipynb", f"_{label}.ipynb")
-        t0 = time.perf_counter()
-        status = "FINISHED"
-        try:
-            run_notebook(nb, p["name"], {"params_file": params_path, "run_id": cid, "overrides": overrides, **extra},
-                         out_name=out_name)
-        except Exception as e:  # papermill's execution error names the cell; the notebook keeps the traceback
-            status = "FAILED"
-            failed.append(label)
-            msg = str(e).strip().splitlines()
-            print(f"  FAILED {label}: {msg[-1] if msg else type(e).__name__} "
-                  f"(see {paths.executed_notebook(p['name'], out_name)})")
-        dt = time.perf_counter() - t0
-        sweep.end(cid, failed=status == "FAILED")
-        timings.append({"stage": label, "notebook": out_name, "status": status, "seconds": round(dt, 1)})
-        print(f"  {status.lower():8s} {label:28s} {dt:7.1f} s", flush=True)
+        # papermill's execution error names the cell; the notebook keeps the traceback
+        stages.run(label, lambda cid: run_notebook(nb, p["name"], {"params_file": params_path, "run_id": cid,
+                                                                   "overrides": overrides, **extra}, out_name=out_name),
+                   nb.split("_")[0], with_run_id=True, columns={"notebook": out_name},
+                   hint=f"(see {paths.executed_notebook(p['name'], out_name)})")
 
     t_start = time.perf_counter()
     first, detectors, last = (todo[:2], todo[2:-1], todo[-1:]) if not only else ([], [], todo)

@@ -1,34 +1,14 @@
-"""The participant-cross-validated study (`make study`, params/study.yaml): every fold fine-tunes its own
-backbone, extracts, and fits every model with several detector seeds; the pooled analysis ranks anomalous
-clips only against normal-video clips of the same fold at the same clip index (or task phase), compares
-models with a paired bootstrap over videos and writes the claims table.
-
-    results/<name>/fold{f}_bb{b}/            one fold x backbone seed: finetune/ (checkpoint, grammar)
-    results/<name>/fold{f}_bb{b}/seed{d}/    one detector seed: models/<model>/{scores.parquet,metrics.csv}
-    results/<name>/scores.parquet            every run's test and validation clip scores, long format
-    results/<name>/metrics.csv               per fold x backbone x seed x model (evaluate's columns)
-    results/<name>/pooled.csv                per model, pooled over folds (and seeds): matched AUROC [CI], ...
-    results/<name>/by_kind.csv               per model x failure kind, pooled
-    results/<name>/claims.csv                claim | paper | ours, difference [95 % CI] | verdict (all kinds,
-                                             then per kind)
-    results/<name>/curve.csv                 false alarms / detection / delay as the threshold moves
-
-A finished stage is reused: fine-tuning by its checkpoint and grammar (fold 0, backbone seed 0 takes the
-single-split run's when it has the same configuration), extraction by the feature cache, a detector by
-its metrics file. Pixel baseline and the rule scorers do not depend on the backbone: they run with
-backbone seed 0 only; the rules are deterministic, so they run with detector seed 0 only.
-"""
+"""The study's analysis: every finished run's clip scores pooled over folds and seeds, matched AUROC per model and
+per failure kind with intervals from resampling videos, the paired claims, the threshold curve."""
 from __future__ import annotations
 
-import shutil
-import time
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from . import events, modalities, params as P, paths, scoring, tracking
-from .folds import Fold, make_folds
+from .. import events, modalities, paths, scoring, tracking
+from .plan import detector_seeds, backbone_seeds, plan, run_name
 
 # (a, b, the paper's AUROC of a minus b): the MADRI paper's ROC AUCs (Ribeiro et al., CITATION.cff; pixel 0.64,
 # vision 0.70, vision+scene graph 0.60, vision+sensor 0.78, all 0.79); None: the paper does not report it.
@@ -42,212 +22,8 @@ KEEP = ["clip_id", "episode", "participant", "anomaly_type", "clip", "start_s", 
 
 
 # ---------------------------------------------------------------- plan
-def participants_of(p: dict) -> list[str]:
-    from .ingest.table import read_manifest
-    from .pipeline.data import data_root
-    return sorted(read_manifest(data_root(p)).participant.astype(str).unique())
 
 
-def plan(p: dict) -> list[Fold]:
-    """The study's folds: fold 0 is the params' own split, the others follow folds.make_folds' rule."""
-    first = {k: p[k] for k in ("train_participants", "val_participants", "test_participants")}
-    return make_folds(participants_of(p), p["study_folds"], len(p["val_participants"]), p["seed"], first=first)
-
-
-def backbone_seeds(p: dict, fold: int) -> list[int]:
-    n = p["study_backbone_seeds"] if fold in p["study_backbone_folds"] else 1
-    return [p["seed"] + b for b in range(n)]
-
-
-def detector_seeds(p: dict, model: str, bb: int) -> list[int]:
-    if model in modalities.RULES:
-        return [p["seed"]] if bb == p["seed"] else []
-    if model == modalities.PIXEL:
-        return [p["seed"] + d for d in range(min(p["study_pixel_seeds"], p["study_detector_seeds"]))] if bb == p["seed"] else []
-    return [p["seed"] + d for d in range(p["study_detector_seeds"])]
-
-
-def run_name(p: dict, fold: int, bb: int, seed: int | None = None) -> str:
-    name = f"{p['name']}/fold{fold}_bb{bb}"
-    return name if seed is None else f"{name}/seed{seed}"
-
-
-def fold_params(p: dict, fold: Fold, bb: int) -> dict:
-    return {**p, **fold.params(), "seed": bb, "name": run_name(p, fold.index, bb)}
-
-
-# ---------------------------------------------------------------- stages
-def finetune_done(q: dict) -> bool:
-    from . import finetune as ft
-    ck, gram = paths.checkpoint(q["name"]), paths.grammar_file(q["name"])
-    return ck.exists() and gram.exists() and ft.load_checkpoint(ck)["meta"]["config_id"] == ft.config_id(q)
-
-
-def share_checkpoint(q: dict, other: str) -> bool:
-    """Fold 0, backbone seed 0: take the single-split run's fine-tuning when its configuration is the same."""
-    if not other or not finetune_done({**q, "name": other}):
-        return False
-    with paths.atomic_write(paths.finetune_dir(q["name"])) as tmp:
-        shutil.copytree(paths.finetune_dir(other), tmp)
-    return True
-
-
-SHARE_IGNORES = ("name", "models", "sweep_workers")  # what a detector's outputs do not depend on (and study_*)
-
-
-def detector_identity(q: dict) -> dict:
-    """The parameters a detector run's outputs depend on (the dataset by its resolved folder)."""
-    from .finetune import identity
-    return identity({k: v for k, v in q.items() if not k.startswith("study_")}, SHARE_IGNORES)
-
-
-def same_run(p: dict, q: dict, r: dict) -> bool:
-    """Whether the detector run `r` (a detector seed of the fold `q`) is the single-split run `study_share`:
-    the same parameters (its params file, on the same dataset) and the very same fine-tuned checkpoint."""
-    from .features import file_sha
-    other = p["study_share"]
-    ck_o, ck_r = paths.checkpoint(other), paths.checkpoint(q["name"])
-    if not other or not ck_o.exists() or not ck_r.exists():
-        return False
-    try:
-        o = P.with_overrides(P.load(f"{other}.yaml"), {"data_dir": r["data_dir"]})
-    except (FileNotFoundError, ValueError):
-        return False
-    return detector_identity(o) == detector_identity(r) and file_sha(ck_o) == file_sha(ck_r)
-
-
-def copy_shared(p: dict, r: dict, model: str) -> bool:
-    """Copy the single-split run's outputs of `model` into the run `r` when it has them, fitted after its
-    checkpoint was written (so on its features); the caller has checked `same_run`."""
-    other = p["study_share"]
-    metrics = paths.model_metrics(other, model)
-    if not metrics.exists() or metrics.stat().st_mtime < paths.checkpoint(other).stat().st_mtime:
-        return False
-    with paths.atomic_write(paths.model_dir(r["name"], model)) as tmp:
-        shutil.copytree(paths.model_dir(other, model), tmp)
-    return True
-
-
-def share_detector(p: dict, q: dict, r: dict, model: str) -> bool:
-    """Fold 0 (`q`), backbone seed 0, detector seed 0 (`r`): take the single-split run's outputs of `model`
-    when it is the same run (`same_run`, `copy_shared`)."""
-    return same_run(p, q, r) and copy_shared(p, r, model)
-
-
-def run(params_file: str, data_dir: str | None = None, progress: bool = True) -> int:
-    """The whole study; resumes. Returns 1 when a stage failed (the others still ran)."""
-    p = P.load(params_file)
-    if data_dir:
-        p = P.with_overrides(p, {"data_dir": str(Path(data_dir).resolve())})
-    if p["ft_from"]:
-        raise P.ParamsError(f"{params_file}: ft_from ({p['ft_from']!r}) is for a single run; the study fine-tunes "
-                            "every fold on that fold's training participants (study_share reuses the single split's)")
-    folds = plan(p)
-    with paths.run_lock(p["name"], "study") as killed:
-        if killed:
-            tracking.mark_killed(f"study {p['name']}")
-        return _run(p, folds, params_file, progress)
-
-
-def _run(p: dict, folds: list[Fold], params_file: str, progress: bool) -> int:
-    from .pipeline import extract, finetune
-    sweep = tracking.Sweep(p["name"], p, tags={"madri.params": str(params_file), "madri.kind": "study"}, kind="study")
-    print(f"study {p['name']}: {len(folds)} folds; MLflow {tracking.tracking_uri()} (parent run {sweep.parent})")
-    for f in folds:
-        print(f"  fold {f.index}: train {', '.join(f.train)} | val {', '.join(f.val)} | test {', '.join(f.test)}")
-    failed, timings = [], []
-
-    def stage(label: str, fn, active: bool = True):
-        cid = sweep.child(label, label.split("/")[-1])
-        t0 = time.perf_counter()
-        ok = True
-        try:
-            if active:
-                with tracking.run(run_id=cid):
-                    fn()
-            else:  # the stage logs through the client itself (many detectors, one child run)
-                fn(cid)
-        except Exception as e:  # the study goes on with the other folds; the child run is FAILED
-            ok = False
-            failed.append(label)
-            print(f"  FAILED {label}: {type(e).__name__}: {str(e).strip().splitlines()[-1] if str(e).strip() else ''}")
-        dt = time.perf_counter() - t0
-        sweep.end(cid, failed=not ok)
-        timings.append({"stage": label, "status": "FINISHED" if ok else "FAILED", "seconds": round(dt, 1)})
-        print(f"  {'finished' if ok else 'failed':8s} {label:34s} {dt:7.1f} s", flush=True)
-        return ok
-
-    for f in folds:
-        for bb in backbone_seeds(p, f.index):
-            q = fold_params(p, f, bb)
-            tag = f"fold{f.index}_bb{bb}"
-
-            def do_finetune(q=q, f=f, bb=bb):
-                if finetune_done(q):
-                    print(f"  fine-tuning reused: {paths.finetune_dir(q['name'])}")
-                    return
-                if f.index == 0 and bb == p["seed"] and share_checkpoint(q, p["study_share"]):
-                    print(f"  fine-tuning shared with results/{p['study_share']} (same configuration)")
-                    return
-                finetune.run(q, progress=progress)
-
-            if not stage(f"{tag}/finetune", do_finetune):
-                continue
-            if not stage(f"{tag}/extract", lambda q=q: extract.run(q, progress=progress)):
-                continue
-            stage(f"{tag}/detect", lambda cid, q=q, f=f, bb=bb: _detect_all(p, q, f.index, bb, progress,
-                                                                             lambda m: sweep.log_metrics(cid, m)),
-                  active=False)
-    t0 = time.perf_counter()
-    stage("pooled", lambda: analyse(p, log=True))
-    with paths.atomic_write(paths.run_dir(p["name"]) / "timings.csv") as tmp:
-        pd.DataFrame(timings).to_csv(tmp, index=False)
-    total = sum(t["seconds"] for t in timings)
-    from . import provenance
-    provenance.write(paths.run_dir(p["name"]), f"madri study --params {p['name']}.yaml", paths.ROOT / p["data_dir"],
-                     failed=failed, study_min=round(total / 60, 1))
-    sweep.log_metric("study_s", total)
-    sweep.end(sweep.parent, failed=bool(failed))
-    claims = paths.run_dir(p["name"]) / "claims.csv"
-    if claims.exists():
-        print("\n" + format_claims(read_claims(claims)))
-    print(f"\nstudy: {total / 60:.1f} min ({time.perf_counter() - t0:.0f} s analysis); {len(failed)} failed"
-          + (f": {', '.join(failed)}" if failed else ""))
-    return 1 if failed else 0
-
-
-def _detect_all(p: dict, q: dict, fold: int, bb: int, progress: bool, log=None) -> None:
-    """Every model x detector seed of one fold and backbone; a finished one (its metrics file) is reused.
-    Each run's main metrics go to the stage's MLflow child (reused ones too, read from their files)."""
-    from tqdm.auto import tqdm
-
-    from .pipeline import detect, extract, pixel
-    runs = [(m, d) for m in p["models"] for d in detector_seeds(p, m, bb)]
-    todo = [(m, d) for m, d in runs if not paths.model_metrics(run_name(p, fold, bb, d), m).exists()]
-    r0 = {**q, "seed": p["seed"], "name": run_name(p, fold, bb, p["seed"])}
-    if fold == 0 and bb == p["seed"] and same_run(p, q, r0):  # checked once: params and checkpoint hash
-        shared = [(m, d) for m, d in todo if d == p["seed"] and copy_shared(p, r0, m)]
-        if shared:
-            print(f"  shared with results/{p['study_share']} (same configuration): {', '.join(m for m, _ in shared)}")
-        todo = [x for x in todo if x not in shared]
-    t = extract.feature_table(q) if any(m != modalities.PIXEL for m, _ in todo) else None
-    for m, d in tqdm(todo, desc=f"fold {fold} backbone {bb}: detectors", disable=not progress):
-        r = {**q, "seed": d, "name": run_name(p, fold, bb, d)}
-        if m == modalities.PIXEL:
-            pixel.run(r, progress=False)
-        else:
-            detect.run(r, m, progress=False, table=t)
-    if log is None:
-        return
-    for m, d in runs:
-        mm = pd.read_csv(paths.model_metrics(run_name(p, fold, bb, d), m))
-        main = mm[(mm.kind == "all") & (mm.eval_set == "full")].iloc[0]
-        log({f"fold{fold}/bb{bb}/seed{d}/{modalities.metric_name(m)}/{k}": float(main[k])
-             for k in ("auroc_matched", "auroc_phase", "auroc", "detection_rate", "false_events_per_min")
-             if np.isfinite(main[k])})
-
-
-# ---------------------------------------------------------------- analysis
 def detector_runs(p: dict):
     """(fold, backbone seed, model, detector seed) of every detector run the study plans."""
     for f in plan(p):
@@ -454,7 +230,7 @@ def analyse(p: dict, log: bool = False) -> dict:
     for k in ("metrics", "pooled", "by_kind", "claims", "curve"):
         with paths.atomic_write(folder / f"{k}.csv") as tmp:
             out[k].to_csv(tmp, index=False)
-    from .report import study_markdown
+    from ..report import study_markdown
     with paths.atomic_write(folder / "tables.md") as tmp:
         Path(tmp).write_text(study_markdown(out["pooled"], out["claims"].assign(paper=out["claims"].paper.fillna("")),
                                             out["by_kind"]))
