@@ -451,6 +451,16 @@ def test_a_per_phase_bundle_takes_each_clips_p_value_against_the_calibration_cli
     assert own  # some clips were judged against their own phase
 
 
+def _sensor_clips(p: dict):
+    """The run's clips cut at the monitor's stride: (sensor block, its complete rows, normal recordings, participant,
+    the validation participants' calibration part)."""
+    from madri_core.pipeline.data import clip_table, validation_parts
+    t = clip_table({**p, "clip_stride": STRIDE}, False)
+    X = t.blocks["sensor"]
+    return (X, np.isfinite(X).all(1), (t.clips.anomaly_type == "").to_numpy(), t.clips.participant.astype(str).to_numpy(),
+            validation_parts(t.clips, p)[1])
+
+
 def test_cross_calibration_scores_each_training_participant_with_the_detector_refitted_without_them(
         sweep, run_params, tmp_path):
     """The smoke run trains on P1 alone; the bundle is exported as if P1 and P3 were its training
@@ -459,7 +469,6 @@ def test_cross_calibration_scores_each_training_participant_with_the_detector_re
     refit that never saw them; with one training participant it is refused with a clear error."""
     from madri_core import paths
     from madri_core.detectors import Detector
-    from madri_core.pipeline.data import clip_table, validation_parts
     from madri_core.pipeline.detect import fit_without
     from madri_core.pipeline.extract import feature_table
     p = {**run_params, "train_participants": ["P1", "P3"], "test_participants": []}
@@ -469,13 +478,8 @@ def test_cross_calibration_scores_each_training_participant_with_the_detector_re
     b = B.load(out)
     cal = b.meta["calibration"]
     assert cal["participants"] == ["P2", "P1", "P3"] and cal["cross"]["participants"] == ["P1", "P3"]
-    t = clip_table({**p, "clip_stride": STRIDE}, False)
-    normal = (t.clips.anomaly_type == "").to_numpy()
-    who = t.clips.participant.astype(str).to_numpy()
-    X = t.blocks["sensor"]
-    ok = np.isfinite(X).all(1)
-    train = feature_table(p)
-    _, cal_part = validation_parts(t.clips, p)  # the calibration part of P2's normal videos, never early stopping's
+    X, ok, normal, who, cal_part = _sensor_clips(p)  # cal_part: P2's normal videos' calibration part, never
+    train = feature_table(p)                          # early stopping's
     parts = [Detector.load(paths.detector_file(p["name"], "sensor")).decision_function(X[ok & cal_part])]
     for q in ("P1", "P3"):
         parts.append(fit_without(p, "sensor", train, q).decision_function(X[ok & normal & (who == q)]))
@@ -496,20 +500,14 @@ def test_with_cross_calibration_a_training_participants_calibration_recordings_a
     detector as it is."""
     from madri_core import paths
     from madri_core.detectors import Detector
-    from madri_core.pipeline.data import clip_table, validation_parts
     from madri_core.pipeline.detect import fit_without
     from madri_core.pipeline.extract import feature_table
     p = {**run_params, "train_participants": ["P1", "P3"], "test_participants": []}
     out = B.export(p, "all", tmp_path / "cross_extra", stride=STRIDE, progress=False, cross=True, calibration_data=smoke)
     b = B.load(out)
     assert b.meta["calibration"]["extra"]["participants"] == ["P1", "P2", "P3"]
-    t = clip_table({**p, "clip_stride": STRIDE}, False)
-    normal = (t.clips.anomaly_type == "").to_numpy()
-    who = t.clips.participant.astype(str).to_numpy()
-    X = t.blocks["sensor"]
-    ok = np.isfinite(X).all(1)
+    X, ok, normal, who, cal_part = _sensor_clips(p)
     train = feature_table(p)
-    _, cal_part = validation_parts(t.clips, p)
     run_det = Detector.load(paths.detector_file(p["name"], "sensor"))
     parts = [run_det.decision_function(X[ok & cal_part]), run_det.decision_function(X[ok & normal & (who == "P2")])]
     for q in ("P1", "P3"):  # the run's recordings of them and the calibration dataset's (here: the same videos)
