@@ -131,15 +131,12 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
     participant but the test participants, join the calibration, scored by the detector as it is (with `cross`,
     a training participant's by the detector refitted without them: the detector as it is has learnt that
     person, and their scores would run low)."""
-    import torch
     from safetensors.torch import save_file
 
     from .. import features as fx
     from .. import finetune as ft
     from ..detectors import Detector, FeatureAEDetector, FusedDetector
     from ..grammar import Grammar
-    from ..pipeline.data import clip_table, split_of, validation_parts
-    from ..vocab import AG_OBJECTS, AG_PREDICATES
 
     sub_models(model, [])  # only the feature autoencoders: says so before anything is loaded
     out = Path(out) if out else paths.bundle_dir(p["name"], model)
@@ -158,8 +155,48 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
     subs = sub_models(model, trained)
     if stride < 1 or stride > p["clip_frames"]:
         raise BundleError(f"stride must be 1..{p['clip_frames']} frames, got {stride}")
-    # calibration clips: the calibration part of the validation participants' normal videos (never the part
-    # that picked the detectors' epochs), cut at the monitor's stride
+    cs = _calibration_set(p, stride, cross, calibration_data, backbone, pre, grammar, progress)
+    tmp_files: dict[str, dict] = {}
+    dets = {}
+    for blocks, name in subs.items():
+        if name in modalities.FUSED:
+            blocks = modalities.fused_blocks(blocks, len(p["sensor_channels"]))
+        det = Detector.load(paths.detector_file(p["name"], name))  # our own run's file
+        if not isinstance(det, (FeatureAEDetector, FusedDetector)):
+            raise BundleError(f"{name}: a {type(det).__name__} cannot be exported")
+        s_all = _calibration_scores(p, name, det, np.hstack([cs.blocks[b] for b in blocks]), cs, progress)
+        fname = f"detector-{name.replace('+', '-')}.safetensors"
+        tmp_files[fname], dets[name] = _bundled(det, s_all, cs, target_per_min, per_phase, ck["meta"]["classes"])
+        dets[name] = {"blocks": {b: int(cs.blocks[b].shape[1]) for b in blocks}, "file": fname, **dets[name]}
+    tmp_files["backbone.safetensors"] = {k: v.detach().contiguous().clone() for k, v in backbone.state_dict().items()}
+    meta = _meta(p, model, ck, pre, grammar, stride, dets, cs, cross, target_per_min)
+    with paths.atomic_write(out) as tmp:
+        tmp.mkdir(parents=True)
+        files = {}
+        for fname, tensors in tmp_files.items():
+            save_file(tensors, str(tmp / fname))
+            files[fname] = _sha(tmp / fname)
+        meta["files"] = files
+        (tmp / MANIFEST).write_text(json.dumps(_jsonable(meta), indent=1))
+    return out
+
+
+@dataclass
+class _CalibrationSet:
+    blocks: dict           # block -> (clips, width)
+    clips: pd.DataFrame    # the calibration clips, with their online phase
+    split: np.ndarray      # per clip: val, train (cross-calibration) or extra (calibration_data)
+    held_out: list         # the training participants scored by refits without them (cross-calibration)
+    extra: dict | None     # what the calibration dataset gave
+    minutes: float
+    train_table: object = None  # the run's feature table, for the refits
+
+
+def _calibration_set(p, stride, cross, calibration_data, backbone, pre, grammar, progress) -> _CalibrationSet:
+    """The calibration clips, cut at the monitor's `stride`: the calibration part of the validation participants'
+    normal videos (never the part that picked the detectors' epochs), with `cross` every training participant's,
+    with `calibration_data` that dataset's normal recordings (`_extra_calibration`)."""
+    from ..pipeline.data import clip_table, split_of, validation_parts
     t = clip_table({**p, "clip_stride": stride}, progress)
     split = split_of(t.clips, p)
     normal = (t.clips.anomaly_type == "").to_numpy()
@@ -172,7 +209,6 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
         raise BundleError(f"cross-calibration refits each detector without one training participant: it needs at "
                           f"least 2 with normal videos, the run has {held_out}")
     rows = np.flatnonzero(cal_part | ((split == "train") & normal & cross))
-    mode = "fp32" if p["extract_mode"] == "auto" else p["extract_mode"]
     blocks_all, cal = _calibration_clips(p, t, rows, backbone, pre, grammar, stride, progress)
     cal_split = split[rows]
     extra = None
@@ -185,64 +221,73 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
         extra = {"data": str(Path(calibration_data).resolve()), "videos": int(c2.episode.nunique()),
                  "minutes": float(c2.groupby("episode").end_s.max().sum() / 60.0),
                  "participants": sorted(set(c2.participant.astype(str)))}
-    by = cal.participant.astype(str).to_numpy()
-    minutes = float(cal.groupby("episode").end_s.max().sum() / 60.0)
+    train_table = None
     if cross:
-        from ..pipeline.detect import fit_without
         from ..pipeline.extract import feature_table
         train_table = feature_table(p)
-    tmp_files: dict[str, dict] = {}
-    dets = {}
-    for blocks, name in subs.items():
-        if name in modalities.FUSED:
-            blocks = modalities.fused_blocks(blocks, len(p["sensor_channels"]))
-        det = Detector.load(paths.detector_file(p["name"], name))  # our own run's file
-        if not isinstance(det, (FeatureAEDetector, FusedDetector)):
-            raise BundleError(f"{name}: a {type(det).__name__} cannot be exported")
-        X = np.hstack([blocks_all[b] for b in blocks])
-        ok = np.ones(len(X), bool) if isinstance(det, FusedDetector) else np.isfinite(X).all(1)
-        s_all = np.full(len(X), np.nan)
-        # recordings the detector never saw: scored as it is (with cross-calibration, a training participant's
-        # recordings of the calibration dataset are scored by the refit without that participant, below)
-        val = ok & np.isin(cal_split, ["val", "extra"]) & ~np.isin(by, held_out)
-        s_all[val] = det.decision_function(X[val])
-        if progress and cross:
-            print(f"{name}: calibration on the validation recordings scored; refitting without each of "
-                  f"{', '.join(held_out)} (cross-calibration)", flush=True)
-        for q in held_out:  # a training participant: scored by the detector that never saw them
-            m = ok & (by == q)
-            if m.any():
-                t_fit = time.perf_counter()
-                s_all[m] = fit_without(p, name, train_table, q).decision_function(X[m])
-                if progress:
-                    print(f"  {name} without {q}: refitted and scored {int(m.sum())} clips in "
-                          f"{time.perf_counter() - t_fit:.0f} s", flush=True)
-        ok = np.isfinite(s_all)
-        s = s_all[ok]
-        c = cal[ok]
-        order = c["clip"].to_numpy()
-        in_order = [idx[np.argsort(order[idx])] for idx in c.groupby("episode", sort=True).indices.values()]
-        streams = [s[i] for i in in_order]
-        ph = c.phase.to_numpy()
-        mins = float(c.groupby("episode").end_s.max().sum() / 60.0)
-        rule, summary = choose_rule(streams, mins, target_per_min, phases=[ph[i] for i in in_order] if per_phase else None)
-        calib = Calibration(s, ph if per_phase else None)
-        fname = f"detector-{name.replace('+', '-')}.safetensors"
-        state, arrays, _ = det.to_state()  # the detector's own state, as its save() writes it
-        tensors = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
-        tensors["calibration.scores"] = torch.from_numpy(calib.pooled)
-        for a, v in calib.by_phase.items():
-            tensors[f"calibration.phase.{int(a)}"] = torch.from_numpy(v)
-        tmp_files[fname] = tensors
-        dets[name] = {"blocks": {b: int(blocks_all[b].shape[1]) for b in blocks}, "file": fname,
-                      "class": type(det).__name__, "state": state, "threshold_": float(det.threshold_),
-                      "rule": rule.to_dict(), "calibration": summary,
-                      "per_phase": {"min_per_phase": MIN_PER_PHASE, "phases": {
-                          ck["meta"]["classes"][int(a)]: int(v.size) for a, v in calib.by_phase.items()}} if per_phase else None,
-                      "calibration_score_quantiles": {q: float(np.quantile(s, float(q))) for q in
-                                                      ("0.5", "0.9", "0.95", "0.99")}}
-    tmp_files["backbone.safetensors"] = {k: v.detach().contiguous().clone() for k, v in backbone.state_dict().items()}
-    meta = {
+    return _CalibrationSet(blocks_all, cal, cal_split, held_out, extra,
+                           float(cal.groupby("episode").end_s.max().sum() / 60.0), train_table)
+
+
+def _calibration_scores(p, name, det, X, cs: _CalibrationSet, progress) -> np.ndarray:
+    """Each calibration clip's score by a detector that never saw its recording: the run's own for the validation
+    participants' and the calibration dataset's (a training participant's, with cross-calibration, by the refit
+    without them, as the run's own recordings of them); NaN where the clip lacks what the detector needs."""
+    from ..detectors import FusedDetector
+    by = cs.clips.participant.astype(str).to_numpy()
+    ok = np.ones(len(X), bool) if isinstance(det, FusedDetector) else np.isfinite(X).all(1)
+    s_all = np.full(len(X), np.nan)
+    val = ok & np.isin(cs.split, ["val", "extra"]) & ~np.isin(by, cs.held_out)
+    s_all[val] = det.decision_function(X[val])
+    if progress and cs.held_out:
+        print(f"{name}: calibration on the validation recordings scored; refitting without each of "
+              f"{', '.join(cs.held_out)} (cross-calibration)", flush=True)
+    if cs.held_out:
+        from ..pipeline.detect import fit_without
+    for q in cs.held_out:  # a training participant: scored by the detector that never saw them
+        m = ok & (by == q)
+        if m.any():
+            t_fit = time.perf_counter()
+            s_all[m] = fit_without(p, name, cs.train_table, q).decision_function(X[m])
+            if progress:
+                print(f"  {name} without {q}: refitted and scored {int(m.sum())} clips in "
+                      f"{time.perf_counter() - t_fit:.0f} s", flush=True)
+    return s_all
+
+
+def _bundled(det, s_all, cs: _CalibrationSet, target_per_min, per_phase, classes) -> tuple[dict, dict]:
+    """(tensors, entry) of one bundled detector: its own state beside its calibration scores (pooled and per
+    phase), the alarm rule chosen on them for `target_per_min`, and what the calibration was."""
+    import torch
+    ok = np.isfinite(s_all)
+    s, c = s_all[ok], cs.clips[ok]
+    order = c["clip"].to_numpy()
+    in_order = [idx[np.argsort(order[idx])] for idx in c.groupby("episode", sort=True).indices.values()]
+    streams = [s[i] for i in in_order]
+    ph = c.phase.to_numpy()
+    mins = float(c.groupby("episode").end_s.max().sum() / 60.0)
+    rule, summary = choose_rule(streams, mins, target_per_min, phases=[ph[i] for i in in_order] if per_phase else None)
+    calib = Calibration(s, ph if per_phase else None)
+    state, arrays, _ = det.to_state()  # the detector's own state, as its save() writes it
+    tensors = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
+    tensors["calibration.scores"] = torch.from_numpy(calib.pooled)
+    for a, v in calib.by_phase.items():
+        tensors[f"calibration.phase.{int(a)}"] = torch.from_numpy(v)
+    entry = {"class": type(det).__name__, "state": state, "threshold_": float(det.threshold_),
+             "rule": rule.to_dict(), "calibration": summary,
+             "per_phase": {"min_per_phase": MIN_PER_PHASE, "phases": {
+                 classes[int(a)]: int(v.size) for a, v in calib.by_phase.items()}} if per_phase else None,
+             "calibration_score_quantiles": {q: float(np.quantile(s, float(q))) for q in ("0.5", "0.9", "0.95", "0.99")}}
+    return tensors, entry
+
+
+def _meta(p, model, ck, pre, grammar, stride, dets, cs: _CalibrationSet, cross, target_per_min) -> dict:
+    """bundle.json but its files' hashes: formats, versions, the backbone, preprocessing, the sensor and
+    scene-graph layouts, the grammar, the detectors, the calibration, the run's parameters."""
+    import torch
+    from ..vocab import AG_OBJECTS, AG_PREDICATES
+    mode = "fp32" if p["extract_mode"] == "auto" else p["extract_mode"]
+    return {
         "format": FORMAT, "model": model, "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "versions": {"madri": __version__, "torch": torch.__version__, "numpy": np.__version__,
                      "python": platform.python_version()},
@@ -255,23 +300,15 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
         "scene_graph": {"objects": list(AG_OBJECTS), "predicates": list(AG_PREDICATES)},
         "grammar": grammar.to_dict(),
         "detectors": dets,
-        "calibration": {"participants": list(p["val_participants"]) + held_out, "videos": int(cal.episode.nunique()),
-                        "clips": int(len(cal)), "minutes": minutes, "stride": int(stride),
-                        "cross": {"participants": held_out, "rule": "each scored by its detector refitted without them; "
-                                  "the backbone was fine-tuned with them"} if cross else None,
-                        "extra": extra,
+        "calibration": {"participants": list(p["val_participants"]) + cs.held_out,
+                        "videos": int(cs.clips.episode.nunique()), "clips": int(len(cs.clips)), "minutes": cs.minutes,
+                        "stride": int(stride),
+                        "cross": {"participants": cs.held_out, "rule": "each scored by its detector refitted without "
+                                  "them; the backbone was fine-tuned with them"} if cross else None,
+                        "extra": cs.extra,
                         "target_false_alarms_per_min": float(target_per_min)},
         "params": _jsonable({k: v for k, v in p.items()}),
     }
-    with paths.atomic_write(out) as tmp:
-        tmp.mkdir(parents=True)
-        files = {}
-        for fname, tensors in tmp_files.items():
-            save_file(tensors, str(tmp / fname))
-            files[fname] = _sha(tmp / fname)
-        meta["files"] = files
-        (tmp / MANIFEST).write_text(json.dumps(_jsonable(meta), indent=1))
-    return out
 
 
 # ------------------------------------------------------------------------------------------------ load
