@@ -144,6 +144,8 @@ def _labels(path: Path) -> pd.DataFrame:
 
 
 def _episode(root: Path, row, params: dict, spec: ClipSpec, issues: list) -> tuple[list[dict], dict] | None:
+    """The clip rows and blocks of one manifest row; None (with the reason in `issues`) when its video, labels or
+    a label of a frame cannot be read. A missing or broken bag or scene graph is noted and leaves its blocks empty."""
     ep = row["episode"]
 
     def note(kind, file, modality, reason):
@@ -171,26 +173,58 @@ def _episode(root: Path, row, params: dict, spec: ClipSpec, issues: list) -> tup
         except ValueError as e:
             note("error", root / row["labels"], "labels", str(e))
             return None
-    t_first = times[0]
-    start_clock = float(row["video_start_s"])
-    onset = float(row["anomaly_onset_s"]) if row["anomaly_onset_s"] else np.nan
-    # sensors
-    streams = None
+    streams = _episode_streams(root, row, params, video, times, note)
+    graphs = _episode_graphs(root, row, params, note)
+    rows, blocks = [], {"frames": [], "actions": [], "sensor": [], "scene_graph": [], "scene_graph_clean": [],
+                        "silence": [], "dynamics": []}
+    ctx = {"row": row, "params": params, "spec": spec, "video": video, "video_t": times - times[0],
+           "start_clock": float(row["video_start_s"]), "streams": streams, "graphs": graphs,
+           "onset": float(row["anomaly_onset_s"]) if row["anomaly_onset_s"] else np.nan}
+    for i, w in enumerate(windows):
+        src = ticks[w]
+        real = len(np.unique(w))  # ticks that are not padding
+        if lab is not None:
+            labs = lab.reindex(src[:real])
+            if labs.action.isna().any():
+                note("error", root / row["labels"], "labels", f"{root / row['labels']}: no label for frame "
+                     f"{int(src[:real][labs.action.isna().to_numpy()][0])}")
+                return None
+        else:
+            labs = None
+        r, parts = _clip(ctx, i, w, src, real, labs)
+        for k, v in parts.items():
+            blocks[k].append(v)
+        rows.append(r)
+    if streams is not None and any(not r["sensor_ok"] for r in rows):
+        bad = sum(not r["sensor_ok"] for r in rows)
+        note("note", row["bag"], "sensor", f"{bad} of {len(rows)} clips have a sensor bin with no sample within "
+             f"{params['sensor_max_gap_s']} s (incomplete: left out of runs that need sensors)")
+    return rows, blocks
+
+
+def _episode_streams(root: Path, row, params: dict, video: Path, times: np.ndarray, note):
+    """The bag's sensor streams, or None (noted): no bag, an unreadable one, or one whose time range misses the video."""
     if not row["bag"]:
         note("exclusion", row["video"], "sensor", "no bag in the manifest: excluded from runs that need sensors")
-    else:
-        bag = root / row["bag"]
-        try:
-            streams = read_streams(bag, params["sensor_channels"])
-            b0, b1 = time_range(streams)
-            v1 = start_clock + (times[-1] - t_first)
-            if b1 < start_clock or b0 > v1:
-                note("error", bag, "sensor", f"{bag}: its time range [{b0:.3f}, {b1:.3f}] s does not overlap the video "
-                     f"{video} [{start_clock:.3f}, {v1:.3f}] s (video_start_s): a bag of another recording?")
-                streams = None
-        except SensorError as e:
-            note("error", bag, "sensor", str(e))
-            streams = None
+        return None
+    bag = root / row["bag"]
+    try:
+        streams = read_streams(bag, params["sensor_channels"])
+        b0, b1 = time_range(streams)
+    except SensorError as e:
+        note("error", bag, "sensor", str(e))
+        return None
+    start_clock = float(row["video_start_s"])
+    v1 = start_clock + (times[-1] - times[0])
+    if b1 < start_clock or b0 > v1:
+        note("error", bag, "sensor", f"{bag}: its time range [{b0:.3f}, {b1:.3f}] s does not overlap the video "
+             f"{video} [{start_clock:.3f}, {v1:.3f}] s (video_start_s): a bag of another recording?")
+        return None
+    return streams
+
+
+def _episode_graphs(root: Path, row, params: dict, note) -> dict:
+    """column -> (frame times, matrices) of the row's readable scene-graph files (the others noted)."""
     graphs = {}
     for col in ("scene_graph", "scene_graph_clean"):
         if row[col]:
@@ -200,57 +234,43 @@ def _episode(root: Path, row, params: dict, spec: ClipSpec, issues: list) -> tup
                 note("error", root / row[col], col, str(e))
         elif col == "scene_graph":
             note("exclusion", row["video"], col, "no scene graph in the manifest")
-    rows, blocks = [], {"frames": [], "actions": [], "sensor": [], "scene_graph": [], "scene_graph_clean": [],
-                        "silence": [], "dynamics": []}
-    video_t = times - t_first
-    for i, w in enumerate(windows):
-        src = ticks[w]
-        real = len(np.unique(w))  # ticks that are not padding
-        start_s, end_s = w[0] / spec.fps, (w[0] + real) / spec.fps
-        if lab is not None:
-            labs = lab.reindex(src[:real])
-            if labs.action.isna().any():
-                note("error", root / row["labels"], "labels", f"{root / row['labels']}: no label for frame "
-                     f"{int(src[:real][labs.action.isna().to_numpy()][0])}")
-                return None
-            actions = labs.action.to_numpy()
-            vals, counts = np.unique(actions, return_counts=True)
-            action, frac = vals[np.argmax(counts)], float(labs.anomaly.astype(int).mean())
-        else:  # an unlabelled clip: no action, no anomaly flag (split "unlabelled" keeps it out of fitting and metrics)
-            actions, action, frac = np.array([], object), "", np.nan
-        r = {"clip_id": f"{ep}/{i:04d}", "episode": ep, "participant": row["participant"], "trial": row["trial"],
-             "anomaly_type": row["anomaly_type"], "onset_s": onset, "clip": i, "start_s": start_s, "end_s": end_s,
-             "t0_clock": start_clock + start_s, "t1_clock": start_clock + end_s, "real_frames": real,
-             "action": action, "anomaly_frac": frac, "anomaly": bool(frac > params["anomaly_fraction"]),
-             "labelled": lab is not None, "video": str(video)}
-        r["action_idx"] = ACTIONS.index(action) if action else -1
-        blocks["frames"].append(src)
-        blocks["actions"].append(np.array([np.mean(actions == a) if len(actions) else 0.0 for a in ACTIONS], np.float32))
-        if streams is not None:
-            v, ok = sensor_block(streams, r["t0_clock"], r["t1_clock"], params["sensor_bins"], params["sensor_max_gap_s"])
-        else:
-            v, ok = None, False
-        blocks["sensor"].append(v)
-        r["sensor_ok"] = ok
-        blocks["dynamics"].append(dynamics_block(streams, r["t0_clock"], r["t1_clock"])[0] if streams is not None else None)
-        gaps = [longest_gap(video_t, start_s, end_s)]
-        gaps += [longest_gap(s.stamps, r["t0_clock"], r["t1_clock"]) for s in streams] if streams is not None \
-            else [np.nan] * len(params["sensor_channels"])
-        gaps.append(longest_gap(graphs["scene_graph"][0], start_s, end_s) if "scene_graph" in graphs else np.nan)
-        blocks["silence"].append(np.asarray(gaps, np.float32))
-        for col in ("scene_graph", "scene_graph_clean"):
-            if col in graphs:
-                g, gok = graph_block(*graphs[col], start_s, end_s)
-            else:
-                g, gok = None, False
-            blocks[col].append(g)
-            r[f"{col}_ok"] = gok
-        rows.append(r)
-    if streams is not None and any(not r["sensor_ok"] for r in rows):
-        bad = sum(not r["sensor_ok"] for r in rows)
-        note("note", row["bag"], "sensor", f"{bad} of {len(rows)} clips have a sensor bin with no sample within "
-             f"{params['sensor_max_gap_s']} s (incomplete: left out of runs that need sensors)")
-    return rows, blocks
+    return graphs
+
+
+def _clip(ctx: dict, i: int, w, src, real: int, labs) -> tuple[dict, dict]:
+    """(the clip table's row, the clip's part of each block) of window `w` of an episode (`ctx`: what `_episode`
+    read); `labs`: the labels of its real frames (None: an unlabelled recording)."""
+    row, params, spec, streams, graphs = ctx["row"], ctx["params"], ctx["spec"], ctx["streams"], ctx["graphs"]
+    start_s, end_s = w[0] / spec.fps, (w[0] + real) / spec.fps
+    if labs is not None:
+        actions = labs.action.to_numpy()
+        vals, counts = np.unique(actions, return_counts=True)
+        action, frac = vals[np.argmax(counts)], float(labs.anomaly.astype(int).mean())
+    else:  # an unlabelled clip: no action, no anomaly flag (split "unlabelled" keeps it out of fitting and metrics)
+        actions, action, frac = np.array([], object), "", np.nan
+    ep, t0 = row["episode"], ctx["start_clock"] + start_s
+    r = {"clip_id": f"{ep}/{i:04d}", "episode": ep, "participant": row["participant"], "trial": row["trial"],
+         "anomaly_type": row["anomaly_type"], "onset_s": ctx["onset"], "clip": i, "start_s": start_s, "end_s": end_s,
+         "t0_clock": t0, "t1_clock": ctx["start_clock"] + end_s, "real_frames": real,
+         "action": action, "anomaly_frac": frac, "anomaly": bool(frac > params["anomaly_fraction"]),
+         "labelled": labs is not None, "video": str(ctx["video"])}
+    r["action_idx"] = ACTIONS.index(action) if action else -1
+    parts = {"frames": src,
+             "actions": np.array([np.mean(actions == a) if len(actions) else 0.0 for a in ACTIONS], np.float32)}
+    if streams is not None:
+        parts["sensor"], r["sensor_ok"] = sensor_block(streams, t0, r["t1_clock"], params["sensor_bins"],
+                                                       params["sensor_max_gap_s"])
+    else:
+        parts["sensor"], r["sensor_ok"] = None, False
+    parts["dynamics"] = dynamics_block(streams, t0, r["t1_clock"])[0] if streams is not None else None
+    gaps = [longest_gap(ctx["video_t"], start_s, end_s)]
+    gaps += [longest_gap(s.stamps, t0, r["t1_clock"]) for s in streams] if streams is not None \
+        else [np.nan] * len(params["sensor_channels"])
+    gaps.append(longest_gap(graphs["scene_graph"][0], start_s, end_s) if "scene_graph" in graphs else np.nan)
+    parts["silence"] = np.asarray(gaps, np.float32)
+    for col in ("scene_graph", "scene_graph_clean"):
+        parts[col], r[f"{col}_ok"] = graph_block(*graphs[col], start_s, end_s) if col in graphs else (None, False)
+    return r, parts
 
 
 def _stack(parts: list, width: int | None) -> np.ndarray:
