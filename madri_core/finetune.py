@@ -223,13 +223,10 @@ def fit(params: dict, Xtr: torch.Tensor, ytr: np.ndarray, Xva: torch.Tensor, yva
 
 
 def _fit(params, Xtr, ytr, Xva, yva, ckpt_dir, run_id, on_epoch, progress, max_epochs, soft) -> dict:
+    """Train until `ft_epochs` (or `max_epochs`) or `ft_patience` epochs without a better validation macro-F1,
+    resuming from `ckpt_dir`'s last checkpoint of the same configuration; best and last checkpoints each epoch."""
     rank, size = world()
-    if params["ft_label"] == "fraction":
-        if soft is None or len(soft) != len(ytr):
-            raise ValueError("ft_label: fraction needs the training clips' action fractions (the clip table's `actions` block)")
-        targets = torch.as_tensor(np.asarray(soft, np.float32))
-    else:
-        targets = torch.tensor(np.asarray(ytr), dtype=torch.long)
+    targets = _targets(params, ytr, soft)
     torch.manual_seed(params["seed"])
     model, source = build_backbone(params, len(ACTIONS))
     meta = checkpoint_meta(params, model, source, run_id)
@@ -239,24 +236,11 @@ def _fit(params, Xtr, ytr, Xva, yva, ckpt_dir, run_id, on_epoch, progress, max_e
     ds = TensorDataset(Xtr, targets)
     per_rank = -(-len(ds) // size)  # what DistributedSampler gives each rank
     drop_last = per_rank > bs  # a partial last batch is dropped unless it is the only one
-    per_epoch = per_rank // bs if drop_last else 1
-    if params["ft_schedule"] == "cosine":  # stepped every batch
-        warm, total = params["ft_warmup_epochs"] * per_epoch, max(epochs * per_epoch, 1)
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: lr_lambda(i, warm, total))
-    else:
-        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="max", factor=0.5, patience=3)
+    sched = _scheduler(params, opt, per_rank // bs if drop_last else 1)
     state = {"epoch": 0, "best_f1": -1.0, "bad": 0, "history": []}
     last, best_path = paths.checkpoint_in(ckpt_dir, "last"), paths.checkpoint_in(ckpt_dir, "best")
     if last.exists():
-        ck = load_checkpoint(last)
-        if ck["meta"]["config_id"] == meta["config_id"]:
-            model.load_state_dict(ck["model"])
-            opt.load_state_dict(ck["optimizer"])
-            sched.load_state_dict(ck["scheduler"])
-            state = ck["state"]
-            meta["mlflow_run_id"] = run_id or ck["meta"]["mlflow_run_id"]
-            if rank == 0 and progress:
-                print(f"resuming from {last} after epoch {state['epoch']}")
+        state = _resume(last, meta, model, opt, sched, run_id, rank == 0 and progress) or state
     weights = class_weights(ytr) if params["ft_class_weights"] else None
     dev = device()
     model.to(dev, memory_format=CHANNELS_LAST)
@@ -266,7 +250,6 @@ def _fit(params, Xtr, ytr, Xva, yva, ckpt_dir, run_id, on_epoch, progress, max_e
     g = torch.Generator().manual_seed(params["seed"])
     sampler = DistributedSampler(ds, size, rank, shuffle=True, seed=params["seed"]) if size > 1 else RandomSampler(ds, generator=g)
     jitter = params["ft_crop_jitter"]
-    reversal = reversal_map(params["ft_time_reversal"])
     stop_at = min(epochs, max_epochs or epochs)
     while state["epoch"] < stop_at and state["bad"] < params["ft_patience"]:
         ep = state["epoch"] + 1
@@ -275,18 +258,9 @@ def _fit(params, Xtr, ytr, Xva, yva, ckpt_dir, run_id, on_epoch, progress, max_e
             sampler.set_epoch(ep)
         else:
             g.manual_seed(params["seed"] * 1000 + ep)  # the same order after a resume
-        losses = []
         loader = DataLoader(ds, batch_size=bs, sampler=sampler, drop_last=drop_last)
-        for xb, yb in tqdm(loader, desc=f"epoch {ep}/{epochs}", unit="batch", disable=not progress or rank, leave=False):
-            if jitter:
-                xb = random_crop(xb, jitter, g)
-            if params["ft_color_jitter"]:
-                xb = color_jitter(xb, params["ft_color_jitter"], g)
-            if params["ft_time_reversal"]:
-                xb, yb = time_reversal(xb, yb, reversal, g)
-            losses.append(train_step(net, opt, xb, yb, weights))
-            if params["ft_schedule"] == "cosine":
-                sched.step()
+        losses = _train_epoch(params, net, opt, sched, loader, weights, g,
+                              tqdm_args={"desc": f"epoch {ep}/{epochs}", "disable": not progress or rank})
         tr_loss = float(np.mean(losses)) if losses else float("nan")
         metrics = {"train_loss": tr_loss, "lr": opt.param_groups[0]["lr"]}
         if rank == 0:
@@ -315,6 +289,55 @@ def _fit(params, Xtr, ytr, Xva, yva, ckpt_dir, run_id, on_epoch, progress, max_e
             if progress:
                 print(f"epoch {ep}: " + ", ".join(f"{k} {v:.4f}" for k, v in metrics.items()), flush=True)
     return {"state": state, "meta": meta, "best": best_path, "last": last}
+
+
+def _targets(params, ytr, soft):
+    """The training targets: class indices, or (`ft_label: fraction`) each clip's action fractions."""
+    if params["ft_label"] == "fraction":
+        if soft is None or len(soft) != len(ytr):
+            raise ValueError("ft_label: fraction needs the training clips' action fractions (the clip table's `actions` block)")
+        return torch.as_tensor(np.asarray(soft, np.float32))
+    return torch.tensor(np.asarray(ytr), dtype=torch.long)
+
+
+def _scheduler(params, opt, per_epoch: int):
+    """Cosine with warm-up, stepped every batch (`per_epoch` batches an epoch), or halving on a validation plateau."""
+    if params["ft_schedule"] == "cosine":
+        warm, total = params["ft_warmup_epochs"] * per_epoch, max(params["ft_epochs"] * per_epoch, 1)
+        return torch.optim.lr_scheduler.LambdaLR(opt, lambda i: lr_lambda(i, warm, total))
+    return torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="max", factor=0.5, patience=3)
+
+
+def _resume(last: Path, meta: dict, model, opt, sched, run_id, say: bool) -> dict | None:
+    """The training state of `last` loaded into model, optimiser and scheduler when it has this configuration
+    (`config_id`), else None (start afresh)."""
+    ck = load_checkpoint(last)
+    if ck["meta"]["config_id"] != meta["config_id"]:
+        return None
+    model.load_state_dict(ck["model"])
+    opt.load_state_dict(ck["optimizer"])
+    sched.load_state_dict(ck["scheduler"])
+    meta["mlflow_run_id"] = run_id or ck["meta"]["mlflow_run_id"]
+    if say:
+        print(f"resuming from {last} after epoch {ck['state']['epoch']}")
+    return ck["state"]
+
+
+def _train_epoch(params, net, opt, sched, loader, weights, g, tqdm_args: dict) -> list[float]:
+    """One pass over `loader`, augmented (crop, colour, time reversal: drawn from `g`); each batch's loss."""
+    jitter, reversal = params["ft_crop_jitter"], reversal_map(params["ft_time_reversal"])
+    losses = []
+    for xb, yb in tqdm(loader, unit="batch", leave=False, **tqdm_args):
+        if jitter:
+            xb = random_crop(xb, jitter, g)
+        if params["ft_color_jitter"]:
+            xb = color_jitter(xb, params["ft_color_jitter"], g)
+        if params["ft_time_reversal"]:
+            xb, yb = time_reversal(xb, yb, reversal, g)
+        losses.append(train_step(net, opt, xb, yb, weights))
+        if params["ft_schedule"] == "cosine":
+            sched.step()
+    return losses
 
 
 def adopt(params: dict, ckpt_dir: Path) -> dict:

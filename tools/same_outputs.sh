@@ -1,7 +1,7 @@
 #!/bin/sh
 # Whether a refactoring changed results: the smoke study (params/smoke_study.yaml) on the smoke dataset, run by the
 # code of revision BASE and by the work tree, each into a results folder of its own; its claims.csv, pooled.csv and
-# by_kind.csv compared byte for byte. ~10 min on 2 cores.
+# by_kind.csv compared byte for byte (a difference: its largest numeric size). ~10 min on 2 cores.
 #     sh tools/same_outputs.sh BASE [SMOKE_DATA]
 set -e
 BASE=${1:?usage: sh tools/same_outputs.sh BASE [SMOKE_DATA]}
@@ -21,6 +21,11 @@ for side in base new; do
 done
 status=0
 for f in claims.csv pooled.csv by_kind.csv; do
-  if cmp -s "$OUT/base/smoke_study/$f" "$OUT/new/smoke_study/$f"; then echo "identical: $f"; else echo "DIFFERENT: $f"; status=1; fi
+  if cmp -s "$OUT/base/smoke_study/$f" "$OUT/new/smoke_study/$f"; then echo "identical: $f"; continue; fi
+  status=1
+  "$PY" -c "import sys, pandas as pd; a, b = (pd.read_csv(x) for x in sys.argv[1:3]); n = a.select_dtypes('number').columns
+print(f'DIFFERENT: {sys.argv[3]}: same shape {a.shape == b.shape}, largest numeric difference '
+      f'{float((a[n] - b[n]).abs().max().max()) if a.shape == b.shape else float(\"nan\"):.3g}')" \
+    "$OUT/base/smoke_study/$f" "$OUT/new/smoke_study/$f" "$f"
 done
 exit $status
