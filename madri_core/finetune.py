@@ -125,31 +125,10 @@ def scores(y_true, y_pred) -> dict:
             "confusion": confusion_matrix(y_true, y_pred, labels=labels).tolist()}
 
 
-# Keys that cannot change the fine-tuned weights: what later stages, scoring and the sweep use, the run's
-# name. Every other key is part of the resume identity, so a key added to base.yaml counts unless listed here.
-NOT_WEIGHTS = ("name", "test_participants", "grammar_smoothing", "extract_batch", "extract_mode",
-               "ae_single_layers", "ae_single_bottleneck", "ae_single_lr", "ae_multi_enc_layers", "ae_multi_dec_layers",
-               "ae_multi_bottleneck", "ae_multi_lr", "ae_dropout", "ae_weight_decay", "ae_epochs", "ae_batch_size",
-               "ae_patience", "fused_combine", "fused_calibration_share", "fused_neighbours", "fused_components",
-               "fused_spread_floor", "pixel_frames", "pixel_size", "pixel_channels",
-               "pixel_epochs", "pixel_batch_size", "pixel_lr", "n_thresholds", "threshold_percentile", "threshold_k", "bootstrap", "models", "sweep_workers",
-               "study_folds", "study_backbone_seeds", "study_backbone_folds", "study_detector_seeds", "study_pixel_seeds", "study_bootstrap",
-               "study_share", "ft_from")
-
-
-def identity(params: dict, ignore) -> dict:
-    """Every parameter but those in `ignore`, the dataset by its resolved folder (a relative path, an absolute
-    one and a link to it are the same dataset)."""
-    q = {k: v for k, v in params.items() if k not in ignore}
-    if "data_dir" in q:
-        d = Path(q["data_dir"])
-        q["data_dir"] = str((d if d.is_absolute() else paths.ROOT / d).resolve())
-    return q
-
-
 def config_id(params: dict) -> str:
-    """The resume identity of fine-tuning: a hash of every parameter except NOT_WEIGHTS (`identity`)."""
-    q = identity(params, NOT_WEIGHTS)
+    """The resume identity of fine-tuning: a hash of the sections it consumes (`params.identity`)."""
+    from .params import identity
+    q = identity(params, "finetune")
     return hashlib.sha256(json.dumps(q, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 

@@ -19,6 +19,66 @@ class ParamsError(ValueError):
     pass
 
 
+# One home for each key of base.yaml, by what consumes it (tests/test_params.py: every key sits in exactly one
+# section). A stage's run identity is its sections' values (`identity`), so a key that cannot reach a stage cannot
+# invalidate its outputs, and no key has to be listed as exempt.
+SECTIONS = {
+    "run": ("name", "models", "sweep_workers"),  # what to run and how wide: no stage's output depends on them
+    "data": ("data_dir", "fps", "clip_frames", "clip_stride", "partial_clip", "anomaly_fraction", "resize", "crop",
+             "frames_kept", "sensor_channels", "sensor_bins", "sensor_max_gap_s", "scene_graph_format"),
+    "seed": ("seed",),
+    "participants": ("train_participants", "val_participants"),  # who the stages learn from
+    "test": ("test_participants",),  # who they are scored on
+    "backbone": ("backbone", "weights", "embed_dim", "depths", "num_heads", "window_size", "patch_size", "time_bins",
+                 "pos_embed", "stem"),
+    "finetune": ("ft_epochs", "ft_batch_size", "ft_lr", "ft_weight_decay", "ft_schedule", "ft_patience",
+                 "ft_class_weights", "ft_train_stride", "ft_crop_jitter", "ft_color_jitter", "ft_time_reversal",
+                 "ft_label", "ft_episodes", "ft_warmup_epochs", "ft_drop_path"),
+    "ft_from": ("ft_from",),  # another run's backbone instead of fine-tuning
+    "extract": ("extract_batch", "extract_mode"),
+    "grammar": ("grammar_smoothing",),
+    "detect": ("ae_single_layers", "ae_single_bottleneck", "ae_single_lr", "ae_multi_enc_layers", "ae_multi_dec_layers",
+               "ae_multi_bottleneck", "ae_multi_lr", "ae_dropout", "ae_weight_decay", "ae_epochs", "ae_batch_size",
+               "ae_patience", "fused_combine", "fused_calibration_share", "fused_neighbours", "fused_spread_floor",
+               "fused_components", "n_thresholds", "threshold_percentile", "threshold_k", "bootstrap"),
+    "pixel": ("pixel_frames", "pixel_size", "pixel_channels", "pixel_epochs", "pixel_batch_size", "pixel_lr"),
+    "study": ("study_folds", "study_backbone_seeds", "study_backbone_folds", "study_detector_seeds", "study_pixel_seeds",
+              "study_bootstrap", "study_share"),
+}
+# the sections each stage's outputs depend on: the fine-tuned weights (its resume identity), and a detector run's
+# outputs (what lets the study reuse the single split's run)
+STAGES = {"finetune": ("data", "seed", "participants", "backbone", "finetune"),
+          "detect": tuple(k for k in SECTIONS if k not in ("run", "study"))}
+
+
+def section_of(key: str) -> str:
+    for name, keys in SECTIONS.items():
+        if key in keys:
+            return name
+    raise KeyError(f"{key!r} is in no section of params.SECTIONS")
+
+
+def sections(params: dict) -> dict:
+    """section name -> a frozen dataclass of its values, typed as base.yaml's defaults (a read-only, typed view)."""
+    import dataclasses
+    base = _read((paths.PARAMS / BASE).resolve())
+    out = {}
+    for name, keys in SECTIONS.items():
+        cls = dataclasses.make_dataclass(name.title().replace("_", ""), [(k, type(base[k])) for k in keys], frozen=True)
+        out[name] = cls(**{k: params[k] for k in keys})
+    return out
+
+
+def identity(params: dict, stage: str) -> dict:
+    """The values of the sections `stage` consumes (`STAGES`), the dataset by its resolved folder (a relative path,
+    an absolute one and a link to it are the same dataset)."""
+    q = {k: params[k] for sec in STAGES[stage] for k in SECTIONS[sec]}
+    if "data_dir" in q:
+        d = Path(q["data_dir"])
+        q["data_dir"] = str((d if d.is_absolute() else paths.ROOT / d).resolve())
+    return q
+
+
 def read_mapping(path: Path, what: str = "parameter file", error=ValueError) -> dict:
     """A YAML file holding one mapping (safe loader: no tags that build objects), or `error` naming the file."""
     path = Path(path)
@@ -123,13 +183,15 @@ def validate(params: dict, path: Path | str = "<params>") -> None:
     named = [a for q in pairs for a in q]
     need(all(a in ACTIONS for a in named), f"ft_time_reversal names an unknown action (known: {', '.join(ACTIONS)})")
     need(len(set(named)) == len(named), "ft_time_reversal names an action twice")
-    modes = ("auto", "fp32", "bf16", "sdpa", "bf16+sdpa", "compile", "bf16+compile", "openvino")
+    from .features import MODES  # the enumerations come from the modules that own them
+    from .models.swin import ARCHS, CUSTOM, STEMS
+    modes = ("auto",) + MODES
     need(params["extract_mode"] in modes, f"extract_mode must be one of {', '.join(modes)}, got {params['extract_mode']!r}")
-    need(params["backbone"] in ("swin3d_t", "swin3d_s", "swin3d_b", "custom"),
-         f"backbone must be swin3d_t, swin3d_s, swin3d_b or custom, got {params['backbone']!r}")
+    archs = (*ARCHS, CUSTOM)
+    need(params["backbone"] in archs, f"backbone must be one of {', '.join(archs)}, got {params['backbone']!r}")
     need(isinstance(params["time_bins"], int) and params["time_bins"] >= 1, "time_bins must be an integer >= 1")
-    need(params["stem"] in ("patch", "conv", "motion"), f"stem must be patch, conv or motion, got {params['stem']!r}")
-    need(params["stem"] == "patch" or params["backbone"] == "custom",
+    need(params["stem"] in STEMS, f"stem must be one of {', '.join(STEMS)}, got {params['stem']!r}")
+    need(params["stem"] == "patch" or params["backbone"] == CUSTOM,
          f"stem {params['stem']!r} is for the custom backbone only (swin3d_t/s/b keep torchvision's patch embedding, "
          "which their Kinetics weights fit)")
     need(not params["pos_embed"] or params["stem"] in ("conv", "motion"), "pos_embed needs stem conv or motion")

@@ -42,17 +42,19 @@ def test_parameters_that_disagree_with_the_checkpoint_stop_naming_both_values(ch
     assert not list(paths.cache_dir("features").glob("*.npz"))
 
 
-def test_the_resume_identity_hashes_every_key_but_the_listed_ones():
+def test_the_resume_identity_hashes_the_sections_fine_tuning_consumes_and_nothing_else():
+    """Changing a key moves the fine-tuning's identity exactly when its section is one fine-tuning consumes
+    (`params.STAGES`); no detector, pixel-baseline, study or run key can, nor a key outside base.yaml."""
+    consumed = {k for sec in P.STAGES["finetune"] for k in P.SECTIONS[sec]}
     base = P.load("base.yaml")
-    assert set(ft.NOT_WEIGHTS) <= set(base), "every exempt key is a real parameter"
-    detector_keys = {k for k in base if k.startswith(("ae_", "fused_", "pixel_", "threshold_"))}
-    assert detector_keys <= set(ft.NOT_WEIGHTS), "a detector's parameter must not move the fine-tuning's identity"
+    detector_keys = {k for k in base if k.startswith(("ae_", "fused_", "pixel_", "threshold_", "study_"))}
+    assert detector_keys and not detector_keys & consumed, "a detector's parameter must not move the fine-tuning's identity"
     ref = ft.config_id(SMOKE)
     for k, v in SMOKE.items():
         changed = {**SMOKE, k: (v + 1 if isinstance(v, (int, float)) and not isinstance(v, bool) else
                                 (not v if isinstance(v, bool) else (v + ["x"] if isinstance(v, list) else f"{v}x")))}
-        assert (ft.config_id(changed) == ref) == (k in ft.NOT_WEIGHTS), k
-    assert ft.config_id({**SMOKE, "some_new_key": 1}) != ref  # a key added later counts unless it is exempted
+        assert (ft.config_id(changed) != ref) == (k in consumed), k
+    assert ft.config_id({**SMOKE, "some_new_key": 1}) == ref  # only a key placed in a consumed section counts
 
 
 def test_a_checkpoint_holding_a_pickle_that_would_run_code_is_refused_naming_the_file(tmp_path):

@@ -44,3 +44,18 @@ def test_overrides_are_checked_like_a_file():
         P.with_overrides(p, {"nope": 1})
     with pytest.raises(P.ParamsError, match="crop must be int"):
         P.with_overrides(p, {"crop": "big"})
+
+
+def test_every_parameter_has_one_home_among_the_sections_and_each_section_is_typed():
+    """params.SECTIONS holds each key of base.yaml exactly once (a new key must be placed, and so decides which
+    stages' identities it joins); `sections` gives each as a frozen dataclass typed like base.yaml's defaults."""
+    import dataclasses
+    base = P.load("base.yaml")
+    placed = [k for keys in P.SECTIONS.values() for k in keys]
+    assert sorted(placed) == sorted(base) and len(placed) == len(set(placed))
+    assert set(P.STAGES["detect"]) >= set(P.STAGES["finetune"]) and "run" not in P.STAGES["detect"]
+    S = P.sections(P.load("default.yaml"))
+    assert S["finetune"].ft_lr == P.load("default.yaml")["ft_lr"] and P.section_of("ft_lr") == "finetune"
+    assert {f.name: f.type for f in dataclasses.fields(S["detect"])}["ae_epochs"] is int
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        S["detect"].ae_epochs = 1

@@ -11,6 +11,7 @@ import torch
 from torch import nn
 
 ARCHS = {"swin3d_t": "Swin3D_T_Weights", "swin3d_s": "Swin3D_S_Weights", "swin3d_b": "Swin3D_B_Weights"}
+CUSTOM = "custom"  # a backbone built from the params' patch_size, embed_dim, depths, heads, window (no weights)
 
 
 def _builder(arch: str):
@@ -117,7 +118,7 @@ def load_state_dict(model: nn.Module, path: Path) -> None:
 def build_backbone(cfg: dict, num_classes: int) -> tuple[SwinTransformer3d, str]:
     """(model with a `num_classes` head, where its weights came from)."""
     arch, bins = cfg["backbone"], cfg.get("time_bins", 1)
-    if arch == "custom":
+    if arch == CUSTOM:
         patch_embed = STEMS[cfg["stem"]]
         if cfg.get("pos_embed"):
             patch_embed = partial(patch_embed, input_size=(cfg["frames_kept"], cfg["crop"], cfg["crop"]))

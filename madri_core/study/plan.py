@@ -59,13 +59,9 @@ def share_checkpoint(q: dict, other: str) -> bool:
     return True
 
 
-SHARE_IGNORES = ("name", "models", "sweep_workers")  # what a detector's outputs do not depend on (and study_*)
-
-
 def detector_identity(q: dict) -> dict:
-    """The parameters a detector run's outputs depend on (the dataset by its resolved folder)."""
-    from ..finetune import identity
-    return identity({k: v for k, v in q.items() if not k.startswith("study_")}, SHARE_IGNORES)
+    """The parameters a detector run's outputs depend on (`params.identity`; the dataset by its resolved folder)."""
+    return P.identity(q, "detect")
 
 
 def same_run(p: dict, q: dict, r: dict) -> bool:
