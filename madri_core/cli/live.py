@@ -110,8 +110,7 @@ def run_enrol(args) -> int:
 def run_eval(args) -> int:
     """`madri monitor-eval`: every recording of some participants through a bundle."""
     from ..live import bundle as B
-    from ..events import target_verdict, upper_rate
-    from ..live.evaluate import evaluate, paired_events
+    from ..live.evaluate import evaluate
     try:
         b = B.load(args.bundle)
         per, summary = evaluate(b, Path(args.data), args.participants, args.stride, not args.quiet,
@@ -119,12 +118,21 @@ def run_eval(args) -> int:
     except (B.BundleError, ValueError, FileNotFoundError) as e:
         print(f"madri monitor-eval: error: {e}", file=sys.stderr)
         return 2
-    meta = b.meta
     suffix = f"_enrol{args.enrol}" if getattr(args, "enrol", 0) else ""
-    out = Path(args.out) if args.out else paths.monitor_dir(meta["params"]["name"],
+    out = Path(args.out) if args.out else paths.monitor_dir(b.meta["params"]["name"],
                                                             f"eval_{Path(args.bundle).resolve().name}{suffix}")
     out.mkdir(parents=True, exist_ok=True)
-    trade = summary.attrs["tradeoff"]
+    _write_eval(out, b, per, summary, args)
+    _print_eval(b.meta, per, summary, args)
+    _verdict(out, b.meta, per)
+    print(f"  decision latency p95 (worst recording): {1000 * summary.latency_p95_s.iloc[0]:.0f} ms -> {out}")
+    return 0
+
+
+def _write_eval(out: Path, b, per, summary, args) -> None:
+    """monitor-eval's tables (per recording, summary, trade-off, events; with enrolment, each without it too), the
+    enrolments, the provenance and the trade-off figure."""
+    meta, trade = b.meta, summary.attrs["tradeoff"]
     tables = [("recordings.csv", per), ("summary.csv", summary), ("tradeoff.csv", trade),
               ("events.csv", summary.attrs["events"])]
     if "without_enrolment" in summary.attrs:
@@ -145,6 +153,13 @@ def run_eval(args) -> int:
                           f"{', '.join(sorted(per.participant.unique()))} (stride {meta['preprocess']['stride']})")
     with paths.atomic_write(out / "tradeoff.png") as tmp:
         fig.savefig(tmp, dpi=110)
+
+
+def _print_eval(meta: dict, per, summary, args) -> None:
+    """The summary as it is printed: per kind, with and without enrolment, the best candidate rule at 0.1 false
+    alarms a minute (a description), and which modality and action the false alarms came from."""
+    from ..live.evaluate import paired_events
+    trade = summary.attrs["tradeoff"]
     enrolled = "without_enrolment" in summary.attrs
     print(f"{meta['model']} bundle, stride {args.stride or meta['preprocess']['stride']} frames, participants "
           f"{', '.join(sorted(per.participant.unique()))}"
@@ -178,6 +193,13 @@ def run_eval(args) -> int:
         print("  false alarms by the modality that fired: " + ", ".join(f"{k} {v}" for k, v in by.items())
               + "; by action: " + ", ".join(f"{k} {v}" for k, v in fa.groupby("action").size().sort_values(
                   ascending=False).items()) + " (events.csv)")
+
+
+def _verdict(out: Path, meta: dict, per) -> None:
+    """The false-alarm rate against the bundle's target, printed and written (verdict.json, what `report-docs`
+    shows beside the tables)."""
+    import json
+    from ..events import target_verdict, upper_rate
     target = float(meta["detectors"][meta["model"]]["calibration"]["target_per_min"])
     n_fa, minutes = int(per.false_alarms.sum()), float(per.normal_min.sum())
     verdict = target_verdict(n_fa, minutes, target)
@@ -186,13 +208,10 @@ def run_eval(args) -> int:
                          f"(0 events would need {upper_rate(0, 1.0) / target:.0f} min)",
            "above": "the estimate exceeds it"}[verdict]
     print(f"  target {target:g} false alarms/min: {verdict.upper() if verdict == 'met' else verdict} ({why})")
-    import json
-    with paths.atomic_write(out / "verdict.json") as tmp:  # what `report-docs` shows beside the tables
+    with paths.atomic_write(out / "verdict.json") as tmp:
         tmp.write_text(json.dumps({"target_per_min": target, "false_alarm_events": n_fa, "normal_min": round(minutes, 2),
                                    "upper95_per_min": upper_rate(n_fa, minutes), "verdict": verdict,
                                    "rule": meta["detectors"][meta["model"]]["rule"]}, indent=1))
-    print(f"  decision latency p95 (worst recording): {1000 * summary.latency_p95_s.iloc[0]:.0f} ms -> {out}")
-    return 0
 
 
 def run_compare(args) -> int:
