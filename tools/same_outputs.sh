@@ -10,16 +10,17 @@ ROOT=$(cd "$(dirname "$0")/.." && pwd)
 PY="$ROOT/.venv/bin/python"
 OUT=${TMPDIR:-/tmp}/madri_same_outputs
 DATA=${2:-$OUT/smoke}
-rm -rf "$OUT/base" "$OUT/new" "$OUT/tree"
+rm -rf "$OUT/base" "$OUT/new" "$OUT/tree" "$OUT/base.log" "$OUT/new.log"
 mkdir -p "$OUT"
 test -f "$DATA/manifest.csv" || "$PY" -m madri_core simulate --profile smoke --out "$DATA" --quiet
 git -C "$ROOT" worktree add -f --detach "$OUT/tree" "$BASE" >/dev/null
 trap 'git -C "$ROOT" worktree remove --force "$OUT/tree"' EXIT
 for side in base new; do
   code=$ROOT; [ "$side" = base ] && code=$OUT/tree
-  (cd "$code" && MADRI_RESULTS="$OUT/$side" PYTHONPATH="$code" \
+  (cd "$code" && export MADRI_RESULTS="$OUT/$side" PYTHONPATH="$code" &&
     "$PY" -m madri_core ablate --params params/smoke.yaml --data "$DATA" >"$OUT/$side.log" 2>&1 &&
-    "$PY" -m madri_core study --params params/smoke_study.yaml --data "$DATA" --quiet >>"$OUT/$side.log" 2>&1)
+    "$PY" -m madri_core study --params params/smoke_study.yaml --data "$DATA" --quiet >>"$OUT/$side.log" 2>&1) ||
+    { echo "the $side run failed: $OUT/$side.log"; exit 2; }
 done
 status=0
 for f in smoke/metrics.csv smoke_study/claims.csv smoke_study/pooled.csv smoke_study/by_kind.csv; do
