@@ -17,6 +17,7 @@ import torch
 from tqdm.auto import tqdm
 
 from . import paths
+from .choices import MODES  # the inference modes (one home, light to import: params checks them)
 from .ingest.clips import load_clip_frames, prefetch
 from .ingest.preprocess import Preprocess
 from .ingest.table import ClipTable
@@ -26,7 +27,6 @@ from .models.swin import features as swin_features
 # features, bit for bit (tested); bench/bench_ingest.py measures both ways in one run.
 PREFETCH = True
 
-MODES = ("fp32", "bf16", "sdpa", "bf16+sdpa", "compile", "bf16+compile", "openvino")
 
 
 class FeatureNet(torch.nn.Module):

@@ -183,8 +183,7 @@ def validate(params: dict, path: Path | str = "<params>") -> None:
     named = [a for q in pairs for a in q]
     need(all(a in ACTIONS for a in named), f"ft_time_reversal names an unknown action (known: {', '.join(ACTIONS)})")
     need(len(set(named)) == len(named), "ft_time_reversal names an action twice")
-    from .features import MODES  # the enumerations come from the modules that own them
-    from .models.swin import ARCHS, CUSTOM, STEMS
+    from .choices import ARCHS, CUSTOM, MODES, STEMS  # one home each, shared with features and models/swin
     modes = ("auto",) + MODES
     need(params["extract_mode"] in modes, f"extract_mode must be one of {', '.join(modes)}, got {params['extract_mode']!r}")
     archs = (*ARCHS, CUSTOM)

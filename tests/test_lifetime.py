@@ -9,31 +9,45 @@ import time
 import psutil
 
 
-def test_a_sigkilled_simulate_leaves_no_pool_worker_behind(tmp_path):
-    proc = subprocess.Popen([sys.executable, "-m", "madri_core", "simulate", "--profile", "smoke", "--workers", "2",
-                             "--out", str(tmp_path / "data")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
+def _cmd(p) -> str:
+    try:
+        return " ".join(p.cmdline())
+    except (psutil.NoSuchProcess, psutil.AccessDenied):
+        return ""
+
+
+def _survivors_of_a_sigkill(argv, ready, tmp_path, env=None, wait_s: float = 120, reap_s: float = 10):
+    """Start `argv` in a session of its own, wait until `ready(its descendants)` holds (at most `wait_s`), SIGKILL
+    it alone (not its process group) and return its descendants still alive `reap_s` later. Whatever fails, nothing
+    this started (a command line or results folder naming `tmp_path`) is left running."""
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True, env=env)
     try:
         parent = psutil.Process(proc.pid)
-        deadline = time.time() + 120
-        while time.time() < deadline and len(parent.children(recursive=True)) < 2 and proc.poll() is None:
+        deadline = time.time() + wait_s
+        while time.time() < deadline and not ready(parent.children(recursive=True)) and proc.poll() is None:
             time.sleep(0.2)
-        workers = parent.children(recursive=True)
-        assert len(workers) >= 2, "simulate started no pool workers"
-        time.sleep(1.0)  # into their first episodes
+        children = parent.children(recursive=True)
+        assert ready(children), f"{argv[2:4]} never got as far as the test needs"
+        time.sleep(1.0)  # into their work
+        children = parent.children(recursive=True)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
-        _, alive = psutil.wait_procs(workers, timeout=10)
-        assert not alive, f"{len(alive)} worker(s) outlived their killed parent: {[p.pid for p in alive]}"
+        return psutil.wait_procs(children, timeout=reap_s)[1]
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
-        for p in psutil.process_iter():  # nothing of this test left behind, whatever failed
+        for p in psutil.process_iter():
             try:
-                if str(tmp_path) in " ".join(p.cmdline()):
+                if str(tmp_path) in _cmd(p) or str(tmp_path) in str(p.environ().get("MADRI_RESULTS", "")):
                     p.kill()
             except (psutil.NoSuchProcess, psutil.AccessDenied):
                 pass
+
+
+def test_a_sigkilled_simulate_leaves_no_pool_worker_behind(tmp_path):
+    alive = _survivors_of_a_sigkill([sys.executable, "-m", "madri_core", "simulate", "--profile", "smoke", "--workers",
+                                     "2", "--out", str(tmp_path / "data")], lambda kids: len(kids) >= 2, tmp_path)
+    assert not alive, f"{len(alive)} worker(s) outlived their killed parent: {[p.pid for p in alive]}"
 
 
 def test_a_sigkilled_sweep_leaves_no_notebook_kernel_behind(smoke, tmp_path):
@@ -41,27 +55,7 @@ def test_a_sigkilled_sweep_leaves_no_notebook_kernel_behind(smoke, tmp_path):
     them along (the kernel watches its parent, JPY_PARENT_PID) within seconds."""
     env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
     env["MADRI_RESULTS"] = str(tmp_path / "results")  # a results folder of its own: the shared smoke run stays whole
-    proc = subprocess.Popen([sys.executable, "-m", "madri_core", "ablate", "--params", "smoke.yaml", "--data", str(smoke)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True, env=env)
-    try:
-        parent = psutil.Process(proc.pid)
-        deadline, kernels = time.time() + 180, []
-        while time.time() < deadline and not kernels and proc.poll() is None:
-            kernels = [c for c in parent.children(recursive=True) if "ipykernel" in " ".join(c.cmdline())]
-            time.sleep(0.2)
-        assert kernels, "the sweep started no notebook kernel"
-        time.sleep(1.0)  # into the notebook
-        children = parent.children(recursive=True)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
-        _, alive = psutil.wait_procs(children, timeout=15)
-        assert not alive, f"{len(alive)} process(es) outlived the killed sweep: {[' '.join(p.cmdline())[:80] for p in alive]}"
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-        for p in psutil.process_iter():
-            try:
-                if str(tmp_path) in " ".join(p.cmdline()) or str(tmp_path) in str(p.environ().get("MADRI_RESULTS", "")):
-                    p.kill()
-            except (psutil.NoSuchProcess, psutil.AccessDenied):
-                pass
+    kernel = lambda kids: any("ipykernel" in _cmd(k) for k in kids)  # noqa: E731
+    alive = _survivors_of_a_sigkill([sys.executable, "-m", "madri_core", "ablate", "--params", "smoke.yaml", "--data",
+                                     str(smoke)], kernel, tmp_path, env=env, wait_s=180, reap_s=15)
+    assert not alive, f"{len(alive)} process(es) outlived the killed sweep: {[_cmd(p)[:80] for p in alive]}"

@@ -10,8 +10,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-ARCHS = {"swin3d_t": "Swin3D_T_Weights", "swin3d_s": "Swin3D_S_Weights", "swin3d_b": "Swin3D_B_Weights"}
-CUSTOM = "custom"  # a backbone built from the params' patch_size, embed_dim, depths, heads, window (no weights)
+from ..choices import ARCHS, CUSTOM, STEMS as STEM_NAMES
 
 
 def _builder(arch: str):
@@ -71,6 +70,7 @@ class ConvStem(nn.Module):
 
 
 STEMS = {"patch": None, "conv": ConvStem, "motion": partial(ConvStem, motion=True)}  # None: torchvision's PatchEmbed3d
+assert tuple(STEMS) == STEM_NAMES, "choices.STEMS names the stems built here"
 
 
 def weights_filename(arch: str) -> str:
