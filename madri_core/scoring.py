@@ -158,12 +158,18 @@ def paired_bootstrap(scores_a, scores_b, labels, videos, key, fold=None, n: int 
     if M.sum() == 0:
         return {"auroc_a": np.nan, "auroc_b": np.nan, "diff": np.nan, "lo": np.nan, "hi": np.nan}
     a, b = Ca.sum() / M.sum(), Cb.sum() / M.sum()
+    lo, hi = _video_interval(Ca - Cb, M, g, n, seed)
+    return {"auroc_a": float(a), "auroc_b": float(b), "diff": float(a - b), "lo": float(lo), "hi": float(hi)}
+
+
+def _video_interval(W, M, g: int, n: int, seed: int) -> tuple[float, float]:
+    """95 % interval of sum(W) / sum(M) over `n` resamples of the `g` videos with replacement (W, M: video x video
+    tables of `_pair_tables`); NaN with too few resamples that have pairs."""
     w = resample_weights(g, n, seed)
     den = np.einsum("ri,ij,rj->r", w, M, w)
     ok = den > 0
-    d = (np.einsum("ri,ij,rj->r", w, Ca - Cb, w)[ok] / den[ok])
-    lo, hi = (np.percentile(d, [2.5, 97.5]) if len(d) >= max(10, n // 10) else (np.nan, np.nan))
-    return {"auroc_a": float(a), "auroc_b": float(b), "diff": float(a - b), "lo": float(lo), "hi": float(hi)}
+    d = np.einsum("ri,ij,rj->r", w, W, w)[ok] / den[ok]
+    return tuple(np.percentile(d, [2.5, 97.5])) if len(d) >= max(10, n // 10) else (np.nan, np.nan)
 
 
 def matched_auroc_over_runs(scores, labels, videos, key, fold=None, n: int = 2000, seed: int = 0) -> dict:
@@ -173,11 +179,7 @@ def matched_auroc_over_runs(scores, labels, videos, key, fold=None, n: int = 200
     C, M, g = _pair_tables(scores, labels, videos, key, fold)
     if M.sum() == 0:
         return {"auroc": np.nan, "lo": np.nan, "hi": np.nan}
-    w = resample_weights(g, n, seed)
-    den = np.einsum("ri,ij,rj->r", w, M, w)
-    ok = den > 0
-    a = np.einsum("ri,ij,rj->r", w, C, w)[ok] / den[ok]
-    lo, hi = (np.percentile(a, [2.5, 97.5]) if len(a) >= max(10, n // 10) else (np.nan, np.nan))
+    lo, hi = _video_interval(C, M, g, n, seed)
     return {"auroc": float(C.sum() / M.sum()), "lo": float(lo), "hi": float(hi)}
 
 

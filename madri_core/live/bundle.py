@@ -166,8 +166,8 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
             raise BundleError(f"{name}: a {type(det).__name__} cannot be exported")
         s_all = _calibration_scores(p, name, det, np.hstack([cs.blocks[b] for b in blocks]), cs, progress)
         fname = f"detector-{name.replace('+', '-')}.safetensors"
-        tmp_files[fname], dets[name] = _bundled(det, s_all, cs, target_per_min, per_phase, ck["meta"]["classes"])
-        dets[name] = {"blocks": {b: int(cs.blocks[b].shape[1]) for b in blocks}, "file": fname, **dets[name]}
+        tmp_files[fname], entry = _bundled(det, s_all, cs, target_per_min, per_phase, ck["meta"]["classes"])
+        dets[name] = {"blocks": {b: int(cs.blocks[b].shape[1]) for b in blocks}, "file": fname, **entry}
     tmp_files["backbone.safetensors"] = {k: v.detach().contiguous().clone() for k, v in backbone.state_dict().items()}
     meta = _meta(p, model, ck, pre, grammar, stride, dets, cs, cross, target_per_min)
     with paths.atomic_write(out) as tmp:

@@ -174,6 +174,9 @@ class Episode:
         # the planned motion before a failure changes it, and the most it moves per IK update under the speed limits
         self.limited = 0
         self.speed_step = self.spec.scene.joint_speed_limit * np.array(MAX_JOINT_SPEED) * IK_EVERY * self.dt
+        # the recorder's clocks, in physics steps: the video's first frame, the sensors' and the camera's periods
+        self.first_step = int(round(self.spec.video_offset_s * PHYSICS_HZ))
+        self.sensor_every, self.frame_every = PHYSICS_HZ // self.spec.sensor_hz, PHYSICS_HZ // self.spec.fps
         self.q_plan = self.q_target.copy()
 
     def _advance(self, t) -> bool:
@@ -245,11 +248,10 @@ class Episode:
     def _record(self, k, frame_sink):
         """After physics step k: the joint states at the sensors' rate (until the safety stop's tail ends them) and a
         video frame at the camera's, both from the video's first frame on."""
-        spec, t = self.spec, k * self.dt
-        offset = int(round(spec.video_offset_s * PHYSICS_HZ))
-        if k >= offset and k % (PHYSICS_HZ // spec.sensor_hz) == 0 and (self.sensors_end is None or t <= self.sensors_end):
+        t, first = k * self.dt, self.first_step
+        if k >= first and k % self.sensor_every == 0 and (self.sensors_end is None or t <= self.sensors_end):
             self._sample_sensors(t)
-        if k >= offset and (k - offset) % (PHYSICS_HZ // spec.fps) == 0:
+        if k >= first and (k - first) % self.frame_every == 0:
             self._sample_frame(t, frame_sink, self._label(self.cursor))
 
     def brake(self, t: float) -> None:
