@@ -44,11 +44,19 @@ from .scoring import fit_threshold
 CHANNELS_LAST = torch.channels_last_3d
 
 
+DETECTOR_CLASSES: dict[str, type] = {}  # class name -> Detector subclass, filled as each subclass is defined
+
+
 class Detector:
     """The shared half of the contract: thresholds, predict, save/load. A subclass implements
-    `_fit(X, X_val, groups)`, `decision_function(X)` and its state (`to_state` / `from_state`)."""
+    `_fit(X, X_val, groups)`, `decision_function(X)` and its state (`to_state` / `from_state`); defining the
+    subclass makes its saved folders loadable (`DETECTOR_CLASSES`)."""
 
     name = "detector"
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        DETECTOR_CLASSES[cls.__name__] = cls
 
     def __init__(self, threshold: str = "percentile", percentile: float = 95.0, k: float = 3.0):
         self.threshold, self.percentile, self.k = threshold, percentile, k
@@ -130,6 +138,9 @@ class Detector:
             meta = json.loads((path / "detector.json").read_text())
         except (OSError, ValueError) as e:
             raise ValueError(f"{path}: not a MADRI detector folder (detector.json: {e})") from e
+        if meta.get("class") not in DETECTOR_CLASSES:  # a registered model's class defined in a module of its own
+            from .modalities import import_detectors
+            import_detectors()
         if meta.get("format") != DETECTOR_FORMAT or meta.get("class") not in DETECTOR_CLASSES:
             raise ValueError(f"{path / 'detector.json'}: format {meta.get('format')!r} / class {meta.get('class')!r} "
                              f"is not a MADRI detector ({DETECTOR_FORMAT}: {', '.join(DETECTOR_CLASSES)})")
@@ -934,8 +945,6 @@ class FusedDetector(Detector):
 
 
 DETECTOR_FORMAT = "madri-detector/1"
-DETECTOR_CLASSES = {c.__name__: c for c in (FeatureAEDetector, ReferenceDetector, RuleScorer, PixelAEDetector,
-                                            FusedDetector)}
 # the only types a detector's skops file may hold (the references' Pipeline: Standardize, then the estimator;
 # skops trusts scikit-learn's own estimators and numpy by default)
 SKOPS_TRUSTED = ("madri_core.detectors.Standardize", "sklearn.tree._tree.Tree")

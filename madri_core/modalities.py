@@ -1,6 +1,7 @@
 """Modalities are names, not branches: one name per feature block, a model is a `+`-joined set."""
 from __future__ import annotations
 
+from dataclasses import dataclass
 from enum import Enum
 
 
@@ -27,32 +28,93 @@ SHARED_UNIT = (Modality.SCENE_GRAPH.value, Modality.SCENE_GRAPH_CLEAN.value)
 # A fused model sees the sensor and dynamics blocks as one block per channel group of `sensor_channels`
 # (`sensor.0` / `dynamics.0` joint torques, `sensor.1` / `dynamics.1` finger positions by default;
 # `fused_blocks`), each its own evidence.
-ALIASES = {"all": ("vision", "sensor", "scene_graph"),
-           "fused": ("vision", "sensor", "scene_graph", SILENCE, DYNAMICS),
-           "phase_knn": (PHASE, "vision", "sensor", "scene_graph", CONTEXT, SILENCE, DYNAMICS),
-           "phase_gauss": (PHASE, "vision", "sensor", "scene_graph", CONTEXT, SILENCE, DYNAMICS)}
-FEATURE_MODELS = ("vision", "vision+sensor", "vision+scene_graph", "vision+scene_graph_clean", "all",
-                  "sensor", "scene_graph")
-REFERENCE = ("iforest", "ocsvm", "pca")  # scikit-learn detectors on the `all` features
-# trivial reference scorers: the clip's time; the finger opening and the joint torques against their normal
-# values at the clip's phase of the task (its action)
-RULES = ("clip_time", "gripper_rule", "torque_rule")
-PIXEL = "pixel_baseline"
-FUSED = ("fused", "phase_knn", "phase_gauss")
-SCORERS = {"fused": "ae", "phase_knn": "knn", "phase_gauss": "gauss"}  # how each fused model scores a block
+ALL = ("vision", "sensor", "scene_graph")
+DETECTOR_NOTEBOOK = "03_train_autoencoder.ipynb"  # trains and scores one model, named by its `model` parameter
+
+
+@dataclass(frozen=True)
+class Model:
+    """What a model name stands for: its `family` (autoencoder, fused, reference, rule, pixel), its input
+    `blocks` (empty: parsed from the `+`-joined name), the function that builds its detector from the
+    parameters (`build`, "module:function" called as build(p, model, {block: width}, progress), importable
+    without running anything else), the notebook that trains it, and for a fused model how it scores a block
+    (`scorer`: ae, knn, gauss). `learned`: fitted to normal clips (the rules are not); `exportable`: can be
+    bundled for the live monitor."""
+    family: str
+    blocks: tuple = ()
+    build: str = "madri_core.pipeline.detect:autoencoder"
+    notebook: str = "03_train_autoencoder.ipynb"  # DETECTOR_NOTEBOOK
+    scorer: str | None = None
+    learned: bool = True
+    exportable: bool = False
+
+
+def _ae(blocks=()):
+    return Model("autoencoder", blocks, exportable=True)
+
+
+def _fused(scorer: str, blocks: tuple):
+    return Model("fused", blocks, "madri_core.pipeline.detect:fused", scorer=scorer, exportable=True)
+
+
+_REFERENCE = Model("reference", ALL, "madri_core.pipeline.detect:reference")  # scikit-learn on the `all` features
+_RULE = Model("rule", ("sensor",), "madri_core.pipeline.detect:rule", learned=False)
+_PHASED = (PHASE, "vision", "sensor", "scene_graph", CONTEXT, SILENCE, DYNAMICS)
+
+# Every model, in the order tables show them. A new detector is one file (its Detector subclass and a
+# `build` function) and one line here; its name then runs in notebook 03, the sweep, the study and, where
+# `exportable`, the live bundle. The rules are trivial reference scorers: the clip's time; the finger opening
+# and the joint torques against their normal values at the clip's phase of the task (its action).
+MODELS: dict[str, Model] = {
+    "vision": _ae(), "vision+sensor": _ae(), "vision+scene_graph": _ae(), "vision+scene_graph_clean": _ae(),
+    "all": _ae(ALL), "sensor": _ae(), "scene_graph": _ae(),
+    "fused": _fused("ae", ("vision", "sensor", "scene_graph", SILENCE, DYNAMICS)),
+    "phase_knn": _fused("knn", _PHASED),
+    "phase_gauss": _fused("gauss", _PHASED),
+    "iforest": _REFERENCE, "ocsvm": _REFERENCE, "pca": _REFERENCE,
+    "clip_time": Model("rule", (), "madri_core.pipeline.detect:rule", learned=False),
+    "gripper_rule": _RULE, "torque_rule": _RULE,
+    "pixel_baseline": Model("pixel", (), "madri_core.pipeline.pixel:build",
+                            notebook="04_video_reconstruction_baseline.ipynb"),
+}
+
+
+def family(name: str) -> tuple[str, ...]:
+    """The model names of one family, in table order."""
+    return tuple(m for m, spec in MODELS.items() if spec.family == name)
+
+
+def build(p: dict, model: str, blocks: dict, progress: bool = True):
+    """The (unfitted) detector a model name stands for, configured from the parameters."""
+    import importlib
+    module, _, function = MODELS[model].build.partition(":")
+    return getattr(importlib.import_module(module), function)(p, model, blocks, progress)
+
+
+def import_detectors() -> None:
+    """Import every registered model's module, so each Detector class is known to `Detector.load`."""
+    import importlib
+    for spec in MODELS.values():
+        importlib.import_module(spec.build.partition(":")[0])
+
+
+FEATURE_MODELS = family("autoencoder")
+FUSED = family("fused")
+REFERENCE = family("reference")
+RULES = family("rule")
+PIXEL, = family("pixel")
+SCORERS = {m: MODELS[m].scorer for m in FUSED}  # how each fused model scores a block
 COMBINERS = ("cauchy", "fisher", "bonferroni")  # how `fused` combines its blocks' p-values (detectors.combine_pvalues)
-MODEL_NAMES = FEATURE_MODELS + FUSED + REFERENCE + RULES + (PIXEL,)
-LEARNED = FEATURE_MODELS + FUSED + REFERENCE + (PIXEL,)
+MODEL_NAMES = tuple(MODELS)
+LEARNED = tuple(m for m, spec in MODELS.items() if spec.learned)
+EXPORTABLE = tuple(m for m, spec in MODELS.items() if spec.exportable)
+ALIASES = {m: spec.blocks for m, spec in MODELS.items() if spec.family in ("autoencoder", "fused") and spec.blocks}
 
 
 def parse(name: str) -> tuple[str, ...]:
     """The blocks of a model name, in canonical order: 'sensor+vision' -> ('vision', 'sensor')."""
-    if name in ALIASES:
-        return ALIASES[name]
-    if name in REFERENCE:
-        return ALIASES["all"]
-    if name in RULES:
-        return () if name == "clip_time" else ("sensor",)
+    if name in MODELS and (MODELS[name].blocks or MODELS[name].family != "autoencoder"):
+        return MODELS[name].blocks
     parts = [p for p in name.split("+") if p]
     if not parts:
         raise ValueError("a model needs at least one modality")

@@ -205,9 +205,9 @@ def validate(params: dict, path: Path | str = "<params>") -> None:
          f"fused_spread_floor must be a number in [0, 1], got {params['fused_spread_floor']!r}")
     need(isinstance(params["fused_components"], int) and params["fused_components"] >= 1, "fused_components must be "
          f"an integer >= 1, got {params['fused_components']!r}")
-    from .modalities import MODEL_NAMES
+    from .modalities import MODELS
     for m in params["models"]:
-        need(m in MODEL_NAMES, f"unknown model {m!r} in models (known: {', '.join(MODEL_NAMES)})")
+        need(m in MODELS, f"unknown model {m!r} in models (known: {', '.join(MODELS)})")
 
 
 def with_overrides(params: dict, overrides: dict, source: str = "overrides") -> dict:

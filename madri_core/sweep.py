@@ -27,9 +27,11 @@ def jobs(p: dict) -> list[tuple[str, str, dict]]:
     """(label, notebook, extra parameters) in order."""
     out = [("finetune", "01_finetune_action_recognition.ipynb", {}),
            ("extract", "02_extract_features.ipynb", {})]
-    out += [(m, "03_train_autoencoder.ipynb", {"model": m}) for m in p["models"] if m != modalities.PIXEL]
-    if modalities.PIXEL in p["models"]:
-        out.append((modalities.PIXEL, "04_video_reconstruction_baseline.ipynb", {}))
+    # each model by its registered notebook (the one-model notebook 03 takes the model's name), the
+    # pixel baseline's notebook 04 last
+    models = sorted(p["models"], key=lambda m: modalities.MODELS[m].notebook != modalities.DETECTOR_NOTEBOOK)
+    out += [(m, modalities.MODELS[m].notebook, {"model": m} if modalities.MODELS[m].notebook == modalities.DETECTOR_NOTEBOOK
+             else {}) for m in models]
     out.append(("compare", "05_compare_models.ipynb", {}))
     return out
 

@@ -166,8 +166,8 @@ def recent_sweeps(last: int = 3, metric: str = "full/auroc_matched", name: str |
         for k in kids:
             if metric in k.data.metrics:
                 values.setdefault(k.data.tags.get("model", k.info.run_name), {})[col] = k.data.metrics[metric]
-    from .modalities import MODEL_NAMES
-    rank = {m: i for i, m in enumerate(MODEL_NAMES)}
+    from .modalities import MODELS
+    rank = {m: i for i, m in enumerate(MODELS)}
     table = pd.DataFrame(values).T.reindex(columns=cols)
     table = table.loc[sorted(table.index, key=lambda m: (rank.get(m, len(rank)), m))]
     params = pd.DataFrame({c: p.data.params for c, p in zip(cols, parents)})

@@ -53,15 +53,12 @@ def _jsonable(v):
     return v
 
 
-EXPORTABLE = modalities.FEATURE_MODELS + modalities.FUSED
-
-
 def sub_models(model: str, available: list[str]) -> dict[tuple, str]:
     """blocks -> model name for the model and each of its modality subsets among `available` names (a fused
     model: itself alone, since it scores a clip with whichever of its blocks the clip has)."""
-    if model not in EXPORTABLE:
+    if model not in modalities.EXPORTABLE:
         raise BundleError(f"{model!r}: only the feature autoencoders and the fused models can be exported "
-                          f"({', '.join(EXPORTABLE)})")
+                          f"({', '.join(modalities.EXPORTABLE)})")
     names = modalities.parse(model)
     if model in modalities.FUSED:
         return {names: model} if model in available else {}
@@ -148,7 +145,7 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
     if not gpath.exists():
         raise FileNotFoundError(f"{gpath}: no task grammar (run the fine-tuning stage first)")
     grammar = Grammar.load(gpath)
-    trained = [m for m in EXPORTABLE if paths.detector_file(p["name"], m).exists()]
+    trained = [m for m in modalities.EXPORTABLE if paths.detector_file(p["name"], m).exists()]
     if model not in trained:
         raise FileNotFoundError(f"{paths.detector_file(p['name'], model)}: no fitted {model!r} detector in the run "
                                 f"{p['name']!r} (run `python -m madri_core ablate` first)")

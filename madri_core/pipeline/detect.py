@@ -34,20 +34,19 @@ class DetectorResult:
 
 
 def make_detector(p: dict, model: str, blocks: dict, progress: bool = True):
-    """The detector a model name stands for, configured from the parameters (one-modality autoencoders
-    use ae_single_*, multimodal ones ae_multi_*, as the authors)."""
-    from ..detectors import FeatureAEDetector, FusedDetector, ReferenceDetector, RuleScorer
-    thr = dict(threshold="percentile", percentile=p["threshold_percentile"], k=p["threshold_k"])
-    if model in modalities.FUSED:  # each block's autoencoder as the one-modality models'
-        return FusedDetector(blocks, p["fused_combine"], p["fused_calibration_share"], modalities.SCORERS[model],
-                             p["fused_neighbours"], p["fused_components"], p["fused_spread_floor"], bottleneck=p["ae_single_bottleneck"],
-                             layers=p["ae_single_layers"], dropout=p["ae_dropout"], lr=p["ae_single_lr"],
-                             weight_decay=p["ae_weight_decay"], epochs=p["ae_epochs"], batch_size=p["ae_batch_size"],
-                             patience=p["ae_patience"], seed=p["seed"], progress=progress, **thr)
-    if model in modalities.REFERENCE:
-        return ReferenceDetector(model, seed=p["seed"], **thr)
-    if model in modalities.RULES:
-        return RuleScorer(model, **thr)
+    """The detector a model name stands for, configured from the parameters (its registered builder,
+    `modalities.MODELS`)."""
+    return modalities.build(p, model, blocks, progress)
+
+
+def _threshold(p: dict) -> dict:
+    return dict(threshold="percentile", percentile=p["threshold_percentile"], k=p["threshold_k"])
+
+
+def autoencoder(p: dict, model: str, blocks: dict, progress: bool = True):
+    """The paper's feature autoencoder: one-modality models use ae_single_*, multimodal ones ae_multi_*, as
+    the authors."""
+    from ..detectors import FeatureAEDetector
     if len(blocks) == 1:
         arch = dict(bottleneck=p["ae_single_bottleneck"], enc_layers=p["ae_single_layers"],
                     dec_layers=p["ae_single_layers"], lr=p["ae_single_lr"])
@@ -56,7 +55,30 @@ def make_detector(p: dict, model: str, blocks: dict, progress: bool = True):
                     dec_layers=p["ae_multi_dec_layers"], lr=p["ae_multi_lr"])
     return FeatureAEDetector(**arch, dropout=p["ae_dropout"], weight_decay=p["ae_weight_decay"], epochs=p["ae_epochs"],
                              batch_size=p["ae_batch_size"], patience=p["ae_patience"], seed=p["seed"], blocks=blocks,
-                             progress=progress, **thr)
+                             progress=progress, **_threshold(p))
+
+
+def fused(p: dict, model: str, blocks: dict, progress: bool = True):
+    """A fused model: one scorer a block (`modalities.MODELS[model].scorer`; an autoencoder a block is built as
+    the one-modality models'), each block's calibrated p-value, combined."""
+    from ..detectors import FusedDetector
+    return FusedDetector(blocks, p["fused_combine"], p["fused_calibration_share"], modalities.SCORERS[model],
+                         p["fused_neighbours"], p["fused_components"], p["fused_spread_floor"], bottleneck=p["ae_single_bottleneck"],
+                         layers=p["ae_single_layers"], dropout=p["ae_dropout"], lr=p["ae_single_lr"],
+                         weight_decay=p["ae_weight_decay"], epochs=p["ae_epochs"], batch_size=p["ae_batch_size"],
+                         patience=p["ae_patience"], seed=p["seed"], progress=progress, **_threshold(p))
+
+
+def reference(p: dict, model: str, blocks: dict, progress: bool = True):
+    """A scikit-learn reference detector (`model`: iforest, ocsvm, pca)."""
+    from ..detectors import ReferenceDetector
+    return ReferenceDetector(model, seed=p["seed"], **_threshold(p))
+
+
+def rule(p: dict, model: str, blocks: dict, progress: bool = True):
+    """A trivial reference scorer (`model`: clip_time, gripper_rule, torque_rule)."""
+    from ..detectors import RuleScorer
+    return RuleScorer(model, **_threshold(p))
 
 
 def sensor_groups(t, p: dict) -> list[int]:

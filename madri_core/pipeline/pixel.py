@@ -12,11 +12,18 @@ from .data import SCORED, SPLITS, UNLABELLED, clip_table, split_of, validation_p
 from .detect import DetectorResult, finish, log_history
 
 
+def build(p: dict, model: str = PIXEL, blocks: dict | None = None, progress: bool = True):
+    """The pixel baseline's 3D-conv autoencoder, configured from the parameters."""
+    from ..detectors import PixelAEDetector
+    return PixelAEDetector(p["pixel_channels"], p["pixel_lr"], p["pixel_epochs"], p["pixel_batch_size"],
+                           p["ae_patience"], p["seed"], progress=progress, threshold="percentile",
+                           percentile=p["threshold_percentile"], k=p["threshold_k"])
+
+
 def run(p: dict, progress: bool = True) -> DetectorResult:
     import torch
 
     from .. import report
-    from ..detectors import PixelAEDetector
     from ..finetune import clip_tensors
     t = clip_table(p, progress)
     pre = Preprocess(p["pixel_size"], p["pixel_size"], p["pixel_frames"], grayscale=True, normalize=False)
@@ -27,9 +34,7 @@ def run(p: dict, progress: bool = True) -> DetectorResult:
     split, normal_video, clips = split[use], normal_video[use], t.clips[use].reset_index(drop=True)
     tr = (split == "train") & normal_video
     stop, cal = validation_parts(clips, p)
-    det = PixelAEDetector(p["pixel_channels"], p["pixel_lr"], p["pixel_epochs"], p["pixel_batch_size"],
-                          p["ae_patience"], p["seed"], progress=progress, threshold="percentile",
-                          percentile=p["threshold_percentile"], k=p["threshold_k"])
+    det = build(p, PIXEL, {}, progress)
     tracking.log_params({"model": PIXEL, "input": f"1x{p['pixel_frames']}x{p['pixel_size']}x{p['pixel_size']}",
                          "train_clips": int(tr.sum()), "val_clips": int(stop.sum()), "calibration_clips": int(cal.sum()),
                          **det.describe()})
