@@ -33,7 +33,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from . import paths
-from .modalities import COMBINERS, PHASE, SHARED_UNIT
+from .modalities import COMBINERS, PHASE, SEQUENCE, SHARED_UNIT
 from .models.autoencoder import FeatureAutoencoder
 from .models.pixel_autoencoder import PixelAutoencoder
 from .scoring import fit_threshold
@@ -722,6 +722,66 @@ class PhaseGauss:
         return out
 
 
+class NextClip:
+    """Context across clips: this clip's features predicted from the previous clip's of its recording, the
+    prediction's error scored by `inner` (a `PhaseKNN` / `PhaseGauss`: against the errors of normal clips of
+    the same phase). The block's columns are [previous clip | this clip] (`pipeline.extract.sequence_block`).
+    Both halves are standardised alike (this clip's scale) and projected on this clip's first `components`
+    principal axes; a ridge regression (scikit-learn, `alpha` on the standardised axes) predicts this clip's
+    coordinates from the previous clip's. A cup that falls between two clips, a person who leaves, a handover
+    that stops moving: each is a clip unlike what the clip before it predicts, even when it resembles some
+    other normal moment of the same phase."""
+
+    def __init__(self, inner, components: int = 16, alpha: float = 1.0):
+        self.inner, self.components, self.alpha = inner, components, alpha
+
+    def _coords(self, V):
+        half = V.shape[1] // 2
+        Zp = (self.scaler_.transform(V[:, :half]) - self.center_) @ self.axes_.T
+        Zc = (self.scaler_.transform(V[:, half:]) - self.center_) @ self.axes_.T
+        return Zp, Zc
+
+    def _residual(self, V):
+        Zp, Zc = self._coords(V)
+        return Zc - (Zp @ self.coef_.T + self.intercept_)
+
+    def fit(self, V, phase, standardise: bool = True):
+        from sklearn.linear_model import Ridge
+        if V.shape[1] % 2:
+            raise ValueError(f"{SEQUENCE}: the block's {V.shape[1]} columns are not [previous clip | this clip]")
+        half = V.shape[1] // 2
+        self.scaler_ = _Scaled().fit(V[:, half:], standardise)
+        Z = self.scaler_.transform(V[:, half:])
+        k = max(1, min(self.components, Z.shape[1], len(Z) - 1))
+        _, _, Vt = np.linalg.svd(Z - Z.mean(0), full_matrices=False)
+        self.center_, self.axes_ = Z.mean(0), Vt[:k]
+        Zp, Zc = self._coords(V)
+        ridge = Ridge(alpha=self.alpha).fit(Zp, Zc)
+        self.coef_, self.intercept_ = np.atleast_2d(ridge.coef_), np.atleast_1d(ridge.intercept_)
+        self.inner.fit(self._residual(V), phase)
+        return self
+
+    def score(self, V, phase):
+        return self.inner.score(self._residual(V), phase)
+
+    def state(self):
+        st, arrays = self.inner.state()
+        return ({"components": self.components, "alpha": self.alpha, "inner": type(self.inner).__name__,
+                 "inner_state": st},
+                {**{f"inner.{k}": v for k, v in arrays.items()}, "scaler.mean": self.scaler_.std_.mean_,
+                 "scaler.scale": self.scaler_.std_.scale_, "center": self.center_, "axes": self.axes_,
+                 "coef": self.coef_, "intercept": self.intercept_})
+
+    @classmethod
+    def from_state(cls, st, a):
+        inner_cls = {"PhaseKNN": PhaseKNN, "PhaseGauss": PhaseGauss}[st["inner"]]
+        inner = inner_cls.from_state(st["inner_state"], {k[6:]: v for k, v in a.items() if k.startswith("inner.")})
+        out = cls(inner, st["components"], st["alpha"])
+        out.scaler_ = _Scaled.from_arrays({"mean": a["scaler.mean"], "scale": a["scaler.scale"]})
+        out.center_, out.axes_, out.coef_, out.intercept_ = a["center"], a["axes"], a["coef"], a["intercept"]
+        return out
+
+
 class Watchdog:
     """Silence as evidence: each stream's longest gap (a `silence` column, seconds) against the gaps of normal
     clips, as a conformal p-value whose exponential tail falls at least as fast as one typical gap per
@@ -865,14 +925,16 @@ class FusedDetector(Detector):
             if fit.sum() < 2 or hold.sum() < 2:
                 raise ValueError(f"{name}: {int(fit.sum())} training and {int(hold.sum())} calibration rows with "
                                  "complete values; each needs at least 2")
-            if self.scorer == "ae":
+            if self.scorer == "ae" and name != SEQUENCE:
                 part = FeatureAEDetector(**self.ae, blocks={name: B.shape[1]}, progress=self.progress)
                 Vb = None if V is None else V[:, cols][np.isfinite(V[:, cols]).all(1)]
                 part._fit(B[fit], Vb)
             else:
                 part = (PhaseKNN(self.neighbours, self.spread_floor) if self.scorer == "knn"
-                        else PhaseGauss(self.components, self.spread_floor)).fit(
-                    B[fit].astype(np.float64), phase[fit], standardise=name not in SHARED_UNIT)
+                        else PhaseGauss(self.components, self.spread_floor))
+                if name == SEQUENCE:
+                    part = NextClip(part, self.components)
+                part.fit(B[fit].astype(np.float64), phase[fit], standardise=name not in SHARED_UNIT)
             self.parts_[name] = part
             self.calibration_[name] = self._score(name, part, B[hold], phase[hold])
         self.history_ = {"train_loss": [], "val_loss": [],
@@ -935,6 +997,8 @@ class FusedDetector(Detector):
             mine = {k[len(name) + 1:]: v for k, v in arrays.items() if k.startswith(f"{name}/")}
             if name == "silence":
                 det.parts_[name] = Watchdog.from_state(part, mine)
+            elif name == SEQUENCE:
+                det.parts_[name] = NextClip.from_state(part, mine)
             elif det.scorer == "ae":
                 det.parts_[name] = FeatureAEDetector.from_state(part, mine, None)
             else:

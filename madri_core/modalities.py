@@ -13,10 +13,11 @@ class Modality(str, Enum):
 
 
 # blocks derived from the recording: the online-decoded script position (`phase`, what the fused models condition
-# on, unscored), the seconds spent in it (`context`), each stream's longest gap (`silence`, a watchdog) and each
-# sensor channel's fast motion at its own rate (`dynamics`: impacts and steps that max-pooled bins hide)
-PHASE, CONTEXT, SILENCE, DYNAMICS = "phase", "context", "silence", "dynamics"
-BLOCKS = tuple(m.value for m in Modality) + (PHASE, CONTEXT, SILENCE, DYNAMICS)
+# on, unscored), the seconds spent in it (`context`), each stream's longest gap (`silence`, a watchdog), each
+# sensor channel's fast motion at its own rate (`dynamics`: impacts and steps that max-pooled bins hide) and the
+# previous clip's vision features beside this clip's (`sequence`: what this clip should look like, given the last)
+PHASE, CONTEXT, SILENCE, DYNAMICS, SEQUENCE = "phase", "context", "silence", "dynamics", "sequence"
+BLOCKS = tuple(m.value for m in Modality) + (PHASE, CONTEXT, SILENCE, DYNAMICS, SEQUENCE)
 # blocks whose columns share one unit (a relation's confidence in [0, 1]): the phase scorers compare them as they
 # are, not standardised, so a relation that normal clips seldom show (a detector's false positive) cannot
 # outweigh many that vanish at once (the person left)
@@ -24,7 +25,9 @@ SHARED_UNIT = (Modality.SCENE_GRAPH.value, Modality.SCENE_GRAPH_CLEAN.value)
 # `all` is every real-world modality: the noisy graph, as a generator would give it. The fused models see the
 # same blocks, each scored on its own and turned into a calibrated p-value, combined (detectors.FusedDetector):
 # `fused` by one autoencoder a block, `phase_knn` / `phase_gauss` by the distance to normal clips of the same
-# decoded phase (k nearest neighbours / a Gaussian), with the time in phase; every one with the watchdog.
+# decoded phase (k nearest neighbours / a Gaussian), with the time in phase; every one with the watchdog;
+# `phase_seq` as `phase_gauss` with context across clips: this clip's features predicted from the previous
+# clip's (`detectors.NextClip`), the prediction's error scored against normal clips of the same phase.
 # A fused model sees the sensor and dynamics blocks as one block per channel group of `sensor_channels`
 # (`sensor.0` / `dynamics.0` joint torques, `sensor.1` / `dynamics.1` finger positions by default;
 # `fused_blocks`), each its own evidence.
@@ -71,6 +74,7 @@ MODELS: dict[str, Model] = {
     "fused": _fused("ae", ("vision", "sensor", "scene_graph", SILENCE, DYNAMICS)),
     "phase_knn": _fused("knn", _PHASED),
     "phase_gauss": _fused("gauss", _PHASED),
+    "phase_seq": _fused("gauss", _PHASED + (SEQUENCE,)),  # phase_gauss, and each clip predicted from the last
     "iforest": _REFERENCE, "ocsvm": _REFERENCE, "pca": _REFERENCE,
     "clip_time": Model("rule", (), "madri_core.pipeline.detect:rule", learned=False),
     "gripper_rule": _RULE, "torque_rule": _RULE,

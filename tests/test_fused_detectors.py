@@ -286,3 +286,59 @@ def test_seconds_in_phase_at_a_finer_stride_run_per_filter_and_take_the_trained_
     assert s[1::4].tolist() == pytest.approx(grid[:6].tolist())  # filter 1 never left its phase 5
     shared = seconds_in_phase(clips, phase)  # one chain for all: the runs break at every disagreement
     assert not on_grid(shared).all()
+
+
+EMBED = np.random.default_rng(11).normal(0, 3, (2, 12))  # a recording's clips walk round a circle in 12 dimensions
+
+
+def walk(rng, recordings, clips=10, jump=False):
+    """Rows [phase | vision 12 | sequence 24] of recordings whose clips advance 0.5 rad round a circle, one clip
+    to the next; `jump`: each recording's last clip lands half a turn on instead (a normal place to be, the
+    wrong place to be next). Returns (rows, whether each row is a jump)."""
+    out, jumped = [], []
+    for _ in range(recordings):
+        theta = rng.uniform(0, 2 * np.pi) + 0.5 * np.arange(clips) + 0.05 * rng.normal(size=clips)
+        if jump:
+            theta[-1] = theta[-2] + np.pi
+        vis = np.column_stack([np.cos(theta), np.sin(theta)]) @ EMBED + 0.1 * rng.normal(size=(clips, 12))
+        prev = np.vstack([np.full((1, 12), np.nan), vis[:-1]])
+        out.append(np.column_stack([np.zeros(clips), vis, prev, vis]))
+        jumped.append(np.arange(clips) == clips - 1 if jump else np.zeros(clips, bool))
+    return np.vstack(out).astype(np.float32), np.concatenate(jumped)
+
+
+def test_a_clip_normal_in_itself_but_not_after_the_one_before_it_is_caught_in_context(tmp_path):
+    """Context across clips (`sequence`, `NextClip`): a clip half a turn from where the last one predicts it
+    resembles normal clips (the vision block cannot tell), yet the prediction from its predecessor misses it
+    (the sequence block fires); a recording's first clip has no predecessor and is scored without the block;
+    the detector saves and loads with it."""
+    rng = np.random.default_rng(3)
+    blocks = {"phase": 1, "vision": 12, "sequence": 24}
+    X, _ = walk(rng, 60)
+    det = FusedDetector(blocks, "cauchy", scorer="gauss", components=4, progress=False).fit(
+        X, X_cal=walk(rng, 10)[0], groups=np.repeat(np.arange(60), 10))
+    T, jumped = walk(rng, 40, jump=True)
+    ev = det.block_errors(T)
+    second = np.tile(np.arange(10), 40) > 0
+    assert roc_auc_score(jumped[second], ev["sequence"][second]) > 0.95
+    assert roc_auc_score(jumped[second], ev["vision"][second]) < 0.7
+    first = ~second
+    assert np.isnan(ev["sequence"][first]).all() and np.isfinite(det.decision_function(T)).all()
+    back = Detector.load(det.save(tmp_path / "seq"))
+    np.testing.assert_allclose(back.decision_function(T), det.decision_function(T), rtol=1e-6)
+
+
+def test_the_sequence_block_pairs_each_clip_with_its_filters_last_one_trained_stride_before():
+    """Offline, as the monitor pairs them: clip n beside clip n - interleave of its recording (clip order),
+    NaN before a chain's first clip; recordings never mix."""
+    from madri_core.pipeline.extract import sequence_block
+    clips = pd.DataFrame({"episode": ["a"] * 5 + ["b"] * 3, "clip": [0, 2, 1, 3, 4, 0, 1, 2]})
+    vision = np.arange(8, dtype=np.float32)[:, None] * np.ones((1, 2), np.float32)
+    S = sequence_block(clips, vision, interleave=2)
+    prev_of = {0: None, 2: None, 1: 0, 3: 2, 4: 1, 5: None, 6: None, 7: 5}  # row -> its predecessor's row
+    for row, pred in prev_of.items():
+        np.testing.assert_array_equal(S[row, 2:], vision[row])
+        if pred is None:
+            assert np.isnan(S[row, :2]).all()
+        else:
+            np.testing.assert_array_equal(S[row, :2], vision[pred])

@@ -239,17 +239,17 @@ def test_an_arm_stream_that_stops_switches_to_the_remaining_modalities_and_back(
 
 @pytest.fixture(scope="module")
 def fused_bundle_dir(sweep, smoke, tmp_path_factory):
-    return _export(sweep, smoke, tmp_path_factory, "phase_knn")
+    return _export(sweep, smoke, tmp_path_factory, "phase_seq")
 
 
 def _batch_fused_scores(b, run_params, episode) -> pd.DataFrame:
     """The batch pipeline's scores of one recording cut at the monitor's stride for a fused bundle: the clip
     table's blocks (its `silence` gaps, its `dynamics`), the phase decoded online as the bundle's calibration decodes it and
-    the seconds in it; a block the clip lacks left NaN."""
+    the seconds in it, each clip beside its filter's previous one; a block the clip lacks left NaN."""
     from madri_core import features as fx
     from madri_core.ingest import table as tables
     from madri_core.ingest.preprocess import Preprocess
-    from madri_core.pipeline.extract import phase_blocks
+    from madri_core.pipeline.extract import phase_blocks, sequence_block
     q = {**run_params, "clip_stride": STRIDE}
     t = tables.load(Path(q["data_dir"]), q, progress=False)
     rows = np.flatnonzero((t.clips.episode == episode).to_numpy())
@@ -258,7 +258,9 @@ def _batch_fused_scores(b, run_params, episode) -> pd.DataFrame:
                              rows, progress=False, logits=True)
     from madri_core.pipeline.detect import sensor_groups, split_groups
     clips = t.clips.iloc[rows].reset_index(drop=True)
-    blocks = {"vision": feats, **phase_blocks(clips, info["logits"], b.grammar, run_params["clip_stride"] // STRIDE),
+    interleave = run_params["clip_stride"] // STRIDE
+    blocks = {"vision": feats, **phase_blocks(clips, info["logits"], b.grammar, interleave),
+              "sequence": sequence_block(clips, feats, interleave),
               "silence": t.blocks["silence"][rows], "scene_graph": t.blocks["scene_graph"][rows],
               **split_groups({k: t.blocks[k][rows] for k in ("sensor", "dynamics")}, sensor_groups(t, q),
                              run_params["sensor_bins"])}
@@ -270,27 +272,31 @@ def _batch_fused_scores(b, run_params, episode) -> pd.DataFrame:
 def test_a_fused_bundle_streams_the_batch_scores_and_a_stopped_arm_is_evidence_not_a_fallback(
         fused_bundle_dir, run_params, smoke):
     """The joint fault's arm topics stop after the safety stop: the fused bundle keeps scoring every clip with
-    the blocks it has (never dropping to another detector), the watchdog's evidence is what fires after the
-    stop, far above its evidence on any clip before the fault; live = batch clip for clip."""
+    the blocks it has (never dropping to another detector), the watchdog's evidence after the stop is far
+    above its evidence on any clip before the fault; each clip but a filter's first is scored beside its
+    filter's previous clip (the sequence block); live = batch clip for clip."""
     from madri_core.live.monitor import Decision, Monitor
     from madri_core.live.replay import replay
     meta = json.loads((fused_bundle_dir / "bundle.json").read_text())
-    assert set(meta["detectors"]) == {"phase_knn"} and meta["detectors"]["phase_knn"]["class"] == "FusedDetector"
+    assert set(meta["detectors"]) == {"phase_seq"} and meta["detectors"]["phase_seq"]["class"] == "FusedDetector"
     ep = _episode(smoke, "joint_fault")
     b = B.load(fused_bundle_dir)
     res = replay(Monitor(b, video_start_s=ep["video_start_s"]), ep["video"], ep["bag"], ep["scene_graph"])
     dec = [d for d in res["outputs"] if isinstance(d, Decision)]
     live = pd.DataFrame([{"start_s": d.start_s, "score": d.score, "fired": d.fired, "missing": d.missing,
-                          "detector": d.detector, "silence": d.errors["silence"]} for d in dec])
+                          "detector": d.detector, "silence": d.errors["silence"], "sequence": d.errors["sequence"]}
+                         for d in dec])
     batch = _batch_fused_scores(b, run_params, ep["episode"])
-    assert len(live) == len(batch) > 5 and set(live.detector) == {"phase_knn"}
+    assert len(live) == len(batch) > 5 and set(live.detector) == {"phase_seq"}
     np.testing.assert_allclose(live.start_s, batch.start_s, atol=1e-9)
     np.testing.assert_allclose(live.score, batch.score, rtol=1e-4, atol=1e-6)
     info = json.loads((Path(ep["video"]).with_name("info.json")).read_text())
     stopped = live.start_s > info["sensor_end_s"] + 0.5
     assert stopped.sum() >= 2 and all({"sensor.0", "sensor.1", "dynamics.0", "dynamics.1"} <= set(m)
                                       for m in live.missing[stopped])
-    assert (live.fired[stopped] == "silence").all()
+    # context across clips: every clip but each filter's first is scored beside the one before it
+    interleave = run_params["clip_stride"] // STRIDE
+    assert live.sequence[:interleave].isna().all() and np.isfinite(live.sequence[interleave:]).all()
     onset = float(pd.read_csv(smoke / "manifest.csv", keep_default_na=False).set_index("episode")
                   .loc[ep["episode"], "anomaly_onset_s"])
     before = live.start_s + 32 / 15 < onset

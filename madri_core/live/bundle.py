@@ -75,10 +75,10 @@ def sub_models(model: str, available: list[str]) -> dict[tuple, str]:
 def _calibration_clips(p: dict, t, rows: np.ndarray, backbone, pre, grammar, stride: int, progress: bool):
     """(blocks, clips) of some clips of a clip table cut at the monitor's `stride`, as the monitor computes
     them: features and logits by the bundle's backbone, the online action (`phase` column of the clips) and the
-    fused models' blocks (channel groups, script position, context)."""
+    fused models' blocks (channel groups, script position, context, each clip beside the one before it)."""
     from .. import features as fx
     from ..pipeline.detect import sensor_groups, split_groups
-    from ..pipeline.extract import phase_blocks
+    from ..pipeline.extract import phase_blocks, sequence_block
     mode = "fp32" if p["extract_mode"] == "auto" else p["extract_mode"]
     feats, info = fx.extract(backbone, t, pre, p["extract_batch"], mode, rows, progress, logits=True)
     blocks = {"vision": feats, **{b: t.blocks[b][rows] for b in modalities.BLOCKS if b in t.blocks and b != "vision"}}
@@ -91,6 +91,7 @@ def _calibration_clips(p: dict, t, rows: np.ndarray, backbone, pre, grammar, str
     if "sensor" in blocks:  # the fused models' sensor and dynamics blocks: one per channel group
         blocks.update(split_groups(blocks, sensor_groups(t, p), p["sensor_bins"]))
     blocks.update(phase_blocks(clips, logits, grammar, interleave))  # the fused models' script position
+    blocks[modalities.SEQUENCE] = sequence_block(clips, feats, interleave)  # each clip beside its filter's last
     return blocks, clips
 
 

@@ -31,7 +31,7 @@ import numpy as np
 from ..ingest.clips import ClipCutter, ClipSpec
 from ..ingest.gaps import longest_gap
 from ..ingest.sensors import Stream, _clean, dynamics_block, parse_channels, sensor_block
-from ..modalities import dynamics_group, sensor_group
+from ..modalities import SEQUENCE, dynamics_group, sensor_group
 from .calibrate import DetectorWindows
 
 SILENT_S = 0.5  # a stream with no message for this long (recording clock) is reported silent
@@ -139,6 +139,7 @@ class Monitor:
         self.sg_keep = pre["clip_frames"] / pre["fps"] + 1.0
         self.sg_times, self.frame_times = _Buffer(self.sg_keep), _Buffer(self.sg_keep)  # video clock, for gaps
         self.runs: dict = {}  # per filter: the decoded script position and where its run of clips began
+        self.previous: dict = {}  # per filter: its last clip's vision features (the `sequence` block)
         self.cutter = ClipCutter(self.spec)
         self.n_clips = 0
         self.windows = DetectorWindows()  # the k-of-n window, restarted when another detector takes over
@@ -303,6 +304,9 @@ class Monitor:
             self.runs[filt] = (state, start_s)
         have = {"vision": feats, **self._blocks(start_s, end_s), "phase": np.array([state], np.float32),
                 "context": np.array([end_s - self.runs[filt][1], surprise], np.float32)}
+        if filt in self.previous:  # as pipeline.extract.sequence_block pairs them: one trained stride apart
+            have[SEQUENCE] = np.concatenate([self.previous[filt], feats]).astype(np.float32)
+        self.previous[filt] = np.asarray(feats, np.float32)
         det = self.bundle.detector_for(set(have))
         if det is None:  # e.g. a sensor-only bundle while the arm is silent
             self.n_clips += 1

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import paths, tracking
+from .. import modalities, paths, tracking
 from ..grammar import Grammar
 from ..ingest import table as tables
 from .data import clip_table
@@ -84,7 +84,7 @@ def _first_clips(t: tables.ClipTable, n: int):
 
 
 def feature_table(p: dict, progress: bool = False, stride: int | None = None) -> tables.ClipTable:
-    """The clip table with the `vision` block from the feature cache, and the `phase` and `context` blocks
+    """The clip table with the `vision` and `sequence` blocks from the feature cache, and the `phase` and `context` blocks
     from the classifier's logits decoded online by the run's task grammar (`phase_blocks`; where the run has
     a grammar). `stride`: the clips cut at another stride (frames; default the run's `clip_stride`), decoded
     as the monitor decodes them at that stride (one filter per clip phase)."""
@@ -100,6 +100,7 @@ def feature_table(p: dict, progress: bool = False, stride: int | None = None) ->
     if not path.exists():
         raise FileNotFoundError(f"{path}: no features for this checkpoint and clip table; run notebook 02 first")
     t.blocks["vision"] = fx.load_features(path, t)
+    t.blocks[modalities.SEQUENCE] = sequence_block(t.clips, t.blocks["vision"], interleave)
     gpath = paths.grammar_file(p["name"])
     if gpath.exists():  # (notebook 01 writes it beside the checkpoint; without it the table has no phase blocks)
         t.blocks.update(phase_blocks(t.clips, fx.load_features(path, t, "logits"), Grammar.load(gpath), interleave))
@@ -143,3 +144,20 @@ def seconds_in_phase(clips, phase: np.ndarray, interleave: int = 1) -> np.ndarra
                     run_start = start[i]
                 out[i] = end[i] - run_start
     return out
+
+
+def sequence_block(clips, vision: np.ndarray, interleave: int = 1) -> np.ndarray:
+    """The `sequence` block: per clip, [the previous clip's vision features | its own], the previous clip being
+    the one before it in its recording (clip order; with `interleave`, in its filter's chain: every
+    interleave-th, so the two are one trained stride apart, as the monitor pairs them). NaN in the first half
+    for a recording's first clip (of each chain): nothing came before it."""
+    vision = np.asarray(vision, np.float32)
+    prev = np.full_like(vision, np.nan)
+    order = clips["clip"].to_numpy()
+    step = max(1, int(interleave))
+    for idx in clips.groupby("episode", sort=False).indices.values():
+        idx = idx[np.argsort(order[idx], kind="stable")]
+        for f in range(step):
+            chain = idx[f::step]
+            prev[chain[1:]] = vision[chain[:-1]]
+    return np.hstack([prev, vision])
