@@ -23,7 +23,8 @@ class ParamsError(ValueError):
 # section). A stage's run identity is its sections' values (`identity`), so a key that cannot reach a stage cannot
 # invalidate its outputs, and no key has to be listed as exempt.
 SECTIONS = {
-    "run": ("name", "models", "sweep_workers"),  # what to run and how wide: no stage's output depends on them
+    "run": ("name", "models", "sweep_workers", "cluster_jobs", "cluster_cores", "cluster_memory", "cluster_walltime",
+            "cluster_queue"),  # what to run and how wide (on one machine, on a Slurm cluster): no output depends on them
     "data": ("data_dir", "fps", "clip_frames", "clip_stride", "partial_clip", "anomaly_fraction", "resize", "crop",
              "frames_kept", "sensor_channels", "sensor_bins", "sensor_max_gap_s", "scene_graph_format"),
     "seed": ("seed",),
@@ -195,6 +196,12 @@ def validate(params: dict, path: Path | str = "<params>") -> None:
          "which their Kinetics weights fit)")
     need(not params["pos_embed"] or params["stem"] in ("conv", "motion"), "pos_embed needs stem conv or motion")
     need(isinstance(params["sweep_workers"], int) and params["sweep_workers"] >= 1, "sweep_workers must be an integer >= 1")
+    for k in ("cluster_jobs", "cluster_cores"):
+        need(isinstance(params[k], int) and params[k] >= 1, f"{k} must be an integer >= 1, got {params[k]!r}")
+    need(re.fullmatch(r"\d+(\.\d+)?\s*[KMGT]i?B", str(params["cluster_memory"])) is not None,
+         f"cluster_memory must be an amount such as 16GB, got {params['cluster_memory']!r}")
+    need(re.fullmatch(r"(\d+-)?\d{1,3}:\d{2}:\d{2}", str(params["cluster_walltime"])) is not None,
+         f"cluster_walltime must be [D-]HH:MM:SS, got {params['cluster_walltime']!r}")
     from .modalities import COMBINERS
     need(params["fused_combine"] in COMBINERS, f"fused_combine must be one of {', '.join(COMBINERS)}, got "
          f"{params['fused_combine']!r}")

@@ -102,6 +102,12 @@ bootstrap: 1000               # resamples of test videos for the confidence inte
 models: [vision, vision+sensor, vision+scene_graph, vision+scene_graph_clean, all, fused, phase_knn, phase_gauss, phase_seq, sensor, scene_graph, iforest, ocsvm, pca, clip_time, gripper_rule, torque_rule, pixel_baseline]
 # (clip_time, gripper_rule, torque_rule: the trivial reference scorers a learned model must beat)
 sweep_workers: 1              # notebooks 03/04 side by side once features exist, each kernel on cores / workers threads
+# --- `study --executor slurm`: each Slurm job one Dask worker (dask_jobqueue.SLURMCluster) ---
+cluster_jobs: 4               # Slurm jobs (workers) to start
+cluster_cores: 4              # cores per job; each task's torch threads default to them
+cluster_memory: "16GB"        # memory per job
+cluster_walltime: "04:00:00"  # each job's time limit
+cluster_queue: ""             # the partition ("": the cluster's default)
 
 # --- the study (`make study`, madri_core/study.py): participant cross-validation, seeds, paired tests ---
 study_folds: 2                # folds; every participant is a test participant in exactly one (fold 0 = the split above)

@@ -59,3 +59,15 @@ def test_a_sigkilled_sweep_leaves_no_notebook_kernel_behind(smoke, tmp_path):
     alive = _survivors_of_a_sigkill([sys.executable, "-m", "madri_core", "ablate", "--params", "smoke.yaml", "--data",
                                      str(smoke)], kernel, tmp_path, env=env, wait_s=180, reap_s=15)
     assert not alive, f"{len(alive)} process(es) outlived the killed sweep: {[_cmd(p)[:80] for p in alive]}"
+
+
+def test_a_sigkilled_study_on_a_local_cluster_leaves_no_dask_worker_behind(smoke, tmp_path):
+    """`study --executor local:2`: the Dask workers are processes of the command; SIGKILLed once both work, it
+    takes them along (each asked the kernel to die with its parent)."""
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
+    env["MADRI_RESULTS"] = str(tmp_path / "results")
+    workers = lambda kids: sum("spawn_main" in _cmd(k) for k in kids) >= 2  # noqa: E731
+    alive = _survivors_of_a_sigkill([sys.executable, "-m", "madri_core", "study", "--params", "smoke_study.yaml",
+                                     "--data", str(smoke), "--executor", "local:2", "--threads", "1", "--quiet"],
+                                    workers, tmp_path, env=env, wait_s=120, reap_s=10)
+    assert not alive, f"{len(alive)} worker(s) outlived their killed study: {[_cmd(p)[:80] for p in alive]}"

@@ -42,11 +42,16 @@ def run(sweep, smoke):
                      set(clips.participant), list(clips.clip_id)))
         return sequences(clips)
 
+    import torch
+    threads = torch.get_num_threads()
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(ft_stage, "run", run_stage)
         mp.setattr(ft, "clip_tensors", clip_tensors)
         mp.setattr(grammar, "sequences", grammar_sequences)
-        rc = study.run("smoke_study.yaml", str(smoke), progress=False)
+        try:  # one thread a task: what the executors' runs below are compared with
+            rc = study.run("smoke_study.yaml", str(smoke), progress=False, threads=1)
+        finally:
+            torch.set_num_threads(threads)
     p = params.with_overrides(params.load("smoke_study.yaml"), {"data_dir": str(smoke)})
     return rc, seen, p
 
@@ -164,3 +169,136 @@ def test_the_command_resumes_reproduces_and_executes_the_report(run, smoke):
         assert (folder / fig).stat().st_size > 10_000, fig
     rec = recorded(paths.recorded(NAME, "06_study.ipynb"))
     assert set(rec["learned"]) <= set(rec["models"]) and rec["matched_auroc"]["clip_time"] == 0.5
+
+
+# ------------------------------------------------------------------------------ the study on Dask executors
+def _elsewhere(name: str, tmp_path):
+    """The smoke study under another name (a params file extending smoke_study.yaml), its fine-tunings copied from
+    the serial run's, so the executor's run fits every detector again (and reuses the features)."""
+    import shutil
+    pfile = tmp_path / f"{name}.yaml"
+    pfile.write_text("extends: smoke_study.yaml\n")
+    assert params.load(str(pfile))["name"] == name
+    for src in paths.run_dir(NAME).glob("fold*_bb*/finetune"):
+        shutil.copytree(src, paths.run_dir(name) / src.relative_to(paths.run_dir(NAME)))
+    return pfile
+
+
+def _study_cmd(pfile, smoke, *executor):
+    return [sys.executable, "-m", "madri_core", "study", "--params", str(pfile), "--data", str(smoke), "--quiet",
+            "--threads", "1", *executor]
+
+
+def _same_outputs(name: str):
+    for f in ("claims.csv", "pooled.csv", "by_kind.csv"):
+        assert (paths.run_dir(name) / f).read_bytes() == (paths.run_dir(NAME) / f).read_bytes(), f
+
+
+def test_a_local_dask_cluster_gives_the_serial_studys_outputs_byte_for_byte(run, smoke, tmp_path):
+    """`--executor local:2 --threads 1`: two single-threaded worker processes fit the detectors side by side;
+    claims, pooled and per-kind tables are the serial run's bytes; MLflow's stages say where they ran."""
+    assert run[0] == 0
+    pfile = _elsewhere("smoke_study_local", tmp_path)
+    r = subprocess.run(_study_cmd(pfile, smoke, "--executor", "local:2"), capture_output=True, text=True, cwd=paths.ROOT)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "executor local" in r.stdout and "0 failed" in r.stdout
+    _same_outputs("smoke_study_local")
+    timings = pd.read_csv(paths.run_dir("smoke_study_local") / "timings.csv")
+    tasks = timings[timings.stage != "pooled"]  # (the analysis runs in the command's own process)
+    assert set(timings.status) == {"FINISHED"} and tasks.host.notna().all() and set(tasks.device) == {"cpu"}
+    client = MlflowClient(tracking.tracking_uri())
+    exp = client.get_experiment_by_name(tracking.EXPERIMENT)
+    parent = client.search_runs([exp.experiment_id], "attributes.run_name = 'study smoke_study_local'")[0]
+    kids = client.search_runs([exp.experiment_id], f"tags.mlflow.parentRunId = '{parent.info.run_id}'")
+    assert parent.data.tags["madri.executor"] == "local"
+    assert all(k.info.status == "FINISHED" and k.data.tags.get("madri.host") for k in kids
+               if k.data.tags["model"] != "pooled")
+
+
+def test_a_worker_killed_mid_study_loses_nothing_on_a_running_scheduler(run, smoke, tmp_path):
+    """`--executor tcp://127.0.0.1:PORT` against a scheduler and two workers this test starts; one worker process
+    is SIGKILLed while detector tasks run: its task runs again elsewhere and the outputs are the serial run's."""
+    import os
+    import signal
+    import time
+
+    import psutil
+
+    from .conftest import free_port
+    assert run[0] == 0
+    name = "smoke_study_tcp"
+    pfile = _elsewhere(name, tmp_path)
+    port = free_port()
+    sched = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1", "--port",
+                              str(port), "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                             start_new_session=True)
+    workers = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker", f"tcp://127.0.0.1:{port}",
+                                "--nworkers", "2", "--nthreads", "1", "--no-dashboard"], cwd=paths.ROOT,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        proc = subprocess.Popen(_study_cmd(pfile, smoke, "--executor", f"tcp://127.0.0.1:{port}"), cwd=paths.ROOT,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        fitted = lambda: [m for m in paths.run_dir(name).glob("fold*_bb*/seed*/models/*/metrics.csv")  # noqa: E731
+                          if not m.is_relative_to(paths.run_dir(name) / "fold0_bb0" / "seed0")]
+        deadline = time.time() + 600
+        while len(fitted()) < 2 and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.2)
+        busy = [p for p in psutil.Process(workers.pid).children(recursive=True)
+                if "spawn_main" in " ".join(p.cmdline())]
+        assert proc.poll() is None and len(busy) == 2, "the study ended before a worker could be killed"
+        victim = max(busy, key=lambda p: p.cpu_percent(interval=0.3))
+        os.kill(victim.pid, signal.SIGKILL)
+        out, _ = proc.communicate(timeout=900)
+        assert proc.returncode == 0, out[-3000:]
+        assert "executor tcp" in out and "0 failed" in out
+        _same_outputs(name)
+    finally:
+        for p in (workers, sched):
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(timeout=30)
+
+
+def test_an_executor_that_cannot_run_the_study_is_refused_with_the_reason(smoke, tmp_path):
+    from madri_core import executor as X
+    with pytest.raises(X.ExecutorError, match="local:N needs"):
+        X.parse("local:0")
+    with pytest.raises(X.ExecutorError, match="expected serial, local:N"):
+        X.parse("mpi")
+    r = subprocess.run([sys.executable, "-m", "madri_core", "study", "--params", "smoke_study.yaml", "--data", str(smoke),
+                        "--executor", "tcp://127.0.0.1:9"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "no Dask scheduler answers there" in r.stderr
+    ex = X.Serial()
+    assert X.check(ex, str(smoke), str(paths.results_dir()), "sqlite:///x.db")
+
+
+def test_the_slurm_executor_sizes_its_jobs_from_the_params():
+    """Without a Slurm cluster at hand: the job script dask-jobqueue would submit carries the params' cores,
+    memory, walltime and partition, one single-threaded worker a job."""
+    from madri_core import executor as X
+    p = params.with_overrides(params.load("smoke_study.yaml"), {"cluster_cores": 8, "cluster_memory": "32GB",
+                                                                "cluster_walltime": "02:30:00", "cluster_queue": "gpu"})
+    cluster = X.slurm_cluster(p)
+    try:
+        script = cluster.job_script()
+    finally:
+        cluster.close()
+    assert "#SBATCH --cpus-per-task=8" in script and "#SBATCH -t 02:30:00" in script and "#SBATCH -p gpu" in script
+    assert "--nthreads 1" in script and "--nthreads 8" not in script and "--memory-limit 29.80GiB" in script
+    with pytest.raises(params.ParamsError, match="cluster_walltime"):
+        params.with_overrides(p, {"cluster_walltime": "2h"})
+
+
+def test_the_plan_counts_the_tasks_the_study_ran_and_runs_nothing(run, smoke):
+    """`study --plan`: one fine-tuning and one extraction a fold and backbone seed, one detector task a model
+    and seed — exactly the detector runs the serial study left — with --costs-from, each kind's measured seconds."""
+    _, _, p = run
+    tasks = study.tasks_of(p)
+    fits = tasks[~tasks.kind.isin(["finetune", "extract"])]
+    left = list(paths.run_dir(NAME).glob("fold*_bb*/seed*/models/*/metrics.csv"))
+    assert len(fits) == len(left) and (tasks.kind == "finetune").sum() == 4
+    before = sorted(paths.run_dir(NAME).rglob("*"))
+    r = subprocess.run([sys.executable, "-m", "madri_core", "study", "--params", "smoke_study.yaml", "--data", str(smoke),
+                        "--plan", "--costs-from", "smoke"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert f"{len(tasks)} tasks; serial on this machine" in r.stdout and "pixel_baseline" in r.stdout
+    assert sorted(paths.run_dir(NAME).rglob("*")) == before

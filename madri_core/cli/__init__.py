@@ -145,13 +145,42 @@ def _ablate(args) -> int:
         return 2
 
 
+def _study_plan(args) -> int:
+    """`study --plan`: the folds and the tasks of each kind (with --costs-from, their measured cost); runs nothing."""
+    from .. import params as P
+    from .. import study
+    from ..params import ParamsError
+    try:
+        p = P.load(args.params)
+        if args.data:
+            p = P.with_overrides(p, {"data_dir": str(Path(args.data).resolve())})
+        folds = study.plan(p)
+        size = study.sizing(p, args.costs_from)
+    except (ParamsError, FileNotFoundError, ValueError) as e:
+        print(f"madri study: error: {e}", file=sys.stderr)
+        return 2
+    for f in folds:
+        print(f"fold {f.index}: train {', '.join(f.train)} | val {', '.join(f.val)} | test {', '.join(f.test)}")
+    print(size.to_string(float_format=lambda v: f"{v:.0f}"))
+    line = f"{int(size.tasks.sum())} tasks"
+    if "seconds_total" in size:
+        known = size.seconds_total.notna()
+        line += (f"; serial on this machine ~{size.seconds_total[known].sum() / 3600:.1f} h by the costs of "
+                 f"results/{args.costs_from}/timings.csv" + ("" if known.all() else
+                 f" ({', '.join(size.index[~known])}: not in it)"))
+    print(line)
+    return 0
+
+
 def _study(args) -> int:
     from .. import study
     from ..notebook import run_notebook
     from ..params import ParamsError
+    if args.plan:
+        return _study_plan(args)
     try:
-        rc = study.run(args.params, args.data, progress=not args.quiet)
-    except (ParamsError, FileNotFoundError, ValueError) as e:
+        rc = study.run(args.params, args.data, progress=not args.quiet, executor=args.executor, threads=args.threads)
+    except (ParamsError, FileNotFoundError, ValueError) as e:  # executor.ExecutorError is a ValueError
         print(f"madri study: error: {e}", file=sys.stderr)
         return 2
     from .. import params as P
@@ -321,6 +350,17 @@ def _add_pipeline(sub) -> None:
     st.add_argument("--params", default="study.yaml", help="parameter set (params/<name>.yaml)")
     st.add_argument("--data", help="dataset folder (overrides data_dir)")
     st.add_argument("--quiet", action="store_true", help="no progress bars")
+    st.add_argument("--executor", default="serial", metavar="WHERE",
+                    help="where the tasks run: serial (default: one after another here), local:N (a Dask cluster of N "
+                         "worker processes on this machine), tcp://HOST:PORT (a running Dask scheduler's workers) or "
+                         "slurm (a dask-jobqueue SLURMCluster from the params' cluster_* keys); docs/cluster.md")
+    st.add_argument("--plan", action="store_true", help="print the folds and the number of tasks of each kind; run "
+                    "nothing")
+    st.add_argument("--costs-from", default="", metavar="RUN", help="with --plan: each task kind's seconds from that "
+                    "finished run's timings.csv (e.g. default, after `make ablation`)")
+    st.add_argument("--threads", type=int, metavar="T", help="each task's torch threads (default: serial, torch's "
+                    "own; local:N, the cores shared by N; slurm, cluster_cores); equal T gives equal outputs on any "
+                    "executor")
     st.set_defaults(func=_study)
 
 def _add_export(sub) -> None:

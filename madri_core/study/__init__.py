@@ -24,9 +24,9 @@ from .analysis import (BEST_PAIR, BEST_RULE, CLAIMS, KEEP, PAIRS, analyse, by_ki
                        curve, detector_runs, format_claims, pooled, read_claims, resolve_claims)
 from .plan import (backbone_seeds, detector_identity, detector_seeds, fold_params, participants_of, plan, run_name,
                    same_run, share_checkpoint, share_detector)
-from .run import run
+from .run import run, sizing, tasks_of
 
 __all__ = ["BEST_PAIR", "BEST_RULE", "CLAIMS", "KEEP", "PAIRS", "analyse", "backbone_seeds", "by_kind", "claims",
            "collect", "common_clips", "curve", "detector_identity", "detector_runs", "detector_seeds", "fold_params",
            "format_claims", "participants_of", "plan", "pooled", "read_claims", "resolve_claims", "run", "run_name",
-           "same_run", "share_checkpoint", "share_detector"]
+           "same_run", "share_checkpoint", "share_detector", "sizing", "tasks_of"]

@@ -1,5 +1,6 @@
-"""The study's run: every fold x backbone seed fine-tunes, extracts and fits every model x detector seed, each a
-stage of the shared runner (`stages.Stages`, as the ablation's sweep), then the analysis; resumes."""
+"""The study's run: every fold x backbone seed fine-tunes, extracts and fits every model x detector seed, then the
+analysis; resumes. Each is a task (`study.tasks`) of an executor (`executor`: one after another here, or a task
+graph on Dask workers), each stage an MLflow child of the study's run (`stages.Stages`, as the ablation's sweep)."""
 from __future__ import annotations
 
 import time
@@ -7,65 +8,144 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from tqdm.auto import tqdm
 
 from .. import modalities, params as P, paths, tracking
 from ..folds import Fold
 from ..stages import Stages
+from . import tasks
 from .analysis import analyse, format_claims, read_claims
-from .plan import (backbone_seeds, copy_shared, detector_seeds, finetune_done, fold_params, plan, run_name,
-                   same_run, share_checkpoint)
+from .plan import backbone_seeds, detector_seeds, fold_params, plan, run_name
 
 
-def run(params_file: str, data_dir: str | None = None, progress: bool = True) -> int:
-    """The whole study; resumes. Returns 1 when a stage failed (the others still ran)."""
+def run(params_file: str, data_dir: str | None = None, progress: bool = True, executor: str = "serial",
+        threads: int | None = None) -> int:
+    """The whole study; resumes. Returns 1 when a stage failed (the others still ran). `executor`: where its
+    tasks run (`executor.parse`: serial, local:N, tcp://HOST:PORT, slurm); `threads`: each task's torch threads
+    (default: `executor.default_threads`). The outputs do not depend on the executor at equal `threads`."""
+    from .. import executor as X
     p = P.load(params_file)
     if data_dir:
         p = P.with_overrides(p, {"data_dir": str(Path(data_dir).resolve())})
     if p["ft_from"]:
         raise P.ParamsError(f"{params_file}: ft_from ({p['ft_from']!r}) is for a single run; the study fine-tunes "
                             "every fold on that fold's training participants (study_share reuses the single split's)")
+    X.parse(executor)
+    if threads is not None and threads < 1:
+        raise X.ExecutorError(f"--threads must be >= 1, got {threads}")
     folds = plan(p)
+    threads = threads or X.default_threads(executor, p)
     with paths.run_lock(p["name"], "study") as killed:
         if killed:
             tracking.mark_killed(f"study {p['name']}")
-        return _run(p, folds, params_file, progress)
+        ex = X.make(executor, p)
+        try:
+            return _run(p, folds, params_file, progress, ex, threads)
+        finally:  # Ctrl-C included: the cluster this command started stops with it
+            ex.close()
 
 
-def _run(p: dict, folds: list[Fold], params_file: str, progress: bool) -> int:
-    from ..pipeline import extract, finetune
-    sweep = tracking.Sweep(p["name"], p, tags={"madri.params": str(params_file), "madri.kind": "study"}, kind="study")
-    print(f"study {p['name']}: {len(folds)} folds; MLflow {tracking.tracking_uri()} (parent run {sweep.parent})")
+def tasks_of(p: dict) -> pd.DataFrame:
+    """The study's tasks, one row each: fold, backbone seed, kind (finetune, extract, or the model a detector task
+    fits) and detector seed."""
+    rows = []
+    for f in plan(p):
+        for bb in backbone_seeds(p, f.index):
+            rows += [{"fold": f.index, "bb": bb, "kind": k, "seed": None} for k in ("finetune", "extract")]
+            rows += [{"fold": f.index, "bb": bb, "kind": m, "seed": d} for m in p["models"]
+                     for d in detector_seeds(p, m, bb)]
+    return pd.DataFrame(rows)
+
+
+def sizing(p: dict, costs_from: str = "") -> pd.DataFrame:
+    """Tasks per kind, and with `costs_from` (a finished run's name) the seconds that kind took in its
+    timings.csv and the serial seconds all of them add up to."""
+    out = tasks_of(p).groupby("kind", sort=False).size().rename("tasks").to_frame()
+    if costs_from:
+        f = paths.run_dir(costs_from) / "timings.csv"
+        if not f.exists():
+            raise FileNotFoundError(f"{f}: no timings of a finished run {costs_from!r} to size the study with")
+        t = pd.read_csv(f).drop_duplicates("stage", keep="last").set_index("stage").seconds
+        out["seconds_each"] = [float(t.get(k, np.nan)) for k in out.index]
+        out["seconds_total"] = out.tasks * out.seconds_each
+    return out
+
+
+def _run(p: dict, folds: list[Fold], params_file: str, progress: bool, ex, threads: int | None) -> int:
+    from .. import executor as X
+    from ..pipeline.data import data_root
+    sweep = tracking.Sweep(p["name"], p, tags={"madri.params": str(params_file), "madri.kind": "study",
+                                              "madri.executor": ex.kind}, kind="study")
+    hosts = X.check(ex, str(data_root(p)), str(paths.results_dir()), tracking.tracking_uri())
+    print(f"study {p['name']}: {len(folds)} folds; executor {ex.kind} on {', '.join(hosts)}, "
+          f"{threads or 'default'} thread(s) a task; MLflow {tracking.tracking_uri()} (parent run {sweep.parent})")
     for f in folds:
         print(f"  fold {f.index}: train {', '.join(f.train)} | val {', '.join(f.val)} | test {', '.join(f.test)}")
-    stages = Stages(sweep, width=34)
+    serial = ex.kind == "serial"
+    stages = Stages(sweep, width=34, remote=not serial)
     failed, timings = stages.failed, stages.timings
+    task_progress = progress and serial  # a worker's progress bars would interleave with the others'
+    detect_stages = []  # (label, run id, fold, bb, its (model, seed) runs, their futures, when they were submitted)
+    futures = {}  # future -> (label, run id) of a stage task, None for a detector task
 
-    def stage(label: str, fn, active: bool = True):  # active False: fn(run id) logs through the client itself
-        return stages.run(label, fn, label.split("/")[-1], with_run_id=not active)
+    def finish(rec: dict, label: str, cid: str):
+        if rec.get("note"):
+            print(f"  {rec['note']}")
+        stages.finish(label, cid, rec["status"], rec["seconds"], error=rec["error"],
+                      columns={"host": rec["host"], "device": rec["device"]},
+                      tags={"madri.host": rec["host"], "madri.device": rec["device"]})
+
+    def finish_detect(label, cid, fold, bb, runs, dets, t0):
+        recs = [d.result() for d in dets]
+        bad = [r for r in recs if r["status"] != "FINISHED"]
+        if not bad:
+            _log_detectors(p, fold, bb, runs, lambda m: sweep.log_metrics(cid, m))
+        status = "FINISHED" if not bad else ("FAILED" if any(r["status"] == "FAILED" for r in bad) else "SKIPPED")
+        host = ",".join(sorted({r["host"] for r in recs}))
+        done = pd.Series([r.get("note", "") or r["status"].lower() for r in recs]).value_counts()
+        print(f"  {label}: " + ", ".join(f"{n} {what}" for what, n in done.items()))
+        stages.finish(label, cid, status, (time.perf_counter() - t0) if serial else sum(r["seconds"] for r in recs),
+                      error="; ".join(f"{r['label']}: {r['error']}" for r in bad[:3]),
+                      columns={"host": host, "device": ",".join(sorted({r["device"] for r in recs} - {""}))},
+                      tags={"madri.host": host})
+
+    def submit(fn, *args, stage=None):
+        fut = ex.submit(fn, *args)
+        futures[fut] = stage
+        if serial and stage is not None:  # it has run: say so now, as it happened
+            finish(fut.result(), *stage)
+        return fut
 
     for f in folds:
         for bb in backbone_seeds(p, f.index):
             q = fold_params(p, f, bb)
             tag = f"fold{f.index}_bb{bb}"
-
-            def do_finetune(q=q, f=f, bb=bb):
-                if finetune_done(q):
-                    print(f"  fine-tuning reused: {paths.finetune_dir(q['name'])}")
-                    return
-                if f.index == 0 and bb == p["seed"] and share_checkpoint(q, p["study_share"]):
-                    print(f"  fine-tuning shared with results/{p['study_share']} (same configuration)")
-                    return
-                finetune.run(q, progress=progress)
-
-            if not stage(f"{tag}/finetune", do_finetune):
-                continue
-            if not stage(f"{tag}/extract", lambda q=q: extract.run(q, progress=progress)):
-                continue
-            stage(f"{tag}/detect", lambda cid, q=q, f=f, bb=bb: _detect_all(p, q, f.index, bb, progress,
-                                                                             lambda m: sweep.log_metrics(cid, m)),
-                  active=False)
+            cid = stages.start(f"{tag}/finetune", "finetune")
+            ft = submit(tasks.finetune, p, q, f.index, bb, task_progress, threads, cid, stage=(f"{tag}/finetune", cid))
+            cid = stages.start(f"{tag}/extract", "extract")
+            ext = submit(tasks.extract, q, f.index, bb, task_progress, threads, cid, ft, stage=(f"{tag}/extract", cid))
+            cid = stages.start(f"{tag}/detect", "detect")
+            runs = [(m, d) for m in p["models"] for d in detector_seeds(p, m, bb)]
+            t0 = time.perf_counter()
+            dets = [submit(tasks.detector, p, q, f.index, bb, m, d, threads, ext) for m, d in
+                    (tqdm(runs, desc=f"fold {f.index} backbone {bb}: detectors", disable=not task_progress)
+                     if serial else runs)]
+            detect_stages.append((f"{tag}/detect", cid, f.index, bb, runs, dets, t0))
+            if serial:
+                finish_detect(*detect_stages[-1])
+    if not serial:
+        bar = tqdm(total=len(futures), desc="study tasks", disable=not progress)
+        for fut, rec in ex.as_completed(list(futures)):
+            bar.update()
+            if futures[fut] is not None:
+                finish(rec, *futures[fut])
+            elif rec["status"] == "FAILED":
+                print(f"  FAILED {rec['label']}: {rec['error']}")
+        bar.close()
+    for entry in detect_stages if not serial else ():
+        finish_detect(*entry)
     t0 = time.perf_counter()
-    stage("pooled", lambda: analyse(p, log=True))
+    stages.run("pooled", lambda: analyse(p, log=True), "pooled")
     with paths.atomic_write(paths.run_dir(p["name"]) / "timings.csv") as tmp:
         pd.DataFrame(timings).to_csv(tmp, index=False)
     total = sum(t["seconds"] for t in timings)
@@ -82,29 +162,9 @@ def _run(p: dict, folds: list[Fold], params_file: str, progress: bool) -> int:
     return 1 if failed else 0
 
 
-def _detect_all(p: dict, q: dict, fold: int, bb: int, progress: bool, log=None) -> None:
-    """Every model x detector seed of one fold and backbone; a finished one (its metrics file) is reused.
-    Each run's main metrics go to the stage's MLflow child (reused ones too, read from their files)."""
-    from tqdm.auto import tqdm
-
-    from ..pipeline import detect, extract, pixel
-    runs = [(m, d) for m in p["models"] for d in detector_seeds(p, m, bb)]
-    todo = [(m, d) for m, d in runs if not paths.model_metrics(run_name(p, fold, bb, d), m).exists()]
-    r0 = {**q, "seed": p["seed"], "name": run_name(p, fold, bb, p["seed"])}
-    if fold == 0 and bb == p["seed"] and same_run(p, q, r0):  # checked once: params and checkpoint hash
-        shared = [(m, d) for m, d in todo if d == p["seed"] and copy_shared(p, r0, m)]
-        if shared:
-            print(f"  shared with results/{p['study_share']} (same configuration): {', '.join(m for m, _ in shared)}")
-        todo = [x for x in todo if x not in shared]
-    t = extract.feature_table(q) if any(m != modalities.PIXEL for m, _ in todo) else None
-    for m, d in tqdm(todo, desc=f"fold {fold} backbone {bb}: detectors", disable=not progress):
-        r = {**q, "seed": d, "name": run_name(p, fold, bb, d)}
-        if m == modalities.PIXEL:
-            pixel.run(r, progress=False)
-        else:
-            detect.run(r, m, progress=False, table=t)
-    if log is None:
-        return
+def _log_detectors(p: dict, fold: int, bb: int, runs, log) -> None:
+    """Each finished detector run's main metrics of one fold and backbone into the stage's MLflow child (reused
+    ones too, read from their files)."""
     for m, d in runs:
         mm = pd.read_csv(paths.model_metrics(run_name(p, fold, bb, d), m))
         main = mm[(mm.kind == "all") & (mm.eval_set == "full")].iloc[0]

@@ -1,0 +1,90 @@
+"""The study's tasks, as any executor runs them (`executor`: in this process, or on a Dask worker): a fold's
+fine-tuning, its extraction, and one detector fit (a model x detector seed). Each takes plain arguments and the
+records of the tasks it depends on (it is skipped when one of them failed), sets its torch threads, and returns
+a record: label, status (FINISHED, FAILED, SKIPPED), seconds, host, process, device and the error's last line.
+An exception never escapes a task: the study goes on with the others and says which failed."""
+from __future__ import annotations
+
+import os
+import socket
+import time
+
+from .. import modalities, paths, tracking
+from .plan import copy_shared, finetune_done, run_name, same_run, share_checkpoint
+
+_TABLES: dict = {}  # the worker's feature table of each fold and backbone, loaded once by its first detector task
+
+
+def _device() -> str:
+    import torch
+    return torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu"
+
+
+def _task(label: str, deps, threads: int | None, fn) -> dict:
+    t0 = time.perf_counter()
+    rec = {"label": label, "host": socket.gethostname(), "pid": os.getpid(), "device": "", "error": ""}
+    failed = [d["label"] for d in deps if d["status"] != "FINISHED"]
+    if failed:
+        return {**rec, "status": "SKIPPED", "seconds": 0.0, "error": f"{failed[0]} did not finish"}
+    try:
+        if threads:
+            import torch
+            torch.set_num_threads(int(threads))
+        rec["device"] = _device()
+        rec["note"] = fn() or ""
+        status = "FINISHED"
+    except Exception as e:  # recorded; the executor goes on with the tasks that do not need this one
+        lines = str(e).strip().splitlines()
+        rec["error"] = f"{type(e).__name__}: {lines[-1] if lines else ''}"
+        status = "FAILED"
+    return {**rec, "status": status, "seconds": round(time.perf_counter() - t0, 1)}
+
+
+def finetune(p: dict, q: dict, fold: int, bb: int, progress: bool, threads, run_id: str, *deps) -> dict:
+    """The fold's fine-tuning (reused when done; fold 0's first backbone shared with `study_share` when its
+    configuration is the same), into the MLflow run `run_id`."""
+    from ..pipeline import finetune as stage
+
+    def go():
+        if finetune_done(q):
+            return f"fine-tuning reused: {paths.finetune_dir(q['name'])}"
+        if fold == 0 and bb == p["seed"] and share_checkpoint(q, p["study_share"]):
+            return f"fine-tuning shared with results/{p['study_share']} (same configuration)"
+        with tracking.run(run_id=run_id):
+            stage.run(q, progress=progress)
+    return _task(f"fold{fold}_bb{bb}/finetune", deps, threads, go)
+
+
+def extract(q: dict, fold: int, bb: int, progress: bool, threads, run_id: str, *deps) -> dict:
+    """The fold's features (reused from the cache when there)."""
+    from ..pipeline import extract as stage
+
+    def go():
+        with tracking.run(run_id=run_id):
+            stage.run(q, progress=progress)
+    return _task(f"fold{fold}_bb{bb}/extract", deps, threads, go)
+
+
+def detector(p: dict, q: dict, fold: int, bb: int, model: str, seed: int, threads, *deps) -> dict:
+    """One model x detector seed of a fold and backbone: reused when its metrics exist, copied from
+    `study_share` when that run is this one (same parameters, same checkpoint), fitted otherwise."""
+    from ..pipeline import detect, extract, pixel
+    name = run_name(p, fold, bb, seed)
+
+    def go():
+        if paths.model_metrics(name, model).exists():
+            return "reused"
+        r0 = {**q, "seed": p["seed"], "name": run_name(p, fold, bb, p["seed"])}
+        if fold == 0 and bb == p["seed"] and seed == p["seed"] and same_run(p, q, r0) and copy_shared(p, r0, model):
+            return f"shared with results/{p['study_share']}"
+        r = {**q, "seed": seed, "name": name}
+        if model == modalities.PIXEL:
+            pixel.run(r, progress=False)
+            return "fitted"
+        key = q["name"]
+        if key not in _TABLES:
+            _TABLES.clear()  # one fold's table at a time in a worker
+            _TABLES[key] = extract.feature_table(q)
+        detect.run(r, model, progress=False, table=_TABLES[key])
+        return "fitted"
+    return _task(f"fold{fold}_bb{bb}/seed{seed}/{model}", deps, threads, go)
