@@ -172,3 +172,31 @@ def check(ex, data_dir: str, results: str, tracking_uri: str) -> list[str]:
                             f"{', '.join(hosts)}: start one tracking server (`make mlflow-server`) and set "
                             "MLFLOW_TRACKING_URI to it on every host")
     return hosts
+
+
+def device() -> str:
+    """The accelerator a task here would use: the CUDA device's name, or cpu."""
+    import torch
+    return torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu"
+
+
+def run_task(label: str, deps, fn, *, after_failures: bool = False) -> dict:
+    """Run `fn()` as a task and return its record: label, status (FINISHED, FAILED, SKIPPED: a task it needs did
+    not finish, unless `after_failures`), seconds, host, process, device, the error's last line and what `fn`
+    returned (`note`). An exception never escapes: the executor goes on with the tasks that do not need this one."""
+    import socket
+    import time
+    t0 = time.perf_counter()
+    rec = {"label": label, "host": socket.gethostname(), "pid": os.getpid(), "device": "", "error": "", "note": ""}
+    unfinished = [d["label"] for d in deps if d["status"] != "FINISHED"]
+    if unfinished and not after_failures:
+        return {**rec, "status": "SKIPPED", "seconds": 0.0, "error": f"{unfinished[0]} did not finish"}
+    try:
+        rec["device"] = device()
+        rec["note"] = fn() or ""
+        status = "FINISHED"
+    except Exception as e:  # recorded, and said by the caller
+        lines = str(e).strip().splitlines()
+        rec["error"] = f"{type(e).__name__}: {lines[-1] if lines else ''}"
+        status = "FAILED"
+    return {**rec, "status": status, "seconds": round(time.perf_counter() - t0, 1)}

@@ -36,9 +36,14 @@ def jobs(p: dict) -> list[tuple[str, str, dict]]:
     return out
 
 
-def ablate(params_file: str, data_dir: str | None = None, progress: bool = True, only: list[str] | None = None) -> int:
+def ablate(params_file: str, data_dir: str | None = None, progress: bool = True, only: list[str] | None = None,
+           executor: str = "serial", threads: int | None = None) -> int:
     """The sweep of `params_file` (on `data_dir`). `only`: run just these stages (their labels: finetune, extract,
-    the model names, compare) on what the others left in results/<name>/; its provenance records the update."""
+    the model names, compare) on what the others left in results/<name>/; its provenance records the update.
+    `executor`: where the notebooks run (`executor.parse`; serial: here, `sweep_workers` side by side), each
+    kernel with `threads` threads (default: serial, torch's own; else `executor.default_threads`)."""
+    from . import executor as X
+    X.parse(executor)
     p = P.load(params_file)
     overrides = {"data_dir": str(Path(data_dir).resolve())} if data_dir else {}
     p = P.with_overrides(p, overrides)
@@ -56,17 +61,60 @@ def ablate(params_file: str, data_dir: str | None = None, progress: bool = True,
             n = tracking.mark_killed(f"ablation {p['name']}")
             if n:
                 print(f"marked {n} MLflow run(s) of the killed sweep KILLED")
-        return _ablate(p, params_path, overrides, only)
+        threads = threads or X.default_threads(executor, p)
+        ex = X.make(executor, p)
+        try:
+            return _ablate(p, params_path, overrides, only, ex, threads)
+        finally:  # Ctrl-C included: the cluster this command started stops with it
+            ex.close()
 
 
-def _ablate(p: dict, params_path: str, overrides: dict, only: list[str] | None = None) -> int:
-    from . import report
-    sweep = tracking.Sweep(p["name"], p, tags={"madri.params": params_path})
-    todo = [job for job in jobs(p) if not only or job[0] in only]
-    print(f"ablation {p['name']}: {len(todo)} notebooks; MLflow {tracking.tracking_uri()} (parent run {sweep.parent})")
-    stages = Stages(sweep, width=28)
-    timings, failed = stages.timings, stages.failed
+def notebook_task(label: str, nb: str, name: str, parameters: dict, out_name: str, threads: int | None,
+                  after_failures: bool, *deps) -> dict:
+    """One notebook as an executor's task (on a Dask worker its kernel starts there, with `threads` threads),
+    skipped when a notebook it needs did not finish (`after_failures`: it runs once they have ended, however)."""
+    import os
 
+    from .executor import run_task
+
+    def go():
+        if threads:
+            os.environ.update({k: str(threads) for k in THREAD_VARS})  # the kernel inherits them
+        run_notebook(nb, name, parameters, out_name=out_name)  # papermill's error names the cell
+    return run_task(label, deps, go, after_failures=after_failures)
+
+
+def _on_executor(ex, stages, p: dict, params_path: str, overrides: dict, todo: list, threads) -> None:
+    """The sweep's notebooks as a task graph: fine-tuning, then extraction, then every detector notebook side by
+    side, then the comparison once they have all ended."""
+    futures = {}
+
+    def submit(job, deps, after_failures=False):
+        label, nb, extra = job
+        out_name = nb if not extra else nb.replace(".ipynb", f"_{label}.ipynb")
+        cid = stages.start(label, nb.split("_")[0])
+        parameters = {"params_file": params_path, "run_id": cid, "overrides": overrides, **extra}
+        fut = ex.submit(notebook_task, label, nb, p["name"], parameters, out_name, threads, after_failures, *deps)
+        futures[fut] = (label, cid, out_name)
+        return fut
+
+    heads = [job for job in todo if job[0] in ("finetune", "extract")]
+    tail = [job for job in todo if job[0] == "compare"]
+    chain = []
+    for job in heads:
+        chain = [submit(job, chain)]
+    models = [submit(job, chain) for job in todo if job not in heads and job not in tail]
+    for job in tail:
+        submit(job, chain + models, after_failures=True)
+    for fut, rec in ex.as_completed(list(futures)):
+        label, cid, out_name = futures[fut]
+        stages.finish(label, cid, rec["status"], rec["seconds"], error=rec["error"],
+                      hint=f"(see {paths.executed_notebook(p['name'], out_name)})",
+                      columns={"notebook": out_name, "host": rec["host"]}, tags={"madri.host": rec["host"]})
+
+
+def _serial(stages, p: dict, params_path: str, overrides: dict, todo: list, only) -> None:
+    """The sweep's notebooks here, one after another (the detector notebooks `sweep_workers` at a time)."""
     def one(label: str, nb: str, extra: dict) -> None:
         out_name = nb if not extra else nb.replace(".ipynb", f"_{label}.ipynb")
         # papermill's execution error names the cell; the notebook keeps the traceback
@@ -75,7 +123,6 @@ def _ablate(p: dict, params_path: str, overrides: dict, only: list[str] | None =
                    nb.split("_")[0], with_run_id=True, columns={"notebook": out_name},
                    hint=f"(see {paths.executed_notebook(p['name'], out_name)})")
 
-    t_start = time.perf_counter()
     first, detectors, last = (todo[:2], todo[2:-1], todo[-1:]) if not only else ([], [], todo)
     for job in first:  # fine-tuning, then extraction: everything after needs both
         one(*job)
@@ -102,6 +149,39 @@ def _ablate(p: dict, params_path: str, overrides: dict, only: list[str] | None =
             one(*job)
     for job in last:
         one(*job)
+
+
+def _ablate(p: dict, params_path: str, overrides: dict, only: list[str] | None = None, ex=None,
+            threads: int | None = None) -> int:
+    import os
+
+    from . import executor as X
+    from . import report
+    ex = ex or X.Serial()
+    sweep = tracking.Sweep(p["name"], p, tags={"madri.params": params_path, "madri.executor": ex.kind})
+    todo = [job for job in jobs(p) if not only or job[0] in only]
+    hosts = X.check(ex, str(Path(p["data_dir"]) if Path(p["data_dir"]).is_absolute() else paths.ROOT / p["data_dir"]),
+                    str(paths.results_dir()), tracking.tracking_uri())
+    print(f"ablation {p['name']}: {len(todo)} notebooks; executor {ex.kind} on {', '.join(hosts)}; MLflow "
+          f"{tracking.tracking_uri()} (parent run {sweep.parent})")
+    stages = Stages(sweep, width=28, remote=ex.kind != "serial")
+    timings, failed = stages.timings, stages.failed
+    saved = {k: os.environ.get(k) for k in THREAD_VARS}
+    if threads and ex.kind == "serial":
+        os.environ.update({k: str(threads) for k in THREAD_VARS})  # every kernel's threads
+
+    t_start = time.perf_counter()
+    try:
+        if ex.kind != "serial":
+            _on_executor(ex, stages, p, params_path, overrides, todo, threads)
+        else:
+            _serial(stages, p, params_path, overrides, todo, only)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
     order = {label: i for i, (label, _, _) in enumerate(jobs(p))}
     if only and paths.timings_csv(p["name"]).exists():  # the stages not re-run keep their times
         kept = pd.read_csv(paths.timings_csv(p["name"])).to_dict("records")

@@ -105,6 +105,17 @@ class Sweep:
                                       tags={"mlflow.parentRunId": self.parent, "madri.stage": stage,
                                             "model": label}).info.run_id
 
+    def task(self, stage_id: str, label: str, tags: dict, metrics: dict, failed: bool) -> str:
+        """A finished task of a stage (a detector fit of the study's detect stage): a run under the stage's child
+        run, tagged (where it ran), with its metrics, ended."""
+        rid = self.client.create_run(self.experiment, run_name=f"{label} {self.name}",
+                                     tags={"mlflow.parentRunId": stage_id, "madri.stage": "task", "model": label,
+                                           **tags}).info.run_id
+        if metrics:
+            self.log_metrics(rid, metrics)
+        self.end(rid, failed)
+        return rid
+
     def end(self, run_id: str, failed: bool) -> None:
         self.client.set_terminated(run_id, "FAILED" if failed else "FINISHED")
 

@@ -286,3 +286,23 @@ def test_papermill_alone_reruns_models_from_the_root_and_from_notebooks_with_f_a
         got = pd.read_csv(paths.model_metrics("smoke_pm", model))
         ref = want[want.model == model].reset_index(drop=True)
         pd.testing.assert_frame_equal(got[ref.columns].reset_index(drop=True), ref)
+
+
+def test_the_sweep_on_a_local_dask_cluster_writes_the_serial_sweeps_metrics(sweep, smoke, tmp_path):
+    """`ablate --executor local:2 --threads 1`: the detector notebooks run on two worker processes side by side,
+    after extraction and before the comparison; its metrics table is the serial sweep's bytes at one thread a
+    kernel, and each stage says where it ran."""
+    stages = ["extract", "vision", "all", "phase_seq", "torque_rule", "compare"]
+    for executor, name in (("serial", "smoke_exec_serial"), ("local:2", "smoke_exec_local")):
+        pfile = tmp_path / f"{name}.yaml"
+        pfile.write_text("extends: smoke.yaml\n")
+        shutil.copytree(paths.finetune_dir("smoke"), paths.finetune_dir(name))
+        r = subprocess.run([*CLI, "ablate", "--params", str(pfile), "--data", str(smoke), "--only", *stages,
+                            "--threads", "1", "--executor", executor], capture_output=True, text=True, cwd=paths.ROOT)
+        assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+        assert f"executor {executor.split(':')[0]}" in r.stdout and "0 failed" in r.stdout
+    serial, local = (paths.run_dir(n) / "metrics.csv" for n in ("smoke_exec_serial", "smoke_exec_local"))
+    assert set(pd.read_csv(local).model) == set(stages) - {"extract", "compare"}
+    assert local.read_bytes() == serial.read_bytes()
+    timings = pd.read_csv(paths.run_dir("smoke_exec_local") / "timings.csv")
+    assert set(timings.stage) == set(stages) and set(timings.status) == {"FINISHED"} and timings.host.notna().all()

@@ -196,7 +196,8 @@ def _same_outputs(name: str):
 
 def test_a_local_dask_cluster_gives_the_serial_studys_outputs_byte_for_byte(run, smoke, tmp_path):
     """`--executor local:2 --threads 1`: two single-threaded worker processes fit the detectors side by side;
-    claims, pooled and per-kind tables are the serial run's bytes; MLflow's stages say where they ran."""
+    claims, pooled and per-kind tables are the serial run's bytes; MLflow's stages, and under each detect stage
+    every detector fit, say where they ran."""
     assert run[0] == 0
     pfile = _elsewhere("smoke_study_local", tmp_path)
     r = subprocess.run(_study_cmd(pfile, smoke, "--executor", "local:2"), capture_output=True, text=True, cwd=paths.ROOT)
@@ -213,6 +214,13 @@ def test_a_local_dask_cluster_gives_the_serial_studys_outputs_byte_for_byte(run,
     assert parent.data.tags["madri.executor"] == "local"
     assert all(k.info.status == "FINISHED" and k.data.tags.get("madri.host") for k in kids
                if k.data.tags["model"] != "pooled")
+    detect = next(k for k in kids if k.data.tags["model"] == "fold1_bb0/detect")
+    fits = client.search_runs([exp.experiment_id], f"tags.mlflow.parentRunId = '{detect.info.run_id}'")
+    p = params.with_overrides(params.load(str(tmp_path / "smoke_study_local.yaml")), {"data_dir": str(smoke)})
+    assert len(fits) == len(study.tasks_of(p).query("fold == 1 and kind not in ['finetune', 'extract']"))
+    assert all(f.data.tags["madri.host"] and f.info.status == "FINISHED" for f in fits)
+    vision = [f for f in fits if f.data.tags["madri.model"] == "vision"]
+    assert len(vision) == 2 and all("auroc_matched" in f.data.metrics for f in vision)
 
 
 def test_a_worker_killed_mid_study_loses_nothing_on_a_running_scheduler(run, smoke, tmp_path):

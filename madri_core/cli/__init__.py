@@ -139,7 +139,7 @@ def _ablate(args) -> int:
     from ..params import ParamsError
     from ..sweep import ablate
     try:
-        return ablate(args.params, args.data, only=args.only)
+        return ablate(args.params, args.data, only=args.only, executor=args.executor, threads=args.threads)
     except (ParamsError, FileNotFoundError, ValueError) as e:
         print(f"madri ablate: error: {e}", file=sys.stderr)
         return 2
@@ -342,6 +342,10 @@ def _add_pipeline(sub) -> None:
     a.add_argument("--only", nargs="+", metavar="STAGE", help="run only these stages of the sweep (finetune, extract, "
                    "a model name, compare), on the outputs the others left, e.g. `--only fused compare` after adding a "
                    "model; the run's provenance records the update")
+    a.add_argument("--executor", default="serial", metavar="WHERE",
+                   help="where the notebooks run: serial (default: here, sweep_workers side by side), local:N, "
+                        "tcp://HOST:PORT or slurm (Dask; docs/cluster.md)")
+    a.add_argument("--threads", type=int, metavar="T", help="each notebook kernel's threads (OMP/MKL)")
     a.set_defaults(func=_ablate)
     st = sub.add_parser("study", help="the participant-cross-validated study: folds x seeds, paired tests, claims",
                         description="Every fold fine-tunes, extracts and fits every model over several seeds; the "

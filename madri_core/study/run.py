@@ -98,8 +98,14 @@ def _run(p: dict, folds: list[Fold], params_file: str, progress: bool, ex, threa
     def finish_detect(label, cid, fold, bb, runs, dets, t0):
         recs = [d.result() for d in dets]
         bad = [r for r in recs if r["status"] != "FINISHED"]
-        if not bad:
-            _log_detectors(p, fold, bb, runs, lambda m: sweep.log_metrics(cid, m))
+        for (m, d), r in zip(runs, recs):  # each detector task a run of its own under the stage's, where it ran
+            metrics = _main_metrics(p, fold, bb, m, d) if r["status"] == "FINISHED" else {}
+            sweep.task(cid, r["label"], {"madri.host": r["host"], "madri.device": r["device"], "madri.model": m,
+                                         "madri.seed": str(d), "madri.outcome": r.get("note") or r["status"]},
+                       metrics, failed=r["status"] != "FINISHED")
+            if not bad:  # and the stage's, as one table of the fold's runs
+                sweep.log_metrics(cid, {f"fold{fold}/bb{bb}/seed{d}/{modalities.metric_name(m)}/{k}": v
+                                        for k, v in metrics.items()})
         status = "FINISHED" if not bad else ("FAILED" if any(r["status"] == "FAILED" for r in bad) else "SKIPPED")
         host = ",".join(sorted({r["host"] for r in recs}))
         done = pd.Series([r.get("note", "") or r["status"].lower() for r in recs]).value_counts()
@@ -162,12 +168,9 @@ def _run(p: dict, folds: list[Fold], params_file: str, progress: bool, ex, threa
     return 1 if failed else 0
 
 
-def _log_detectors(p: dict, fold: int, bb: int, runs, log) -> None:
-    """Each finished detector run's main metrics of one fold and backbone into the stage's MLflow child (reused
-    ones too, read from their files)."""
-    for m, d in runs:
-        mm = pd.read_csv(paths.model_metrics(run_name(p, fold, bb, d), m))
-        main = mm[(mm.kind == "all") & (mm.eval_set == "full")].iloc[0]
-        log({f"fold{fold}/bb{bb}/seed{d}/{modalities.metric_name(m)}/{k}": float(main[k])
-             for k in ("auroc_matched", "auroc_phase", "auroc", "detection_rate", "false_events_per_min")
-             if np.isfinite(main[k])})
+def _main_metrics(p: dict, fold: int, bb: int, model: str, seed: int) -> dict:
+    """A finished detector run's main metrics (every test video, all kinds), read from its metrics file."""
+    mm = pd.read_csv(paths.model_metrics(run_name(p, fold, bb, seed), model))
+    main = mm[(mm.kind == "all") & (mm.eval_set == "full")].iloc[0]
+    return {k: float(main[k]) for k in ("auroc_matched", "auroc_phase", "auroc", "detection_rate", "false_events_per_min")
+            if np.isfinite(main[k])}

@@ -1,43 +1,24 @@
 """The study's tasks, as any executor runs them (`executor`: in this process, or on a Dask worker): a fold's
 fine-tuning, its extraction, and one detector fit (a model x detector seed). Each takes plain arguments and the
 records of the tasks it depends on (it is skipped when one of them failed), sets its torch threads, and returns
-a record: label, status (FINISHED, FAILED, SKIPPED), seconds, host, process, device and the error's last line.
-An exception never escapes a task: the study goes on with the others and says which failed."""
+its record (`executor.run_task`: status, seconds, host, device, the error): the study goes on with the others
+and says which failed."""
 from __future__ import annotations
 
-import os
-import socket
-import time
-
 from .. import modalities, paths, tracking
+from ..executor import run_task
 from .plan import copy_shared, finetune_done, run_name, same_run, share_checkpoint
 
 _TABLES: dict = {}  # the worker's feature table of each fold and backbone, loaded once by its first detector task
 
 
-def _device() -> str:
-    import torch
-    return torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu"
-
-
 def _task(label: str, deps, threads: int | None, fn) -> dict:
-    t0 = time.perf_counter()
-    rec = {"label": label, "host": socket.gethostname(), "pid": os.getpid(), "device": "", "error": ""}
-    failed = [d["label"] for d in deps if d["status"] != "FINISHED"]
-    if failed:
-        return {**rec, "status": "SKIPPED", "seconds": 0.0, "error": f"{failed[0]} did not finish"}
-    try:
+    def go():
         if threads:
             import torch
             torch.set_num_threads(int(threads))
-        rec["device"] = _device()
-        rec["note"] = fn() or ""
-        status = "FINISHED"
-    except Exception as e:  # recorded; the executor goes on with the tasks that do not need this one
-        lines = str(e).strip().splitlines()
-        rec["error"] = f"{type(e).__name__}: {lines[-1] if lines else ''}"
-        status = "FAILED"
-    return {**rec, "status": status, "seconds": round(time.perf_counter() - t0, 1)}
+        return fn()
+    return run_task(label, deps, go)
 
 
 def finetune(p: dict, q: dict, fold: int, bb: int, progress: bool, threads, run_id: str, *deps) -> dict:
