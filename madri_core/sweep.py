@@ -3,7 +3,9 @@ run per notebook. A failing notebook marks its run FAILED, keeps the executed no
 error, and the sweep carries on; the metrics table is printed at the end."""
 from __future__ import annotations
 
+import os
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import pandas as pd
@@ -17,9 +19,24 @@ from .notebook import run_notebook
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
+@contextmanager
+def kernel_threads(threads):
+    """THREAD_VARS set to `threads` for the notebook kernels started inside (nothing when None), then restored."""
+    saved = {k: os.environ.get(k) for k in THREAD_VARS}
+    if threads:
+        os.environ.update({k: str(threads) for k in THREAD_VARS})
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
 def thread_share(workers: int) -> str:
     """Threads for each of `workers` processes running side by side: their share of the cores."""
-    import os
     return str(max(1, (os.cpu_count() or 1) // max(1, workers)))
 
 
@@ -73,8 +90,6 @@ def notebook_task(label: str, nb: str, name: str, parameters: dict, out_name: st
                   after_failures: bool, *deps) -> dict:
     """One notebook as an executor's task (on a Dask worker its kernel starts there, with `threads` threads),
     skipped when a notebook it needs did not finish (`after_failures`: it runs once they have ended, however)."""
-    import os
-
     from .executor import run_task
 
     def go():
@@ -129,21 +144,11 @@ def _serial(stages, p: dict, params_path: str, overrides: dict, todo: list, only
     if p["sweep_workers"] > 1 and len(detectors) > 1:
         # each notebook is its own kernel process writing only its own outputs: they run side by side, each
         # on its share of the cores (two kernels each spinning on every core run slower than one at a time)
-        import os
         from concurrent.futures import ThreadPoolExecutor
-        share = thread_share(p["sweep_workers"])
-        saved = {k: os.environ.get(k) for k in THREAD_VARS}
-        os.environ.update({k: share for k in THREAD_VARS})  # the kernels inherit them
-        try:
+        with kernel_threads(thread_share(p["sweep_workers"])):  # the kernels inherit them
             longest_first = sorted(detectors, key=lambda job: job[0] != modalities.PIXEL)
             with ThreadPoolExecutor(p["sweep_workers"]) as pool:
                 list(pool.map(lambda job: one(*job), longest_first))
-        finally:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
     else:
         for job in detectors:
             one(*job)
@@ -153,35 +158,23 @@ def _serial(stages, p: dict, params_path: str, overrides: dict, todo: list, only
 
 def _ablate(p: dict, params_path: str, overrides: dict, only: list[str] | None = None, ex=None,
             threads: int | None = None) -> int:
-    import os
-
     from . import executor as X
     from . import report
     ex = ex or X.Serial()
     sweep = tracking.Sweep(p["name"], p, tags={"madri.params": params_path, "madri.executor": ex.kind})
     todo = [job for job in jobs(p) if not only or job[0] in only]
-    hosts = X.check(ex, str(Path(p["data_dir"]) if Path(p["data_dir"]).is_absolute() else paths.ROOT / p["data_dir"]),
-                    str(paths.results_dir()), tracking.tracking_uri())
+    from .pipeline.data import data_root
+    hosts = X.check(ex, str(data_root(p)), str(paths.results_dir()), tracking.tracking_uri())
     print(f"ablation {p['name']}: {len(todo)} notebooks; executor {ex.kind} on {', '.join(hosts)}; MLflow "
           f"{tracking.tracking_uri()} (parent run {sweep.parent})")
     stages = Stages(sweep, width=28, remote=ex.kind != "serial")
     timings, failed = stages.timings, stages.failed
-    saved = {k: os.environ.get(k) for k in THREAD_VARS}
-    if threads and ex.kind == "serial":
-        os.environ.update({k: str(threads) for k in THREAD_VARS})  # every kernel's threads
-
     t_start = time.perf_counter()
-    try:
-        if ex.kind != "serial":
-            _on_executor(ex, stages, p, params_path, overrides, todo, threads)
-        else:
+    if ex.kind != "serial":
+        _on_executor(ex, stages, p, params_path, overrides, todo, threads)
+    else:
+        with kernel_threads(threads):  # every kernel's threads (none: the kernels' own default)
             _serial(stages, p, params_path, overrides, todo, only)
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
     order = {label: i for i, (label, _, _) in enumerate(jobs(p))}
     if only and paths.timings_csv(p["name"]).exists():  # the stages not re-run keep their times
         kept = pd.read_csv(paths.timings_csv(p["name"])).to_dict("records")
