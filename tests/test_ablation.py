@@ -290,9 +290,9 @@ def test_papermill_alone_reruns_models_from_the_root_and_from_notebooks_with_f_a
 
 def test_the_sweep_on_a_local_dask_cluster_writes_the_serial_sweeps_metrics(sweep, smoke, tmp_path):
     """`ablate --executor local:2 --threads 1`: the detector notebooks run on two worker processes side by side,
-    after extraction and before the comparison; its metrics table is the serial sweep's bytes at one thread a
-    kernel, and each stage says where it ran."""
-    stages = ["extract", "vision", "all", "phase_seq", "torque_rule", "compare"]
+    before the comparison; its metrics table is the serial sweep's bytes at one thread a kernel, and each stage
+    says where it ran."""
+    stages = ["vision", "phase_seq", "torque_rule", "compare"]  # on the smoke sweep's features (its checkpoint)
     for executor, name in (("serial", "smoke_exec_serial"), ("local:2", "smoke_exec_local")):
         pfile = tmp_path / f"{name}.yaml"
         pfile.write_text("extends: smoke.yaml\n")
@@ -302,7 +302,7 @@ def test_the_sweep_on_a_local_dask_cluster_writes_the_serial_sweeps_metrics(swee
         assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
         assert f"executor {executor.split(':')[0]}" in r.stdout and "0 failed" in r.stdout
     serial, local = (paths.run_dir(n) / "metrics.csv" for n in ("smoke_exec_serial", "smoke_exec_local"))
-    assert set(pd.read_csv(local).model) == set(stages) - {"extract", "compare"}
+    assert set(pd.read_csv(local).model) == set(stages) - {"compare"}
     assert local.read_bytes() == serial.read_bytes()
     timings = pd.read_csv(paths.run_dir("smoke_exec_local") / "timings.csv")
     assert set(timings.stage) == set(stages) and set(timings.status) == {"FINISHED"} and timings.host.notna().all()

@@ -81,81 +81,103 @@ def _run(p: dict, folds: list[Fold], params_file: str, progress: bool, ex, threa
           f"{threads or 'default'} thread(s) a task; MLflow {tracking.tracking_uri()} (parent run {sweep.parent})")
     for f in folds:
         print(f"  fold {f.index}: train {', '.join(f.train)} | val {', '.join(f.val)} | test {', '.join(f.test)}")
-    serial = ex.kind == "serial"
-    stages = Stages(sweep, width=34, remote=not serial)
-    failed, timings = stages.failed, stages.timings
-    task_progress = progress and serial  # a worker's progress bars would interleave with the others'
-    detect_stages = []  # (label, run id, fold, bb, its (model, seed) runs, their futures, when they were submitted)
-    futures = {}  # future -> (label, run id) of a stage task, None for a detector task
+    graph = _Graph(p, ex, sweep, threads, progress)
+    for f in folds:
+        for bb in backbone_seeds(p, f.index):
+            graph.fold(f, bb)
+    graph.collect()
+    return _wrap_up(p, graph.stages, sweep)
 
-    def finish(rec: dict, label: str, cid: str):
+
+class _Graph:
+    """The study's tasks on an executor: each fold x backbone's fine-tuning, extraction and detector fits, each
+    stage an MLflow child run finished with its tasks' records (serial: as each task ends; else as they come)."""
+
+    def __init__(self, p: dict, ex, sweep, threads, progress: bool):
+        self.p, self.ex, self.sweep, self.threads, self.progress = p, ex, sweep, threads, progress
+        self.serial = ex.kind == "serial"
+        self.stages = Stages(sweep, width=34, remote=not self.serial)
+        self.task_progress = progress and self.serial  # a worker's progress bars would interleave with the others'
+        self.detect_stages = []  # (label, run id, fold, bb, its (model, seed) runs, their futures, when submitted)
+        self.futures = {}  # future -> (label, run id) of a stage task, None for a detector task
+
+    def submit(self, fn, *args, stage=None):
+        fut = self.ex.submit(fn, *args)
+        self.futures[fut] = stage
+        if self.serial and stage is not None:  # it has run: say so now, as it happened
+            self.finish(fut.result(), *stage)
+        return fut
+
+    def fold(self, f: Fold, bb: int) -> None:
+        p, threads, tag = self.p, self.threads, f"fold{f.index}_bb{bb}"
+        q = fold_params(p, f, bb)
+        cid = self.stages.start(f"{tag}/finetune", "finetune")
+        ft = self.submit(tasks.finetune, p, q, f.index, bb, self.task_progress, threads, cid,
+                         stage=(f"{tag}/finetune", cid))
+        cid = self.stages.start(f"{tag}/extract", "extract")
+        ext = self.submit(tasks.extract, q, f.index, bb, self.task_progress, threads, cid, ft,
+                          stage=(f"{tag}/extract", cid))
+        cid = self.stages.start(f"{tag}/detect", "detect")
+        runs = [(m, d) for m in p["models"] for d in detector_seeds(p, m, bb)]
+        t0 = time.perf_counter()
+        shown = tqdm(runs, desc=f"fold {f.index} backbone {bb}: detectors", disable=not self.task_progress)
+        dets = [self.submit(tasks.detector, p, q, f.index, bb, m, d, threads, ext) for m, d in shown]
+        self.detect_stages.append((f"{tag}/detect", cid, f.index, bb, runs, dets, t0))
+        if self.serial:
+            self.finish_detect(*self.detect_stages[-1])
+
+    def collect(self) -> None:
+        """Every task's outcome as it ends (an executor's graph), then each detect stage's."""
+        if self.serial:
+            return
+        bar = tqdm(total=len(self.futures), desc="study tasks", disable=not self.progress)
+        for fut, rec in self.ex.as_completed(list(self.futures)):
+            bar.update()
+            if self.futures[fut] is not None:
+                self.finish(rec, *self.futures[fut])
+            elif rec["status"] == "FAILED":
+                print(f"  FAILED {rec['label']}: {rec['error']}")
+        bar.close()
+        for entry in self.detect_stages:
+            self.finish_detect(*entry)
+
+    def finish(self, rec: dict, label: str, cid: str) -> None:
         if rec.get("note"):
             print(f"  {rec['note']}")
-        stages.finish(label, cid, rec["status"], rec["seconds"], error=rec["error"],
-                      columns={"host": rec["host"], "device": rec["device"]},
-                      tags={"madri.host": rec["host"], "madri.device": rec["device"]})
+        self.stages.finish(label, cid, rec["status"], rec["seconds"], error=rec["error"],
+                           columns={"host": rec["host"], "device": rec["device"]},
+                           tags={"madri.host": rec["host"], "madri.device": rec["device"]})
 
-    def finish_detect(label, cid, fold, bb, runs, dets, t0):
+    def finish_detect(self, label, cid, fold, bb, runs, dets, t0) -> None:
         recs = [d.result() for d in dets]
         bad = [r for r in recs if r["status"] != "FINISHED"]
         for (m, d), r in zip(runs, recs):  # each detector task a run of its own under the stage's, where it ran
-            metrics = _main_metrics(p, fold, bb, m, d) if r["status"] == "FINISHED" else {}
-            sweep.task(cid, r["label"], {"madri.host": r["host"], "madri.device": r["device"], "madri.model": m,
-                                         "madri.seed": str(d), "madri.outcome": r.get("note") or r["status"]},
-                       metrics, failed=r["status"] != "FINISHED")
+            metrics = _main_metrics(self.p, fold, bb, m, d) if r["status"] == "FINISHED" else {}
+            self.sweep.task(cid, r["label"], {"madri.host": r["host"], "madri.device": r["device"], "madri.model": m,
+                                              "madri.seed": str(d), "madri.outcome": r.get("note") or r["status"]},
+                            metrics, failed=r["status"] != "FINISHED")
             if not bad:  # and the stage's, as one table of the fold's runs
-                sweep.log_metrics(cid, {f"fold{fold}/bb{bb}/seed{d}/{modalities.metric_name(m)}/{k}": v
-                                        for k, v in metrics.items()})
+                self.sweep.log_metrics(cid, {f"fold{fold}/bb{bb}/seed{d}/{modalities.metric_name(m)}/{k}": v
+                                             for k, v in metrics.items()})
         status = "FINISHED" if not bad else ("FAILED" if any(r["status"] == "FAILED" for r in bad) else "SKIPPED")
         host = ",".join(sorted({r["host"] for r in recs}))
         done = pd.Series([r.get("note", "") or r["status"].lower() for r in recs]).value_counts()
         print(f"  {label}: " + ", ".join(f"{n} {what}" for what, n in done.items()))
-        stages.finish(label, cid, status, (time.perf_counter() - t0) if serial else sum(r["seconds"] for r in recs),
-                      error="; ".join(f"{r['label']}: {r['error']}" for r in bad[:3]),
-                      columns={"host": host, "device": ",".join(sorted({r["device"] for r in recs} - {""}))},
-                      tags={"madri.host": host})
+        seconds = (time.perf_counter() - t0) if self.serial else sum(r["seconds"] for r in recs)
+        self.stages.finish(label, cid, status, seconds, error="; ".join(f"{r['label']}: {r['error']}" for r in bad[:3]),
+                           columns={"host": host, "device": ",".join(sorted({r["device"] for r in recs} - {""}))},
+                           tags={"madri.host": host})
 
-    def submit(fn, *args, stage=None):
-        fut = ex.submit(fn, *args)
-        futures[fut] = stage
-        if serial and stage is not None:  # it has run: say so now, as it happened
-            finish(fut.result(), *stage)
-        return fut
 
-    for f in folds:
-        for bb in backbone_seeds(p, f.index):
-            q = fold_params(p, f, bb)
-            tag = f"fold{f.index}_bb{bb}"
-            cid = stages.start(f"{tag}/finetune", "finetune")
-            ft = submit(tasks.finetune, p, q, f.index, bb, task_progress, threads, cid, stage=(f"{tag}/finetune", cid))
-            cid = stages.start(f"{tag}/extract", "extract")
-            ext = submit(tasks.extract, q, f.index, bb, task_progress, threads, cid, ft, stage=(f"{tag}/extract", cid))
-            cid = stages.start(f"{tag}/detect", "detect")
-            runs = [(m, d) for m in p["models"] for d in detector_seeds(p, m, bb)]
-            t0 = time.perf_counter()
-            dets = [submit(tasks.detector, p, q, f.index, bb, m, d, threads, ext) for m, d in
-                    (tqdm(runs, desc=f"fold {f.index} backbone {bb}: detectors", disable=not task_progress)
-                     if serial else runs)]
-            detect_stages.append((f"{tag}/detect", cid, f.index, bb, runs, dets, t0))
-            if serial:
-                finish_detect(*detect_stages[-1])
-    if not serial:
-        bar = tqdm(total=len(futures), desc="study tasks", disable=not progress)
-        for fut, rec in ex.as_completed(list(futures)):
-            bar.update()
-            if futures[fut] is not None:
-                finish(rec, *futures[fut])
-            elif rec["status"] == "FAILED":
-                print(f"  FAILED {rec['label']}: {rec['error']}")
-        bar.close()
-    for entry in detect_stages if not serial else ():
-        finish_detect(*entry)
+def _wrap_up(p: dict, stages: Stages, sweep) -> int:
+    """The pooled analysis, timings.csv, provenance, the parent run's end and the claims table; the exit code."""
+    from .. import provenance
+    failed, timings = stages.failed, stages.timings
     t0 = time.perf_counter()
     stages.run("pooled", lambda: analyse(p, log=True), "pooled")
     with paths.atomic_write(paths.run_dir(p["name"]) / "timings.csv") as tmp:
         pd.DataFrame(timings).to_csv(tmp, index=False)
     total = sum(t["seconds"] for t in timings)
-    from .. import provenance
     provenance.write(paths.run_dir(p["name"]), f"madri study --params {p['name']}.yaml", paths.ROOT / p["data_dir"],
                      failed=failed, study_min=round(total / 60, 1))
     sweep.log_metric("study_s", total)
