@@ -103,7 +103,7 @@ class Dask:
             self.client.register_plugin(_die_with_parent_plugin())
         elif self.kind == "tcp":
             try:
-                self.client = Client(arg, timeout=30)
+                self.client = Client(arg, timeout=10)
             except OSError as e:
                 raise ExecutorError(f"--executor {arg}: no Dask scheduler answers there ({e})") from e
         else:
