@@ -601,6 +601,13 @@ class _Scaled:
         return out
 
 
+def _principal_axes(Z: np.ndarray, components: int) -> tuple[np.ndarray, np.ndarray]:
+    """(centre, the first `components` principal axes) of the rows Z (at most columns, and rows - 1)."""
+    k = max(1, min(components, Z.shape[1], len(Z) - 1))
+    _, _, Vt = np.linalg.svd(Z - Z.mean(0), full_matrices=False)
+    return Z.mean(0), Vt[:k]
+
+
 class PhaseKNN:
     """A block's distance to normal clips of the same decoded phase: the mean distance (standardised columns;
     centred only, `standardise` False) to its k nearest neighbours in the phase's memory bank of normal training clips, over that bank's own
@@ -679,9 +686,7 @@ class PhaseGauss:
     def fit(self, V, phase, standardise: bool = True):
         self.scaler_ = _Scaled().fit(V, standardise)
         Z = self.scaler_.transform(V)
-        k = max(1, min(self.components, Z.shape[1], len(Z) - 1))
-        _, _, Vt = np.linalg.svd(Z - Z.mean(0), full_matrices=False)
-        self.center_, self.axes_ = Z.mean(0), Vt[:k]
+        self.center_, self.axes_ = _principal_axes(Z, self.components)
         Y, R = self._project(Z)
         self.spe_ = float(R.mean()) or 1.0
         self.floor_var_ = self.spread_floor ** 2 * Y.var(0)
@@ -751,10 +756,7 @@ class NextClip:
             raise ValueError(f"{SEQUENCE}: the block's {V.shape[1]} columns are not [previous clip | this clip]")
         half = V.shape[1] // 2
         self.scaler_ = _Scaled().fit(V[:, half:], standardise)
-        Z = self.scaler_.transform(V[:, half:])
-        k = max(1, min(self.components, Z.shape[1], len(Z) - 1))
-        _, _, Vt = np.linalg.svd(Z - Z.mean(0), full_matrices=False)
-        self.center_, self.axes_ = Z.mean(0), Vt[:k]
+        self.center_, self.axes_ = _principal_axes(self.scaler_.transform(V[:, half:]), self.components)
         Zp, Zc = self._coords(V)
         ridge = Ridge(alpha=self.alpha).fit(Zp, Zc)
         self.coef_, self.intercept_ = np.atleast_2d(ridge.coef_), np.atleast_1d(ridge.intercept_)
@@ -768,9 +770,9 @@ class NextClip:
         st, arrays = self.inner.state()
         return ({"components": self.components, "alpha": self.alpha, "inner": type(self.inner).__name__,
                  "inner_state": st},
-                {**{f"inner.{k}": v for k, v in arrays.items()}, "scaler.mean": self.scaler_.std_.mean_,
-                 "scaler.scale": self.scaler_.std_.scale_, "center": self.center_, "axes": self.axes_,
-                 "coef": self.coef_, "intercept": self.intercept_})
+                {**{f"inner.{k}": v for k, v in arrays.items()},
+                 **{f"scaler.{k}": v for k, v in self.scaler_.arrays().items()}, "center": self.center_,
+                 "axes": self.axes_, "coef": self.coef_, "intercept": self.intercept_})
 
     @classmethod
     def from_state(cls, st, a):

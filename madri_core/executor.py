@@ -9,7 +9,7 @@ A task is a plain function of picklable arguments (`study.tasks`): it names its 
 caches the stages write atomically, under locks) and returns a small record (status, seconds, host, device).
 A task whose worker dies is run again on another worker (Dask's rescheduling); it writes the same files. Every
 worker must see the repository's results/ and the dataset on a shared filesystem, and, across hosts, one
-MLflow tracking server: `connect` refuses clearly otherwise. Worker processes of a `local:N` cluster die with
+MLflow tracking server: `check` refuses clearly otherwise. Worker processes of a `local:N` cluster die with
 the command that started them (`lifetime.die_with_parent`)."""
 from __future__ import annotations
 
@@ -196,7 +196,7 @@ def run_task(label: str, deps, fn, *, after_failures: bool = False) -> dict:
         rec["note"] = fn() or ""
         status = "FINISHED"
     except Exception as e:  # recorded, and said by the caller
-        lines = str(e).strip().splitlines()
-        rec["error"] = f"{type(e).__name__}: {lines[-1] if lines else ''}"
+        from .stages import error_line
+        rec["error"] = error_line(e)
         status = "FAILED"
     return {**rec, "status": status, "seconds": round(time.perf_counter() - t0, 1)}

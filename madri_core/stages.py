@@ -7,6 +7,12 @@ from __future__ import annotations
 import time
 
 
+def error_line(e: Exception) -> str:
+    """An exception as one line: its type and the last line of its message (papermill's names the cell)."""
+    lines = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {lines[-1] if lines else ''}"
+
+
 class Stages:
     """The stages of one parent run (`tracking.Sweep`); `width`: the label column of the progress lines."""
 
@@ -51,7 +57,6 @@ class Stages:
                 with tracking.run(run_id=cid):
                     fn()
         except Exception as e:  # the others go on; the child run is FAILED
-            lines = str(e).strip().splitlines()
-            error = f"{type(e).__name__}: {lines[-1] if lines else ''}"
+            error = error_line(e)
         return self.finish(label, cid, "FAILED" if error else "FINISHED", time.perf_counter() - t0, error=error,
                            hint=hint, columns=columns)

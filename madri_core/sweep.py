@@ -93,10 +93,14 @@ def notebook_task(label: str, nb: str, name: str, parameters: dict, out_name: st
     from .executor import run_task
 
     def go():
-        if threads:
-            os.environ.update({k: str(threads) for k in THREAD_VARS})  # the kernel inherits them
-        run_notebook(nb, name, parameters, out_name=out_name)  # papermill's error names the cell
+        with kernel_threads(threads):  # the kernel inherits them
+            run_notebook(nb, name, parameters, out_name=out_name)  # papermill's error names the cell
     return run_task(label, deps, go, after_failures=after_failures)
+
+
+def executed_name(label: str, nb: str, extra: dict) -> str:
+    """The executed copy's name of one sweep job (notebook 03 once per model)."""
+    return nb if not extra else nb.replace(".ipynb", f"_{label}.ipynb")
 
 
 def _on_executor(ex, stages, p: dict, params_path: str, overrides: dict, todo: list, threads) -> None:
@@ -106,8 +110,8 @@ def _on_executor(ex, stages, p: dict, params_path: str, overrides: dict, todo: l
 
     def submit(job, deps, after_failures=False):
         label, nb, extra = job
-        out_name = nb if not extra else nb.replace(".ipynb", f"_{label}.ipynb")
         cid = stages.start(label, nb.split("_")[0])
+        out_name = executed_name(*job)
         parameters = {"params_file": params_path, "run_id": cid, "overrides": overrides, **extra}
         fut = ex.submit(notebook_task, label, nb, p["name"], parameters, out_name, threads, after_failures, *deps)
         futures[fut] = (label, cid, out_name)
@@ -131,7 +135,7 @@ def _on_executor(ex, stages, p: dict, params_path: str, overrides: dict, todo: l
 def _serial(stages, p: dict, params_path: str, overrides: dict, todo: list, only) -> None:
     """The sweep's notebooks here, one after another (the detector notebooks `sweep_workers` at a time)."""
     def one(label: str, nb: str, extra: dict) -> None:
-        out_name = nb if not extra else nb.replace(".ipynb", f"_{label}.ipynb")
+        out_name = executed_name(label, nb, extra)
         # papermill's execution error names the cell; the notebook keeps the traceback
         stages.run(label, lambda cid: run_notebook(nb, p["name"], {"params_file": params_path, "run_id": cid,
                                                                    "overrides": overrides, **extra}, out_name=out_name),

@@ -14,7 +14,7 @@ from .. import modalities, params as P, paths, tracking
 from ..folds import Fold
 from ..stages import Stages
 from . import tasks
-from .analysis import analyse, format_claims, read_claims
+from .analysis import analyse, detector_runs, format_claims, read_claims
 from .plan import backbone_seeds, detector_seeds, fold_params, plan, run_name
 
 
@@ -48,12 +48,9 @@ def run(params_file: str, data_dir: str | None = None, progress: bool = True, ex
 def tasks_of(p: dict) -> pd.DataFrame:
     """The study's tasks, one row each: fold, backbone seed, kind (finetune, extract, or the model a detector task
     fits) and detector seed."""
-    rows = []
-    for f in plan(p):
-        for bb in backbone_seeds(p, f.index):
-            rows += [{"fold": f.index, "bb": bb, "kind": k, "seed": None} for k in ("finetune", "extract")]
-            rows += [{"fold": f.index, "bb": bb, "kind": m, "seed": d} for m in p["models"]
-                     for d in detector_seeds(p, m, bb)]
+    rows = [{"fold": f.index, "bb": bb, "kind": k, "seed": None} for f in plan(p) for bb in backbone_seeds(p, f.index)
+            for k in ("finetune", "extract")]
+    rows += [{"fold": f, "bb": bb, "kind": m, "seed": d} for f, bb, m, d in detector_runs(p)]
     return pd.DataFrame(rows)
 
 
