@@ -33,7 +33,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from . import paths
-from .modalities import COMBINERS, PHASE, SEQUENCE, SHARED_UNIT
+from .modalities import COMBINERS, EFFORT, MOTION, SEQUENCE, SHARED_UNIT, UNSCORED
 from .models.autoencoder import FeatureAutoencoder
 from .models.pixel_autoencoder import PixelAutoencoder
 from .scoring import fit_threshold
@@ -784,6 +784,82 @@ class NextClip:
         return out
 
 
+class ExternalTorque:
+    """The robot's external torque as evidence: the joint torques (`effort`) predicted from what the arm did
+    (`motion`: joint positions, velocities, finger positions and their rates, at the same instants) by a
+    dynamics model learned on normal clips, and the prediction's residual scored by `inner` against normal clips
+    of the same phase. What a Panda's own estimator (`tau_ext_hat_filtered`) does with the robot's identified
+    model; learned here, so any arm that publishes JointState gives it. The model is a ridge regression
+    (scikit-learn) on the standardised motion and `features` random Fourier features of it (an RBF kernel's
+    approximation, Rahimi & Recht 2007: gravity and inertia are smooth functions of the pose and its rates); the
+    residual of each joint is divided by its spread over the normal training instants. Per clip, each joint's
+    log RMS and log peak residual go to `inner`. A collision, a joint fault, a cup that is not there to hold:
+    each is a torque the motion does not explain."""
+
+    def __init__(self, inner, points: int, effort_width: int, features: int = 256, alpha: float = 10.0, seed: int = 0):
+        self.inner, self.points, self.effort_width = inner, points, effort_width
+        self.features, self.alpha, self.seed = features, alpha, seed
+
+    def _split(self, V):
+        """[effort | motion] columns (FusedDetector hands both blocks over side by side)."""
+        E, M = V[:, :self.effort_width], V[:, self.effort_width:]
+        for name, B in ((EFFORT, E), (MOTION, M)):
+            if B.shape[1] == 0 or B.shape[1] % self.points:
+                raise ValueError(f"{name}: {B.shape[1]} columns are not {self.points} instants of equal width")
+        return E, M
+
+    def _instants(self, B):
+        return B.reshape(len(B) * self.points, -1)
+
+    def _basis(self, M):
+        Z = (M - self.mean_) / self.scale_
+        return np.hstack([np.sqrt(2.0 / self.features) * np.cos(Z @ self.omega_ + self.phase_shift_), Z])
+
+    def _residual(self, E, M):
+        R = (self._instants(E) - self._basis(self._instants(M)) @ self.coef_.T - self.intercept_) / self.spread_
+        return R.reshape(len(E), self.points, -1)
+
+    def _clip_features(self, E, M):
+        R = self._residual(E, M)
+        return np.hstack([0.5 * np.log(np.mean(R ** 2, 1) + 1e-12), np.log(np.abs(R).max(1) + 1e-12)])
+
+    def fit(self, V, phase, standardise: bool = True):
+        from sklearn.linear_model import Ridge
+        E, M = self._split(V)
+        Me, Ee = self._instants(M), self._instants(E)
+        self.mean_, self.scale_ = Me.mean(0), Me.std(0)
+        self.scale_[self.scale_ == 0] = 1.0
+        rng = np.random.default_rng(self.seed)
+        self.omega_ = rng.normal(size=(Me.shape[1], self.features)) / np.sqrt(Me.shape[1])
+        self.phase_shift_ = rng.uniform(0, 2 * np.pi, self.features)
+        ridge = Ridge(alpha=self.alpha).fit(self._basis(Me), Ee)
+        self.coef_, self.intercept_ = np.atleast_2d(ridge.coef_), np.atleast_1d(ridge.intercept_)
+        self.spread_ = np.ones(Ee.shape[1])
+        self.spread_ = np.maximum(self._residual(E, M).reshape(-1, Ee.shape[1]).std(0), 1e-9)
+        self.inner.fit(self._clip_features(E, M), phase)
+        return self
+
+    def score(self, V, phase):
+        return self.inner.score(self._clip_features(*self._split(V)), phase)
+
+    def state(self):
+        st, arrays = self.inner.state()
+        return ({"points": self.points, "effort_width": self.effort_width, "features": self.features, "alpha": self.alpha, "seed": self.seed,
+                 "inner": type(self.inner).__name__, "inner_state": st},
+                {**{f"inner.{k}": v for k, v in arrays.items()}, "mean": self.mean_, "scale": self.scale_,
+                 "omega": self.omega_, "phase_shift": self.phase_shift_, "coef": self.coef_,
+                 "intercept": self.intercept_, "spread": self.spread_})
+
+    @classmethod
+    def from_state(cls, st, a):
+        inner_cls = {"PhaseKNN": PhaseKNN, "PhaseGauss": PhaseGauss}[st["inner"]]
+        inner = inner_cls.from_state(st["inner_state"], {k[6:]: v for k, v in a.items() if k.startswith("inner.")})
+        out = cls(inner, st["points"], st["effort_width"], st["features"], st["alpha"], st["seed"])
+        for k in ("mean", "scale", "omega", "phase_shift", "coef", "intercept", "spread"):
+            setattr(out, f"{k}_", a[k])
+        return out
+
+
 class Watchdog:
     """Silence as evidence: each stream's longest gap (a `silence` column, seconds) against the gaps of normal
     clips, as a conformal p-value whose exponential tail falls at least as fast as one typical gap per
@@ -834,6 +910,8 @@ class FusedDetector(Detector):
       `modalities.SHARED_UNIT`, as it is);
     - `silence`: each stream's longest gap, scored by the `Watchdog` (no training, calibrated on every normal
       training row);
+    - `sequence` ([previous clip | this clip]): scored by `NextClip`; `effort` (the joint torques) with `motion`
+      (what the arm did; not scored on its own): by `ExternalTorque`, at `motion_points` instants a clip;
     - any other block (vision, sensor, scene_graph, context): scored by `scorer` — `ae` (an autoencoder, as the
       one-modality models), `knn` (`PhaseKNN`) or `gauss` (`PhaseGauss`) — trained on the normal training rows
       of all but a held-out `calibration_share` of the recordings (`groups`; without groups, of the rows;
@@ -851,7 +929,7 @@ class FusedDetector(Detector):
     def __init__(self, blocks: dict, combine: str = "cauchy", calibration_share: float = 0.3, scorer: str = "ae",
                  neighbours: int = 3, components: int = 16, spread_floor: float = 0.0, bottleneck=32, layers=1, dropout=0.1, lr=1e-3,
                  weight_decay=0.1, epochs=30, batch_size=32, patience=10, seed=0, progress=True,
-                 threshold="percentile", percentile=95.0, k=3.0):
+                 threshold="percentile", percentile=95.0, k=3.0, motion_points: int = 64):
         super().__init__(threshold, percentile, k)
         if combine not in COMBINERS:
             raise ValueError(f"unknown combination {combine!r} (known: {', '.join(COMBINERS)})")
@@ -863,6 +941,9 @@ class FusedDetector(Detector):
         if spread_floor < 0:
             raise ValueError(f"spread_floor must be >= 0, got {spread_floor}")
         self.scorer, self.neighbours, self.components, self.spread_floor = scorer, neighbours, components, spread_floor
+        self.motion_points = motion_points
+        if (EFFORT in self.blocks) != (MOTION in self.blocks):
+            raise ValueError(f"the {EFFORT} block is scored against the {MOTION} block: a model needs both or neither")
         self.ae = dict(bottleneck=bottleneck, enc_layers=layers, dec_layers=layers, dropout=dropout, lr=lr,
                        weight_decay=weight_decay, epochs=epochs, batch_size=batch_size, patience=patience, seed=seed)
         self.progress = progress
@@ -870,6 +951,7 @@ class FusedDetector(Detector):
     def describe(self) -> dict:
         return {"combine": self.combine, "calibration_share": self.calibration_share, "scorer": self.scorer,
                 "neighbours": self.neighbours, "components": self.components, "spread_floor": self.spread_floor,
+                "motion_points": self.motion_points,
                 **{f"block_{k}": v for k, v in self.ae.items()}, **super().describe()}
 
     def _slices(self):
@@ -879,7 +961,14 @@ class FusedDetector(Detector):
             i += w
 
     def scored_blocks(self) -> list[str]:
-        return [b for b in self.blocks if b != PHASE]
+        return [b for b in self.blocks if b not in UNSCORED]
+
+    def _block(self, name, cols, X):
+        """A scored block's columns; `effort` beside the `motion` it is predicted from."""
+        if name != EFFORT:
+            return X[:, cols]
+        motion = dict(self._slices())[MOTION]
+        return np.hstack([X[:, cols], X[:, motion]])
 
     def _phase(self, X):
         for name, cols in self._slices():
@@ -916,9 +1005,9 @@ class FusedDetector(Detector):
         V = None if X_val is None else np.asarray(X_val, np.float32)
         self.parts_, self.calibration_ = {}, {}
         for name, cols in self._slices():
-            if name == PHASE:
+            if name in UNSCORED:
                 continue
-            B = X[:, cols]
+            B = self._block(name, cols, X)
             if name == "silence":
                 self.parts_[name] = Watchdog().fit(B)
                 continue
@@ -927,7 +1016,7 @@ class FusedDetector(Detector):
             if fit.sum() < 2 or hold.sum() < 2:
                 raise ValueError(f"{name}: {int(fit.sum())} training and {int(hold.sum())} calibration rows with "
                                  "complete values; each needs at least 2")
-            if self.scorer == "ae" and name != SEQUENCE:
+            if self.scorer == "ae" and name not in (SEQUENCE, EFFORT):
                 part = FeatureAEDetector(**self.ae, blocks={name: B.shape[1]}, progress=self.progress)
                 Vb = None if V is None else V[:, cols][np.isfinite(V[:, cols]).all(1)]
                 part._fit(B[fit], Vb)
@@ -936,6 +1025,8 @@ class FusedDetector(Detector):
                         else PhaseGauss(self.components, self.spread_floor))
                 if name == SEQUENCE:
                     part = NextClip(part, self.components)
+                elif name == EFFORT:
+                    part = ExternalTorque(part, self.motion_points, cols.stop - cols.start, seed=self.ae["seed"])
                 part.fit(B[fit].astype(np.float64), phase[fit], standardise=name not in SHARED_UNIT)
             self.parts_[name] = part
             self.calibration_[name] = self._score(name, part, B[hold], phase[hold])
@@ -953,9 +1044,9 @@ class FusedDetector(Detector):
         phase = self._phase(X)
         out = {}
         for name, cols in self._slices():
-            if name == PHASE:
+            if name in UNSCORED:
                 continue
-            B, part = X[:, cols], self.parts_[name]
+            B, part = self._block(name, cols, X), self.parts_[name]
             if name == "silence":
                 out[name] = part.pvalues(B)
                 continue
@@ -986,14 +1077,15 @@ class FusedDetector(Detector):
                 arrays[f"{name}/calibration"] = np.asarray(self.calibration_[name], np.float64)
         return ({"blocks": self.blocks, "combine": self.combine, "calibration_share": self.calibration_share,
                  "scorer": self.scorer, "neighbours": self.neighbours, "components": self.components,
-                 "spread_floor": self.spread_floor, "ae": self.ae, "parts": parts}, arrays, None)
+                 "spread_floor": self.spread_floor, "motion_points": self.motion_points, "ae": self.ae, "parts": parts},
+                arrays, None)
 
     @classmethod
     def from_state(cls, st, arrays, sk):
         det = cls(st["blocks"], st["combine"], st["calibration_share"], st.get("scorer", "ae"),
                   st.get("neighbours", 3), st.get("components", 16), st.get("spread_floor", 0.0),
                   **{("layers" if k == "enc_layers" else k): v for k, v in st["ae"].items() if k != "dec_layers"},
-                  progress=False)
+                  progress=False, motion_points=st.get("motion_points", 64))
         det.parts_, det.calibration_ = {}, {}
         for name, part in st["parts"].items():
             mine = {k[len(name) + 1:]: v for k, v in arrays.items() if k.startswith(f"{name}/")}
@@ -1001,6 +1093,8 @@ class FusedDetector(Detector):
                 det.parts_[name] = Watchdog.from_state(part, mine)
             elif name == SEQUENCE:
                 det.parts_[name] = NextClip.from_state(part, mine)
+            elif name == EFFORT:
+                det.parts_[name] = ExternalTorque.from_state(part, mine)
             elif det.scorer == "ae":
                 det.parts_[name] = FeatureAEDetector.from_state(part, mine, None)
             else:

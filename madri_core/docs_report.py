@@ -257,8 +257,9 @@ def detectors_confirmation(root: Path) -> Section:
     parts = []
     for folder in folders:
         s, v = _eval_summary(folder)
+        stamp = stamp_line(provenance.read(folder)) if len(folders) > 1 else ""  # each its own when several
         parts.append(f"**`{folder.name.removeprefix('confirm_')}`** ({_rule(v)}; `{folder.relative_to(root.parent)}`)"
-                     f"\n\n{_md(targets_table(s, v))}\n\n{_md(monitor_table(s, v))}")
+                     + (f"\n\n{stamp}" if stamp else "") + f"\n\n{_md(targets_table(s, v))}\n\n{_md(monitor_table(s, v))}")
     body = ("The `confirm` profile's 144 new recordings of the test participants (42 failures, 6 of each kind), "
             "streamed through the bundle under the protocol in docs/protocols.md:\n\n" + "\n\n".join(parts))
     return Section("confirm-detectors", title, provenance.read(folders[0]), body)
@@ -359,7 +360,8 @@ def readme_block(root: Path) -> str:
         base = root / "default" / "monitor"
         for folder in sorted(f for f in base.glob("confirm_*") if (f / "summary.csv").exists()):
             parts.append(f"**The detectors' targets, the confirmation set** (`{folder.name.removeprefix('confirm_')}`, "
-                         f"144 new recordings, 42 failures; `make confirm-detectors`)\n\n{det.stamp_line()}\n\n"
+                         f"144 new recordings, 42 failures; `make confirm-detectors`)\n\n"
+                         f"{stamp_line(provenance.read(folder))}\n\n"
                          f"{_md(targets_table(*_eval_summary(folder)))}")
     conf = confirmation(root)
     if conf.stamp:

@@ -15,9 +15,13 @@ class Modality(str, Enum):
 # blocks derived from the recording: the online-decoded script position (`phase`, what the fused models condition
 # on, unscored), the seconds spent in it (`context`), each stream's longest gap (`silence`, a watchdog), each
 # sensor channel's fast motion at its own rate (`dynamics`: impacts and steps that max-pooled bins hide) and the
-# previous clip's vision features beside this clip's (`sequence`: what this clip should look like, given the last)
+# previous clip's vision features beside this clip's (`sequence`: what this clip should look like, given the last),
+# and on a fine time grid the joint torques (`effort`) and what the arm did (`motion`: joint positions, velocities,
+# finger positions and their rates; unscored, what `effort` is predicted from)
 PHASE, CONTEXT, SILENCE, DYNAMICS, SEQUENCE = "phase", "context", "silence", "dynamics", "sequence"
-BLOCKS = tuple(m.value for m in Modality) + (PHASE, CONTEXT, SILENCE, DYNAMICS, SEQUENCE)
+EFFORT, MOTION = "effort", "motion"
+BLOCKS = tuple(m.value for m in Modality) + (PHASE, CONTEXT, SILENCE, DYNAMICS, SEQUENCE, EFFORT, MOTION)
+UNSCORED = (PHASE, MOTION)  # blocks a fused model conditions on, never scores
 # blocks whose columns share one unit (a relation's confidence in [0, 1]): the phase scorers compare them as they
 # are, not standardised, so a relation that normal clips seldom show (a detector's false positive) cannot
 # outweigh many that vanish at once (the person left)
@@ -27,7 +31,9 @@ SHARED_UNIT = (Modality.SCENE_GRAPH.value, Modality.SCENE_GRAPH_CLEAN.value)
 # `fused` by one autoencoder a block, `phase_knn` / `phase_gauss` by the distance to normal clips of the same
 # decoded phase (k nearest neighbours / a Gaussian), with the time in phase; every one with the watchdog;
 # `phase_seq` as `phase_gauss` with context across clips: this clip's features predicted from the previous
-# clip's (`detectors.NextClip`), the prediction's error scored against normal clips of the same phase.
+# clip's (`detectors.NextClip`), the prediction's error scored against normal clips of the same phase;
+# `phase_ext` as `phase_seq` with the robot's external torque: the joint torques predicted from the arm's motion
+# by a dynamics model learned on normal clips (`detectors.ExternalTorque`), its residual scored per phase.
 # A fused model sees the sensor and dynamics blocks as one block per channel group of `sensor_channels`
 # (`sensor.0` / `dynamics.0` joint torques, `sensor.1` / `dynamics.1` finger positions by default;
 # `fused_blocks`), each its own evidence.
@@ -75,6 +81,7 @@ MODELS: dict[str, Model] = {
     "phase_knn": _fused("knn", _PHASED),
     "phase_gauss": _fused("gauss", _PHASED),
     "phase_seq": _fused("gauss", _PHASED + (SEQUENCE,)),  # phase_gauss, and each clip predicted from the last
+    "phase_ext": _fused("gauss", _PHASED + (SEQUENCE, EFFORT, MOTION)),  # phase_seq, and the external torque
     "iforest": _REFERENCE, "ocsvm": _REFERENCE, "pca": _REFERENCE,
     "clip_time": Model("rule", (), "madri_core.pipeline.detect:rule", learned=False),
     "gripper_rule": _RULE, "torque_rule": _RULE,

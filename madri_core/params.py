@@ -27,6 +27,7 @@ SECTIONS = {
             "cluster_queue"),  # what to run and how wide (on one machine, on a Slurm cluster): no output depends on them
     "data": ("data_dir", "fps", "clip_frames", "clip_stride", "partial_clip", "anomaly_fraction", "resize", "crop",
              "frames_kept", "sensor_channels", "sensor_bins", "sensor_max_gap_s", "scene_graph_format"),
+    "motion": ("motion_inputs", "motion_points"),  # the effort and motion blocks (phase_ext's): no fine-tuning reads them
     "seed": ("seed",),
     "participants": ("train_participants", "val_participants"),  # who the stages learn from
     "test": ("test_participants",),  # who they are scored on
@@ -164,6 +165,7 @@ def validate(params: dict, path: Path | str = "<params>") -> None:
     need(1 <= params["frames_kept"] <= params["clip_frames"], "frames_kept must lie in [1, clip_frames]")
     need(params["crop"] <= params["resize"], "crop must not exceed resize")
     need(params["sensor_bins"] >= 1, "sensor_bins must be >= 1")
+    need(isinstance(params["motion_points"], int) and params["motion_points"] >= 3, "motion_points must be an integer >= 3")
     need(0.0 <= params["anomaly_fraction"] < 1.0, "anomaly_fraction must lie in [0, 1)")
     splits = [set(params[k]) for k in ("train_participants", "val_participants", "test_participants")]
     need(all(splits), "train, val and test participants must each be non-empty")

@@ -25,6 +25,8 @@ frames_kept: 32               # frames of each clip the backbone sees (evenly sp
 sensor_channels: ["/franka_state_controller/franka_states:tau_J|/franka_state_controller/joint_states:effort", "/franka_gripper/joint_states:position"]  # topic:field; `|` = alternatives, first present wins
 sensor_bins: 8                # temporal bins per clip, max-pooled per bin and channel
 sensor_max_gap_s: 0.5         # an empty bin carries the last value if it is at most this old, else is missing
+motion_inputs: ["/franka_state_controller/joint_states:position", "/franka_state_controller/joint_states:velocity", "/franka_gripper/joint_states:position"]  # what the joint torques (the first group of sensor_channels) are predicted from by `phase_ext`'s dynamics model, with their rates; [] = none
+motion_points: 64             # instants of each clip the torques and motion_inputs are sampled at (64: every sample of a 30 Hz stream)
 
 # --- scene graph ---
 scene_graph_format: auto      # auto (by the file's "format"), madri-scene-graph/1 or oed/1
@@ -99,7 +101,7 @@ threshold_k: 3.0              # deployable: mean + k std of normal validation er
 bootstrap: 1000               # resamples of test videos for the confidence intervals
 
 # --- the sweep ---
-models: [vision, vision+sensor, vision+scene_graph, vision+scene_graph_clean, all, fused, phase_knn, phase_gauss, phase_seq, sensor, scene_graph, iforest, ocsvm, pca, clip_time, gripper_rule, torque_rule, pixel_baseline]
+models: [vision, vision+sensor, vision+scene_graph, vision+scene_graph_clean, all, fused, phase_knn, phase_gauss, phase_seq, phase_ext, sensor, scene_graph, iforest, ocsvm, pca, clip_time, gripper_rule, torque_rule, pixel_baseline]
 # (clip_time, gripper_rule, torque_rule: the trivial reference scorers a learned model must beat)
 sweep_workers: 1              # notebooks 03/04 side by side once features exist, each kernel on cores / workers threads
 # --- `study --executor slurm`: each Slurm job one Dask worker (dask_jobqueue.SLURMCluster) ---

@@ -35,6 +35,18 @@ def test_table_of_the_smoke_dataset(smoke, manifest):
     assert gone.sum() >= 2 and (~c.sensor_ok[gone]).all() and c.sensor_ok[~gone].all()
     assert np.isfinite(t.blocks["sensor"][~gone.to_numpy()]).all() and np.isnan(t.blocks["sensor"][gone.to_numpy()]).any(1).all()
     assert list(t.issues.episode) == [jf.episode] and (t.issues.kind == "note").all()
+    # the torques and the arm's motion on the clip's grid: 7 torques; 7 positions, 7 velocities, 2 fingers and
+    # their rates; missing where the arm stopped, as the sensor block, and in a padded final clip too short to hold
+    # two samples (only samples inside the window count)
+    n = PARAMS["motion_points"]
+    assert t.blocks["effort"].shape == (len(c), n * 7) and t.blocks["motion"].shape == (len(c), n * 2 * 16)
+    ok = ~gone.to_numpy() & (c.end_s - c.start_s > 0.2).to_numpy()
+    for b in ("effort", "motion"):
+        assert np.isfinite(t.blocks[b][ok]).all() and np.isnan(t.blocks[b][gone.to_numpy()]).any(1).all()
+    M = t.blocks["motion"].reshape(len(c), n, 32)  # positions 0-6, velocities 7-13, their rates 16-22, 23-29
+    dt = (c.end_s - c.start_s).to_numpy()[:, None] / n
+    assert np.corrcoef(M[ok, :, 16:23].ravel(), M[ok, :, 7:14].ravel())[0, 1] > 0.95  # a position's rate is its velocity
+    assert np.median(np.abs(np.diff(M[ok, :, 0:7], axis=1) / dt[ok, :, None] - M[ok, 1:, 7:14])) < 0.05
     # the watchdog's view: after the stop the arm's gap grows past anything a normal clip shows; the video and
     # the scene graph keep publishing
     gaps = t.blocks["silence"]

@@ -342,3 +342,70 @@ def test_the_sequence_block_pairs_each_clip_with_its_filters_last_one_trained_st
             assert np.isnan(S[row, :2]).all()
         else:
             np.testing.assert_array_equal(S[row, :2], vision[pred])
+
+
+def arm_clips(rng, n, points=16, push=False):
+    """Clips of a two-joint arm: `motion` = the joint angles, velocities and accelerations at each instant,
+    `effort` = gravity and inertia through them plus sensor noise; `push`: an external 0.8 Nm on joint 1
+    for a third of the clip (a collision), which leaves the torques inside their normal range."""
+    E, M = [], []
+    for _ in range(n):
+        t = np.linspace(0, 2, points)
+        a, w, ph = rng.uniform(0.3, 0.8, 2), rng.uniform(1, 2, 2), rng.uniform(0, 2 * np.pi, 2)
+        q = rng.uniform(-0.5, 0.5, 2) + a * np.sin(w * t[:, None] + ph)
+        dq = a * w * np.cos(w * t[:, None] + ph)
+        ddq = -a * w ** 2 * np.sin(w * t[:, None] + ph)
+        tau = np.column_stack([3 * np.cos(q[:, 0]) + np.cos(q.sum(1)) + 0.4 * ddq[:, 0], np.cos(q.sum(1)) + 0.2 * ddq[:, 1]])
+        tau += 0.05 * rng.normal(size=tau.shape)
+        if push:
+            tau[points // 3: 2 * points // 3, 0] += 0.8
+        E.append(tau.reshape(-1))
+        M.append(np.column_stack([q, dq, ddq]).reshape(-1))
+    return np.column_stack([np.zeros(n), np.array(E), np.array(M)]).astype(np.float32)
+
+
+def test_a_torque_the_arms_motion_does_not_explain_is_caught_though_the_torques_look_normal(tmp_path):
+    """The external torque (`effort` with `motion`, `ExternalTorque`): a push on the arm keeps every torque
+    within its normal range, so the torques alone (a phase Gaussian on them) barely see it, while the residual
+    of the dynamics model learned on normal clips does; a clip whose motion is missing (the arm's topics
+    stopped) is scored without the block; the detector saves and loads with it."""
+    rng = np.random.default_rng(4)
+    points = 16
+    blocks = {"phase": 1, "effort": 2 * points, "motion": 6 * points}
+    det = FusedDetector(blocks, "cauchy", scorer="gauss", components=4, progress=False, motion_points=points).fit(
+        arm_clips(rng, 300, points), groups=np.repeat(np.arange(60), 5))
+    T = np.vstack([arm_clips(rng, 100, points), arm_clips(rng, 100, points, push=True)])
+    y = np.r_[np.zeros(100), np.ones(100)]
+    auc = roc_auc_score(y, det.block_errors(T)["effort"])
+    torques_only = FusedDetector({"phase": 1, "sensor": 2 * points}, scorer="gauss", components=4,
+                                 progress=False).fit(arm_clips(rng, 300, points)[:, :1 + 2 * points],
+                                                     groups=np.repeat(np.arange(60), 5))
+    auc_torques = roc_auc_score(y, torques_only.decision_function(T[:, :1 + 2 * points]))
+    assert auc > 0.93 and auc_torques < auc - 0.15  # measured: 0.96 and 0.71
+    silent = T.copy()
+    silent[:5, 1 + 2 * points:] = np.nan
+    ev = det.block_errors(silent)
+    assert np.isnan(ev["effort"][:5]).all() and np.isfinite(ev["effort"][5:]).all()
+    back = Detector.load(det.save(tmp_path / "ext"))
+    np.testing.assert_allclose(back.decision_function(T), det.decision_function(T), rtol=1e-6)
+    with pytest.raises(ValueError, match="needs both or neither"):
+        FusedDetector({"phase": 1, "effort": 2 * points})
+
+
+def test_the_grid_samples_each_channel_inside_its_window_with_its_rate():
+    """`sensors.grid_block`: a 30 Hz stream of a ramp sampled at the centres of equal stretches of the window
+    (values and slopes exact for a line), samples outside the window unused, a gap longer than the limit NaN."""
+    from madri_core.ingest.sensors import Stream, grid_block
+    t = np.arange(0, 3, 1 / 30)
+    s = Stream("/arm", "position", t, np.column_stack([2 * t + 1, -t]))
+    block, ok = grid_block([s], 1.0, 2.0, points=4, max_gap_s=0.2, rates=True)
+    G = block.reshape(4, 4)
+    centres = 1.0 + (np.arange(4) + 0.5) / 4
+    np.testing.assert_allclose(G[:, 0], 2 * centres + 1, atol=1e-5)
+    np.testing.assert_allclose(G[:, 1], -centres, atol=1e-5)
+    np.testing.assert_allclose(G[:, 2:], np.tile([2.0, -1.0], (4, 1)), atol=1e-4)
+    assert ok
+    s.values[:, 0][(t > 1.1) & (t < 1.9)] = np.nan  # 0.8 s without the first channel
+    block, ok = grid_block([s], 1.0, 2.0, points=4, max_gap_s=0.2)
+    G = block.reshape(4, 2)
+    assert not ok and np.isnan(G[1:3, 0]).all() and np.isfinite(G[[0, 3], 0]).all() and np.isfinite(G[:, 1]).all()

@@ -239,7 +239,7 @@ def test_an_arm_stream_that_stops_switches_to_the_remaining_modalities_and_back(
 
 @pytest.fixture(scope="module")
 def fused_bundle_dir(sweep, smoke, tmp_path_factory):
-    return _export(sweep, smoke, tmp_path_factory, "phase_seq")
+    return _export(sweep, smoke, tmp_path_factory, "phase_ext")
 
 
 def _batch_fused_scores(b, run_params, episode) -> pd.DataFrame:
@@ -262,6 +262,7 @@ def _batch_fused_scores(b, run_params, episode) -> pd.DataFrame:
     blocks = {"vision": feats, **phase_blocks(clips, info["logits"], b.grammar, interleave),
               "sequence": sequence_block(clips, feats, interleave),
               "silence": t.blocks["silence"][rows], "scene_graph": t.blocks["scene_graph"][rows],
+              "effort": t.blocks["effort"][rows], "motion": t.blocks["motion"][rows],
               **split_groups({k: t.blocks[k][rows] for k in ("sensor", "dynamics")}, sensor_groups(t, q),
                              run_params["sensor_bins"])}
     d = b.detectors[b.model]
@@ -278,7 +279,7 @@ def test_a_fused_bundle_streams_the_batch_scores_and_a_stopped_arm_is_evidence_n
     from madri_core.live.monitor import Decision, Monitor
     from madri_core.live.replay import replay
     meta = json.loads((fused_bundle_dir / "bundle.json").read_text())
-    assert set(meta["detectors"]) == {"phase_seq"} and meta["detectors"]["phase_seq"]["class"] == "FusedDetector"
+    assert set(meta["detectors"]) == {"phase_ext"} and meta["detectors"]["phase_ext"]["class"] == "FusedDetector"
     ep = _episode(smoke, "joint_fault")
     b = B.load(fused_bundle_dir)
     res = replay(Monitor(b, video_start_s=ep["video_start_s"]), ep["video"], ep["bag"], ep["scene_graph"])
@@ -287,13 +288,14 @@ def test_a_fused_bundle_streams_the_batch_scores_and_a_stopped_arm_is_evidence_n
                           "detector": d.detector, "silence": d.errors["silence"], "sequence": d.errors["sequence"]}
                          for d in dec])
     batch = _batch_fused_scores(b, run_params, ep["episode"])
-    assert len(live) == len(batch) > 5 and set(live.detector) == {"phase_seq"}
+    assert len(live) == len(batch) > 5 and set(live.detector) == {"phase_ext"}
     np.testing.assert_allclose(live.start_s, batch.start_s, atol=1e-9)
     np.testing.assert_allclose(live.score, batch.score, rtol=1e-4, atol=1e-6)
     info = json.loads((Path(ep["video"]).with_name("info.json")).read_text())
     stopped = live.start_s > info["sensor_end_s"] + 0.5
-    assert stopped.sum() >= 2 and all({"sensor.0", "sensor.1", "dynamics.0", "dynamics.1"} <= set(m)
+    assert stopped.sum() >= 2 and all({"sensor.0", "sensor.1", "dynamics.0", "dynamics.1", "effort", "motion"} <= set(m)
                                       for m in live.missing[stopped])
+    assert not any("effort" in m for m in live.missing[live.start_s + 2.2 < info["sensor_end_s"]])  # the torques' model scored
     # context across clips: every clip but each filter's first is scored beside the one before it
     interleave = run_params["clip_stride"] // STRIDE
     assert live.sequence[:interleave].isna().all() and np.isfinite(live.sequence[interleave:]).all()

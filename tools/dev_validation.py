@@ -36,13 +36,16 @@ def table_of(q: dict, stride: int | None = None):
         return extract.feature_table(q, stride=stride)
 
 
-def live_estimate(p: dict, clips, scores: np.ndarray, target_per_min: float = 0.1, seed: int = 0) -> pd.DataFrame:
+def live_estimate(p: dict, clips, scores: np.ndarray, target_per_min: float = 0.1, seed: int = 0,
+                  calibrate_on: list[str] | None = None) -> pd.DataFrame:
     """The live monitor's outcome estimated from clip scores (use --stride 8), in two folds: the development
     set's normal recordings are split in halves (seeded); each half calibrates the alarm rule as `export` does
     (`choose_rule`, conformal p-values against its clip scores) for the other half and every failure recording,
     monitored with it (`AlarmRule.alarms`). False-alarm events per minute of normal video before any onset (both
     halves), and per failure kind whether an alarmed clip ends past the onset and how long after it (as
-    `monitor-eval` counts; each failure once per fold)."""
+    `monitor-eval` counts; each failure once per fold). `calibrate_on` (participants): one fold instead, as a
+    bundle is used — the rule calibrated on those people's normal recordings, every recording of the others
+    monitored with it (people the calibration never saw)."""
     from madri_core import events
     from madri_core.live.calibrate import Calibration, choose_rule
     df = clips.assign(score=scores)
@@ -50,15 +53,19 @@ def live_estimate(p: dict, clips, scores: np.ndarray, target_per_min: float = 0.
     normal = sorted(ep for ep, g in streams.items() if g.anomaly_type.iloc[0] == "")
     order = list(np.random.default_rng(seed).permutation(normal))
     halves = [set(order[:len(order) // 2]), set(order[len(order) // 2:])]
+    if calibrate_on:
+        person = {ep: str(g.participant.iloc[0]) for ep, g in streams.items()}
+        cal_set = {ep for ep in normal if person[ep] in calibrate_on}
+        halves = [cal_set, {ep for ep in normal if ep not in cal_set}]
     rows, rules = [], []
-    for fold, cal_eps in enumerate(halves):
+    for fold, cal_eps in enumerate(halves[:1] if calibrate_on else halves):
         cal = [streams[ep].score.to_numpy() for ep in sorted(cal_eps)]
         minutes = float(sum(streams[ep].end_s.max() for ep in cal_eps) / 60.0)
         rule, _ = choose_rule(cal, minutes, target_per_min)
         rules.append(f"alpha {rule.alpha:g}, {rule.k} of {rule.n}")
         calib = Calibration(np.concatenate(cal))
         for ep, g in streams.items():
-            if ep in cal_eps:
+            if ep in cal_eps or (calibrate_on and person[ep] in calibrate_on):
                 continue
             t_end, onset = g.end_s.to_numpy(float), float(g.onset_s.iloc[0]) if g.anomaly_type.iloc[0] else np.nan
             rows.append({"fold": fold, "kind": g.anomaly_type.iloc[0] or "normal",
@@ -103,6 +110,9 @@ def main() -> None:
                     "the monitor decodes them (default: the run's clip_stride)")
     ap.add_argument("--live", action="store_true", help="with --eval-data: the live monitor's outcome estimated "
                     "on it (`live_estimate`; use the monitor's --stride)")
+    ap.add_argument("--calibrate-on", nargs="+", metavar="PARTICIPANT", help="with --live: calibrate the rule on "
+                    "these participants' normal recordings and monitor the others (as a bundle is used)")
+    ap.add_argument("--target", type=float, default=0.1, help="with --live: the rule's false alarms per minute")
     ap.add_argument("--blocks", action="store_true", help="fused models: also each block's evidence on its own")
     ap.add_argument("--trace", nargs="*", default=[], metavar="EPISODE", help="fused models: each clip's block "
                     "evidence (-log10 p) in these development recordings, beside the normal clips' 99th percentile")
@@ -141,7 +151,8 @@ def main() -> None:
         rows.append(row)
         print(pd.DataFrame([row]).to_string(index=False), flush=True)
         if a.live and dev is not None:
-            print(live_estimate(p, df, df.score.to_numpy()).to_string(index=False), flush=True)
+            print(live_estimate(p, df, df.score.to_numpy(), a.target, calibrate_on=a.calibrate_on).to_string(index=False),
+                  flush=True)
         if a.blocks and hasattr(det, "block_pvalues"):  # each block's evidence as a scorer of its own
             for b, ev in det.block_errors(Xs[keep]).items():
                 dfb = df.assign(score=np.nan_to_num(ev, nan=0.0))

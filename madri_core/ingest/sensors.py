@@ -1,5 +1,6 @@
 """Robot sensor windows from ROS 1 / ROS 2 bags (rosbags AnyReader): K temporal bins, max-pooled (`sensor_block`),
-and each channel's fast motion at the stream's own rate (`dynamics_block`).
+each channel's fast motion at the stream's own rate (`dynamics_block`), and the channels on a fine time grid
+(`grid_block`: the joint torques and the arm's motion that `detectors.ExternalTorque` models).
 
 Rules, in order, for each stream (one topic:field):
   1. samples are ordered by their header stamp (the bag's receive time when a message has no header);
@@ -238,3 +239,38 @@ def group_blocks(block: np.ndarray, widths: list[int], bins: int) -> list[np.nda
     B = block.reshape(len(block), bins, sum(widths))
     edges = np.cumsum([0, *widths])
     return [B[:, :, a:b].reshape(len(block), -1) for a, b in zip(edges[:-1], edges[1:])]
+
+
+MOTION_POINTS = 64  # grid points a clip's `effort` and `motion` blocks take (30 Hz over a 2.13 s clip: about every sample)
+
+
+def grid_block(streams: list[Stream], t0: float, t1: float, points: int = MOTION_POINTS, max_gap_s: float = 0.5,
+               rates: bool = False) -> tuple[np.ndarray, bool]:
+    """Each channel at `points` evenly spaced instants of the window [t0, t1) (the centres of equal stretches),
+    linearly interpolated between the window's samples at the stream's own rate; with `rates`, also each
+    channel's time derivative there (central differences of the window's samples). Laid out time-major:
+    (points, [every channel's values, then every channel's rates]) flattened. Only samples inside the window
+    count (the monitor has no others). An instant further than `max_gap_s` from a valid sample of its channel
+    is NaN, and the block incomplete: the arm's topics stopped, and the watchdog speaks for them."""
+    grid = t0 + (np.arange(points) + 0.5) * (t1 - t0) / points
+    values, slopes = [], []
+    for s in streams:
+        lo, hi = np.searchsorted(s.stamps, [t0, t1], side="left")
+        T, V = s.stamps[lo:hi], s.values[lo:hi]
+        for c in range(V.shape[1]):
+            ok = ~np.isnan(V[:, c])
+            t, x = T[ok], V[ok, c]
+            if len(x) < 2:
+                values.append(np.full(points, np.nan))
+                slopes.append(np.full(points, np.nan))
+                continue
+            far = np.abs(grid[:, None] - t[None, :]).min(1) > max_gap_s
+            v = np.interp(grid, t, x)
+            d = np.interp(grid, t, np.gradient(x, t))
+            v[far], d[far] = np.nan, np.nan
+            values.append(v)
+            slopes.append(d)
+    cols = values + (slopes if rates else [])
+    block = np.column_stack(cols) if cols else np.zeros((points, 0))
+    block = block.reshape(-1).astype(np.float32)
+    return block, bool(len(block) and np.isfinite(block).all())

@@ -2,7 +2,9 @@
 
 Rows are clips; `blocks` holds one (clips, width) array per modality (`sensor`, `scene_graph`,
 `scene_graph_clean`; `vision` joins after feature extraction), `dynamics` (each sensor channel's fast motion at
-its own rate, `sensors.dynamics_block`), `silence` (the longest gap of each stream the
+its own rate, `sensors.dynamics_block`), `effort` (the joint torques, the first group of `sensor_channels`) and
+`motion` (the `motion_inputs` channels and their rates) on a grid of `motion_points` instants
+(`sensors.grid_block`: what `detectors.ExternalTorque` models), `silence` (the longest gap of each stream the
 clip's end can see, `gaps.silence_columns`) plus `frames`, the source frame index
 at each tick, and `actions`, the fraction of the clip's frames labelled with each of the 7 actions
 (its soft label; `action` is the majority). Problems are recorded in `issues` (episode, file, kind, modality, reason):
@@ -30,13 +32,14 @@ from .contract import MANIFEST, MANIFEST_NUMERIC, MANIFEST_OPTIONAL, MANIFEST_RE
 from .clips import ClipSpec, VideoError, clip_windows, frame_times, resample
 from .gaps import longest_gap
 from .graphs import GraphError, frame_matrices, graph_block
-from .sensors import SensorError, dynamics_block, read_streams, sensor_block, time_range
+from .sensors import SensorError, dynamics_block, grid_block, read_streams, sensor_block, time_range
 
-VERSION = "clip-table/5"
+VERSION = "clip-table/6"
 PATH_COLUMNS = ("video", "bag", "labels", "scene_graph", "scene_graph_clean")
 ALLOW_OUTSIDE = "MADRI_ALLOW_PATHS_OUTSIDE_DATA"  # "1": a manifest may name files outside its folder
 TABLE_PARAMS = ("fps", "clip_frames", "clip_stride", "partial_clip", "anomaly_fraction", "sensor_channels",
-                "sensor_bins", "sensor_max_gap_s", "scene_graph_format")
+                "sensor_bins", "sensor_max_gap_s", "scene_graph_format", "motion_inputs", "motion_points")
+GRID_BLOCKS = ("effort", "motion")  # the blocks on a fine time grid (sensors.grid_block)
 
 
 @dataclass
@@ -174,10 +177,15 @@ def _episode(root: Path, row, params: dict, spec: ClipSpec, issues: list) -> tup
             note("error", root / row["labels"], "labels", str(e))
             return None
     streams = _episode_streams(root, row, params, video, times, note)
+    if streams is not None:
+        motion = _motion_streams(root / row["bag"], params, note)
+        ctx_motion = None if motion is None else [streams[0], *motion]
+    else:
+        ctx_motion = None
     graphs = _episode_graphs(root, row, params, note)
     rows, blocks = [], {"frames": [], "actions": [], "sensor": [], "scene_graph": [], "scene_graph_clean": [],
-                        "silence": [], "dynamics": []}
-    ctx = {"row": row, "params": params, "spec": spec, "video": video, "video_t": times - times[0],
+                        "silence": [], "dynamics": [], "effort": [], "motion": []}
+    ctx = {"motion": ctx_motion, "row": row, "params": params, "spec": spec, "video": video, "video_t": times - times[0],
            "start_clock": float(row["video_start_s"]), "streams": streams, "graphs": graphs,
            "onset": float(row["anomaly_onset_s"]) if row["anomaly_onset_s"] else np.nan}
     for i, w in enumerate(windows):
@@ -223,6 +231,17 @@ def _episode_streams(root: Path, row, params: dict, video: Path, times: np.ndarr
     return streams
 
 
+def _motion_streams(bag: Path, params: dict, note):
+    """The bag's `motion_inputs` streams, or None (noted: the `effort` / `motion` blocks stay empty)."""
+    if not params["motion_inputs"]:
+        return None
+    try:
+        return read_streams(bag, params["motion_inputs"])
+    except SensorError as e:
+        note("exclusion", bag, "motion", f"{e} (motion_inputs): the effort and motion blocks are missing")
+        return None
+
+
 def _episode_graphs(root: Path, row, params: dict, note) -> dict:
     """column -> (frame times, matrices) of the row's readable scene-graph files (the others noted)."""
     graphs = {}
@@ -263,6 +282,7 @@ def _clip(ctx: dict, i: int, w, src, real: int, labs) -> tuple[dict, dict]:
     else:
         parts["sensor"], r["sensor_ok"] = None, False
     parts["dynamics"] = dynamics_block(streams, t0, r["t1_clock"])[0] if streams is not None else None
+    parts["effort"], parts["motion"] = motion_parts(ctx["motion"], t0, r["t1_clock"], params)
     gaps = [longest_gap(ctx["video_t"], start_s, end_s)]
     gaps += [longest_gap(s.stamps, t0, r["t1_clock"]) for s in streams] if streams is not None \
         else [np.nan] * len(params["sensor_channels"])
@@ -271,6 +291,15 @@ def _clip(ctx: dict, i: int, w, src, real: int, labs) -> tuple[dict, dict]:
     for col in ("scene_graph", "scene_graph_clean"):
         parts[col], r[f"{col}_ok"] = graph_block(*graphs[col], start_s, end_s) if col in graphs else (None, False)
     return r, parts
+
+
+def motion_parts(streams, t0: float, t1: float, params: dict) -> tuple:
+    """(effort, motion) of the window [t0, t1): the torque stream (the first) and the `motion_inputs` ones
+    (the others, with their rates) on `motion_points` instants; (None, None) without streams."""
+    if streams is None:
+        return None, None
+    n, gap = params["motion_points"], params["sensor_max_gap_s"]
+    return (grid_block(streams[:1], t0, t1, n, gap)[0], grid_block(streams[1:], t0, t1, n, gap, rates=True)[0])
 
 
 def _stack(parts: list, width: int | None) -> np.ndarray:
@@ -284,7 +313,7 @@ def build(root: Path, params: dict, progress: bool = True) -> ClipTable:
     m = read_manifest(root)
     spec = ClipSpec.from_params(params)
     rows, parts, issues = [], {"frames": [], "actions": [], "sensor": [], "scene_graph": [], "scene_graph_clean": [],
-                               "silence": [], "dynamics": []}, []
+                               "silence": [], "dynamics": [], "effort": [], "motion": []}, []
     for _, row in tqdm(list(m.iterrows()), desc="clip table", unit="recording", disable=not progress):
         got = _episode(root, row, params, spec, issues)
         if got is None:
@@ -297,7 +326,7 @@ def build(root: Path, params: dict, progress: bool = True) -> ClipTable:
     blocks = {"frames": np.stack(parts["frames"]).astype(np.int32) if rows else np.zeros((0, spec.length), np.int32),
               "actions": np.stack(parts["actions"]) if rows else np.zeros((0, len(ACTIONS)), np.float32)}
     blocks["silence"] = np.stack(parts["silence"]) if rows else np.zeros((0, len(params["sensor_channels"]) + 2), np.float32)
-    for k in ("sensor", "dynamics", "scene_graph", "scene_graph_clean"):
+    for k in ("sensor", "dynamics", *GRID_BLOCKS, "scene_graph", "scene_graph_clean"):
         width = next((len(p) for p in parts[k] if p is not None), None)
         if width is not None:
             blocks[k] = _stack(parts[k], width)

@@ -12,7 +12,8 @@ the frame after its last tick arrives (one frame period later). Each decision sc
 bundled detector of the modalities it has: the arm's streams count when every sensor bin of the clip has
 a sample (the batch rule, ingest.sensors.sensor_block), the scene graph when a frame of it falls in the
 clip. Every clip also carries its `silence` block (each stream's longest gap its end can see, ingest.gaps),
-its `dynamics` (each sensor channel's fast motion, ingest.sensors.dynamics_block), its decoded `phase` and the
+its `dynamics` (each sensor channel's fast motion, ingest.sensors.dynamics_block), the torques and the arm's
+motion on the clip's grid (`effort`, `motion`: ingest.table.motion_parts), its decoded `phase` and the
 seconds spent in it (`context`): a fused bundle scores every clip with the blocks it has, and a stream that
 stopped is evidence, not a fallback. Its features are computed by the same code as the batch pipeline, so a
 recording monitored at stride S gives the clip scores of the batch pipeline on a clip table cut at stride S.
@@ -31,6 +32,7 @@ import numpy as np
 from ..ingest.clips import ClipCutter, ClipSpec
 from ..ingest.gaps import longest_gap
 from ..ingest.sensors import Stream, _clean, dynamics_block, parse_channels, sensor_block
+from ..ingest.table import GRID_BLOCKS, motion_parts
 from ..modalities import SEQUENCE, dynamics_group, sensor_group
 from .calibrate import DetectorWindows
 
@@ -126,8 +128,12 @@ class Monitor:
             self._openvino(torch.zeros(1, 3, self.pre.frames_kept, self.pre.crop, self.pre.crop))
         self.video_start_s = float(video_start_s)
         sens = bundle.meta["sensor"]
+        # the sensor channel groups, then the motion inputs (`effort` / `motion` blocks; no silence column of their own)
         self.groups = parse_channels(sens["channels"])
+        self.n_sensor = len(self.groups)
+        self.groups += parse_channels(sens.get("motion_inputs", []))
         self.bins, self.max_gap = sens["bins"], sens["max_gap_s"]
+        self.motion = {"motion_points": sens.get("motion_points", 0), "sensor_max_gap_s": self.max_gap}
         keep = pre["clip_frames"] / pre["fps"] + self.max_gap + 1.0
         self.buffers = [_Buffer(keep) for _ in self.groups]
         self.chosen: list = [None] * len(self.groups)  # (topic, field) per group, fixed by the first message
@@ -185,8 +191,9 @@ class Monitor:
         if used:
             self.last_seen["arm"] = float(t)
 
-    def push_joint_state(self, t: float, position=None, effort=None, topic: str = "/franka_state_controller/joint_states"):
-        fields = {k: v for k, v in (("position", position), ("effort", effort)) if v is not None}
+    def push_joint_state(self, t: float, position=None, effort=None, topic: str = "/franka_state_controller/joint_states",
+                         velocity=None):
+        fields = {k: v for k, v in (("position", position), ("effort", effort), ("velocity", velocity)) if v is not None}
         self.push_sensor(topic, t, fields)
 
     def push_scene_graph(self, t: float, triplets, subject: str = "person") -> None:
@@ -253,6 +260,11 @@ class Monitor:
             self.sg_m.popleft()
         have = {}
         streams = [b.stream(str(g)) for g, b in enumerate(self.buffers)]
+        streams, motion = streams[:self.n_sensor], streams[self.n_sensor:]
+        if motion and streams[0] is not None and all(s is not None for s in motion):
+            for name, v in zip(GRID_BLOCKS, motion_parts([streams[0], *motion], t0, t1, self.motion)):
+                if np.isfinite(v).all():
+                    have[name] = v
         if all(s is not None for s in streams):
             v, ok = sensor_block(streams, t0, t1, self.bins, self.max_gap)
             if ok:
@@ -272,7 +284,7 @@ class Monitor:
                 have["scene_graph"] = g
         self.frame_times.trim(start_s)
         self.sg_times.trim(start_s)
-        gaps = [self.frame_times.gap(start_s, end_s), *(b.gap(t0, t1) for b in self.buffers),
+        gaps = [self.frame_times.gap(start_s, end_s), *(b.gap(t0, t1) for b in self.buffers[:self.n_sensor]),
                 self.sg_times.gap(start_s, end_s)]
         have["silence"] = np.asarray(gaps, np.float32)
         return have

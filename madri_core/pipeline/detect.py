@@ -66,7 +66,8 @@ def fused(p: dict, model: str, blocks: dict, progress: bool = True):
                          p["fused_neighbours"], p["fused_components"], p["fused_spread_floor"], bottleneck=p["ae_single_bottleneck"],
                          layers=p["ae_single_layers"], dropout=p["ae_dropout"], lr=p["ae_single_lr"],
                          weight_decay=p["ae_weight_decay"], epochs=p["ae_epochs"], batch_size=p["ae_batch_size"],
-                         patience=p["ae_patience"], seed=p["seed"], progress=progress, **_threshold(p))
+                         patience=p["ae_patience"], seed=p["seed"], progress=progress, **_threshold(p),
+                         motion_points=p["motion_points"])
 
 
 def reference(p: dict, model: str, blocks: dict, progress: bool = True):
@@ -152,7 +153,7 @@ def design(p: dict, model: str, t) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
         X = np.hstack(list(blocks.values()))
     if model in modalities.FUSED:
         ok = np.column_stack([np.isfinite(v).any(1) if b == modalities.SILENCE else np.isfinite(v).all(1)
-                              for b, v in blocks.items() if b != modalities.PHASE]).any(1)
+                              for b, v in blocks.items() if b not in modalities.UNSCORED]).any(1)
     else:
         ok = np.isfinite(X).all(1)
     return X, ok, split_of(t.clips, p), (t.clips.anomaly_type == "").to_numpy()
