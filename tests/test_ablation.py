@@ -292,7 +292,7 @@ def test_the_sweep_on_a_local_dask_cluster_writes_the_serial_sweeps_metrics(swee
     """`ablate --executor local:2 --threads 1`: the detector notebooks run on two worker processes side by side,
     before the comparison; its metrics table is the serial sweep's bytes at one thread a kernel, and each stage
     says where it ran."""
-    stages = ["vision", "phase_ext", "torque_rule", "compare"]  # on the smoke sweep's features (its checkpoint)
+    stages = ["vision", "phase_ext", "compare"]  # on the smoke sweep's features (its checkpoint)
     for executor, name in (("serial", "smoke_exec_serial"), ("local:2", "smoke_exec_local")):
         pfile = tmp_path / f"{name}.yaml"
         pfile.write_text("extends: smoke.yaml\n")

@@ -16,10 +16,12 @@ def _cmd(p) -> str:
         return ""
 
 
-def _survivors_of_a_sigkill(argv, ready, tmp_path, env=None, wait_s: float = 120, reap_s: float = 10):
+def _survivors_of_a_sigkill(argv, ready, tmp_path, env=None, wait_s: float = 120, reap_s: float = 10,
+                            sig=signal.SIGKILL):
     """Start `argv` in a session of its own, wait until `ready(its descendants)` holds (at most `wait_s`), SIGKILL
-    it alone (not its process group) and return its descendants still alive `reap_s` later. Whatever fails, nothing
-    this started (a command line or results folder naming `tmp_path`) is left running."""
+    it alone (not its process group; `sig`: another signal, after which it must exit by itself within a minute)
+    and return its descendants still alive `reap_s` later. Whatever fails, nothing this started (a command line or
+    results folder naming `tmp_path`) is left running."""
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True, env=env)
     try:
         parent = psutil.Process(proc.pid)
@@ -30,8 +32,8 @@ def _survivors_of_a_sigkill(argv, ready, tmp_path, env=None, wait_s: float = 120
         assert ready(children), f"{argv[2:4]} never got as far as the test needs"
         time.sleep(1.0)  # into their work
         children = parent.children(recursive=True)
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
+        os.kill(proc.pid, sig)
+        proc.wait(timeout=30 if sig == signal.SIGKILL else 60)
         return psutil.wait_procs(children, timeout=reap_s)[1]
     finally:
         if proc.poll() is None:
@@ -71,3 +73,15 @@ def test_a_sigkilled_study_on_a_local_cluster_leaves_no_dask_worker_behind(smoke
                                      "--data", str(smoke), "--executor", "local:2", "--threads", "1", "--quiet"],
                                     workers, tmp_path, env=env, wait_s=120, reap_s=10)
     assert not alive, f"{len(alive)} worker(s) outlived their killed study: {[_cmd(p)[:80] for p in alive]}"
+
+
+def test_ctrl_c_stops_the_local_cluster_a_study_started_and_leaves_no_process(smoke, tmp_path):
+    """Ctrl-C (SIGINT to the command alone) while both Dask workers of `study --executor local:2` work: the command
+    stops its cluster and exits by itself, and none of its processes remains."""
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
+    env["MADRI_RESULTS"] = str(tmp_path / "results")
+    workers = lambda kids: sum("spawn_main" in _cmd(k) for k in kids) >= 2  # noqa: E731
+    alive = _survivors_of_a_sigkill([sys.executable, "-m", "madri_core", "study", "--params", "smoke_study.yaml",
+                                     "--data", str(smoke), "--executor", "local:2", "--threads", "1", "--quiet"],
+                                    workers, tmp_path, env=env, wait_s=120, reap_s=5, sig=signal.SIGINT)
+    assert not alive, f"{len(alive)} process(es) outlived the interrupted study: {[_cmd(p)[:80] for p in alive]}"

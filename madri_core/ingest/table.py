@@ -177,16 +177,13 @@ def _episode(root: Path, row, params: dict, spec: ClipSpec, issues: list) -> tup
             note("error", root / row["labels"], "labels", str(e))
             return None
     streams = _episode_streams(root, row, params, video, times, note)
-    if streams is not None:
-        motion = _motion_streams(root / row["bag"], params, note)
-        ctx_motion = None if motion is None else [streams[0], *motion]
-    else:
-        ctx_motion = None
+    motion = None if streams is None else _motion_streams(root / row["bag"], params, note)
     graphs = _episode_graphs(root, row, params, note)
     rows, blocks = [], {"frames": [], "actions": [], "sensor": [], "scene_graph": [], "scene_graph_clean": [],
                         "silence": [], "dynamics": [], "effort": [], "motion": []}
-    ctx = {"motion": ctx_motion, "row": row, "params": params, "spec": spec, "video": video, "video_t": times - times[0],
+    ctx = {"row": row, "params": params, "spec": spec, "video": video, "video_t": times - times[0],
            "start_clock": float(row["video_start_s"]), "streams": streams, "graphs": graphs,
+           "motion": None if motion is None else [streams[0], *motion],  # the torques, then motion_inputs
            "onset": float(row["anomaly_onset_s"]) if row["anomaly_onset_s"] else np.nan}
     for i, w in enumerate(windows):
         src = ticks[w]

@@ -127,16 +127,7 @@ class Monitor:
             self._openvino = fx.runner(bundle.backbone, "openvino", logits=True)
             self._openvino(torch.zeros(1, 3, self.pre.frames_kept, self.pre.crop, self.pre.crop))
         self.video_start_s = float(video_start_s)
-        sens = bundle.meta["sensor"]
-        # the sensor channel groups, then the motion inputs (`effort` / `motion` blocks; no silence column of their own)
-        self.groups = parse_channels(sens["channels"])
-        self.n_sensor = len(self.groups)
-        self.groups += parse_channels(sens.get("motion_inputs", []))
-        self.bins, self.max_gap = sens["bins"], sens["max_gap_s"]
-        self.motion = {"motion_points": sens.get("motion_points", 0), "sensor_max_gap_s": self.max_gap}
-        keep = pre["clip_frames"] / pre["fps"] + self.max_gap + 1.0
-        self.buffers = [_Buffer(keep) for _ in self.groups]
-        self.chosen: list = [None] * len(self.groups)  # (topic, field) per group, fixed by the first message
+        self._sensors(bundle.meta["sensor"], pre["clip_frames"] / pre["fps"])
         if topics is not None:
             self.select_topics(topics)
         objs, preds = bundle.meta["scene_graph"]["objects"], bundle.meta["scene_graph"]["predicates"]
@@ -163,6 +154,17 @@ class Monitor:
         self.enrolment = enrolment
         self.score_all = score_all
         self.all_scores: dict = {name: [] for name in bundle.detectors}
+
+    def _sensors(self, sens: dict, clip_s: float) -> None:
+        """The sensor channel groups, then the motion inputs (the `effort` / `motion` blocks; no silence column of
+        their own), each with a buffer of what a clip needs."""
+        self.groups = parse_channels(sens["channels"])
+        self.n_sensor = len(self.groups)
+        self.groups += parse_channels(sens.get("motion_inputs", []))
+        self.bins, self.max_gap = sens["bins"], sens["max_gap_s"]
+        self.motion = {"motion_points": sens.get("motion_points", 0), "sensor_max_gap_s": self.max_gap}
+        self.buffers = [_Buffer(clip_s + self.max_gap + 1.0) for _ in self.groups]
+        self.chosen: list = [None] * len(self.groups)  # (topic, field) per group, fixed by the first message
 
     # ------------------------------------------------------------------------------------- inputs
     def select_topics(self, topics) -> None:
