@@ -727,6 +727,17 @@ class PhaseGauss:
         return out
 
 
+def _inner_state(inner) -> tuple[dict, dict]:
+    """An inner phase scorer's settings and arrays, as a part that wraps one (NextClip, ExternalTorque) saves them."""
+    st, arrays = inner.state()
+    return {"inner": type(inner).__name__, "inner_state": st}, {f"inner.{k}": v for k, v in arrays.items()}
+
+
+def _inner_from_state(st: dict, a: dict):
+    cls = {"PhaseKNN": PhaseKNN, "PhaseGauss": PhaseGauss}[st["inner"]]
+    return cls.from_state(st["inner_state"], {k[6:]: v for k, v in a.items() if k.startswith("inner.")})
+
+
 class NextClip:
     """Context across clips: this clip's features predicted from the previous clip's of its recording, the
     prediction's error scored by `inner` (a `PhaseKNN` / `PhaseGauss`: against the errors of normal clips of
@@ -767,18 +778,14 @@ class NextClip:
         return self.inner.score(self._residual(V), phase)
 
     def state(self):
-        st, arrays = self.inner.state()
-        return ({"components": self.components, "alpha": self.alpha, "inner": type(self.inner).__name__,
-                 "inner_state": st},
-                {**{f"inner.{k}": v for k, v in arrays.items()},
-                 **{f"scaler.{k}": v for k, v in self.scaler_.arrays().items()}, "center": self.center_,
+        st, arrays = _inner_state(self.inner)
+        return ({"components": self.components, "alpha": self.alpha, **st},
+                {**arrays, **{f"scaler.{k}": v for k, v in self.scaler_.arrays().items()}, "center": self.center_,
                  "axes": self.axes_, "coef": self.coef_, "intercept": self.intercept_})
 
     @classmethod
     def from_state(cls, st, a):
-        inner_cls = {"PhaseKNN": PhaseKNN, "PhaseGauss": PhaseGauss}[st["inner"]]
-        inner = inner_cls.from_state(st["inner_state"], {k[6:]: v for k, v in a.items() if k.startswith("inner.")})
-        out = cls(inner, st["components"], st["alpha"])
+        out = cls(_inner_from_state(st, a), st["components"], st["alpha"])
         out.scaler_ = _Scaled.from_arrays({"mean": a["scaler.mean"], "scale": a["scaler.scale"]})
         out.center_, out.axes_, out.coef_, out.intercept_ = a["center"], a["axes"], a["coef"], a["intercept"]
         return out
@@ -815,12 +822,13 @@ class ExternalTorque:
         Z = (M - self.mean_) / self.scale_
         return np.hstack([np.sqrt(2.0 / self.features) * np.cos(Z @ self.omega_ + self.phase_shift_), Z])
 
-    def _residual(self, E, M):
-        R = (self._instants(E) - self._basis(self._instants(M)) @ self.coef_.T - self.intercept_) / self.spread_
-        return R.reshape(len(E), self.points, -1)
+    def _residual(self, Ee, Phi):
+        """The torques at each instant less the model's prediction from the motion's basis `Phi`."""
+        return Ee - Phi @ self.coef_.T - self.intercept_
 
-    def _clip_features(self, E, M):
-        R = self._residual(E, M)
+    def _clip_features(self, R, clips: int):
+        """Each joint's log RMS and log peak of the residuals R (instants x joints) in units of its normal spread."""
+        R = (R / self.spread_).reshape(clips, self.points, -1)
         return np.hstack([0.5 * np.log(np.mean(R ** 2, 1) + 1e-12), np.log(np.abs(R).max(1) + 1e-12)])
 
     def fit(self, V, phase, standardise: bool = True):
@@ -832,29 +840,30 @@ class ExternalTorque:
         rng = np.random.default_rng(self.seed)
         self.omega_ = rng.normal(size=(Me.shape[1], self.features)) / np.sqrt(Me.shape[1])
         self.phase_shift_ = rng.uniform(0, 2 * np.pi, self.features)
-        ridge = Ridge(alpha=self.alpha).fit(self._basis(Me), Ee)
+        Phi = self._basis(Me)
+        ridge = Ridge(alpha=self.alpha).fit(Phi, Ee)
         self.coef_, self.intercept_ = np.atleast_2d(ridge.coef_), np.atleast_1d(ridge.intercept_)
-        self.spread_ = np.ones(Ee.shape[1])
-        self.spread_ = np.maximum(self._residual(E, M).reshape(-1, Ee.shape[1]).std(0), 1e-9)
-        self.inner.fit(self._clip_features(E, M), phase)
+        R = self._residual(Ee, Phi)
+        self.spread_ = np.maximum(R.std(0), 1e-9)
+        self.inner.fit(self._clip_features(R, len(V)), phase)
         return self
 
     def score(self, V, phase):
-        return self.inner.score(self._clip_features(*self._split(V)), phase)
+        E, M = self._split(V)
+        R = self._residual(self._instants(E), self._basis(self._instants(M)))
+        return self.inner.score(self._clip_features(R, len(V)), phase)
 
     def state(self):
-        st, arrays = self.inner.state()
-        return ({"points": self.points, "effort_width": self.effort_width, "features": self.features, "alpha": self.alpha, "seed": self.seed,
-                 "inner": type(self.inner).__name__, "inner_state": st},
-                {**{f"inner.{k}": v for k, v in arrays.items()}, "mean": self.mean_, "scale": self.scale_,
-                 "omega": self.omega_, "phase_shift": self.phase_shift_, "coef": self.coef_,
-                 "intercept": self.intercept_, "spread": self.spread_})
+        st, arrays = _inner_state(self.inner)
+        return ({"points": self.points, "effort_width": self.effort_width, "features": self.features,
+                 "alpha": self.alpha, "seed": self.seed, **st},
+                {**arrays, "mean": self.mean_, "scale": self.scale_, "omega": self.omega_,
+                 "phase_shift": self.phase_shift_, "coef": self.coef_, "intercept": self.intercept_,
+                 "spread": self.spread_})
 
     @classmethod
     def from_state(cls, st, a):
-        inner_cls = {"PhaseKNN": PhaseKNN, "PhaseGauss": PhaseGauss}[st["inner"]]
-        inner = inner_cls.from_state(st["inner_state"], {k[6:]: v for k, v in a.items() if k.startswith("inner.")})
-        out = cls(inner, st["points"], st["effort_width"], st["features"], st["alpha"], st["seed"])
+        out = cls(_inner_from_state(st, a), st["points"], st["effort_width"], st["features"], st["alpha"], st["seed"])
         for k in ("mean", "scale", "omega", "phase_shift", "coef", "intercept", "spread"):
             setattr(out, f"{k}_", a[k])
         return out

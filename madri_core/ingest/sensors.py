@@ -274,3 +274,15 @@ def grid_block(streams: list[Stream], t0: float, t1: float, points: int = MOTION
     block = np.column_stack(cols) if cols else np.zeros((points, 0))
     block = block.reshape(-1).astype(np.float32)
     return block, bool(len(block) and np.isfinite(block).all())
+
+
+GRID_BLOCKS = ("effort", "motion")  # the blocks on a fine time grid
+
+
+def grid_blocks(streams: list[Stream] | None, t0: float, t1: float, points: int, max_gap_s: float) -> tuple:
+    """(effort, motion) of the window [t0, t1): the torque stream (the first) and the motion-input ones (the
+    others, with their rates) on `points` instants (`grid_block`); (None, None) without streams."""
+    if streams is None:
+        return None, None
+    return (grid_block(streams[:1], t0, t1, points, max_gap_s)[0],
+            grid_block(streams[1:], t0, t1, points, max_gap_s, rates=True)[0])

@@ -32,14 +32,13 @@ from .contract import MANIFEST, MANIFEST_NUMERIC, MANIFEST_OPTIONAL, MANIFEST_RE
 from .clips import ClipSpec, VideoError, clip_windows, frame_times, resample
 from .gaps import longest_gap
 from .graphs import GraphError, frame_matrices, graph_block
-from .sensors import SensorError, dynamics_block, grid_block, read_streams, sensor_block, time_range
+from .sensors import GRID_BLOCKS, SensorError, dynamics_block, grid_blocks, read_streams, sensor_block, time_range
 
 VERSION = "clip-table/6"
 PATH_COLUMNS = ("video", "bag", "labels", "scene_graph", "scene_graph_clean")
 ALLOW_OUTSIDE = "MADRI_ALLOW_PATHS_OUTSIDE_DATA"  # "1": a manifest may name files outside its folder
 TABLE_PARAMS = ("fps", "clip_frames", "clip_stride", "partial_clip", "anomaly_fraction", "sensor_channels",
                 "sensor_bins", "sensor_max_gap_s", "scene_graph_format", "motion_inputs", "motion_points")
-GRID_BLOCKS = ("effort", "motion")  # the blocks on a fine time grid (sensors.grid_block)
 
 
 @dataclass
@@ -279,7 +278,8 @@ def _clip(ctx: dict, i: int, w, src, real: int, labs) -> tuple[dict, dict]:
     else:
         parts["sensor"], r["sensor_ok"] = None, False
     parts["dynamics"] = dynamics_block(streams, t0, r["t1_clock"])[0] if streams is not None else None
-    parts["effort"], parts["motion"] = motion_parts(ctx["motion"], t0, r["t1_clock"], params)
+    parts["effort"], parts["motion"] = grid_blocks(ctx["motion"], t0, r["t1_clock"], params["motion_points"],
+                                                   params["sensor_max_gap_s"])
     gaps = [longest_gap(ctx["video_t"], start_s, end_s)]
     gaps += [longest_gap(s.stamps, t0, r["t1_clock"]) for s in streams] if streams is not None \
         else [np.nan] * len(params["sensor_channels"])
@@ -288,15 +288,6 @@ def _clip(ctx: dict, i: int, w, src, real: int, labs) -> tuple[dict, dict]:
     for col in ("scene_graph", "scene_graph_clean"):
         parts[col], r[f"{col}_ok"] = graph_block(*graphs[col], start_s, end_s) if col in graphs else (None, False)
     return r, parts
-
-
-def motion_parts(streams, t0: float, t1: float, params: dict) -> tuple:
-    """(effort, motion) of the window [t0, t1): the torque stream (the first) and the `motion_inputs` ones
-    (the others, with their rates) on `motion_points` instants; (None, None) without streams."""
-    if streams is None:
-        return None, None
-    n, gap = params["motion_points"], params["sensor_max_gap_s"]
-    return (grid_block(streams[:1], t0, t1, n, gap)[0], grid_block(streams[1:], t0, t1, n, gap, rates=True)[0])
 
 
 def _stack(parts: list, width: int | None) -> np.ndarray:

@@ -13,7 +13,7 @@ bundled detector of the modalities it has: the arm's streams count when every se
 a sample (the batch rule, ingest.sensors.sensor_block), the scene graph when a frame of it falls in the
 clip. Every clip also carries its `silence` block (each stream's longest gap its end can see, ingest.gaps),
 its `dynamics` (each sensor channel's fast motion, ingest.sensors.dynamics_block), the torques and the arm's
-motion on the clip's grid (`effort`, `motion`: ingest.table.motion_parts), its decoded `phase` and the
+motion on the clip's grid (`effort`, `motion`: ingest.sensors.grid_blocks), its decoded `phase` and the
 seconds spent in it (`context`): a fused bundle scores every clip with the blocks it has, and a stream that
 stopped is evidence, not a fallback. Its features are computed by the same code as the batch pipeline, so a
 recording monitored at stride S gives the clip scores of the batch pipeline on a clip table cut at stride S.
@@ -31,8 +31,7 @@ import numpy as np
 
 from ..ingest.clips import ClipCutter, ClipSpec
 from ..ingest.gaps import longest_gap
-from ..ingest.sensors import Stream, _clean, dynamics_block, parse_channels, sensor_block
-from ..ingest.table import GRID_BLOCKS, motion_parts
+from ..ingest.sensors import GRID_BLOCKS, Stream, _clean, dynamics_block, grid_blocks, parse_channels, sensor_block
 from ..modalities import SEQUENCE, dynamics_group, sensor_group
 from .calibrate import DetectorWindows
 
@@ -162,7 +161,7 @@ class Monitor:
         self.n_sensor = len(self.groups)
         self.groups += parse_channels(sens.get("motion_inputs", []))
         self.bins, self.max_gap = sens["bins"], sens["max_gap_s"]
-        self.motion = {"motion_points": sens.get("motion_points", 0), "sensor_max_gap_s": self.max_gap}
+        self.motion_points = sens.get("motion_points", 0)
         self.buffers = [_Buffer(clip_s + self.max_gap + 1.0) for _ in self.groups]
         self.chosen: list = [None] * len(self.groups)  # (topic, field) per group, fixed by the first message
 
@@ -264,7 +263,7 @@ class Monitor:
         streams = [b.stream(str(g)) for g, b in enumerate(self.buffers)]
         streams, motion = streams[:self.n_sensor], streams[self.n_sensor:]
         if motion and streams[0] is not None and all(s is not None for s in motion):
-            for name, v in zip(GRID_BLOCKS, motion_parts([streams[0], *motion], t0, t1, self.motion)):
+            for name, v in zip(GRID_BLOCKS, grid_blocks([streams[0], *motion], t0, t1, self.motion_points, self.max_gap)):
                 if np.isfinite(v).all():
                     have[name] = v
         if all(s is not None for s in streams):
