@@ -201,6 +201,26 @@ def fit(params: dict, Xtr: torch.Tensor, ytr: np.ndarray, Xva: torch.Tensor, yva
         return _fit(params, Xtr, ytr, Xva, yva, ckpt_dir, run_id, on_epoch, progress, max_epochs, soft)
 
 
+def _select_epoch(model, Xva, yva, state: dict, meta: dict, ep: int, best_path) -> dict:
+    """Rank 0, after each epoch: the validation clips' scores; the best checkpoint saved when the macro-F1 beat the
+    best so far, else one more epoch without progress."""
+    val = scores(yva, predict(model, Xva))
+    if val["macro_f1"] > state["best_f1"] + 1e-9:
+        state["best_f1"], state["bad"] = val["macro_f1"], 0
+        save({"model": contiguous(model.state_dict()), "meta": {**meta, "epoch": ep, "val": val}}, best_path)
+    else:
+        state["bad"] += 1
+    return {"val_accuracy": val["accuracy"], "val_macro_f1": val["macro_f1"]}
+
+
+def _share_selection(state: dict, size: int) -> None:
+    """Under torchrun, rank 0's early-stopping state (epochs without progress, best macro-F1) on every rank."""
+    if size > 1:
+        flag = torch.tensor([state["bad"], state["best_f1"]], dtype=torch.float64)
+        dist.broadcast(flag, 0)
+        state["bad"], state["best_f1"] = int(flag[0]), float(flag[1])
+
+
 def _fit(params, Xtr, ytr, Xva, yva, ckpt_dir, run_id, on_epoch, progress, max_epochs, soft) -> dict:
     """Train until `ft_epochs` (or `max_epochs`) or `ft_patience` epochs without a better validation macro-F1,
     resuming from `ckpt_dir`'s last checkpoint of the same configuration; best and last checkpoints each epoch."""
@@ -243,21 +263,10 @@ def _fit(params, Xtr, ytr, Xva, yva, ckpt_dir, run_id, on_epoch, progress, max_e
         tr_loss = float(np.mean(losses)) if losses else float("nan")
         metrics = {"train_loss": tr_loss, "lr": opt.param_groups[0]["lr"]}
         if rank == 0:
-            Xv = center(Xva, jitter) if jitter else Xva
-            val = scores(yva, predict(model, Xv))
-            metrics.update({"val_accuracy": val["accuracy"], "val_macro_f1": val["macro_f1"]})
-            better = val["macro_f1"] > state["best_f1"] + 1e-9
-            if better:
-                state["best_f1"], state["bad"] = val["macro_f1"], 0
-                save({"model": contiguous(model.state_dict()), "meta": {**meta, "epoch": ep, "val": val}}, best_path)
-            else:
-                state["bad"] += 1
-        flag = torch.tensor([state["bad"], state["best_f1"]], dtype=torch.float64)
-        if size > 1:
-            dist.broadcast(flag, 0)
-            state["bad"], state["best_f1"] = int(flag[0]), float(flag[1])
+            metrics.update(_select_epoch(model, center(Xva, jitter) if jitter else Xva, yva, state, meta, ep, best_path))
+        _share_selection(state, size)
         if params["ft_schedule"] == "plateau":
-            sched.step(state["best_f1"] if rank == 0 else float(flag[1]))
+            sched.step(state["best_f1"])
         state["epoch"] = ep
         state["history"].append(metrics)
         if rank == 0:

@@ -156,10 +156,16 @@ def load(path: str | Path) -> dict:
 
 
 def validate(params: dict, path: Path | str = "<params>") -> None:
-    """Value checks that types alone do not catch."""
+    """Value checks that types alone do not catch, section by section."""
     def need(cond, msg):
         if not cond:
             raise ParamsError(f"{path}: {msg}")
+    for check in (_check_clips, _check_finetune, _check_backbone, _check_cluster, _check_detectors):
+        check(params, need)
+
+
+def _check_clips(params: dict, need) -> None:
+    """Clips, sensors and the participant split."""
     need(params["partial_clip"] in ("drop", "pad"), f"partial_clip must be drop or pad, got {params['partial_clip']!r}")
     need(params["clip_frames"] >= 2 and params["clip_stride"] >= 1, "clip_frames >= 2 and clip_stride >= 1")
     need(1 <= params["frames_kept"] <= params["clip_frames"], "frames_kept must lie in [1, clip_frames]")
@@ -171,6 +177,10 @@ def validate(params: dict, path: Path | str = "<params>") -> None:
     need(all(splits), "train, val and test participants must each be non-empty")
     need(not (splits[0] & splits[1] or splits[0] & splits[2] or splits[1] & splits[2]),
          "a participant sits in more than one split")
+
+
+def _check_finetune(params: dict, need) -> None:
+    """The fine-tuning stage."""
     need(params["ft_schedule"] in ("plateau", "cosine"), f"ft_schedule must be plateau or cosine, got {params['ft_schedule']!r}")
     need(params["ft_label"] in ("majority", "fraction"), f"ft_label must be majority or fraction, got {params['ft_label']!r}")
     need(params["ft_episodes"] in ("all", "normal"), f"ft_episodes must be all or normal, got {params['ft_episodes']!r}")
@@ -186,6 +196,10 @@ def validate(params: dict, path: Path | str = "<params>") -> None:
     named = [a for q in pairs for a in q]
     need(all(a in ACTIONS for a in named), f"ft_time_reversal names an unknown action (known: {', '.join(ACTIONS)})")
     need(len(set(named)) == len(named), "ft_time_reversal names an action twice")
+
+
+def _check_backbone(params: dict, need) -> None:
+    """The backbone and how features are extracted: the enumerations from the modules that own them."""
     from .choices import ARCHS, CUSTOM, MODES, STEMS  # one home each, shared with features and models/swin
     modes = ("auto",) + MODES
     need(params["extract_mode"] in modes, f"extract_mode must be one of {', '.join(modes)}, got {params['extract_mode']!r}")
@@ -197,6 +211,10 @@ def validate(params: dict, path: Path | str = "<params>") -> None:
          f"stem {params['stem']!r} is for the custom backbone only (swin3d_t/s/b keep torchvision's patch embedding, "
          "which their Kinetics weights fit)")
     need(not params["pos_embed"] or params["stem"] in ("conv", "motion"), "pos_embed needs stem conv or motion")
+
+
+def _check_cluster(params: dict, need) -> None:
+    """The sweep's workers and the Slurm cluster."""
     need(isinstance(params["sweep_workers"], int) and params["sweep_workers"] >= 1, "sweep_workers must be an integer >= 1")
     for k in ("cluster_jobs", "cluster_cores"):
         need(isinstance(params[k], int) and params[k] >= 1, f"{k} must be an integer >= 1, got {params[k]!r}")
@@ -204,6 +222,10 @@ def validate(params: dict, path: Path | str = "<params>") -> None:
          f"cluster_memory must be an amount such as 16GB, got {params['cluster_memory']!r}")
     need(re.fullmatch(r"(\d+-)?\d{1,3}:\d{2}:\d{2}", str(params["cluster_walltime"])) is not None,
          f"cluster_walltime must be [D-]HH:MM:SS, got {params['cluster_walltime']!r}")
+
+
+def _check_detectors(params: dict, need) -> None:
+    """The fused detectors and the models of the sweep."""
     from .modalities import COMBINERS
     need(params["fused_combine"] in COMBINERS, f"fused_combine must be one of {', '.join(COMBINERS)}, got "
          f"{params['fused_combine']!r}")

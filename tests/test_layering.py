@@ -1,9 +1,12 @@
 """The package's layering: no import cycle anywhere in madri_core, counting the imports inside functions too (a
-cycle there is a layering one all the same: two modules that each need the other)."""
+cycle there is a layering one all the same: two modules that each need the other); and no function longer than
+MAX_LINES without the reason written in it."""
 import ast
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parent.parent / "madri_core"
+MAX_LINES = 60  # a function's lines, its docstring included
+REASON = "# long because"  # a comment inside a longer function, saying why it stays whole
 
 
 def module_names(root: Path) -> dict[str, Path]:
@@ -83,3 +86,32 @@ def test_the_cycle_check_finds_a_cycle_through_a_function_level_import(tmp_path)
     (pkg / "sub" / "b.py").write_text("def f():\n    from .a import g\n")
     (pkg / "c.py").write_text("from .sub.a import x\n")
     assert cycles(import_graph(pkg)) == [["madri_core.sub.a", "madri_core.sub.b"]]
+
+
+def long_functions(root: Path, max_lines: int = MAX_LINES) -> list[str]:
+    """`file:function (lines)` for each function over max_lines lines that does not say why (REASON)."""
+    out = []
+    for f in sorted(root.rglob("*.py")):
+        text = f.read_text()
+        lines = text.splitlines()
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                body = "\n".join(lines[node.lineno - 1:node.end_lineno])
+                if n > max_lines and REASON not in body:
+                    out.append(f"{f.relative_to(root.parent)}:{node.name} ({n} lines)")
+    return out
+
+
+def test_no_function_in_madri_core_is_longer_than_sixty_lines_without_a_reason():
+    found = long_functions(PACKAGE)
+    assert not found, f"functions over {MAX_LINES} lines with no '{REASON} ...' comment: {found}"
+
+
+def test_the_length_check_counts_a_long_function_and_accepts_a_stated_reason(tmp_path):
+    pkg = tmp_path / "madri_core"
+    pkg.mkdir()
+    body = "".join(f"    x{i} = {i}\n" for i in range(70))
+    (pkg / "a.py").write_text(f"def short():\n    return 1\n\n\ndef long():\n{body}")
+    (pkg / "b.py").write_text(f"def kept():\n    {REASON} one table of cases reads best whole\n{body}")
+    assert long_functions(pkg) == ["madri_core/a.py:long (71 lines)"]

@@ -13,7 +13,7 @@ def run_monitor(args) -> int:
 
     from ..live import bundle as B
     from ..live.monitor import Monitor
-    from ..live.replay import bag_messages, bag_topics, episode_paths, find_video_start, replay, write_outputs
+    from ..live.replay import episode_paths, find_video_start, replay, write_outputs
     try:
         b = B.load(args.bundle)
     except (B.BundleError, FileNotFoundError) as e:
@@ -31,19 +31,7 @@ def run_monitor(args) -> int:
         return 2
     video = Path(args.video)
     found = find_video_start(video)
-    if args.video_start_s is not None:
-        start = args.video_start_s
-    elif found is not None:
-        start = found[0]
-    elif args.bag:
-        start = None
-    else:
-        start = 0.0
-    if start is None:  # no manifest: the video starts at the bag's first message
-        first = next(bag_messages(Path(args.bag), bag_topics(Path(args.bag)), []), None)
-        start = first[0] if first else 0.0
-        print(f"video_start_s not given and no manifest lists {video}: taking the bag's first stamp {start:.3f} s",
-              file=sys.stderr)
+    start = _video_start(args, video, found)
     onset = args.onset_s
     if onset is None and found is not None and found[1].get("anomaly_onset_s"):
         onset = float(found[1]["anomaly_onset_s"])
@@ -56,16 +44,11 @@ def run_monitor(args) -> int:
             print(f"madri monitor: error: {e}", file=sys.stderr)
             return 2
     m = Monitor(b, stride=args.stride, video_start_s=start, enrolment=enrolment)
-    quiet = args.quiet
-    if enrolment is not None and not quiet:
+    if enrolment is not None and not args.quiet:
         print(f"enrolment of {enrolment.operator} ({', '.join(enrolment.recordings)}): their scores mapped onto the "
               f"calibration's ({enrolment.describe(b.model)})", flush=True)
-
-    def show(o):
-        if quiet:
-            return
-        print(o.line() if hasattr(o, "line") else f"          EVENT  {o['message']}", flush=True)
-
+    show = None if args.quiet else (lambda o: print(o.line() if hasattr(o, "line") else f"          EVENT  {o['message']}",
+                                                     flush=True))
     try:
         res = replay(m, video, Path(args.bag) if args.bag else None, Path(args.scene_graph) if args.scene_graph else None,
                      realtime=args.realtime, on_output=show)
@@ -76,14 +59,36 @@ def run_monitor(args) -> int:
     s = write_outputs(out, res, m, f"{b.model} on {video.parent.name}/{video.name}", onset)
     for p in s["problems"]:
         print(f"note: {p}", file=sys.stderr)
-    d = "" if s["delay_s"] is None else f", delay {s['delay_s']:.2f} s after the onset"
-    first = "none" if s["first_alarm_s"] is None else f"first at {s['first_alarm_s']:.2f} s{d}"
-    print(f"{s['clips']} clips, {s['alarm_events']} alarm event(s) ({first}); latency "
-          f"p50 {1000 * (s['latency_p50_s'] or 0):.0f} ms, p95 {1000 * (s['latency_p95_s'] or 0):.0f} ms"
-          + (f"; max lag behind real time {s['max_lag_s']:.2f} s" if s["max_lag_s"] is not None else "") + f" -> {out}")
+    print(_summary_line(s, out))
     with paths.atomic_write(out / "summary.json") as tmp:
         tmp.write_text(json.dumps(s, indent=1))
     return 0
+
+
+def _video_start(args, video: Path, found) -> float:
+    """The video's first frame on the bag's clock: --video-start-s, else the manifest that lists the video, else
+    the bag's first message (said on stderr), else 0."""
+    from ..live.replay import bag_messages, bag_topics
+    if args.video_start_s is not None:
+        return args.video_start_s
+    if found is not None:
+        return found[0]
+    if not args.bag:
+        return 0.0
+    first = next(bag_messages(Path(args.bag), bag_topics(Path(args.bag)), []), None)
+    start = first[0] if first else 0.0
+    print(f"video_start_s not given and no manifest lists {video}: taking the bag's first stamp {start:.3f} s",
+          file=sys.stderr)
+    return start
+
+
+def _summary_line(s: dict, out: Path) -> str:
+    """One recording's outcome (write_outputs' summary) as the line `monitor` ends with."""
+    d = "" if s["delay_s"] is None else f", delay {s['delay_s']:.2f} s after the onset"
+    first = "none" if s["first_alarm_s"] is None else f"first at {s['first_alarm_s']:.2f} s{d}"
+    return (f"{s['clips']} clips, {s['alarm_events']} alarm event(s) ({first}); latency "
+            f"p50 {1000 * (s['latency_p50_s'] or 0):.0f} ms, p95 {1000 * (s['latency_p95_s'] or 0):.0f} ms"
+            + (f"; max lag behind real time {s['max_lag_s']:.2f} s" if s["max_lag_s"] is not None else "") + f" -> {out}")
 
 
 def run_enrol(args) -> int:

@@ -83,12 +83,11 @@ def read_streams(bag: Path, channels: list[str]) -> list[Stream]:
     groups = parse_channels(channels)
     try:
         with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
-            conns = reader.connections
-            if not conns or sum(c.msgcount for c in conns) == 0:
-                raise SensorError(f"{bag}: the bag holds no messages")
             have = {}
-            for c in conns:
+            for c in reader.connections:
                 have.setdefault(c.topic, []).append(c)
+            if sum(c.msgcount for c in reader.connections) == 0:
+                raise SensorError(f"{bag}: the bag holds no messages")
             chosen = []
             for alts in groups:
                 pick = next(((t, f) for t, f in alts if t in have), None)
@@ -96,45 +95,7 @@ def read_streams(bag: Path, channels: list[str]) -> list[Stream]:
                     raise SensorError(f"{bag}: none of the topics {sorted(t for t, _ in alts)} is in the bag "
                                       f"(it has {sorted(have)})")
                 chosen.append(pick)
-            topics = sorted({t for t, _ in chosen})
-            counts = {t: sum(c.msgcount for c in have[t]) for t in topics}
-            # each field's width from the topic's first message
-            widths = {}
-            for t in topics:
-                first = next(reader.messages(connections=have[t]), None)
-                if first is None:
-                    raise SensorError(f"{bag}: topic {t} holds no messages")
-                msg = reader.deserialize(first[2], first[0].msgtype)
-                for topic, field in chosen:
-                    if topic == t:
-                        if not hasattr(msg, field):
-                            raise SensorError(f"{bag}: {first[0].msgtype} on {t} has no field {field!r}")
-                        widths[(topic, field)] = _value(msg, field).shape[0]
-            # the arrays, and as much again for _clean's sorted copies when the stamps come out of order
-            need = sum(2 * counts[t] * (w + 2) * 8 for (t, _), w in widths.items())
-            resources.require_memory(need, bag, f"reading {', '.join(f'{counts[t]:,} messages on {t}' for t in topics)}",
-                                     "Read fewer channels (sensor_channels), split the recording, or set "
-                                     "MADRI_MEMORY_LIMIT if the figure above is wrong.")
-            stamps = {t: np.empty(counts[t]) for t in topics}
-            values = {k: np.empty((counts[k[0]], w)) for k, w in widths.items()}
-            fill = dict.fromkeys(topics, 0)
-            fields = {t: [k for k in values if k[0] == t] for t in topics}
-            for conn, bag_ns, raw in reader.messages(connections=[c for t in topics for c in have[t]]):
-                t = conn.topic
-                i = fill[t]
-                if i == len(stamps[t]):  # more messages than the bag's index counted
-                    stamps[t] = np.resize(stamps[t], 2 * i + 1)
-                    for k in fields[t]:
-                        values[k] = np.resize(values[k], (2 * i + 1, widths[k]))
-                msg = reader.deserialize(raw, conn.msgtype)
-                stamps[t][i] = _stamp(msg, bag_ns)
-                for k in fields[t]:
-                    v = _value(msg, k[1])
-                    if v.shape[0] != widths[k]:
-                        raise SensorError(f"{bag}: {t}:{k[1]} changes length between messages "
-                                          f"({widths[k]} in the first, {v.shape[0]} in message {i})")
-                    values[k][i] = v
-                fill[t] = i + 1
+            stamps, values, fill = _read_fields(bag, reader, have, chosen)
     except (SensorError, resources.ResourceError):
         raise
     except Exception as e:  # rosbags raises its own types for junk files; name the file
@@ -145,6 +106,56 @@ def read_streams(bag: Path, channels: list[str]) -> list[Stream]:
         s, v = _clean(stamps[topic][:n], values[(topic, field)][:n])
         streams.append(Stream(topic, field, s, v))
     return streams
+
+
+def _field_widths(bag: Path, reader, have: dict, chosen: list) -> dict:
+    """Each chosen (topic, field)'s width, from the topic's first message."""
+    widths = {}
+    for t in sorted({t for t, _ in chosen}):
+        first = next(reader.messages(connections=have[t]), None)
+        if first is None:
+            raise SensorError(f"{bag}: topic {t} holds no messages")
+        msg = reader.deserialize(first[2], first[0].msgtype)
+        for topic, field in chosen:
+            if topic == t:
+                if not hasattr(msg, field):
+                    raise SensorError(f"{bag}: {first[0].msgtype} on {t} has no field {field!r}")
+                widths[(topic, field)] = _value(msg, field).shape[0]
+    return widths
+
+
+def _read_fields(bag: Path, reader, have: dict, chosen: list) -> tuple[dict, dict, dict]:
+    """Every message of the chosen topics: stamps per topic, values per (topic, field) and how many were read,
+    in arrays sized from the bag's index once `resources.require_memory` has seen them."""
+    topics = sorted({t for t, _ in chosen})
+    counts = {t: sum(c.msgcount for c in have[t]) for t in topics}
+    widths = _field_widths(bag, reader, have, chosen)
+    # the arrays, and as much again for _clean's sorted copies when the stamps come out of order
+    need = sum(2 * counts[t] * (w + 2) * 8 for (t, _), w in widths.items())
+    resources.require_memory(need, bag, f"reading {', '.join(f'{counts[t]:,} messages on {t}' for t in topics)}",
+                             "Read fewer channels (sensor_channels), split the recording, or set "
+                             "MADRI_MEMORY_LIMIT if the figure above is wrong.")
+    stamps = {t: np.empty(counts[t]) for t in topics}
+    values = {k: np.empty((counts[k[0]], w)) for k, w in widths.items()}
+    fill = dict.fromkeys(topics, 0)
+    fields = {t: [k for k in values if k[0] == t] for t in topics}
+    for conn, bag_ns, raw in reader.messages(connections=[c for t in topics for c in have[t]]):
+        t = conn.topic
+        i = fill[t]
+        if i == len(stamps[t]):  # more messages than the bag's index counted
+            stamps[t] = np.resize(stamps[t], 2 * i + 1)
+            for k in fields[t]:
+                values[k] = np.resize(values[k], (2 * i + 1, widths[k]))
+        msg = reader.deserialize(raw, conn.msgtype)
+        stamps[t][i] = _stamp(msg, bag_ns)
+        for k in fields[t]:
+            v = _value(msg, k[1])
+            if v.shape[0] != widths[k]:
+                raise SensorError(f"{bag}: {t}:{k[1]} changes length between messages "
+                                  f"({widths[k]} in the first, {v.shape[0]} in message {i})")
+            values[k][i] = v
+        fill[t] = i + 1
+    return stamps, values, fill
 
 
 def time_range(streams: list[Stream]) -> tuple[float, float]:

@@ -129,23 +129,11 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
     participant but the test participants, join the calibration, scored by the detector as it is (with `cross`,
     a training participant's by the detector refitted without them: the detector as it is has learnt that
     person, and their scores would run low)."""
-    from safetensors.torch import save_file
-
-    from .. import features as fx
-    from .. import finetune as ft
     from ..detectors import Detector, FeatureAEDetector, FusedDetector
-    from ..grammar import Grammar
 
     sub_models(model, [])  # only the feature autoencoders: says so before anything is loaded
     out = Path(out) if out else paths.bundle_dir(p["name"], model)
-    ckpt = paths.checkpoint(p["name"])
-    ck = ft.load_checkpoint(ckpt)
-    pre = fx.preprocess_of(ck, p, ckpt)
-    backbone = ft.model_from_checkpoint(ck)
-    gpath = paths.grammar_file(p["name"])
-    if not gpath.exists():
-        raise FileNotFoundError(f"{gpath}: no task grammar (run the fine-tuning stage first)")
-    grammar = Grammar.load(gpath)
+    ck, pre, backbone, grammar = _run_front_end(p)
     trained = [m for m in modalities.EXPORTABLE if paths.detector_file(p["name"], m).exists()]
     if model not in trained:
         raise FileNotFoundError(f"{paths.detector_file(p['name'], model)}: no fitted {model!r} detector in the run "
@@ -167,16 +155,34 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
         tmp_files[fname], entry = _bundled(det, s_all, cs, target_per_min, per_phase, ck["meta"]["classes"])
         dets[name] = {"blocks": {b: int(cs.blocks[b].shape[1]) for b in blocks}, "file": fname, **entry}
     tmp_files["backbone.safetensors"] = {k: v.detach().contiguous().clone() for k, v in backbone.state_dict().items()}
-    meta = _meta(p, model, ck, pre, grammar, stride, dets, cs, cross, target_per_min)
+    _write(out, tmp_files, _meta(p, model, ck, pre, grammar, stride, dets, cs, cross, target_per_min))
+    return out
+
+
+def _run_front_end(p: dict):
+    """The run's fine-tuned checkpoint, its preprocessing, the backbone built from it and the task grammar."""
+    from .. import features as fx
+    from .. import finetune as ft
+    from ..grammar import Grammar
+    ckpt = paths.checkpoint(p["name"])
+    ck = ft.load_checkpoint(ckpt)
+    gpath = paths.grammar_file(p["name"])
+    if not gpath.exists():
+        raise FileNotFoundError(f"{gpath}: no task grammar (run the fine-tuning stage first)")
+    return ck, fx.preprocess_of(ck, p, ckpt), ft.model_from_checkpoint(ck), Grammar.load(gpath)
+
+
+def _write(out: Path, tensor_files: dict, meta: dict) -> None:
+    """The bundle folder, at once: each safetensors file, and the manifest with their sha256."""
+    from safetensors.torch import save_file
     with paths.atomic_write(out) as tmp:
         tmp.mkdir(parents=True)
         files = {}
-        for fname, tensors in tmp_files.items():
+        for fname, tensors in tensor_files.items():
             save_file(tensors, str(tmp / fname))
             files[fname] = _sha(tmp / fname)
         meta["files"] = files
         (tmp / MANIFEST).write_text(json.dumps(_jsonable(meta), indent=1))
-    return out
 
 
 @dataclass

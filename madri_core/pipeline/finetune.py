@@ -31,16 +31,14 @@ def run(p: dict, run_id: str = "", progress: bool = True, max_epochs: int | None
     """Train (or resume) and evaluate; under torchrun, ranks other than 0 train and return None."""
     from .. import finetune as ft
     from .. import report
-    from ..grammar import DECODINGS, Grammar
+    from ..grammar import Grammar
     from ..grammar import sequences as grammar_sequences
     from ..vocab import ACTIONS
     jitter = p["ft_crop_jitter"]
     pre = Preprocess(p["resize"], p["crop"] + 2 * jitter, p["frames_kept"])
-    # ft_episodes: normal fine-tunes (and selects its epoch) on normal episodes only
-    usable = (lambda c: c.anomaly_type == "") if p["ft_episodes"] == "normal" else (lambda c: True)
     eval_t = clip_table(p, progress)
     split = split_of(eval_t.clips, p)
-    val_t = eval_t.subset((split == "val") & usable(eval_t.clips))
+    val_t = eval_t.subset((split == "val") & _usable(p, eval_t.clips))
     test_t = eval_t.subset(split == "test")
     # the task's script, learnt from the training participants' clip labels, decodes each episode (fitted
     # first: training participants without a normal episode fail here, before any training)
@@ -49,29 +47,9 @@ def run(p: dict, run_id: str = "", progress: bool = True, max_epochs: int | None
     except ValueError as e:
         raise ValueError(f"{data_root(p)}, train_participants {p['train_participants']}: {e}") from e
     yva = val_t.clips.action_idx.to_numpy()
-    rank, _ = ft.world()
-    if p["ft_from"]:  # another run's backbone, scored below on this run's participants; nothing trained here
-        Xva = ft.clip_tensors(val_t, pre, progress, "decode val clips")
-        ytr = np.zeros(0, int)
-        tracking.log_params({"train_clips": 0, "val_clips": len(Xva)})
-        t0 = time.perf_counter()
-        out = ft.adopt(p, paths.finetune_dir(p["name"]))
-        print(f"fine-tuning taken from the run {p['ft_from']!r} (ft_from): {out['best']}")
-        tracking.set_tag("ft_from", p["ft_from"])
-    else:
-        train_t = clip_table(p, progress, clip_stride=p["ft_train_stride"])
-        train_t = train_t.subset((split_of(train_t.clips, p) == "train") & usable(train_t.clips))
-        Xtr = ft.clip_tensors(train_t, pre, progress, "decode train clips")
-        Xva = ft.clip_tensors(val_t, pre, progress, "decode val clips")
-        ytr = train_t.clips.action_idx.to_numpy()
-        tracking.log_params({"train_clips": len(Xtr), "val_clips": len(Xva)})
-        t0 = time.perf_counter()
-        out = ft.fit(p, Xtr, ytr, Xva, yva, paths.finetune_dir(p["name"]), run_id,
-                     on_epoch=lambda ep, m: tracking.log_metrics(m, step=ep), progress=progress,
-                     max_epochs=max_epochs, soft=train_t.blocks["actions"])
-        del Xtr
-    train_s = time.perf_counter() - t0
-    if rank != 0:
+    Xva = ft.clip_tensors(val_t, pre, progress, "decode val clips")
+    out, n_train, train_s = _train_or_adopt(p, pre, Xva, yva, run_id, progress, max_epochs)
+    if ft.world()[0] != 0:
         return None
     print(f"backbone: {out['meta']['weights_source']}")
     tracking.set_tag("weights_source", out["meta"]["weights_source"])
@@ -81,23 +59,11 @@ def run(p: dict, run_id: str = "", progress: bool = True, max_epochs: int | None
     if jitter:
         Xva = ft.center(Xva, jitter)
     gram.save(paths.grammar_file(p["name"]))
-    lg = {"val": ft.logits(model, Xva), "test": ft.logits(model, Xte)}
     y = {"val": yva, "test": test_t.clips.action_idx.to_numpy()}
-    clips = {"val": val_t.clips, "test": test_t.clips}
-    pred = {}
-    for name in ("val", "test"):
-        pred[name] = lg[name].argmax(1)
-        for how in DECODINGS:
-            pred[f"{name}_{how}"] = gram.decode(clips[name], lg[name], how)
-        # the script alone, no video: each clip gets the likeliest action at its place in the episode
-        pred[f"{name}_script"] = gram.decode(clips[name], np.zeros_like(lg[name]), "online")
+    pred = _predictions(gram, {"val": val_t.clips, "test": test_t.clips},
+                        {"val": ft.logits(model, Xva), "test": ft.logits(model, Xte)})
     res = {k: ft.scores(y[k.split("_")[0]], v) for k, v in pred.items()}
-    metrics, rows = {}, []
-    for k, r in res.items():
-        name, _, how = k.partition("_")
-        suffix = f"_{how}" if how else ""
-        metrics.update({f"{name}_macro_f1{suffix}": r["macro_f1"], f"{name}_accuracy{suffix}": r["accuracy"]})
-        rows.append({"split": name, "decoding": DECODING_LABELS[how], "macro_f1": r["macro_f1"], "accuracy": r["accuracy"]})
+    metrics, rows = _decoding_metrics(res)
     best_names = {"val_macro_f1": "best_val_macro_f1", "val_accuracy": "best_val_accuracy"}  # the best epoch's
     tracking.log_metrics({**{best_names.get(k, k): v for k, v in metrics.items()},
                           "best_epoch": best["meta"]["epoch"], "train_s": train_s})
@@ -113,6 +79,58 @@ def run(p: dict, run_id: str = "", progress: bool = True, max_epochs: int | None
     tracking.log_artifact(paths.grammar_file(p["name"]), "checkpoint")
     return FinetuneResult(epochs=int(out["state"]["epoch"]), best_epoch=int(best["meta"]["epoch"]),
                           weights_source=out["meta"]["weights_source"], metrics=metrics,
-                          counts={"train_clips": int(len(ytr)), "val_clips": int(len(yva)), "test_clips": int(len(test_t))},
+                          counts={"train_clips": n_train, "val_clips": int(len(yva)), "test_clips": int(len(test_t))},
                           decoding=pd.DataFrame(rows), history=pd.DataFrame(out["state"]["history"]),
                           confusion=fig, timelines=tl)
+
+
+def _usable(p: dict, clips) -> pd.Series | bool:
+    """The clips fine-tuning learns from: ft_episodes "normal" trains (and selects its epoch) on normal episodes
+    only."""
+    return clips.anomaly_type == "" if p["ft_episodes"] == "normal" else True
+
+
+def _train_or_adopt(p: dict, pre, Xva, yva, run_id: str, progress: bool, max_epochs: int | None):
+    """The backbone: trained (or resumed) on the training participants' clips, or with ft_from another run's,
+    nothing trained here. Returns finetune.fit's result, the number of training clips and the seconds it took."""
+    from .. import finetune as ft
+    if p["ft_from"]:  # another run's backbone, scored on this run's participants
+        tracking.log_params({"train_clips": 0, "val_clips": len(Xva)})
+        t0 = time.perf_counter()
+        out = ft.adopt(p, paths.finetune_dir(p["name"]))
+        print(f"fine-tuning taken from the run {p['ft_from']!r} (ft_from): {out['best']}")
+        tracking.set_tag("ft_from", p["ft_from"])
+        return out, 0, time.perf_counter() - t0
+    train_t = clip_table(p, progress, clip_stride=p["ft_train_stride"])
+    train_t = train_t.subset((split_of(train_t.clips, p) == "train") & _usable(p, train_t.clips))
+    Xtr = ft.clip_tensors(train_t, pre, progress, "decode train clips")
+    tracking.log_params({"train_clips": len(Xtr), "val_clips": len(Xva)})
+    t0 = time.perf_counter()
+    out = ft.fit(p, Xtr, train_t.clips.action_idx.to_numpy(), Xva, yva, paths.finetune_dir(p["name"]), run_id,
+                 on_epoch=lambda ep, m: tracking.log_metrics(m, step=ep), progress=progress,
+                 max_epochs=max_epochs, soft=train_t.blocks["actions"])
+    return out, int(len(Xtr)), time.perf_counter() - t0
+
+
+def _predictions(gram, clips: dict, logits: dict) -> dict:
+    """Each split's actions: the single clip's argmax, each grammar decoding of the logits, and the script alone
+    (no video: each clip gets the likeliest action at its place in the episode)."""
+    from ..grammar import DECODINGS
+    pred = {}
+    for name in clips:
+        pred[name] = logits[name].argmax(1)
+        for how in DECODINGS:
+            pred[f"{name}_{how}"] = gram.decode(clips[name], logits[name], how)
+        pred[f"{name}_script"] = gram.decode(clips[name], np.zeros_like(logits[name]), "online")
+    return pred
+
+
+def _decoding_metrics(res: dict) -> tuple[dict, list]:
+    """Macro-F1 and accuracy per split and decoding: as MLflow metrics, and as the decoding table's rows."""
+    metrics, rows = {}, []
+    for k, r in res.items():
+        name, _, how = k.partition("_")
+        suffix = f"_{how}" if how else ""
+        metrics.update({f"{name}_macro_f1{suffix}": r["macro_f1"], f"{name}_accuracy{suffix}": r["accuracy"]})
+        rows.append({"split": name, "decoding": DECODING_LABELS[how], "macro_f1": r["macro_f1"], "accuracy": r["accuracy"]})
+    return metrics, rows

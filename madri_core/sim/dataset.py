@@ -183,12 +183,9 @@ def _work(args):
     return row, time.perf_counter() - t0
 
 
-def generate_dataset(out: Path, opts: Options, force: bool = False, progress: bool = True) -> dict:
-    """Generate every episode of `opts.profile` into `out`. Returns timings."""
-    opts.validate()
-    out = Path(out).resolve()
-    if out.exists() and not force:
-        raise FileExistsError(f"{out} exists; pass --force to replace it")
+def _open_partial(out: Path, opts: Options) -> Path:
+    """`<out>.partial`, the build folder: resumed when it was started with the same generator and options (its
+    episodes killed half-way removed), else started afresh; dataset.json records the commit that started it."""
     partial = out.with_name(out.name + ".partial")
     ident = {"generator": __version__, **opts.identity()}
     cfg_file = partial / "dataset.json"
@@ -207,6 +204,29 @@ def generate_dataset(out: Path, opts: Options, force: bool = False, progress: bo
     for stale in (partial / "episodes").glob(".*.tmp*"):  # an episode killed half-way (kill -9): start it again
         shutil.rmtree(stale, ignore_errors=True)
     cfg_file.write_text(json.dumps(record, indent=1))
+    return partial
+
+
+def _publish(partial: Path, out: Path) -> None:
+    """`<out>.partial` becomes `out` in one rename (an old dataset moved aside first), so a kill at any moment
+    leaves either the finished dataset or a partial one that resumes."""
+    if out.exists():
+        old = out.with_name(out.name + ".old")
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(out, old)
+        os.replace(partial, out)
+        shutil.rmtree(old)
+    else:
+        os.replace(partial, out)
+
+
+def generate_dataset(out: Path, opts: Options, force: bool = False, progress: bool = True) -> dict:
+    """Generate every episode of `opts.profile` into `out`. Returns timings."""
+    opts.validate()
+    out = Path(out).resolve()
+    if out.exists() and not force:
+        raise FileExistsError(f"{out} exists; pass --force to replace it")
+    partial = _open_partial(out, opts)
     specs = plan_episodes(opts.profile, opts.seed, opts.width, opts.height, scene=opts.scene)
     rows, todo, times = {}, [], {}
     for i, spec in enumerate(specs):
@@ -232,16 +252,7 @@ def generate_dataset(out: Path, opts: Options, force: bool = False, progress: bo
                 bar.update()
     bar.close()
     write_csv(partial / MANIFEST, MANIFEST_COLUMNS, [[rows[s.episode][c] for c in MANIFEST_COLUMNS] for s in specs])
-    # `<out>.partial` is the build folder itself: it becomes `out` in one rename (an old dataset moved aside
-    # first), so a kill at any moment leaves either the finished dataset or a partial one that resumes
-    if out.exists():
-        old = out.with_name(out.name + ".old")
-        shutil.rmtree(old, ignore_errors=True)
-        os.replace(out, old)
-        os.replace(partial, out)
-        shutil.rmtree(old)
-    else:
-        os.replace(partial, out)
+    _publish(partial, out)
     return {"episodes": len(specs), "generated": len(todo), "workers": workers,
             "total_s": time.perf_counter() - t0, "episode_s": times, "suspect": suspect_episodes(out)}
 

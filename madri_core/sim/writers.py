@@ -45,6 +45,37 @@ class VideoWriter:
         self.container.close()
 
 
+def _bag_writer(path: Path, fmt: str):
+    """A rosbags writer of `fmt` at `path`, its typestore and the serializer of that format."""
+    if fmt == "ros1":
+        from rosbags.rosbag1 import Writer
+        store = get_typestore(Stores.ROS1_NOETIC)
+        return Writer(path), store, store.serialize_ros1
+    from rosbags.rosbag2 import Writer
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    return Writer(path, version=9), store, store.serialize_cdr
+
+
+def _franka_fields(franka: dict, i: int, header, shapes: dict, Errors, no_errors) -> dict:
+    """Sample i's FrankaState fields: the header, the errors (a joint reflex in reflex mode), the robot mode, and
+    each other field from `franka` (zero when not given)."""
+    from . import franka as fm
+    kw = {}
+    for name, width in shapes.items():
+        if name == "header":
+            kw[name] = header
+        elif name in ("current_errors", "last_motion_errors"):
+            reflex = int(franka["robot_mode"][i]) == fm.ROBOT_MODE_REFLEX
+            kw[name] = Errors(**{**no_errors.__dict__, "joint_reflex": reflex}) if reflex else no_errors
+        elif name == "robot_mode":
+            kw[name] = int(franka["robot_mode"][i])
+        elif width == 0:
+            kw[name] = float(franka[name][i]) if name in franka else 0.0
+        else:
+            kw[name] = np.asarray(franka[name][i], np.float64) if name in franka else np.zeros(width, np.float64)
+    return kw
+
+
 def write_robot_bag(path: Path, fmt: str, stamps_ns, arm: dict, fingers: dict, franka: dict | None = None) -> None:
     """Write the arm's and the gripper's JointState streams and, given `franka`, the arm state on
     `/franka_state_controller/franka_states` as franka_msgs/FrankaState (its real definition, carried in the bag).
@@ -54,14 +85,7 @@ def write_robot_bag(path: Path, fmt: str, stamps_ns, arm: dict, fingers: dict, f
     arrays (or (samples,) for scalars); fields not given are zero."""
     if fmt not in BAG_FORMATS:
         raise ValueError(f"unknown bag format {fmt!r}; choose one of {BAG_FORMATS}")
-    if fmt == "ros1":
-        from rosbags.rosbag1 import Writer
-        store = get_typestore(Stores.ROS1_NOETIC)
-        writer, serialize = Writer(path), store.serialize_ros1
-    else:
-        from rosbags.rosbag2 import Writer
-        store = get_typestore(Stores.ROS2_HUMBLE)
-        writer, serialize = Writer(path, version=9), store.serialize_cdr
+    writer, store, serialize = _bag_writer(path, fmt)
     JointState = store.types[JOINT_STATE]
     Header, Time = store.types["std_msgs/msg/Header"], store.types["builtin_interfaces/msg/Time"]
     header_kw = {"seq": 0} if fmt == "ros1" and "seq" in Header.__dataclass_fields__ else {}
@@ -93,21 +117,8 @@ def write_robot_bag(path: Path, fmt: str, stamps_ns, arm: dict, fingers: dict, f
                     effort=np.asarray(data["effort"][i], dtype=np.float64))
                 writer.write(conn, ns, serialize(msg, JOINT_STATE))
             if franka is not None:
-                kw = {}
-                for name, width in shapes.items():
-                    if name == "header":
-                        kw[name] = header
-                    elif name in ("current_errors", "last_motion_errors"):
-                        reflex = int(franka["robot_mode"][i]) == fm.ROBOT_MODE_REFLEX
-                        kw[name] = Errors(**{**no_errors.__dict__, "joint_reflex": reflex}) if reflex else no_errors
-                    elif name == "robot_mode":
-                        kw[name] = int(franka["robot_mode"][i])
-                    elif width == 0:
-                        kw[name] = float(franka[name][i]) if name in franka else 0.0
-                    else:
-                        kw[name] = (np.asarray(franka[name][i], np.float64) if name in franka
-                                    else np.zeros(width, np.float64))
-                writer.write(fconn, ns, serialize(State(**kw), fm.FRANKA_STATE))
+                msg = State(**_franka_fields(franka, i, header, shapes, Errors, no_errors))
+                writer.write(fconn, ns, serialize(msg, fm.FRANKA_STATE))
 
 
 def write_csv(path: Path, header, rows) -> None:
