@@ -74,11 +74,11 @@ confirm: $(STAMP)
 # The detectors' confirmation (docs/protocols.md), after `make ablation`: the fused model CONFIRM_MODEL exported with
 # cross-calibration and a calibration dataset of its own (`--profile calibration`: 120 normal recordings of P1, P2,
 # P3; generated when absent, ~20 min), its alarm rule aimed at CONFIRM_TARGET false alarms a minute, then 144 new
-# recordings of P4, P5, P6 with 42 failures, 6 of each kind (`--profile confirm`, seed 5; generated when absent,
+# recordings of P4, P5, P6 with 42 failures, 6 of each kind (`--profile confirm`, seed 6; generated when absent,
 # ~25 min), streamed through it (~10 min on 2 cores)
-CONFIRM_SEED ?= 5
+CONFIRM_SEED ?= 6
 CONFIRM_DATA ?= data/sim_confirm_seed$(CONFIRM_SEED)
-CONFIRM_MODEL ?= phase_ext
+CONFIRM_MODEL ?= phase_mass
 CONFIRM_TARGET ?= 0.02
 CALIBRATION_DATA ?= data/sim_calibration_seed0
 CONFIRM_BUNDLE := results/default/bundles/$(CONFIRM_MODEL)_fa$(CONFIRM_TARGET)

@@ -33,7 +33,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from . import paths
-from .modalities import COMBINERS, EFFORT, MOTION, SEQUENCE, SHARED_UNIT, UNSCORED
+from .modalities import COMBINERS, EFFORT, MOTION, SEQUENCE, SHARED_UNIT, UNSCORED, VIEWS
 from .models.autoencoder import FeatureAutoencoder
 from .models.pixel_autoencoder import PixelAutoencoder
 from .scoring import fit_threshold
@@ -926,6 +926,10 @@ class FusedDetector(Detector):
       of all but a held-out `calibration_share` of the recordings (`groups`; without groups, of the rows;
       seeded), whose scores are its calibration: every score becomes a p-value against them (`tail_pvalues`).
 
+    `views` (`modalities.VIEWS`, e.g. `scene_mass`) are blocks computed from another block's columns
+    (`VIEW_FUNCTIONS`), scored like any block by the phase scorer (`knn` / `gauss`), without columns of their
+    own in X.
+
     The block p-values combine into one statistic (`combine`, see `combine_pvalues`), the score, so one
     modality's strong signal raises it without being diluted. A block without data in a row (NaN: the arm's
     topics stopped) is left out of that row's combination, never the row: the watchdog speaks for it. Each
@@ -938,7 +942,7 @@ class FusedDetector(Detector):
     def __init__(self, blocks: dict, combine: str = "cauchy", calibration_share: float = 0.3, scorer: str = "ae",
                  neighbours: int = 3, components: int = 16, spread_floor: float = 0.0, bottleneck=32, layers=1, dropout=0.1, lr=1e-3,
                  weight_decay=0.1, epochs=30, batch_size=32, patience=10, seed=0, progress=True,
-                 threshold="percentile", percentile=95.0, k=3.0, motion_points: int = 64):
+                 threshold="percentile", percentile=95.0, k=3.0, motion_points: int = 64, views: tuple = ()):
         super().__init__(threshold, percentile, k)
         if combine not in COMBINERS:
             raise ValueError(f"unknown combination {combine!r} (known: {', '.join(COMBINERS)})")
@@ -953,6 +957,14 @@ class FusedDetector(Detector):
         self.motion_points = motion_points
         if (EFFORT in self.blocks) != (MOTION in self.blocks):
             raise ValueError(f"the {EFFORT} block is scored against the {MOTION} block: a model needs both or neither")
+        self.views = tuple(views)
+        for v in self.views:
+            if v not in VIEWS:
+                raise ValueError(f"unknown view {v!r} (known: {', '.join(VIEWS)})")
+            if VIEWS[v] not in self.blocks:
+                raise ValueError(f"the {v} view is computed from the {VIEWS[v]} block, which the model lacks")
+        if self.views and scorer == "ae":
+            raise ValueError("views are scored by a phase scorer (knn or gauss), not by an autoencoder")
         self.ae = dict(bottleneck=bottleneck, enc_layers=layers, dec_layers=layers, dropout=dropout, lr=lr,
                        weight_decay=weight_decay, epochs=epochs, batch_size=batch_size, patience=patience, seed=seed)
         self.progress = progress
@@ -960,7 +972,7 @@ class FusedDetector(Detector):
     def describe(self) -> dict:
         return {"combine": self.combine, "calibration_share": self.calibration_share, "scorer": self.scorer,
                 "neighbours": self.neighbours, "components": self.components, "spread_floor": self.spread_floor,
-                "motion_points": self.motion_points,
+                "motion_points": self.motion_points, "views": "+".join(self.views),
                 **{f"block_{k}": v for k, v in self.ae.items()}, **super().describe()}
 
     def _slices(self):
@@ -970,7 +982,16 @@ class FusedDetector(Detector):
             i += w
 
     def scored_blocks(self) -> list[str]:
-        return [b for b in self.blocks if b not in UNSCORED]
+        return [b for b in self.blocks if b not in UNSCORED] + list(self.views)
+
+    def _inputs(self, X):
+        """(name, rows x columns) of each scored block in order, then of each view."""
+        slices = dict(self._slices())
+        for name, cols in slices.items():
+            if name not in UNSCORED:
+                yield name, self._block(name, cols, X)
+        for v in self.views:
+            yield v, VIEW_FUNCTIONS[v](X[:, slices[VIEWS[v]]])
 
     def _block(self, name, cols, X):
         """A scored block's columns; `effort` beside the `motion` it is predicted from."""
@@ -1013,10 +1034,8 @@ class FusedDetector(Detector):
         cal = self._holdout(len(X), groups)
         V = None if X_val is None else np.asarray(X_val, np.float32)
         self.parts_, self.calibration_ = {}, {}
-        for name, cols in self._slices():
-            if name in UNSCORED:
-                continue
-            B = self._block(name, cols, X)
+        slices = dict(self._slices())
+        for name, B in self._inputs(X):
             if name == "silence":
                 self.parts_[name] = Watchdog().fit(B)
                 continue
@@ -1027,6 +1046,7 @@ class FusedDetector(Detector):
                                  "complete values; each needs at least 2")
             if self.scorer == "ae" and name not in (SEQUENCE, EFFORT):
                 part = FeatureAEDetector(**self.ae, blocks={name: B.shape[1]}, progress=self.progress)
+                cols = slices[name]
                 Vb = None if V is None else V[:, cols][np.isfinite(V[:, cols]).all(1)]
                 part._fit(B[fit], Vb)
             else:
@@ -1035,7 +1055,8 @@ class FusedDetector(Detector):
                 if name == SEQUENCE:
                     part = NextClip(part, self.components)
                 elif name == EFFORT:
-                    part = ExternalTorque(part, self.motion_points, cols.stop - cols.start, seed=self.ae["seed"])
+                    width = slices[name].stop - slices[name].start
+                    part = ExternalTorque(part, self.motion_points, width, seed=self.ae["seed"])
                 part.fit(B[fit].astype(np.float64), phase[fit], standardise=name not in SHARED_UNIT)
             self.parts_[name] = part
             self.calibration_[name] = self._score(name, part, B[hold], phase[hold])
@@ -1052,10 +1073,8 @@ class FusedDetector(Detector):
         X = np.asarray(X, np.float32)
         phase = self._phase(X)
         out = {}
-        for name, cols in self._slices():
-            if name in UNSCORED:
-                continue
-            B, part = self._block(name, cols, X), self.parts_[name]
+        for name, B in self._inputs(X):
+            part = self.parts_[name]
             if name == "silence":
                 out[name] = part.pvalues(B)
                 continue
@@ -1086,7 +1105,8 @@ class FusedDetector(Detector):
                 arrays[f"{name}/calibration"] = np.asarray(self.calibration_[name], np.float64)
         return ({"blocks": self.blocks, "combine": self.combine, "calibration_share": self.calibration_share,
                  "scorer": self.scorer, "neighbours": self.neighbours, "components": self.components,
-                 "spread_floor": self.spread_floor, "motion_points": self.motion_points, "ae": self.ae, "parts": parts},
+                 "spread_floor": self.spread_floor, "motion_points": self.motion_points, "ae": self.ae, "parts": parts,
+                 "views": list(self.views)},
                 arrays, None)
 
     @classmethod
@@ -1094,7 +1114,7 @@ class FusedDetector(Detector):
         det = cls(st["blocks"], st["combine"], st["calibration_share"], st.get("scorer", "ae"),
                   st.get("neighbours", 3), st.get("components", 16), st.get("spread_floor", 0.0),
                   **{("layers" if k == "enc_layers" else k): v for k, v in st["ae"].items() if k != "dec_layers"},
-                  progress=False, motion_points=st.get("motion_points", 64))
+                  progress=False, motion_points=st.get("motion_points", 64), views=tuple(st.get("views", ())))
         det.parts_, det.calibration_ = {}, {}
         for name, part in st["parts"].items():
             mine = {k[len(name) + 1:]: v for k, v in arrays.items() if k.startswith(f"{name}/")}
@@ -1111,6 +1131,14 @@ class FusedDetector(Detector):
             if "calibration" in mine:
                 det.calibration_[name] = mine["calibration"]
         return det
+
+
+def _relation_mass(B: np.ndarray) -> np.ndarray:
+    from .ingest.graphs import relation_mass
+    return relation_mass(B)
+
+
+VIEW_FUNCTIONS = {"scene_mass": _relation_mass}  # modalities.VIEWS -> how the view is computed from its block
 
 
 DETECTOR_FORMAT = "madri-detector/1"

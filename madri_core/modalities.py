@@ -22,6 +22,11 @@ PHASE, CONTEXT, SILENCE, DYNAMICS, SEQUENCE = "phase", "context", "silence", "dy
 EFFORT, MOTION = "effort", "motion"
 BLOCKS = tuple(m.value for m in Modality) + (PHASE, CONTEXT, SILENCE, DYNAMICS, SEQUENCE, EFFORT, MOTION)
 UNSCORED = (PHASE, MOTION)  # blocks a fused model conditions on, never scores
+# views: blocks a fused model computes from another block's columns, scored like any block but with no columns
+# of their own (the table, the monitor and the bundle carry only their source): `scene_mass`, the scene graph's
+# relation mass (`ingest.graphs.relation_mass`), one number per clip that falls when the person leaves the view
+SCENE_MASS = "scene_mass"
+VIEWS = {SCENE_MASS: Modality.SCENE_GRAPH.value}  # view -> the block it is computed from
 # blocks whose columns share one unit (a relation's confidence in [0, 1]): the phase scorers compare them as they
 # are, not standardised, so a relation that normal clips seldom show (a detector's false positive) cannot
 # outweigh many that vanish at once (the person left)
@@ -33,7 +38,8 @@ SHARED_UNIT = (Modality.SCENE_GRAPH.value, Modality.SCENE_GRAPH_CLEAN.value)
 # `phase_seq` as `phase_gauss` with context across clips: this clip's features predicted from the previous
 # clip's (`detectors.NextClip`), the prediction's error scored against normal clips of the same phase;
 # `phase_ext` as `phase_seq` with the robot's external torque: the joint torques predicted from the arm's motion
-# by a dynamics model learned on normal clips (`detectors.ExternalTorque`), its residual scored per phase.
+# by a dynamics model learned on normal clips (`detectors.ExternalTorque`), its residual scored per phase;
+# `phase_mass` as `phase_ext` with the scene graph's relation mass (the `scene_mass` view) scored per phase.
 # A fused model sees the sensor and dynamics blocks as one block per channel group of `sensor_channels`
 # (`sensor.0` / `dynamics.0` joint torques, `sensor.1` / `dynamics.1` finger positions by default;
 # `fused_blocks`), each its own evidence.
@@ -48,7 +54,7 @@ class Model:
     parameters (`build`, "module:function" called as build(p, model, {block: width}, progress), importable
     without running anything else), the notebook that trains it, and for a fused model how it scores a block
     (`scorer`: ae, knn, gauss). `learned`: fitted to normal clips (the rules are not); `exportable`: can be
-    bundled for the live monitor."""
+    bundled for the live monitor; `views`: a fused model's views (`VIEWS`), scored beside its blocks."""
     family: str
     blocks: tuple = ()
     build: str = "madri_core.pipeline.detect:autoencoder"
@@ -56,14 +62,15 @@ class Model:
     scorer: str | None = None
     learned: bool = True
     exportable: bool = False
+    views: tuple = ()
 
 
 def _ae(blocks=()):
     return Model("autoencoder", blocks, exportable=True)
 
 
-def _fused(scorer: str, blocks: tuple):
-    return Model("fused", blocks, "madri_core.pipeline.detect:fused", scorer=scorer, exportable=True)
+def _fused(scorer: str, blocks: tuple, views: tuple = ()):
+    return Model("fused", blocks, "madri_core.pipeline.detect:fused", scorer=scorer, exportable=True, views=views)
 
 
 _REFERENCE = Model("reference", ALL, "madri_core.pipeline.detect:reference")  # scikit-learn on the `all` features
@@ -82,6 +89,7 @@ MODELS: dict[str, Model] = {
     "phase_gauss": _fused("gauss", _PHASED),
     "phase_seq": _fused("gauss", _PHASED + (SEQUENCE,)),  # phase_gauss, and each clip predicted from the last
     "phase_ext": _fused("gauss", _PHASED + (SEQUENCE, EFFORT, MOTION)),  # phase_seq, and the external torque
+    "phase_mass": _fused("gauss", _PHASED + (SEQUENCE, EFFORT, MOTION), (SCENE_MASS,)),  # and the relation mass
     "iforest": _REFERENCE, "ocsvm": _REFERENCE, "pca": _REFERENCE,
     "clip_time": Model("rule", (), "madri_core.pipeline.detect:rule", learned=False),
     "gripper_rule": _RULE, "torque_rule": _RULE,

@@ -101,7 +101,7 @@ threshold_k: 3.0              # deployable: mean + k std of normal validation er
 bootstrap: 1000               # resamples of test videos for the confidence intervals
 
 # --- the sweep ---
-models: [vision, vision+sensor, vision+scene_graph, vision+scene_graph_clean, all, fused, phase_knn, phase_gauss, phase_seq, phase_ext, sensor, scene_graph, iforest, ocsvm, pca, clip_time, gripper_rule, torque_rule, pixel_baseline]
+models: [vision, vision+sensor, vision+scene_graph, vision+scene_graph_clean, all, fused, phase_knn, phase_gauss, phase_seq, phase_ext, phase_mass, sensor, scene_graph, iforest, ocsvm, pca, clip_time, gripper_rule, torque_rule, pixel_baseline]
 # (clip_time, gripper_rule, torque_rule: the trivial reference scorers a learned model must beat)
 sweep_workers: 1              # notebooks 03/04 side by side once features exist, each kernel on cores / workers threads
 # --- `study --executor slurm`: each Slurm job one Dask worker (dask_jobqueue.SLURMCluster) ---

@@ -25,4 +25,4 @@ sweep_workers: 2              # the tests' sweep runs two detector notebooks at 
 # every feature model the live bundle of `all` holds, the fused models' two scorer kinds (autoencoder, k-NN;
 # phase_gauss shares their class and file format), one scikit-learn reference (ocsvm and pca share its class
 # and file format), one rule scorer (the smoke study runs the others in-process), the pixel baseline
-models: [vision, vision+sensor, vision+scene_graph, all, fused, phase_knn, phase_ext, sensor, scene_graph, iforest, torque_rule, pixel_baseline]
+models: [vision, vision+sensor, vision+scene_graph, all, fused, phase_knn, phase_mass, sensor, scene_graph, iforest, torque_rule, pixel_baseline]

@@ -293,7 +293,7 @@ def test_the_sweep_on_a_local_dask_cluster_writes_the_serial_sweeps_metrics(swee
     before the comparison; its metrics table is the serial sweep's bytes at one thread a kernel, and each stage
     says where it ran. A notebook that fails (vision+sensor with an impossible bottleneck) is marked FAILED in
     MLflow, the others go on, and the exit code says so, as in the serial sweep."""
-    stages = ["vision", "vision+sensor", "phase_ext", "compare"]  # on the smoke sweep's features (its checkpoint)
+    stages = ["vision", "vision+sensor", "phase_mass", "compare"]  # on the smoke sweep's features (its checkpoint)
     for executor, name in (("serial", "smoke_exec_serial"), ("local:2", "smoke_exec_local")):
         pfile = tmp_path / f"{name}.yaml"
         pfile.write_text("extends: smoke.yaml\nae_multi_bottleneck: 0\n")
@@ -303,11 +303,11 @@ def test_the_sweep_on_a_local_dask_cluster_writes_the_serial_sweeps_metrics(swee
         assert r.returncode == 1, r.stdout[-3000:] + r.stderr[-3000:]
         assert f"executor {executor.split(':')[0]}" in r.stdout and "1 failed: vision+sensor" in r.stdout
     serial, local = (paths.run_dir(n) / "metrics.csv" for n in ("smoke_exec_serial", "smoke_exec_local"))
-    assert set(pd.read_csv(local).model) == {"vision", "phase_ext"}
+    assert set(pd.read_csv(local).model) == {"vision", "phase_mass"}
     assert local.read_bytes() == serial.read_bytes()
     timings = pd.read_csv(paths.run_dir("smoke_exec_local") / "timings.csv").set_index("stage")
     assert set(timings.index) == set(stages) and timings.host.notna().all()
     assert timings.status.to_dict() == {s: "FAILED" if s == "vision+sensor" else "FINISHED" for s in stages}
     _, parent, kids = runs_of("ablation smoke_exec_local")
     assert parent.info.status == "FAILED" and kids["vision+sensor"].info.status == "FAILED"
-    assert {kids[s].info.status for s in ("vision", "phase_ext", "compare")} == {"FINISHED"}
+    assert {kids[s].info.status for s in ("vision", "phase_mass", "compare")} == {"FINISHED"}

@@ -392,6 +392,51 @@ def test_a_torque_the_arms_motion_does_not_explain_is_caught_though_the_torques_
         FusedDetector({"phase": 1, "effort": 2 * points})
 
 
+def graph_clips(rng, n, person_left=False):
+    """[phase | a scene graph of 400 relation confidences]: 24 relations the person may be the subject of, each
+    seen half the time (looking at or not, beside or in front of: which ones changes from clip to clip) with a
+    confidence of 0.5-1, and 376 a generator reports falsely now and then (one time in a hundred, 0.3-1).
+    `person_left`: the person's relations are gone; the false ones stay. A clip without the person is then no
+    farther from the normal mean than a normal clip is: half-present relations vary as much as they weigh."""
+    person = rng.uniform(0.5, 1.0, (n, 24)) * (rng.random((n, 24)) < 0.5)
+    if person_left:
+        person[:] = 0.0
+    false = rng.uniform(0.3, 1.0, (n, 376)) * (rng.random((n, 376)) < 0.01)
+    return np.column_stack([np.zeros(n), person, false]).astype(np.float32)
+
+
+def test_the_relation_mass_view_sees_a_person_leave_that_the_scene_graph_block_barely_shows(tmp_path):
+    """The `scene_mass` view (`ingest.graphs.relation_mass`, computed by the detector from the scene-graph
+    columns, none of its own): the person leaving takes 12 relations away, a change the 400-dimensional block
+    scored as it is (shared unit) weighs against the generator's false relations, while the one number of the
+    view falls far outside its normal range; a clip without a scene graph has neither; the detector saves and
+    loads with its view."""
+    rng = np.random.default_rng(8)
+    blocks = {"phase": 1, "scene_graph": 400}
+    train, groups = graph_clips(rng, 400), np.repeat(np.arange(40), 10)
+    det = FusedDetector(blocks, scorer="gauss", components=8, progress=False, views=("scene_mass",)).fit(
+        train, groups=groups)
+    T = np.vstack([graph_clips(rng, 100), graph_clips(rng, 100, person_left=True)])
+    y = np.r_[np.zeros(100), np.ones(100)]
+    ev = det.block_errors(T)
+    assert set(ev) == {"scene_graph", "scene_mass"} and det.scored_blocks() == ["scene_graph", "scene_mass"]
+    auc_view, auc_block = roc_auc_score(y, ev["scene_mass"]), roc_auc_score(y, ev["scene_graph"])
+    assert auc_view > 0.97 and auc_block < auc_view - 0.1
+    assert np.median(ev["scene_mass"][100:]) > np.quantile(ev["scene_mass"][:100], 0.99) + 1
+    missing = T.copy()
+    missing[:5, 1:] = np.nan
+    ev = det.block_errors(missing)
+    assert np.isnan(ev["scene_mass"][:5]).all() and np.isnan(ev["scene_graph"][:5]).all()
+    assert np.isfinite(ev["scene_mass"][5:]).all()
+    back = Detector.load(det.save(tmp_path / "mass"))
+    assert back.views == ("scene_mass",)
+    np.testing.assert_allclose(back.decision_function(T), det.decision_function(T), rtol=1e-6)
+    with pytest.raises(ValueError, match="computed from the scene_graph block"):
+        FusedDetector({"phase": 1, "vision": 4}, scorer="gauss", views=("scene_mass",))
+    with pytest.raises(ValueError, match="phase scorer"):
+        FusedDetector(blocks, scorer="ae", views=("scene_mass",))
+
+
 def test_the_grid_samples_each_channel_inside_its_window_with_its_rate():
     """`sensors.grid_block`: a 30 Hz stream of a ramp sampled at the centres of equal stretches of the window
     (values and slopes exact for a line), samples outside the window unused, a gap longer than the limit NaN."""

@@ -239,7 +239,7 @@ def test_an_arm_stream_that_stops_switches_to_the_remaining_modalities_and_back(
 
 @pytest.fixture(scope="module")
 def fused_bundle_dir(sweep, smoke, tmp_path_factory):
-    return _export(sweep, smoke, tmp_path_factory, "phase_ext")
+    return _export(sweep, smoke, tmp_path_factory, "phase_mass")
 
 
 def _batch_fused_scores(b, run_params, episode) -> pd.DataFrame:
@@ -279,16 +279,17 @@ def test_a_fused_bundle_streams_the_batch_scores_and_a_stopped_arm_is_evidence_n
     from madri_core.live.monitor import Decision, Monitor
     from madri_core.live.replay import replay
     meta = json.loads((fused_bundle_dir / "bundle.json").read_text())
-    assert set(meta["detectors"]) == {"phase_ext"} and meta["detectors"]["phase_ext"]["class"] == "FusedDetector"
+    assert set(meta["detectors"]) == {"phase_mass"} and meta["detectors"]["phase_mass"]["class"] == "FusedDetector"
     ep = _episode(smoke, "joint_fault")
     b = B.load(fused_bundle_dir)
     res = replay(Monitor(b, video_start_s=ep["video_start_s"]), ep["video"], ep["bag"], ep["scene_graph"])
     dec = [d for d in res["outputs"] if isinstance(d, Decision)]
     live = pd.DataFrame([{"start_s": d.start_s, "score": d.score, "fired": d.fired, "missing": d.missing,
-                          "detector": d.detector, "silence": d.errors["silence"], "sequence": d.errors["sequence"]}
+                          "detector": d.detector, "silence": d.errors["silence"], "sequence": d.errors["sequence"],
+                          "scene_mass": d.errors["scene_mass"]}
                          for d in dec])
     batch = _batch_fused_scores(b, run_params, ep["episode"])
-    assert len(live) == len(batch) > 5 and set(live.detector) == {"phase_ext"}
+    assert len(live) == len(batch) > 5 and set(live.detector) == {"phase_mass"}
     np.testing.assert_allclose(live.start_s, batch.start_s, atol=1e-9)
     np.testing.assert_allclose(live.score, batch.score, rtol=1e-4, atol=1e-6)
     info = json.loads((Path(ep["video"]).with_name("info.json")).read_text())
@@ -303,6 +304,7 @@ def test_a_fused_bundle_streams_the_batch_scores_and_a_stopped_arm_is_evidence_n
                   .loc[ep["episode"], "anomaly_onset_s"])
     before = live.start_s + 32 / 15 < onset
     assert live.silence[stopped].min() > max(5.0, 3 * live.silence[before].max())  # the watchdog's evidence
+    assert np.isfinite(live.scene_mass).all()  # the relation mass, computed from the scene graph live as in batch
 
 
 def _cut_video(src_path: Path, dst: Path, keep: float) -> Path:

@@ -94,3 +94,13 @@ def graph_block(t: np.ndarray, m: np.ndarray, start_s: float, end_s: float) -> t
     if hi <= lo:
         return np.full(m.shape[1] * m.shape[2], np.nan, np.float32), False  # missing, never zero
     return m[lo:hi].max(axis=0).reshape(-1), True
+
+
+def relation_mass(blocks: np.ndarray) -> np.ndarray:
+    """(clips, 1): how much of the scene the generator relates in each clip, log(1 + the sum of the clip's relation
+    confidences) of its flattened scene-graph block (`graph_block`); NaN where the block is missing. A person who
+    leaves the view takes every relation they are the subject of with them, and a second person adds theirs: one
+    number that moves far, where the 962 confidences it sums each move a little."""
+    B = np.asarray(blocks, np.float64)
+    ok = np.isfinite(B).all(1)
+    return np.where(ok, np.log1p(np.where(ok[:, None], B, 0.0).sum(1)), np.nan)[:, None]
