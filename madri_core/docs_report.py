@@ -52,13 +52,19 @@ class Section:
         return stamp_line(self.stamp)
 
 
-def stamp_line(s: dict) -> str:
+def stamp_line(s: dict, last_update_only: bool = False) -> str:
+    """The provenance of the results shown: the command that made them, then each later re-run of some of its
+    stages (`last_update_only`: how many there were and the last, for the README; docs/results.md lists each)."""
     if not s:
         return ""
     sim = s.get("simulator", "")
     line = (f"`simulator {sim or '(recordings, not simulated)'} · commit {s.get('commit', 'unknown')} · "
             f"{s.get('date', '')} · {s.get('machine', '')} · {s.get('command', '')}`")
-    for u in s.get("updates", []):
+    updates = s.get("updates", [])
+    if last_update_only and len(updates) > 1:
+        line += f"\n`then {len(updates)} re-runs of some stages (docs/results.md lists each), the last:`"
+        updates = updates[-1:]
+    for u in updates:
         line += f"\n`then: {u.get('command', '')} · commit {u.get('commit', 'unknown')} · {u.get('date', '')}`"
     if sim and sim != __version__:
         line += (f"\n\n> **From simulator {sim}, not this checkout's {__version__}:** these numbers are of the older "
@@ -381,7 +387,7 @@ def readme_block(root: Path) -> str:
         t = split_tables(m, README_MODELS + REFERENCES)[["model", "matched AUROC (chance 0.50)", "paper protocol AUROC [95 % CI]",
                                      "detected", "false alarms / min"]]
         parts.append(f"**The single split** (held-out participants P4-P6; `make ablation`; every model: "
-                     f"[docs/results.md](docs/results.md))\n\n{stamp_line(provenance.read(root / 'default'))}\n\n{_md(t)}")
+                     f"[docs/results.md](docs/results.md))\n\n{stamp_line(provenance.read(root / 'default'), True)}\n\n{_md(t)}")
     else:
         parts.append("**The single split:** " + _missing("the single split", "make ablation"))
     st = study(root)

@@ -256,3 +256,14 @@ def test_a_sweep_updated_with_only_keeps_the_rest_and_its_stamp_names_the_update
     assert rec["updates"][0]["command"] == "madri ablate --params smoke.yaml --only compare"
     line = docs_report.stamp_line(rec)
     assert "`then: madri ablate --params smoke.yaml --only compare · commit " in line
+
+
+def test_the_readme_stamp_counts_the_re_runs_and_names_the_last_while_results_md_lists_each():
+    rec = {"simulator": "0.4.0", "commit": "aaa", "date": "d0", "machine": "m", "command": "madri ablate",
+           "updates": [{"command": f"madri ablate --only s{i}", "commit": f"c{i}", "date": f"d{i}"} for i in range(3)]}
+    full, short = docs_report.stamp_line(rec), docs_report.stamp_line(rec, last_update_only=True)
+    assert all(f"--only s{i} · commit c{i}" in full for i in range(3)) and "re-runs" not in full
+    assert "then 3 re-runs of some stages" in short and "--only s2 · commit c2" in short
+    assert "--only s0" not in short and "--only s1" not in short
+    one = {**rec, "updates": rec["updates"][:1]}
+    assert docs_report.stamp_line(one, last_update_only=True) == docs_report.stamp_line(one)
