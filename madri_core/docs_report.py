@@ -255,10 +255,16 @@ def targets_table(s: pd.DataFrame, v: dict) -> pd.DataFrame:
     return pd.DataFrame([{"target": t, "measured": m, "": "**met**" if ok else "not met"} for t, m, ok in rows])
 
 
+def confirmation_folders(root: Path) -> list[Path]:
+    """The detectors' confirmations measured (`results/default/monitor/confirm_<model>/`), newest first."""
+    done = [f for f in (root / "default" / "monitor").glob("confirm_*") if (f / "summary.csv").exists()]
+    return sorted(done, key=lambda f: (f / "summary.csv").stat().st_mtime, reverse=True)
+
+
 def detectors_confirmation(root: Path) -> Section:
-    base = root / "default" / "monitor"
+    """Every detectors' confirmation, newest first, the section stamped (and its note dated) by the newest."""
     title = "The detectors' confirmation set (`make confirm-detectors`)"
-    folders = sorted(f for f in base.glob("confirm_*") if (f / "summary.csv").exists())
+    folders = confirmation_folders(root)
     if not folders:
         return Section("confirm-detectors", title, {}, _missing("the detectors' confirmation set",
                                                                "make confirm-detectors"))
@@ -365,9 +371,7 @@ def readme_block(root: Path) -> str:
     parts = []
     det = detectors_confirmation(root)
     if det.stamp:
-        base = root / "default" / "monitor"
-        done = [f for f in base.glob("confirm_*") if (f / "summary.csv").exists()]
-        for folder in sorted(done, key=lambda f: (f / "summary.csv").stat().st_mtime)[-1:]:  # the latest; all: docs/results.md
+        for folder in confirmation_folders(root)[:1]:  # the latest; all: docs/results.md
             parts.append(f"**The detectors' targets, the confirmation set** (`{folder.name.removeprefix('confirm_')}`, "
                          f"144 new recordings, 42 failures; `make confirm-detectors`)\n\n"
                          f"{stamp_line(provenance.read(folder))}\n\n"

@@ -2,6 +2,7 @@
 every make target the README names, and results that are generated from `results/` under their stamp."""
 import io
 import json
+import os
 import re
 import shutil
 from pathlib import Path
@@ -219,6 +220,17 @@ def test_the_detectors_confirmation_leads_the_readme_with_each_target_met_or_not
     assert "**met**" in rows["median delay onset → alarm ≤ 1.0 s"]
     block = (tmp_path / "README.md").read_text().split("<!-- results:begin -->", 1)[1]
     assert block.lstrip().startswith("**The detectors' targets, the confirmation set** (`phase_gauss`")
+    # a later confirmation of another model: the README shows it alone, docs/results.md both, the newest first
+    later = root / "default" / "monitor" / "confirm_phase_ext"
+    _eval_folder(later, 0, 43.0, 5, failures=10)
+    t = (root / "default" / "monitor" / "confirm_phase_gauss" / "summary.csv").stat().st_mtime
+    os.utime(later / "summary.csv", (t + 60, t + 60))
+    docs_report.write(root, tmp_path / "docs", tmp_path / "README.md")
+    block = (tmp_path / "README.md").read_text().split("<!-- results:begin -->", 1)[1]
+    assert block.lstrip().startswith("**The detectors' targets, the confirmation set** (`phase_ext`")
+    assert "(`phase_gauss`" not in block
+    sec = (tmp_path / "docs" / "results.md").read_text().split("## The detectors' confirmation set", 1)[1]
+    assert 0 < sec.index("**`phase_ext`**") < sec.index("**`phase_gauss`**")
 
 
 def test_a_readme_without_the_results_markers_is_refused(tmp_path):
