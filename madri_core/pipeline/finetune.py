@@ -47,8 +47,7 @@ def run(p: dict, run_id: str = "", progress: bool = True, max_epochs: int | None
     except ValueError as e:
         raise ValueError(f"{data_root(p)}, train_participants {p['train_participants']}: {e}") from e
     yva = val_t.clips.action_idx.to_numpy()
-    Xva = ft.clip_tensors(val_t, pre, progress, "decode val clips")
-    out, n_train, train_s = _train_or_adopt(p, pre, Xva, yva, run_id, progress, max_epochs)
+    out, Xva, n_train, train_s = _train_or_adopt(p, pre, val_t, run_id, progress, max_epochs)
     if ft.world()[0] != 0:
         return None
     print(f"backbone: {out['meta']['weights_source']}")
@@ -90,26 +89,30 @@ def _usable(p: dict, clips) -> pd.Series | bool:
     return clips.anomaly_type == "" if p["ft_episodes"] == "normal" else True
 
 
-def _train_or_adopt(p: dict, pre, Xva, yva, run_id: str, progress: bool, max_epochs: int | None):
-    """The backbone: trained (or resumed) on the training participants' clips, or with ft_from another run's,
-    nothing trained here. Returns finetune.fit's result, the number of training clips and the seconds it took."""
+def _train_or_adopt(p: dict, pre, val_t, run_id: str, progress: bool, max_epochs: int | None):
+    """The backbone: trained (or resumed) on the training participants' clips (decoded before the validation
+    clips), or with ft_from another run's, nothing trained here. Returns finetune.fit's result, the validation
+    clips' tensors, the number of training clips and the seconds it took."""
     from .. import finetune as ft
+    yva = val_t.clips.action_idx.to_numpy()
     if p["ft_from"]:  # another run's backbone, scored on this run's participants
+        Xva = ft.clip_tensors(val_t, pre, progress, "decode val clips")
         tracking.log_params({"train_clips": 0, "val_clips": len(Xva)})
         t0 = time.perf_counter()
         out = ft.adopt(p, paths.finetune_dir(p["name"]))
         print(f"fine-tuning taken from the run {p['ft_from']!r} (ft_from): {out['best']}")
         tracking.set_tag("ft_from", p["ft_from"])
-        return out, 0, time.perf_counter() - t0
+        return out, Xva, 0, time.perf_counter() - t0
     train_t = clip_table(p, progress, clip_stride=p["ft_train_stride"])
     train_t = train_t.subset((split_of(train_t.clips, p) == "train") & _usable(p, train_t.clips))
     Xtr = ft.clip_tensors(train_t, pre, progress, "decode train clips")
+    Xva = ft.clip_tensors(val_t, pre, progress, "decode val clips")
     tracking.log_params({"train_clips": len(Xtr), "val_clips": len(Xva)})
     t0 = time.perf_counter()
     out = ft.fit(p, Xtr, train_t.clips.action_idx.to_numpy(), Xva, yva, paths.finetune_dir(p["name"]), run_id,
                  on_epoch=lambda ep, m: tracking.log_metrics(m, step=ep), progress=progress,
                  max_epochs=max_epochs, soft=train_t.blocks["actions"])
-    return out, int(len(Xtr)), time.perf_counter() - t0
+    return out, Xva, int(len(Xtr)), time.perf_counter() - t0
 
 
 def _predictions(gram, clips: dict, logits: dict) -> dict:
