@@ -33,7 +33,8 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from . import paths
-from .modalities import COMBINERS, EFFORT, MOTION, SEQUENCE, SHARED_UNIT, UNSCORED, VIEWS
+from .ingest.graphs import relation_mass
+from .modalities import COMBINERS, EFFORT, MOTION, SCENE_MASS, SEQUENCE, SHARED_UNIT, UNSCORED, VIEWS
 from .models.autoencoder import FeatureAutoencoder
 from .models.pixel_autoencoder import PixelAutoencoder
 from .scoring import fit_threshold
@@ -1133,12 +1134,7 @@ class FusedDetector(Detector):
         return det
 
 
-def _relation_mass(B: np.ndarray) -> np.ndarray:
-    from .ingest.graphs import relation_mass
-    return relation_mass(B)
-
-
-VIEW_FUNCTIONS = {"scene_mass": _relation_mass}  # modalities.VIEWS -> how the view is computed from its block
+VIEW_FUNCTIONS = {SCENE_MASS: relation_mass}  # modalities.VIEWS -> how the view is computed from its block
 
 
 DETECTOR_FORMAT = "madri-detector/1"
