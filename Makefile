@@ -72,22 +72,26 @@ confirm: $(STAMP)
 	fi
 
 # The detectors' confirmation (docs/protocols.md), after `make ablation`: the fused model CONFIRM_MODEL exported with
-# cross-calibration and a calibration dataset of its own (`--profile calibration`: 120 normal recordings of P1, P2,
-# P3; generated when absent, ~20 min), its alarm rule aimed at CONFIRM_TARGET false alarms a minute, then 144 new
-# recordings of P4, P5, P6 with 42 failures, 6 of each kind (`--profile confirm`, seed 6; generated when absent,
-# ~25 min), streamed through it (~10 min on 2 cores)
-CONFIRM_SEED ?= 6
-CONFIRM_DATA ?= data/sim_confirm_seed$(CONFIRM_SEED)
+# a calibration dataset of its own (`--profile calibration`: 120 normal recordings of P1, P2, P3; generated when
+# absent, ~20 min) scored by the detector itself (CONFIRM_CALIBRATION=cross: by detectors refitted without each
+# person instead), its alarm rule aimed at CONFIRM_TARGET false alarms a minute, then 240 new recordings of P4, P5,
+# P6 with 42 failures, 6 of each kind, and about 80 normal minutes (`--profile confirm_long`, seed 8; generated
+# when absent, ~60 min), streamed through it (~20 min on 2 cores)
+CONFIRM_PROFILE ?= confirm_long
+CONFIRM_SEED ?= 8
+CONFIRM_DATA ?= data/sim_$(CONFIRM_PROFILE)_seed$(CONFIRM_SEED)
 CONFIRM_MODEL ?= phase_mass
 CONFIRM_TARGET ?= 0.02
+CONFIRM_CALIBRATION ?= direct
 CALIBRATION_DATA ?= data/sim_calibration_seed0
-CONFIRM_BUNDLE := results/default/bundles/$(CONFIRM_MODEL)_fa$(CONFIRM_TARGET)
+CONFIRM_BUNDLE := results/default/bundles/$(CONFIRM_MODEL)_fa$(CONFIRM_TARGET)_$(CONFIRM_CALIBRATION)
 confirm-detectors: $(STAMP)
 	test -f results/default/models/$(CONFIRM_MODEL)/detector/detector.json || { echo "make confirm-detectors: run make ablation first (its $(CONFIRM_MODEL) detector)"; exit 2; }
+	case "$(CONFIRM_CALIBRATION)" in direct|cross) ;; *) echo "make confirm-detectors: CONFIRM_CALIBRATION is direct or cross, not $(CONFIRM_CALIBRATION)"; exit 2;; esac
 	test -f $(CALIBRATION_DATA)/manifest.csv || $(PY) -m madri_core simulate --profile calibration --seed 0 --out $(CALIBRATION_DATA)
-	test $(CONFIRM_BUNDLE)/bundle.json -nt results/default/models/$(CONFIRM_MODEL)/detector/detector.json || $(PY) -m madri_core export --params params/default.yaml --data $(DATA) --model $(CONFIRM_MODEL) --cross-calibration --calibration-data $(CALIBRATION_DATA) --target-fa-per-min $(CONFIRM_TARGET) --out $(CONFIRM_BUNDLE)
-	test -f $(CONFIRM_DATA)/manifest.csv || $(PY) -m madri_core simulate --profile confirm --seed $(CONFIRM_SEED) --out $(CONFIRM_DATA)
-	$(PY) -m madri_core monitor-eval --bundle $(CONFIRM_BUNDLE) --data $(CONFIRM_DATA) --out results/default/monitor/confirm_$(CONFIRM_MODEL)
+	test $(CONFIRM_BUNDLE)/bundle.json -nt results/default/models/$(CONFIRM_MODEL)/detector/detector.json || $(PY) -m madri_core export --params params/default.yaml --data $(DATA) --model $(CONFIRM_MODEL) $(if $(filter cross,$(CONFIRM_CALIBRATION)),--cross-calibration) --calibration-data $(CALIBRATION_DATA) --target-fa-per-min $(CONFIRM_TARGET) --out $(CONFIRM_BUNDLE)
+	test -f $(CONFIRM_DATA)/manifest.csv || $(PY) -m madri_core simulate --profile $(CONFIRM_PROFILE) --seed $(CONFIRM_SEED) --out $(CONFIRM_DATA)
+	$(PY) -m madri_core monitor-eval --bundle $(CONFIRM_BUNDLE) --data $(CONFIRM_DATA) --out results/default/monitor/confirm_$(CONFIRM_MODEL)_seed$(CONFIRM_SEED)
 
 # docs/results.md, docs/benchmarks.md and the README's results at a glance, regenerated from results/ (seconds)
 docs: $(STAMP)

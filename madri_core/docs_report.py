@@ -256,9 +256,20 @@ def targets_table(s: pd.DataFrame, v: dict) -> pd.DataFrame:
 
 
 def confirmation_folders(root: Path) -> list[Path]:
-    """The detectors' confirmations measured (`results/default/monitor/confirm_<model>/`), newest first."""
+    """The detectors' confirmations measured (`results/default/monitor/confirm_<model>[_seed<seed>]/`), newest
+    first."""
     done = [f for f in (root / "default" / "monitor").glob("confirm_*") if (f / "summary.csv").exists()]
     return sorted(done, key=lambda f: (f / "summary.csv").stat().st_mtime, reverse=True)
+
+
+def confirmation_set(folder: Path, s: pd.DataFrame) -> str:
+    """Which recordings a confirmation streamed: the profile and seed (where simulated), recordings, failures."""
+    stamp = provenance.read(folder)
+    profile, seed = stamp.get("dataset_profile"), stamp.get("dataset_seed")
+    which = (f"the `{profile}` profile" + (f", seed {seed}" if seed else "") + ": ") if profile else ""
+    failures = s[s.kind == "all failures"]
+    n = int(s[s.kind == "false alarms"].videos.iloc[0])
+    return which + f"{n} new recordings" + (f", {int(failures.videos.iloc[0])} failures" if len(failures) else "")
 
 
 def detectors_confirmation(root: Path) -> Section:
@@ -272,10 +283,11 @@ def detectors_confirmation(root: Path) -> Section:
     for folder in folders:
         s, v = _eval_summary(folder)
         stamp = stamp_line(provenance.read(folder)) if len(folders) > 1 else ""  # each its own when several
-        parts.append(f"**`{folder.name.removeprefix('confirm_')}`** ({_rule(v)}; `{folder.relative_to(root.parent)}`)"
+        parts.append(f"**`{folder.name.removeprefix('confirm_')}`** ({confirmation_set(folder, s)}; {_rule(v)}; "
+                     f"`{folder.relative_to(root.parent)}`)"
                      + (f"\n\n{stamp}" if stamp else "") + f"\n\n{_md(targets_table(s, v))}\n\n{_md(monitor_table(s, v))}")
-    body = ("The `confirm` profile's 144 new recordings of the test participants (42 failures, 6 of each kind), "
-            "streamed through the bundle under the protocol in docs/protocols.md:\n\n" + "\n\n".join(parts))
+    body = ("New recordings of the test participants P4, P5, P6, 6 failures of each kind, streamed through the "
+            "bundle under the protocol in docs/protocols.md:\n\n" + "\n\n".join(parts))
     return Section("confirm-detectors", title, provenance.read(folders[0]), body)
 
 
@@ -373,7 +385,7 @@ def readme_block(root: Path) -> str:
     if det.stamp:
         for folder in confirmation_folders(root)[:1]:  # the latest; all: docs/results.md
             parts.append(f"**The detectors' targets, the confirmation set** (`{folder.name.removeprefix('confirm_')}`, "
-                         f"144 new recordings, 42 failures; `make confirm-detectors`)\n\n"
+                         f"{confirmation_set(folder, _eval_summary(folder)[0])}; `make confirm-detectors`)\n\n"
                          f"{stamp_line(provenance.read(folder))}\n\n"
                          f"{_md(targets_table(*_eval_summary(folder)))}")
     conf = confirmation(root)

@@ -67,7 +67,8 @@ def stamp(command: str, **extra) -> dict:
 
 
 def dataset_stamp(root: Path) -> dict:
-    """{simulator, dataset_commit} from a simulated dataset's dataset.json ({} for recordings of a real cell)."""
+    """{simulator, dataset_commit, dataset_profile, dataset_seed} from a simulated dataset's dataset.json ({} for
+    recordings of a real cell)."""
     try:
         ident = json.loads((Path(root) / "dataset.json").read_text())
     except (OSError, ValueError):
@@ -75,7 +76,7 @@ def dataset_stamp(root: Path) -> dict:
     if not isinstance(ident, dict) or "generator" not in ident:
         return {}
     return {"simulator": str(ident["generator"]), "dataset_commit": str(ident.get("commit", "unknown")),
-            "dataset_profile": str(ident.get("profile", ""))}
+            "dataset_profile": str(ident.get("profile", "")), "dataset_seed": str(ident.get("seed", ""))}
 
 
 def write(folder: Path, command: str, data_root: Path | None = None, **extra) -> Path:

@@ -96,8 +96,10 @@ def _readme(tmp_path: Path) -> Path:
     return readme
 
 
-def _eval_folder(folder: Path, fa_events: int, minutes: float, detected: int, failures: int = 2) -> None:
-    """A monitor-eval folder as `monitor-eval` writes it (summary.csv, recordings.csv, verdict.json)."""
+def _eval_folder(folder: Path, fa_events: int, minutes: float, detected: int, failures: int = 2,
+                 data_root: Path | None = None) -> None:
+    """A monitor-eval folder as `monitor-eval` writes it (summary.csv, recordings.csv, verdict.json), of the
+    dataset at `data_root` when given."""
     from madri_core.events import target_verdict, upper_rate
     folder.mkdir(parents=True)
     rate = fa_events / minutes
@@ -114,7 +116,7 @@ def _eval_folder(folder: Path, fa_events: int, minutes: float, detected: int, fa
         "target_per_min": 0.1, "false_alarm_events": fa_events, "normal_min": minutes,
         "upper95_per_min": upper_rate(fa_events, minutes), "verdict": target_verdict(fa_events, minutes, 0.1),
         "rule": {"k": 2, "n": 2, "alpha": 0.005}}))
-    provenance.write(folder, "madri monitor-eval --bundle all")
+    provenance.write(folder, "madri monitor-eval --bundle all", data_root)
 
 
 def test_report_docs_renders_the_smoke_sweep_under_its_stamp(sweep, tmp_path):
@@ -221,16 +223,21 @@ def test_the_detectors_confirmation_leads_the_readme_with_each_target_met_or_not
     block = (tmp_path / "README.md").read_text().split("<!-- results:begin -->", 1)[1]
     assert block.lstrip().startswith("**The detectors' targets, the confirmation set** (`phase_gauss`")
     # a later confirmation of another model: the README shows it alone, docs/results.md both, the newest first
-    later = root / "default" / "monitor" / "confirm_phase_ext"
-    _eval_folder(later, 0, 43.0, 5, failures=10)
+    later = root / "default" / "monitor" / "confirm_phase_ext_seed8"
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "dataset.json").write_text(json.dumps({"generator": "0.4.0", "profile": "confirm_long", "seed": 8}))
+    _eval_folder(later, 0, 43.0, 5, failures=10, data_root=data)
     t = (root / "default" / "monitor" / "confirm_phase_gauss" / "summary.csv").stat().st_mtime
     os.utime(later / "summary.csv", (t + 60, t + 60))
     docs_report.write(root, tmp_path / "docs", tmp_path / "README.md")
     block = (tmp_path / "README.md").read_text().split("<!-- results:begin -->", 1)[1]
-    assert block.lstrip().startswith("**The detectors' targets, the confirmation set** (`phase_ext`")
+    assert block.lstrip().startswith("**The detectors' targets, the confirmation set** (`phase_ext_seed8`, the "
+                                     "`confirm_long` profile, seed 8: 13 new recordings, 10 failures;")
     assert "(`phase_gauss`" not in block
     sec = (tmp_path / "docs" / "results.md").read_text().split("## The detectors' confirmation set", 1)[1]
-    assert 0 < sec.index("**`phase_ext`**") < sec.index("**`phase_gauss`**")
+    assert 0 < sec.index("**`phase_ext_seed8`** (the `confirm_long` profile, seed 8") < sec.index("**`phase_gauss`**")
+    assert "**`phase_gauss`** (13 new recordings, 10 failures;" in sec  # a set that names no profile
 
 
 def test_a_readme_without_the_results_markers_is_refused(tmp_path):

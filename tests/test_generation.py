@@ -49,6 +49,19 @@ def test_the_holdout_profile_records_the_test_participants_anew():
     assert [s.seed for s in default] == [int(c.generate_state(1)[0]) for c in np.random.SeedSequence(0).spawn(72)]
 
 
+def test_the_long_confirmation_profile_has_twice_the_normal_recordings_and_no_episode_of_the_short_one():
+    """The detectors' long confirmation set: P4-P6 anew, 6 failures of each kind, 198 normal recordings (the
+    `confirm` profile: 102), none of its episode seeds shared with the `confirm` or `default` sets of that seed."""
+    specs = plan_episodes("confirm_long", 8)
+    assert len(specs) == 240 and {s.participant.pid for s in specs} == {"P4", "P5", "P6"}
+    kinds = Counter(s.anomaly for s in specs if s.anomaly)
+    assert set(kinds) == set(ANOMALY_KINDS) and set(kinds.values()) == {6}
+    assert sum(s.anomaly is None for s in specs) == 198
+    assert set(Counter(s.participant.pid for s in specs if s.anomaly).values()) == {14}
+    others = {s.seed for p in ("confirm", "default") for s in plan_episodes(p, 8)}
+    assert len({s.seed for s in specs}) == 240 and not {s.seed for s in specs} & others
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_study_profile_has_enough_failures_of_every_kind_for_every_participant(seed):
     specs = plan_episodes("study", seed)

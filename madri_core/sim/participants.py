@@ -44,6 +44,11 @@ PROFILES = {
     # 42 failures: 6 of each kind; about 34 minutes of normal video), from a random stream of its own
     "confirm": {"first": 3, "participants": 3, "trials": 48, "failures": 42, "width": 192, "height": 144,
                 "stream": 2},
+    # the same with more normal minutes, so that the exact 95 % bound on a rate of 0.1 false alarms a minute can
+    # hold with false alarms in it (up to 2 in about 80 minutes): P4, P5, P6 anew (3 x 80 = 240 episodes, 42
+    # failures: 6 of each kind), from a random stream of its own
+    "confirm_long": {"first": 3, "participants": 3, "trials": 80, "failures": 42, "width": 192, "height": 144,
+                     "stream": 4},
     # normal recordings only, for a bundle's calibration (`export --calibration-data`): new recordings of the
     # default's training and validation participants P1, P2, P3 (3 x 40 = 120 episodes, about 38 minutes), from a
     # random stream of its own
