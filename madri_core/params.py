@@ -74,7 +74,9 @@ def sections(params: dict) -> dict:
 def identity(params: dict, stage: str) -> dict:
     """The values of the sections `stage` consumes (`STAGES`), the dataset by its resolved folder (a relative path,
     an absolute one and a link to it are the same dataset)."""
-    q = {k: params[k] for sec in STAGES[stage] for k in SECTIONS[sec]}
+    import dataclasses
+    typed = sections(params)
+    q = {k: v for sec in STAGES[stage] for k, v in dataclasses.asdict(typed[sec]).items()}
     if "data_dir" in q:
         d = Path(q["data_dir"])
         q["data_dir"] = str((d if d.is_absolute() else paths.ROOT / d).resolve())

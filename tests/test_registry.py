@@ -1,6 +1,7 @@
-"""A new detector is one file and one registration line (`modalities.MODELS`): the file below, registered,
-is validated as a model name, built from the parameters, fitted and scored by notebook 03's stage on the
-smoke sweep's features, listed by the sweep, and its saved folder loads in a process that never imported it."""
+"""The registries. A new detector is one file and one registration line (`modalities.MODELS`): the file below,
+registered, is validated as a model name, built from the parameters, fitted and scored by notebook 03's stage on
+the smoke sweep's features, listed by the sweep, and its saved folder loads in a process that never imported it.
+A new command is one file and its entry in `cli.COMMANDS` (a new failure kind: tests/test_simulator_failures.py)."""
 import shutil
 import subprocess
 import sys
@@ -84,3 +85,43 @@ def test_an_unregistered_model_name_is_refused_with_the_registered_ones():
     p = params.load("smoke.yaml")
     with pytest.raises(params.ParamsError, match="unknown model 'mean_distance'.*phase_gauss"):
         params.with_overrides(p, {"models": ["vision", "mean_distance"]})
+
+
+COMMAND_FILE = '''
+"""`madri clip-count`: how many clips a dataset's episodes hold, from the manifest alone."""
+import csv
+from pathlib import Path
+
+
+def add(sub):
+    s = sub.add_parser("clip-count", help="episodes and frames of a dataset, from its manifest")
+    s.add_argument("--data", required=True, help="dataset folder")
+    s.set_defaults(func=run)
+
+
+def run(args):
+    rows = list(csv.DictReader(open(Path(args.data) / "manifest.csv")))
+    print(f"{len(rows)} episodes")
+    return 0
+'''
+
+
+def test_a_new_command_is_one_file_and_one_registration_line(tmp_path, monkeypatch, capsys):
+    """A command group is an `add(sub)` function and its entry in `cli.COMMANDS`: it is listed by `--help`,
+    parses its own arguments and runs through `cli.main` with its exit status."""
+    from madri_core import cli
+    (tmp_path / "clip_count.py").write_text(textwrap.dedent(COMMAND_FILE))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import clip_count
+    monkeypatch.setattr(cli, "COMMANDS", cli.COMMANDS + (clip_count.add,))
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "manifest.csv").write_text("episode,participant\np1_t01,P1\np1_t02,P1\n")
+    assert cli.main(["clip-count", "--data", str(data)]) == 0
+    assert capsys.readouterr().out == "2 episodes\n"
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    assert "clip-count" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        cli.main(["clip-count"])  # its own required argument
+    assert e.value.code == 2 and "--data" in capsys.readouterr().err
