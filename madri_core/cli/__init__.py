@@ -310,6 +310,7 @@ def _add_simulate(sub) -> None:
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_simulate)
 
+
 def _add_data(sub) -> None:
     """`overview` and `prepare`: a dataset looked at and checked."""
     o = sub.add_parser("overview", help="execute notebooks/00_simulated_dataset.ipynb on a dataset",
@@ -327,6 +328,7 @@ def _add_data(sub) -> None:
     r.add_argument("--out-of-cache", action="store_true", help="rebuild without reading or writing the cache")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=_prepare)
+
 
 def _add_pipeline(sub) -> None:
     """`finetune`, `extract`, `ablate`, `study`: the pipeline's stages, the sweep and the study."""
@@ -368,6 +370,7 @@ def _add_pipeline(sub) -> None:
                     "executor")
     st.set_defaults(func=_study)
 
+
 def _add_export(sub) -> None:
     """`export`: a shippable bundle."""
     e = sub.add_parser("export", help="a shippable bundle of one detector: safetensors + JSON, calibrated alarms",
@@ -396,6 +399,7 @@ def _add_export(sub) -> None:
     e.add_argument("--quiet", action="store_true", help="no progress bars")
     e.set_defaults(func=_export)
 
+
 def _add_results(sub) -> None:
     """`runs` and `report-docs`: the results, compared and shown."""
     ru = sub.add_parser("runs", help="the metrics of the last sweeps side by side, from MLflow, with the parameters "
@@ -414,6 +418,7 @@ def _add_results(sub) -> None:
     rd.add_argument("--readme", help="the README whose results block is filled (default: README.md)")
     rd.set_defaults(func=_report_docs)
 
+
 def _add_live(sub) -> None:
     """`monitor`, `enrol`, `monitor-eval`, `monitor-compare`: live monitoring."""
     mo = sub.add_parser("monitor", help="stream a recording through a bundle: one decision per clip, alarms",
@@ -428,12 +433,10 @@ def _add_live(sub) -> None:
     mo.add_argument("--video-start-s", type=float, help="recording-clock time of the first frame (default: from a "
                                                         "manifest.csv above the video, else the bag's first stamp)")
     mo.add_argument("--onset-s", type=float, help="the true onset, for the timeline (default: from the manifest)")
-    mo.add_argument("--stride", type=int, help="clip stride in frames (default: the bundle's)")
     mo.add_argument("--realtime", action="store_true", help="feed the stream at wall-clock pace")
     mo.add_argument("--enrolment", help="an operator's enrolment for this bundle (written by `enrol`): their scores "
                                         "mapped onto the calibration's scale before each p-value")
-    mo.add_argument("--out", help="output folder (default results/<name>/monitor/<recording>)")
-    mo.add_argument("--quiet", action="store_true", help="no line per clip")
+    _stride_out_quiet(mo, "output folder (default results/<name>/monitor/<recording>)", "no line per clip")
     mo.set_defaults(func=_monitor)
     en = sub.add_parser("enrol", help="enrol a new operator from a few of their normal recordings (a score map the "
                                       "monitor applies before its p-values)",
@@ -441,29 +444,23 @@ def _add_live(sub) -> None:
                                     "scoring each clip, and write the map of their scores onto the calibration's "
                                     "(median and IQR of log score; live/enrol.py). Refuses recordings the manifest "
                                     "labels anomalous.")
-    en.add_argument("--bundle", required=True, help="a folder written by `export`")
-    en.add_argument("--data", default=str(paths.sim_dataset("default")), help="the dataset folder")
+    _bundle_and_data(en)
     en.add_argument("--episode", nargs="+", required=True, help="the operator's normal recordings (manifest episodes)")
     en.add_argument("--operator", help="a name for the operator (default: the recordings' participant)")
-    en.add_argument("--stride", type=int, help="clip stride in frames (default: the bundle's)")
     en.add_argument("--min-clips", type=int, default=20, help="enrolment clips a detector needs for its own map (20)")
-    en.add_argument("--out", help="the enrolment file (default results/<name>/enrolments/<bundle>/<operator>.json)")
-    en.add_argument("--quiet", action="store_true", help="no progress bar")
+    _stride_out_quiet(en, "the enrolment file (default results/<name>/enrolments/<bundle>/<operator>.json)")
     en.set_defaults(func=_enrol)
     me = sub.add_parser("monitor-eval", help="replay held-out recordings through a bundle: false alarms per minute, "
                                             "detection and delay per failure kind",
                         description="Stream every recording of the given participants (default: the bundle's test "
                                     "participants) through the monitor and report the alarm trade-off.")
-    me.add_argument("--bundle", required=True, help="a folder written by `export`")
-    me.add_argument("--data", default=str(paths.sim_dataset("default")), help="the dataset folder")
+    _bundle_and_data(me)
     me.add_argument("--participants", nargs="+", help="default: the run's test participants")
-    me.add_argument("--stride", type=int, help="clip stride in frames (default: the bundle's)")
     me.add_argument("--enrol", type=int, default=0, metavar="N",
                     help="enrol each participant on their first N normal recordings (left out of the evaluation), "
                          "then report with and without enrolment on the same recordings")
     me.add_argument("--min-clips", type=int, help="with --enrol: enrolment clips a detector needs (default 20)")
-    me.add_argument("--out", help="output folder (default results/<name>/monitor/eval_<model>[_enrol<N>])")
-    me.add_argument("--quiet", action="store_true", help="no progress bar")
+    _stride_out_quiet(me, "output folder (default results/<name>/monitor/eval_<model>[_enrol<N>])")
     me.set_defaults(func=_monitor_eval)
     mc = sub.add_parser("monitor-compare", help="bundles replayed on the same recordings (monitor-eval folders), "
                                                "compared: false alarms per participant, paired exact tests",
@@ -474,6 +471,20 @@ def _add_live(sub) -> None:
     mc.add_argument("--names", nargs="+", help="a name per folder (default: the run's name)")
     mc.add_argument("--out", required=True, help="output folder: participants.csv, tests.csv, false_alarms.png")
     mc.set_defaults(func=_monitor_compare)
+
+
+def _stride_out_quiet(parser, out_help: str, quiet_help: str = "no progress bar") -> None:
+    """A replay's clip stride, where it writes, and how quietly."""
+    parser.add_argument("--stride", type=int, help="clip stride in frames (default: the bundle's)")
+    parser.add_argument("--out", help=out_help)
+    parser.add_argument("--quiet", action="store_true", help=quiet_help)
+
+
+def _bundle_and_data(parser) -> None:
+    """The bundle a replay command reads and the dataset whose recordings it replays."""
+    parser.add_argument("--bundle", required=True, help="a folder written by `export`")
+    parser.add_argument("--data", default=str(paths.sim_dataset("default")), help="the dataset folder")
+
 
 def _add_server(sub) -> None:
     """`mlflow-server`: the shared tracking server."""
