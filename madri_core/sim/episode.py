@@ -39,43 +39,44 @@ class Episode:
     def __init__(self, spec: EpisodeSpec):
         self.spec = spec
         self.rng = np.random.default_rng(spec.seed)
-        rng, P, S = self.rng, spec.participant, spec.scene
+        rng, participant, scene = self.rng, spec.participant, spec.scene
         self.dt = 1.0 / PHYSICS_HZ
-        box = np.array(S.box_xy, float) + rng.uniform(-0.03, 0.03, 2)
+        box = np.array(scene.box_xy, float) + rng.uniform(-0.03, 0.03, 2)
         clutter = np.array([rng.uniform(0.78, 0.95), rng.uniform(0.05, 0.4)])
-        if S.lamp_xy is not None:
-            clutter = np.array(S.lamp_xy, float)
+        if scene.lamp_xy is not None:
+            clutter = np.array(scene.lamp_xy, float)
         self.world = World(box, clutter, self.dt)
         self.c = self.world.c
-        if S.clutter:  # extra objects on the table's far side, from their own stream (the trial's draws stay the same)
-            self.world.add_clutter(S.clutter, np.random.default_rng([spec.seed, 7]), avoid=[box, clutter])
+        if scene.clutter:  # extra objects on the table's far side, from their own stream (the trial's draws stay the same)
+            self.world.add_clutter(scene.clutter, np.random.default_rng([spec.seed, 7]), avoid=[box, clutter])
         # the person and where the cup changes hands
-        self.stand = np.array([P.stand[0], P.stand[1], 0.0]) + np.r_[rng.normal(0, 0.03, 2), 0]
+        self.stand = np.array([participant.stand[0], participant.stand[1], 0.0]) + np.r_[rng.normal(0, 0.03, 2), 0]
         self.entry = self.stand + np.array([rng.uniform(0.4, 0.7), -1.1, 0.0])
         nominal = np.array([0.5, -0.42, TABLE_TOP + 0.3])
-        self.hp = nominal + np.array(P.handover) + rng.normal(0, 0.015, 3)
-        self.hp2 = self.hp + rng.normal(0, 0.02, 3)
-        self.person = Person(self.c, S.shirt or P.shirt, S.skin or P.skin, P.height * S.person_height_scale)
+        self.take_point = nominal + np.array(participant.handover) + rng.normal(0, 0.015, 3)
+        self.give_point = self.take_point + rng.normal(0, 0.02, 3)
+        self.person = Person(self.c, scene.shirt or participant.shirt, scene.skin or participant.skin,
+                             participant.height * scene.person_height_scale)
         tremor_phase = rng.uniform(0, 2 * math.pi, 3)
-        self.camera = Camera.drawn(rng, S, spec.width, spec.height)  # fixed per episode, a little shake per frame
-        self.pace = rng.uniform(0.92, 1.08) / S.robot_speed  # the robot's duration scaling this trial
+        self.camera = Camera.drawn(rng, scene, spec.width, spec.height)  # fixed per episode, a little shake per frame
+        self.pace = rng.uniform(0.92, 1.08) / scene.robot_speed  # the robot's duration scaling this trial
         self.cup_hand = None  # constraint that keeps the cup on the person's palm
         self.cup_robot = None  # weld between the gripper and the cup after a successful grasp
         self.q_plan = None  # the last commanded arm posture: the IK's warm start
         self.rec = Recording()
-        self.arm = Kinematics(self.world, S.joint_limit_margin)
+        self.arm = Kinematics(self.world, scene.joint_limit_margin)
         # where the cup changes hands must lie within the arm's reach inside its narrowed joint limits
-        far = (self.hp, self.hp2)
-        self.hp, self.hp2 = self.arm.reachable(self.hp), self.arm.reachable(self.hp2)
+        far = (self.take_point, self.give_point)
+        self.take_point, self.give_point = self.arm.reachable(self.take_point), self.arm.reachable(self.give_point)
         self.rec.info["handover_moved_in_m"] = [round(float(np.linalg.norm(a - b)), 4)
-                                               for a, b in zip(far, (self.hp, self.hp2))]
+                                               for a, b in zip(far, (self.take_point, self.give_point))]
         w = self.world
         self.home = self.arm.grasp_point(HOME)
-        plan = script(rng, P, self.pace, w.pose(w.box)[0] + np.array([0, 0, w.box_half[2]]), self.stand, self.entry,
-                      self.hp, self.hp2, self.home)
+        plan = script(rng, participant, self.pace, w.pose(w.box)[0] + np.array([0, 0, w.box_half[2]]), self.stand,
+                      self.entry, self.take_point, self.give_point, self.home)
         self.moves = plan.moves
-        self.person_script = PersonScript(P, self.entry, self.stand, self.hp, self.hp2, plan.t_arrive, plan.t_extend,
-                                          tremor_phase)
+        self.person_script = PersonScript(participant, self.entry, self.stand, self.take_point, self.give_point,
+                                          plan.t_arrive, plan.t_extend, tremor_phase)
         self.script_len = len(self.moves)  # moves that are the task's phases (an abort appends others)
         self.move_t, self.t_end = move_times(self.moves)
         self.failure, self.view = failures.make(spec.anomaly), failures.EpisodeView(self)
@@ -284,7 +285,8 @@ class Episode:
                 self._release_from_hand()
             if not ok and idx <= PHASE["take_cup"]:  # the handover's grasp closed on nothing
                 self.failed_grasp_t = t
-                self.moves, self.script_len = abort_after_failed_grasp(self.moves, idx, self.hp, self.home), idx + 1
+                aborted = abort_after_failed_grasp(self.moves, idx, self.take_point, self.home)
+                self.moves, self.script_len = aborted, idx + 1
                 self.move_t, self.t_end = move_times(self.moves)
                 self._release_later = t + 0.25
             self.rec.info.setdefault("grasps", []).append({"t": round(t, 4), "ok": bool(ok)})

@@ -20,9 +20,9 @@ class Script:
     moves: list  # the robot's moves, one per phase
 
 
-def script(rng, participant, pace: float, box_top, stand, entry, hp, hp2, home) -> Script:
-    """The script of one episode: the person walks from `entry` to `stand` and hands the cup over at `hp`; the
-    robot takes it, places it on the box (top at `box_top`), picks it up again and hands it back at `hp2`, at its
+def script(rng, participant, pace: float, box_top, stand, entry, take_point, give_point, home) -> Script:
+    """The script of one episode: the person walks from `entry` to `stand` and hands the cup over at `take_point`; the
+    robot takes it, places it on the box (top at `box_top`), picks it up again and hands it back at `give_point`, at its
     trial's `pace`."""
     walk = np.linalg.norm(stand[:2] - entry[:2]) / participant.approach_speed
     t_start = walk + participant.reaction_s + rng.uniform(-0.2, 0.2)
@@ -33,10 +33,10 @@ def script(rng, participant, pace: float, box_top, stand, entry, hp, hp2, home) 
     d = lambda s: s * pace * rng.uniform(0.95, 1.05)  # noqa: E731
     moves = [
         Move("Idle", t_start, home, OPEN),
-        Move("Move No Cup", d(1.8), hp + up + np.array([0, 0, GRASP_DEPTH]), OPEN),
+        Move("Move No Cup", d(1.8), take_point + up + np.array([0, 0, GRASP_DEPTH]), OPEN),
         Move("Human Handover", d(0.9), "cup", OPEN),
         Move("Human Handover", d(0.9), "hold", CLOSED, "grasp"),
-        Move("Human Handover", d(0.6), hp + up + np.array([0, 0, GRASP_DEPTH]), CLOSED),
+        Move("Human Handover", d(0.6), take_point + up + np.array([0, 0, GRASP_DEPTH]), CLOSED),
         Move("Move with Cup", d(2.0), above_box, CLOSED),
         Move("Place", d(0.8), on_box, CLOSED),
         Move("Place", d(0.8), "hold", OPEN, "release"),
@@ -45,10 +45,10 @@ def script(rng, participant, pace: float, box_top, stand, entry, hp, hp2, home) 
         Move("Robot Picking Object", d(0.8), "cup_on_box", OPEN),
         Move("Robot Picking Object", d(0.9), "hold", CLOSED, "grasp"),
         Move("Robot Picking Object", d(0.7), above_box, CLOSED),
-        Move("Move with Cup", d(2.0), hp2 + np.array([0, 0, GRASP_DEPTH]), CLOSED),
+        Move("Move with Cup", d(2.0), give_point + np.array([0, 0, GRASP_DEPTH]), CLOSED),
         Move("Robot Handover", d(0.9), "hold", CLOSED),  # the person reaches the cup
         Move("Robot Handover", d(0.8), "hold", OPEN, "release"),
-        Move("Robot Handover", d(0.6), hp2 + up + np.array([0, 0, GRASP_DEPTH]), OPEN),
+        Move("Robot Handover", d(0.6), give_point + up + np.array([0, 0, GRASP_DEPTH]), OPEN),
         Move("Move No Cup", d(1.8), home, OPEN),
         Move("Idle", d(1.0), "hold", OPEN),
     ]
@@ -56,9 +56,9 @@ def script(rng, participant, pace: float, box_top, stand, entry, hp, hp2, home) 
     return Script(walk, t_extend, moves)
 
 
-def abort_after_failed_grasp(moves: list, index: int, hp, home) -> list:
+def abort_after_failed_grasp(moves: list, index: int, take_point, home) -> list:
     """The moves after a handover's grasp closed on nothing at move `index`: the robot lifts, goes home and waits."""
-    lift = hp + np.array([0, 0, 0.1 + GRASP_DEPTH])
+    lift = take_point + np.array([0, 0, 0.1 + GRASP_DEPTH])
     return moves[: index + 1] + [Move("Human Handover", 0.6, lift, OPEN), Move("Move No Cup", 1.8, home, OPEN),
                                  Move("Idle", 2.0, "hold", OPEN)]
 
@@ -66,16 +66,16 @@ def abort_after_failed_grasp(moves: list, index: int, hp, home) -> list:
 @dataclass
 class PersonScript:
     """The participant's part: they walk in from `entry` to `stand` (arriving at `t_arrive`), reach out with the cup
-    on their palm to `hp` over `t_extend`, lower their hand once the robot holds the cup (or its grasp closed on
-    nothing), reach out again to take it back at `hp2` while the robot offers it, and lower it with the cup; their
-    hand trembles throughout. A failure may change where they stand, where their hand goes and whether they take
-    the cup back (`failures.Failure`'s person hooks)."""
+    on their palm to `take_point` over `t_extend`, lower their hand once the robot holds the cup (or its grasp closed
+    on nothing), reach out again to take it back at `give_point` while the robot offers it, and lower it with the
+    cup; their hand trembles throughout. A failure may change where they stand, where their hand goes and whether
+    they take the cup back (`failures.Failure`'s person hooks)."""
 
     participant: object
     entry: np.ndarray
     stand: np.ndarray
-    hp: np.ndarray
-    hp2: np.ndarray
+    take_point: np.ndarray
+    give_point: np.ndarray
     t_arrive: float
     t_extend: tuple
     tremor_phase: np.ndarray
@@ -90,24 +90,23 @@ class PersonScript:
         body.base, body.yaw = base, yaw
         rest = body.rest_hand()
         (e0, e1) = self.t_extend
-        hand_hp = self.hp - HAND_TO_CUP
+        hand_take = self.take_point - HAND_TO_CUP
         hand = rest
         if t >= e0:
-            hand = rest + minjerk((t - e0) / (e1 - e0)) * (hand_hp - rest)
+            hand = rest + minjerk((t - e0) / (e1 - e0)) * (hand_take - rest)
         g = grasp_done_t if grasp_done_t is not None else failed_grasp_t
         if g is not None:  # after letting go of the cup: back to rest over 1 s
-            hand = hand_hp + minjerk((t - g - 0.15) / 1.0) * (rest - hand_hp)
-        hand_hp2 = self.hp2 - HAND_TO_CUP
+            hand = hand_take + minjerk((t - g - 0.15) / 1.0) * (rest - hand_take)
+        hand_give = self.give_point - HAND_TO_CUP
         if reach_back is not None and t >= reach_back[0] and grasp_done_t is not None \
                 and failure.person_takes_cup_back(view):  # reaching out again to take the cup back
             start, end = reach_back
-            hand = rest + minjerk((t - start) / (end - start)) * (hand_hp2 - rest)
+            hand = rest + minjerk((t - start) / (end - start)) * (hand_give - rest)
             if taken_back_t is not None:
-                hand = hand_hp2 + minjerk((t - taken_back_t - 0.5) / 1.2) * (rest - hand_hp2)
+                hand = hand_give + minjerk((t - taken_back_t - 0.5) / 1.2) * (rest - hand_give)
         hand = failure.person_hand(view, t, hand)
-        P = self.participant
-        amp = P.tremor_mm / 1000.0
-        w = 2 * math.pi * P.tremor_hz * t
+        amp = self.participant.tremor_mm / 1000.0
+        w = 2 * math.pi * self.participant.tremor_hz * t
         hand = hand + amp * np.array([math.sin(w + self.tremor_phase[0]), math.sin(w + self.tremor_phase[1]),
                                       0.6 * math.sin(w + self.tremor_phase[2])])
         return base, yaw, hand
