@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from . import modalities, params as P, paths, provenance, tracking
+from . import modalities, params, paths, provenance, tracking
 from .stages import Stages
 from .ingest.contract import MANIFEST
 from .notebook import run_notebook
@@ -59,11 +59,11 @@ def ablate(params_file: str, data_dir: str | None = None, progress: bool = True,
     the model names, compare) on what the others left in results/<name>/; its provenance records the update.
     `executor`: where the notebooks run (`executor.parse`; serial: here, `sweep_workers` side by side), each
     kernel with `threads` threads (default: serial, torch's own; else `executor.default_threads`)."""
-    from . import executor as X
-    X.parse(executor)
-    p = P.load(params_file)
+    from . import executor as executors
+    executors.parse(executor)
+    p = params.load(params_file)
     overrides = {"data_dir": str(Path(data_dir).resolve())} if data_dir else {}
-    p = P.with_overrides(p, overrides)
+    p = params.with_overrides(p, overrides)
     root = Path(p["data_dir"]) if Path(p["data_dir"]).is_absolute() else paths.ROOT / p["data_dir"]
     if not (root / MANIFEST).exists():
         raise FileNotFoundError(f"{root}: no {MANIFEST}; generate it (`python -m madri_core simulate`) or point "
@@ -78,8 +78,8 @@ def ablate(params_file: str, data_dir: str | None = None, progress: bool = True,
             n = tracking.mark_killed(f"ablation {p['name']}")
             if n:
                 print(f"marked {n} MLflow run(s) of the killed sweep KILLED")
-        threads = threads or X.default_threads(executor, p)
-        ex = X.make(executor, p)
+        threads = threads or executors.default_threads(executor, p)
+        ex = executors.make(executor, p)
         try:
             return _ablate(p, params_path, overrides, only, ex, threads)
         finally:  # Ctrl-C included: the cluster this command started stops with it
@@ -162,13 +162,13 @@ def _serial(stages, p: dict, params_path: str, overrides: dict, todo: list, only
 
 def _ablate(p: dict, params_path: str, overrides: dict, only: list[str] | None = None, ex=None,
             threads: int | None = None) -> int:
-    from . import executor as X
+    from . import executor as executors
     from . import report
-    ex = ex or X.Serial()
+    ex = ex or executors.Serial()
     sweep = tracking.Sweep(p["name"], p, tags={"madri.params": params_path, "madri.executor": ex.kind})
     todo = [job for job in jobs(p) if not only or job[0] in only]
     from .pipeline.data import data_root
-    hosts = X.check(ex, str(data_root(p)), str(paths.results_dir()), tracking.tracking_uri())
+    hosts = executors.check(ex, str(data_root(p)), str(paths.results_dir()), tracking.tracking_uri())
     print(f"ablation {p['name']}: {len(todo)} notebooks; executor {ex.kind} on {', '.join(hosts)}; MLflow "
           f"{tracking.tracking_uri()} (parent run {sweep.parent})")
     stages = Stages(sweep, width=28, remote=ex.kind != "serial")

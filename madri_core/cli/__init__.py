@@ -147,13 +147,12 @@ def _ablate(args) -> int:
 
 def _study_plan(args) -> int:
     """`study --plan`: the folds and the tasks of each kind (with --costs-from, their measured cost); runs nothing."""
-    from .. import params as P
     from .. import study
-    from ..params import ParamsError
+    from ..params import ParamsError, load as load_params, with_overrides
     try:
-        p = P.load(args.params)
+        p = load_params(args.params)
         if args.data:
-            p = P.with_overrides(p, {"data_dir": str(Path(args.data).resolve())})
+            p = with_overrides(p, {"data_dir": str(Path(args.data).resolve())})
         folds = study.plan(p)
         size = study.sizing(p, args.costs_from)
     except (ParamsError, FileNotFoundError, ValueError) as e:
@@ -183,8 +182,8 @@ def _study(args) -> int:
     except (ParamsError, FileNotFoundError, ValueError) as e:  # executor.ExecutorError is a ValueError
         print(f"madri study: error: {e}", file=sys.stderr)
         return 2
-    from .. import params as P
-    p = P.load(args.params)
+    from ..params import load as load_params
+    p = load_params(args.params)
     if not (paths.run_dir(p["name"]) / "claims.csv").exists():
         print(f"madri study: no pooled analysis in {paths.run_dir(p['name'])}: nothing to report", file=sys.stderr)
         return rc or 1

@@ -11,12 +11,12 @@ def run_monitor(args) -> int:
     """`madri monitor`: stream one recording through a bundle."""
     import json
 
-    from ..live import bundle as B
+    from ..live.bundle import BundleError, load as load_bundle
     from ..live.monitor import Monitor
     from ..live.replay import episode_paths, find_video_start, replay, write_outputs
     try:
-        b = B.load(args.bundle)
-    except (B.BundleError, FileNotFoundError) as e:
+        b = load_bundle(args.bundle)
+    except (BundleError, FileNotFoundError) as e:
         print(f"madri monitor: error: {e}", file=sys.stderr)
         return 2
     if args.episode:
@@ -93,14 +93,14 @@ def _summary_line(s: dict, out: Path) -> str:
 
 def run_enrol(args) -> int:
     """`madri enrol`: a new operator's enrolment from a few of their normal recordings."""
-    from ..live import bundle as B
+    from ..live.bundle import BundleError, load as load_bundle
     from ..live.enrol import EnrolmentError, enrol, manifest_recordings, save_with_figure
     try:
-        b = B.load(args.bundle)
+        b = load_bundle(args.bundle)
         recs = manifest_recordings(Path(args.data), args.episode)
         who = args.operator or "+".join(sorted({r["participant"] for r in recs}))
         e = enrol(b, recs, who, args.stride, args.min_clips, progress=not args.quiet)
-    except (B.BundleError, EnrolmentError, FileNotFoundError, ValueError) as e:
+    except (BundleError, EnrolmentError, FileNotFoundError, ValueError) as e:
         print(f"madri enrol: error: {e}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else paths.enrolment_file(b.meta["params"]["name"], Path(args.bundle).resolve().name, who)
@@ -114,13 +114,13 @@ def run_enrol(args) -> int:
 
 def run_eval(args) -> int:
     """`madri monitor-eval`: every recording of some participants through a bundle."""
-    from ..live import bundle as B
+    from ..live.bundle import BundleError, load as load_bundle
     from ..live.evaluate import evaluate
     try:
-        b = B.load(args.bundle)
+        b = load_bundle(args.bundle)
         per, summary = evaluate(b, Path(args.data), args.participants, args.stride, not args.quiet,
                                 getattr(args, "enrol", 0), getattr(args, "min_clips", None))
-    except (B.BundleError, ValueError, FileNotFoundError) as e:
+    except (BundleError, ValueError, FileNotFoundError) as e:
         print(f"madri monitor-eval: error: {e}", file=sys.stderr)
         return 2
     suffix = f"_enrol{args.enrol}" if getattr(args, "enrol", 0) else ""

@@ -76,11 +76,11 @@ def _calibration_clips(p: dict, t, rows: np.ndarray, backbone, pre, grammar, str
     """(blocks, clips) of some clips of a clip table cut at the monitor's `stride`, as the monitor computes
     them: features and logits by the bundle's backbone, the online action (`phase` column of the clips) and the
     fused models' blocks (channel groups, script position, context, each clip beside the one before it)."""
-    from .. import features as fx
+    from ..features import extract
     from ..pipeline.detect import sensor_groups, split_groups
     from ..pipeline.extract import phase_blocks, sequence_block
     mode = "fp32" if p["extract_mode"] == "auto" else p["extract_mode"]
-    feats, info = fx.extract(backbone, t, pre, p["extract_batch"], mode, rows, progress, logits=True)
+    feats, info = extract(backbone, t, pre, p["extract_batch"], mode, rows, progress, logits=True)
     blocks = {"vision": feats, **{b: t.blocks[b][rows] for b in modalities.BLOCKS if b in t.blocks and b != "vision"}}
     clips = t.clips.iloc[rows].reset_index(drop=True)
     logits, interleave = info["logits"], max(1, int(p["clip_stride"]) // int(stride))
@@ -161,15 +161,15 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
 
 def _run_front_end(p: dict):
     """The run's fine-tuned checkpoint, its preprocessing, the backbone built from it and the task grammar."""
-    from .. import features as fx
-    from .. import finetune as ft
+    from ..features import preprocess_of
+    from ..finetune import load_checkpoint, model_from_checkpoint
     from ..grammar import Grammar
     ckpt = paths.checkpoint(p["name"])
-    ck = ft.load_checkpoint(ckpt)
+    ck = load_checkpoint(ckpt)
     gpath = paths.grammar_file(p["name"])
     if not gpath.exists():
         raise FileNotFoundError(f"{gpath}: no task grammar (run the fine-tuning stage first)")
-    return ck, fx.preprocess_of(ck, p, ckpt), ft.model_from_checkpoint(ck), Grammar.load(gpath)
+    return ck, preprocess_of(ck, p, ckpt), model_from_checkpoint(ck), Grammar.load(gpath)
 
 
 def _write(out: Path, tensor_files: dict, meta: dict) -> None:

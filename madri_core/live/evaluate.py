@@ -19,9 +19,9 @@ def evaluate(bundle, data, participants=None, stride=None, progress=True, enrol:
     the rest are replayed with their enrolment, and again without it (`summary.attrs["without_enrolment"]`:
     (per recording, summary, alarm events) on the same recordings)."""
     from ..ingest.table import read_manifest
-    from . import bundle as B
-    from . import enrol as E
-    b = bundle if isinstance(bundle, B.Bundle) else B.load(bundle)
+    from .bundle import Bundle, load as load_bundle
+    from .enrol import MIN_CLIPS, enrol as enrol_operator, manifest_recordings
+    b = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
     participants = list(participants or b.meta["params"]["test_participants"])
     m = read_manifest(data)
     m = m[m.participant.isin(participants)]
@@ -46,8 +46,8 @@ def evaluate(bundle, data, participants=None, stride=None, progress=True, enrol:
                 raise ValueError(f"{data}: {part} has {len(normal)} normal recording(s); enrolling with {enrol} "
                                  f"leaves none to count false alarms on")
             take = list(normal.episode[:enrol])
-            enrolments[part] = E.enrol(b, E.manifest_recordings(data, take), part, stride,
-                                       min_clips or E.MIN_CLIPS)
+            enrolments[part] = enrol_operator(b, manifest_recordings(data, take), part, stride,
+                                              min_clips or MIN_CLIPS)
             m = m[~m.episode.isin(take)]
     per, streams, ev = _replay_all(b, m, data, stride, progress, enrolments)
     summary = _summarise(per, streams, unlabelled)

@@ -122,8 +122,8 @@ class Monitor:
         if mode == "openvino":  # converted and compiled here, not on the first clip (seconds; ~1 min at paper size)
             import torch
 
-            from .. import features as fx
-            self._openvino = fx.runner(bundle.backbone, "openvino", logits=True)
+            from ..features import runner
+            self._openvino = runner(bundle.backbone, "openvino", logits=True)
             self._openvino(torch.zeros(1, 3, self.pre.frames_kept, self.pre.crop, self.pre.crop))
         self.video_start_s = float(video_start_s)
         self._sensors(bundle.meta["sensor"], pre["clip_frames"] / pre["fps"])

@@ -24,7 +24,7 @@ OUTPUT_COLUMNS = ["recording", "clip", "start_s", "end_s", "score", "p_value", "
 
 
 def predict_recordings(b, rows: pd.DataFrame) -> pd.DataFrame:
-    from madri_core.live import enrol as E
+    from madri_core.live.enrol import load as load_enrolment
     from madri_core.live.monitor import Decision, Monitor
     from madri_core.live.replay import bag_messages, bag_topics, find_video_start, replay
     if "video" not in rows.columns:
@@ -45,7 +45,7 @@ def predict_recordings(b, rows: pd.DataFrame) -> pd.DataFrame:
             else:
                 start = 0.0
         enr = r.get("enrolment")
-        enrolment = E.load(enr, b) if isinstance(enr, str) and enr else None
+        enrolment = load_enrolment(enr, b) if isinstance(enr, str) and enr else None
         m = Monitor(b, video_start_s=float(start), enrolment=enrolment)
         res = replay(m, video, bag, sg)
         for d in res["outputs"]:
@@ -71,8 +71,8 @@ class BundleModel(mlflow.pyfunc.PythonModel):
 def log_and_register(bundle_dir: Path, registered_name: str) -> str:
     """Log the bundle as a pyfunc model in a new MLflow run and register it; returns models:/name/version."""
     from madri_core import tracking
-    from madri_core.live import bundle as B
-    meta = B.verify(bundle_dir)
+    from madri_core.live.bundle import verify as verify_bundle
+    meta = verify_bundle(bundle_dir)
     with tracking.run(name=f"export {meta['model']}"):
         tracking.log_params({"bundle_model": meta["model"], "bundle_stride": meta["preprocess"]["stride"],
                              "bundle_format": meta["format"]})

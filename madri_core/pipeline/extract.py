@@ -31,39 +31,39 @@ def run(p: dict, progress: bool = True, rank: int = 0, world: int = 1) -> Extrac
     table are unchanged). With world > 1, this rank extracts its shard; rank 0 merges all shards."""
     import torch
 
-    from .. import features as fx
-    from .. import finetune as ft
+    from .. import features
+    from .. import finetune
     ckpt = paths.checkpoint(p["name"])
-    ck = ft.load_checkpoint(ckpt)
-    pre = fx.preprocess_of(ck, p, ckpt)
-    model = ft.model_from_checkpoint(ck).to(ft.device())
+    ck = finetune.load_checkpoint(ckpt)
+    pre = features.preprocess_of(ck, p, ckpt)
+    model = finetune.model_from_checkpoint(ck).to(finetune.device())
     t = clip_table(p, progress)
-    out = fx.cache_path(ckpt, pre, t, p["extract_mode"])
+    out = features.cache_path(ckpt, pre, t, p["extract_mode"])
     if out.exists():
         print(f"features reused: {out}")
         info = json.loads(str(np.load(out)["info"]))
         return _result(out, True, info)
-    rows = fx.shard_of(t, rank, world)
+    rows = features.shard_of(t, rank, world)
     mode = p["extract_mode"]
     choice = None
     if mode == "auto":
         sample = torch.stack([pre(c) for c in _first_clips(t, p["extract_batch"])])
-        choice = fx.choose_mode(model, sample)
+        choice = features.choose_mode(model, sample)
         mode = choice["mode"]
         print("inference modes (s per clip, min cosine to fp32): " + ", ".join(
             f"{m} {v['s_per_clip']:.4f} / {v['min_cosine']:.5f}" for m, v in choice["timings"].items()) + f" -> {mode}")
-    feats, timing = fx.extract(model, t, pre, p["extract_batch"], mode, rows, progress, logits=True)
+    feats, timing = features.extract(model, t, pre, p["extract_batch"], mode, rows, progress, logits=True)
     logits = timing.pop("logits")
     info = {**timing, "shard_clips": timing["clips"], "mode": mode, "clips": len(t), "dim": int(feats.shape[1]),
             "world": world, "mode_timings": choice["timings"] if choice else {}}
     if world == 1:
-        fx.save_features(out, t.clips.clip_id, feats, info, logits)
+        features.save_features(out, t.clips.clip_id, feats, info, logits)
     else:
-        fx.save_features(paths.feature_shard(out, rank, world), t.clips.clip_id.iloc[rows], feats, info, logits)
+        features.save_features(paths.feature_shard(out, rank, world), t.clips.clip_id.iloc[rows], feats, info, logits)
         if torch.distributed.is_initialized():
             torch.distributed.barrier()
         if rank == 0:
-            fx.merge_shards(out, t, world, info)
+            features.merge_shards(out, t, world, info)
     tracking.log_metrics({"s_per_clip_total": timing["s_per_clip_total"], "s_per_clip_model": timing["s_per_clip_model"],
                           "clips_per_s": timing["clips_per_s"]})
     tracking.log_params({"inference_mode": mode, "feature_dim": int(feats.shape[1]), "clips": len(t)})
@@ -88,22 +88,23 @@ def feature_table(p: dict, progress: bool = False, stride: int | None = None) ->
     from the classifier's logits decoded online by the run's task grammar (`phase_blocks`; where the run has
     a grammar). `stride`: the clips cut at another stride (frames; default the run's `clip_stride`), decoded
     as the monitor decodes them at that stride (one filter per clip phase)."""
-    from .. import features as fx
-    from .. import finetune as ft
+    from .. import features
+    from .. import finetune
     ckpt = paths.checkpoint(p["name"])
-    pre = fx.preprocess_of(ft.load_checkpoint(ckpt), p, ckpt)
+    pre = features.preprocess_of(finetune.load_checkpoint(ckpt), p, ckpt)
     interleave = 1 if stride is None else max(1, int(p["clip_stride"]) // int(stride))
     if stride is not None:
         p = {**p, "clip_stride": int(stride)}
     t = clip_table(p, progress)
-    path = fx.cache_path(ckpt, pre, t, p["extract_mode"])
+    path = features.cache_path(ckpt, pre, t, p["extract_mode"])
     if not path.exists():
         raise FileNotFoundError(f"{path}: no features for this checkpoint and clip table; run notebook 02 first")
-    t.blocks["vision"] = fx.load_features(path, t)
+    t.blocks["vision"] = features.load_features(path, t)
     t.blocks[modalities.SEQUENCE] = sequence_block(t.clips, t.blocks["vision"], interleave)
     gpath = paths.grammar_file(p["name"])
     if gpath.exists():  # (notebook 01 writes it beside the checkpoint; without it the table has no phase blocks)
-        t.blocks.update(phase_blocks(t.clips, fx.load_features(path, t, "logits"), Grammar.load(gpath), interleave))
+        logits = features.load_features(path, t, "logits")
+        t.blocks.update(phase_blocks(t.clips, logits, Grammar.load(gpath), interleave))
     return t
 
 

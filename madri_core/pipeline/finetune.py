@@ -29,7 +29,7 @@ class FinetuneResult:
 
 def run(p: dict, run_id: str = "", progress: bool = True, max_epochs: int | None = None) -> FinetuneResult | None:
     """Train (or resume) and evaluate; under torchrun, ranks other than 0 train and return None."""
-    from .. import finetune as ft
+    from .. import finetune
     from .. import report
     from ..grammar import Grammar
     from ..grammar import sequences as grammar_sequences
@@ -48,20 +48,21 @@ def run(p: dict, run_id: str = "", progress: bool = True, max_epochs: int | None
         raise ValueError(f"{data_root(p)}, train_participants {p['train_participants']}: {e}") from e
     yva = val_t.clips.action_idx.to_numpy()
     out, Xva, n_train, train_s = _train_or_adopt(p, pre, val_t, run_id, progress, max_epochs)
-    if ft.world()[0] != 0:
+    if finetune.world()[0] != 0:
         return None
     print(f"backbone: {out['meta']['weights_source']}")
     tracking.set_tag("weights_source", out["meta"]["weights_source"])
-    best = ft.load_checkpoint(out["best"])
-    model = ft.model_from_checkpoint(best)
-    Xte = ft.clip_tensors(test_t, Preprocess(p["resize"], p["crop"], p["frames_kept"]), progress, "decode test clips")
+    best = finetune.load_checkpoint(out["best"])
+    model = finetune.model_from_checkpoint(best)
+    centred = Preprocess(p["resize"], p["crop"], p["frames_kept"])  # the test clips uncropped by any jitter
+    Xte = finetune.clip_tensors(test_t, centred, progress, "decode test clips")
     if jitter:
-        Xva = ft.center(Xva, jitter)
+        Xva = finetune.center(Xva, jitter)
     gram.save(paths.grammar_file(p["name"]))
     y = {"val": yva, "test": test_t.clips.action_idx.to_numpy()}
     pred = _predictions(gram, {"val": val_t.clips, "test": test_t.clips},
-                        {"val": ft.logits(model, Xva), "test": ft.logits(model, Xte)})
-    res = {k: ft.scores(y[k.split("_")[0]], v) for k, v in pred.items()}
+                        {"val": finetune.logits(model, Xva), "test": finetune.logits(model, Xte)})
+    res = {k: finetune.scores(y[k.split("_")[0]], v) for k, v in pred.items()}
     metrics, rows = _decoding_metrics(res)
     best_names = {"val_macro_f1": "best_val_macro_f1", "val_accuracy": "best_val_accuracy"}  # the best epoch's
     tracking.log_metrics({**{best_names.get(k, k): v for k, v in metrics.items()},
@@ -93,23 +94,23 @@ def _train_or_adopt(p: dict, pre, val_t, run_id: str, progress: bool, max_epochs
     """The backbone: trained (or resumed) on the training participants' clips (decoded before the validation
     clips), or with ft_from another run's, nothing trained here. Returns finetune.fit's result, the validation
     clips' tensors, the number of training clips and the seconds it took."""
-    from .. import finetune as ft
+    from .. import finetune
     yva = val_t.clips.action_idx.to_numpy()
     if p["ft_from"]:  # another run's backbone, scored on this run's participants
-        Xva = ft.clip_tensors(val_t, pre, progress, "decode val clips")
+        Xva = finetune.clip_tensors(val_t, pre, progress, "decode val clips")
         tracking.log_params({"train_clips": 0, "val_clips": len(Xva)})
         t0 = time.perf_counter()
-        out = ft.adopt(p, paths.finetune_dir(p["name"]))
+        out = finetune.adopt(p, paths.finetune_dir(p["name"]))
         print(f"fine-tuning taken from the run {p['ft_from']!r} (ft_from): {out['best']}")
         tracking.set_tag("ft_from", p["ft_from"])
         return out, Xva, 0, time.perf_counter() - t0
     train_t = clip_table(p, progress, clip_stride=p["ft_train_stride"])
     train_t = train_t.subset((split_of(train_t.clips, p) == "train") & _usable(p, train_t.clips))
-    Xtr = ft.clip_tensors(train_t, pre, progress, "decode train clips")
-    Xva = ft.clip_tensors(val_t, pre, progress, "decode val clips")
+    Xtr = finetune.clip_tensors(train_t, pre, progress, "decode train clips")
+    Xva = finetune.clip_tensors(val_t, pre, progress, "decode val clips")
     tracking.log_params({"train_clips": len(Xtr), "val_clips": len(Xva)})
     t0 = time.perf_counter()
-    out = ft.fit(p, Xtr, train_t.clips.action_idx.to_numpy(), Xva, yva, paths.finetune_dir(p["name"]), run_id,
+    out = finetune.fit(p, Xtr, train_t.clips.action_idx.to_numpy(), Xva, yva, paths.finetune_dir(p["name"]), run_id,
                  on_epoch=lambda ep, m: tracking.log_metrics(m, step=ep), progress=progress,
                  max_epochs=max_epochs, soft=train_t.blocks["actions"])
     return out, Xva, int(len(Xtr)), time.perf_counter() - t0

@@ -59,13 +59,13 @@ def _bag_writer(path: Path, fmt: str):
 def _franka_fields(franka: dict, i: int, header, shapes: dict, Errors, no_errors) -> dict:
     """Sample i's FrankaState fields: the header, the errors (a joint reflex in reflex mode), the robot mode, and
     each other field from `franka` (zero when not given)."""
-    from . import franka as fm
+    from . import franka as franka_msgs
     kw = {}
     for name, width in shapes.items():
         if name == "header":
             kw[name] = header
         elif name in ("current_errors", "last_motion_errors"):
-            reflex = int(franka["robot_mode"][i]) == fm.ROBOT_MODE_REFLEX
+            reflex = int(franka["robot_mode"][i]) == franka_msgs.ROBOT_MODE_REFLEX
             kw[name] = Errors(**{**no_errors.__dict__, "joint_reflex": reflex}) if reflex else no_errors
         elif name == "robot_mode":
             kw[name] = int(franka["robot_mode"][i])
@@ -90,19 +90,20 @@ def write_robot_bag(path: Path, fmt: str, stamps_ns, arm: dict, fingers: dict, f
     Header, Time = store.types["std_msgs/msg/Header"], store.types["builtin_interfaces/msg/Time"]
     header_kw = {"seq": 0} if fmt == "ros1" and "seq" in Header.__dataclass_fields__ else {}
     if franka is not None:
-        from . import franka as fm
-        fm.register(store)
-        State, Errors = store.types[fm.FRANKA_STATE], store.types[fm.ERRORS]
+        from . import franka as franka_msgs
+        franka_msgs.register(store)
+        State, Errors = store.types[franka_msgs.FRANKA_STATE], store.types[franka_msgs.ERRORS]
         no_errors = Errors(**{k: False for k in Errors.__dataclass_fields__})
         # field -> fixed array length (0: a scalar or a message), from the registered definition
-        shapes = {name: (d[1][1] if d[0].name == "ARRAY" else 0) for name, d in store.fielddefs[fm.FRANKA_STATE][1]}
+        fields = store.fielddefs[franka_msgs.FRANKA_STATE][1]
+        shapes = {name: (d[1][1] if d[0].name == "ARRAY" else 0) for name, d in fields}
     with writer:
         conns = {
             ARM_TOPIC: (writer.add_connection(ARM_TOPIC, JOINT_STATE, typestore=store), ARM_NAMES, arm),
             GRIPPER_TOPIC: (writer.add_connection(GRIPPER_TOPIC, JOINT_STATE, typestore=store), FINGER_NAMES, fingers),
         }
         if franka is not None:
-            fconn = writer.add_connection(FRANKA_STATE_TOPIC, fm.FRANKA_STATE, typestore=store)
+            fconn = writer.add_connection(FRANKA_STATE_TOPIC, franka_msgs.FRANKA_STATE, typestore=store)
         for i, ns in enumerate(stamps_ns):
             ns = int(ns)
             stamp = Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
@@ -118,7 +119,7 @@ def write_robot_bag(path: Path, fmt: str, stamps_ns, arm: dict, fingers: dict, f
                 writer.write(conn, ns, serialize(msg, JOINT_STATE))
             if franka is not None:
                 msg = State(**_franka_fields(franka, i, header, shapes, Errors, no_errors))
-                writer.write(fconn, ns, serialize(msg, fm.FRANKA_STATE))
+                writer.write(fconn, ns, serialize(msg, franka_msgs.FRANKA_STATE))
 
 
 def write_csv(path: Path, header, rows) -> None:

@@ -67,18 +67,21 @@ def common_clips(scores: pd.DataFrame, models, split: str = "test") -> pd.Index:
     return keep if keep is not None else pd.Index([])
 
 
-def _matched(W, info: pd.DataFrame, key: str, n: int, seed: int, kind: str | None = None, W_b=None) -> dict:
-    """Matched AUROC of the runs W over `info`'s clips (`scoring.matched_auroc_over_runs`), or with W_b, the
-    paired difference against them (`scoring.paired_bootstrap`); `kind`: one failure kind's videos against every
-    normal video; `videos`: anomalous videos counted (the interval is NaN with fewer than 2)."""
+def _matched(runs, info: pd.DataFrame, key: str, n: int, seed: int, kind: str | None = None,
+             against=None) -> dict:
+    """Matched AUROC of `runs` (runs x clips scores) over `info`'s clips (`scoring.matched_auroc_over_runs`), or
+    with `against` (another model's runs x the same clips), the paired difference (`scoring.paired_bootstrap`);
+    `kind`: one failure kind's videos against every normal video; `videos`: anomalous videos counted (the interval
+    is NaN with fewer than 2)."""
     y = info.anomaly.to_numpy(bool)
     if kind is not None:  # one failure kind: its videos' anomalous clips against every normal video
         keep = (info.anomaly_type == kind).to_numpy() | scoring.normal_video(y, info.episode.to_numpy())
-        W, info, y = W[:, keep], info[keep], y[keep]
-        W_b = None if W_b is None else W_b[:, keep]
+        runs, info, y = runs[:, keep], info[keep], y[keep]
+        against = None if against is None else against[:, keep]
     k = info["clip"].to_numpy() if key == "index" else info.action.to_numpy()
     args = (y, info.episode.to_numpy(), k, info.fold.to_numpy(), n, seed)
-    r = scoring.matched_auroc_over_runs(W, *args) if W_b is None else scoring.paired_bootstrap(W, W_b, *args)
+    r = (scoring.matched_auroc_over_runs(runs, *args) if against is None
+         else scoring.paired_bootstrap(runs, against, *args))
     r["videos"] = int(info[info.anomaly].episode.nunique())
     if r["videos"] < 2:  # one anomalous video: resampling says nothing about other videos of its kind
         r["lo"] = r["hi"] = np.nan
@@ -91,13 +94,14 @@ def pooled(scores: pd.DataFrame, p: dict, split: str = "test") -> pd.DataFrame:
     reference), events at each run's deployable threshold (mean over runs), the paper protocol per fold."""
     rows = []
     for m in [m for m in p["models"] if (scores.model == m).any()]:
-        W, info = _runs(scores, m, split, common_clips(scores, [m], split))
+        runs, info = _runs(scores, m, split, common_clips(scores, [m], split))
         if not info.anomaly.any():
             continue
-        row = {"model": m, "runs": len(W), "clips": len(info), "anomalous_videos": int(info[info.anomaly].episode.nunique()),
+        row = {"model": m, "runs": len(runs), "clips": len(info),
+               "anomalous_videos": int(info[info.anomaly].episode.nunique()),
                "normal_videos": int(info[~info.episode.map(info.groupby("episode").anomaly.any())].episode.nunique())}
         for key in ("index", "phase"):
-            r = _matched(W, info, key, p["study_bootstrap"], p["seed"])
+            r = _matched(runs, info, key, p["study_bootstrap"], p["seed"])
             row.update({f"auroc_{key}": r["auroc"], f"auroc_{key}_lo": r["lo"], f"auroc_{key}_hi": r["hi"]})
             row[f"auroc_{key}_clip_time"] = _matched(info.start_s.to_numpy(float)[None, :], info, key, 10, p["seed"])["auroc"]
         s = scores[(scores.model == m) & (scores.split == split) & scores.clip_id.isin(info.clip_id)]
@@ -138,11 +142,11 @@ def by_kind(scores: pd.DataFrame, p: dict) -> pd.DataFrame:
     rows = []
     kinds = sorted(k for k in scores.anomaly_type.unique() if k)
     for m in [m for m in p["models"] if (scores.model == m).any()]:
-        W, info = _runs(scores, m, "test", common_clips(scores, [m]))
+        runs, info = _runs(scores, m, "test", common_clips(scores, [m]))
         for kind in kinds:
             if not ((info.anomaly_type == kind) & info.anomaly).any():
                 continue
-            r = _matched(W, info, "index", p["study_bootstrap"], p["seed"], kind)
+            r = _matched(runs, info, "index", p["study_bootstrap"], p["seed"], kind)
             rows.append({"model": m, "kind": kind, "videos": r["videos"], "auroc_index": r["auroc"],
                          "lo": r["lo"], "hi": r["hi"]})
     return pd.DataFrame(rows)
@@ -172,13 +176,13 @@ def claims(scores: pd.DataFrame, p: dict) -> pd.DataFrame:
     kinds = [None] + sorted(k for k in scores.anomaly_type.unique() if k)
     for a, b, paper in resolve_claims(scores, p):
         ids = common_clips(scores, [a, b])
-        Wa, info = _runs(scores, a, "test", ids)
-        Wb, info_b = _runs(scores, b, "test", ids)
+        runs_a, info = _runs(scores, a, "test", ids)
+        runs_b, info_b = _runs(scores, b, "test", ids)
         assert (info_b.clip_id.to_numpy() == info.clip_id.to_numpy()).all()  # both in clip-id order
         for kind in kinds:
             if kind is not None and not ((info.anomaly_type == kind) & info.anomaly).any():
                 continue
-            r = _matched(Wa, info, "index", p["study_bootstrap"], p["seed"], kind, W_b=Wb)
+            r = _matched(runs_a, info, "index", p["study_bootstrap"], p["seed"], kind, against=runs_b)
             rows.append({"claim": f"{a} > {b}", "a": a, "b": b, "kind": kind or "all", "videos": r["videos"],
                          "clips": int(len(info)) if kind is None else int(((info.anomaly_type == kind) | (info.anomaly_type == "")).sum()),
                          "paper": "" if paper is None else f"{paper:+.2f}",

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import shutil
 
-from .. import modalities, params as P, paths
+from .. import modalities, params, paths
 from ..folds import Fold, make_folds
 
 
@@ -45,9 +45,9 @@ def fold_params(p: dict, fold: Fold, bb: int) -> dict:
 
 # ---------------------------------------------------------------- stages
 def finetune_done(q: dict) -> bool:
-    from .. import finetune as ft
+    from .. import finetune
     ck, gram = paths.checkpoint(q["name"]), paths.grammar_file(q["name"])
-    return ck.exists() and gram.exists() and ft.load_checkpoint(ck)["meta"]["config_id"] == ft.config_id(q)
+    return ck.exists() and gram.exists() and finetune.load_checkpoint(ck)["meta"]["config_id"] == finetune.config_id(q)
 
 
 def share_checkpoint(q: dict, other: str) -> bool:
@@ -61,7 +61,7 @@ def share_checkpoint(q: dict, other: str) -> bool:
 
 def detector_identity(q: dict) -> dict:
     """The parameters a detector run's outputs depend on (`params.identity`; the dataset by its resolved folder)."""
-    return P.identity(q, "detect")
+    return params.identity(q, "detect")
 
 
 def same_run(p: dict, q: dict, r: dict) -> bool:
@@ -73,7 +73,7 @@ def same_run(p: dict, q: dict, r: dict) -> bool:
     if not other or not ck_o.exists() or not ck_r.exists():
         return False
     try:
-        o = P.with_overrides(P.load(f"{other}.yaml"), {"data_dir": r["data_dir"]})
+        o = params.with_overrides(params.load(f"{other}.yaml"), {"data_dir": r["data_dir"]})
     except (FileNotFoundError, ValueError):
         return False
     return detector_identity(o) == detector_identity(r) and file_sha(ck_o) == file_sha(ck_r)

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
-from .. import modalities, params as P, paths, tracking
+from .. import modalities, params, paths, tracking
 from ..folds import Fold
 from ..stages import Stages
 from . import tasks
@@ -23,22 +23,22 @@ def run(params_file: str, data_dir: str | None = None, progress: bool = True, ex
     """The whole study; resumes. Returns 1 when a stage failed (the others still ran). `executor`: where its
     tasks run (`executor.parse`: serial, local:N, tcp://HOST:PORT, slurm); `threads`: each task's torch threads
     (default: `executor.default_threads`). The outputs do not depend on the executor at equal `threads`."""
-    from .. import executor as X
-    p = P.load(params_file)
+    from .. import executor as executors
+    p = params.load(params_file)
     if data_dir:
-        p = P.with_overrides(p, {"data_dir": str(Path(data_dir).resolve())})
+        p = params.with_overrides(p, {"data_dir": str(Path(data_dir).resolve())})
     if p["ft_from"]:
-        raise P.ParamsError(f"{params_file}: ft_from ({p['ft_from']!r}) is for a single run; the study fine-tunes "
+        raise params.ParamsError(f"{params_file}: ft_from ({p['ft_from']!r}) is for a single run; the study fine-tunes "
                             "every fold on that fold's training participants (study_share reuses the single split's)")
-    X.parse(executor)
+    executors.parse(executor)
     if threads is not None and threads < 1:
-        raise X.ExecutorError(f"--threads must be >= 1, got {threads}")
+        raise executors.ExecutorError(f"--threads must be >= 1, got {threads}")
     folds = plan(p)
-    threads = threads or X.default_threads(executor, p)
+    threads = threads or executors.default_threads(executor, p)
     with paths.run_lock(p["name"], "study") as killed:
         if killed:
             tracking.mark_killed(f"study {p['name']}")
-        ex = X.make(executor, p)
+        ex = executors.make(executor, p)
         try:
             return _run(p, folds, params_file, progress, ex, threads)
         finally:  # Ctrl-C included: the cluster this command started stops with it
@@ -69,11 +69,11 @@ def sizing(p: dict, costs_from: str = "") -> pd.DataFrame:
 
 
 def _run(p: dict, folds: list[Fold], params_file: str, progress: bool, ex, threads: int | None) -> int:
-    from .. import executor as X
+    from .. import executor as executors
     from ..pipeline.data import data_root
     sweep = tracking.Sweep(p["name"], p, tags={"madri.params": str(params_file), "madri.kind": "study",
                                               "madri.executor": ex.kind}, kind="study")
-    hosts = X.check(ex, str(data_root(p)), str(paths.results_dir()), tracking.tracking_uri())
+    hosts = executors.check(ex, str(data_root(p)), str(paths.results_dir()), tracking.tracking_uri())
     print(f"study {p['name']}: {len(folds)} folds; executor {ex.kind} on {', '.join(hosts)}, "
           f"{threads or 'default'} thread(s) a task; MLflow {tracking.tracking_uri()} (parent run {sweep.parent})")
     for f in folds:
