@@ -86,8 +86,8 @@ CONFIRM_CALIBRATION ?= direct
 CALIBRATION_DATA ?= data/sim_calibration_seed0
 CONFIRM_BUNDLE := results/default/bundles/$(CONFIRM_MODEL)_fa$(CONFIRM_TARGET)_$(CONFIRM_CALIBRATION)
 confirm-detectors: $(STAMP)
-	test -f results/default/models/$(CONFIRM_MODEL)/detector/detector.json || { echo "make confirm-detectors: run make ablation first (its $(CONFIRM_MODEL) detector)"; exit 2; }
 	case "$(CONFIRM_CALIBRATION)" in direct|cross) ;; *) echo "make confirm-detectors: CONFIRM_CALIBRATION is direct or cross, not $(CONFIRM_CALIBRATION)"; exit 2;; esac
+	test -f results/default/models/$(CONFIRM_MODEL)/detector/detector.json || { echo "make confirm-detectors: run make ablation first (its $(CONFIRM_MODEL) detector)"; exit 2; }
 	test -f $(CALIBRATION_DATA)/manifest.csv || $(PY) -m madri_core simulate --profile calibration --seed 0 --out $(CALIBRATION_DATA)
 	test $(CONFIRM_BUNDLE)/bundle.json -nt results/default/models/$(CONFIRM_MODEL)/detector/detector.json || $(PY) -m madri_core export --params params/default.yaml --data $(DATA) --model $(CONFIRM_MODEL) $(if $(filter cross,$(CONFIRM_CALIBRATION)),--cross-calibration) --calibration-data $(CALIBRATION_DATA) --target-fa-per-min $(CONFIRM_TARGET) --out $(CONFIRM_BUNDLE)
 	test -f $(CONFIRM_DATA)/manifest.csv || $(PY) -m madri_core simulate --profile $(CONFIRM_PROFILE) --seed $(CONFIRM_SEED) --out $(CONFIRM_DATA)
