@@ -302,3 +302,10 @@ def test_make_confirm_detectors_calibrates_as_asked_and_refuses_another_word():
     assert "--profile confirm_long --seed 8" in plan[""].stdout and "confirm_phase_mass_seed8" in plan[""].stdout
     bad = subprocess.run(make + ["CONFIRM_CALIBRATION=pooled"], cwd=ROOT, capture_output=True, text=True)
     assert bad.returncode != 0 and "CONFIRM_CALIBRATION is direct or cross, not pooled" in bad.stdout + bad.stderr
+
+
+def test_every_test_file_has_its_row_in_the_testing_guide():
+    """docs/testing.md's table names every tests/test_*.py, so a newcomer finds what each one holds the code to."""
+    guide = (ROOT / "docs" / "testing.md").read_text()
+    missing = [f.name for f in sorted((ROOT / "tests").glob("test_*.py")) if f"| `{f.name}` |" not in guide]
+    assert not missing, f"docs/testing.md has no row for {missing}"
