@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import os
+from contextlib import contextmanager
 
 
 class ExecutorError(ValueError):
@@ -139,6 +140,26 @@ def slurm_cluster(p: dict):
 def make(spec: str, p: dict):
     """The executor an --executor value names (serial: no Dask imported)."""
     return Serial() if parse(spec)[0] == "serial" else Dask(spec, p)
+
+
+@contextmanager
+def running(spec: str, p: dict):
+    """The executor `spec` names, stopped whatever happens inside, Ctrl-C included. A Dask executor's workers start
+    with Ctrl-C deferred, and no Ctrl-C is lost to a callback of Dask's (`lifetime.CtrlC`)."""
+    if parse(spec)[0] == "serial":
+        yield Serial()
+        return
+    from .lifetime import CtrlC
+    ex = None
+    with CtrlC() as ctrl_c:
+        try:
+            with ctrl_c.deferred():
+                ex = make(spec, p)
+            yield ex
+        finally:
+            ctrl_c.heard()
+            if ex is not None:
+                ex.close()
 
 
 def _probe(data_dir: str, results: str) -> dict:

@@ -79,11 +79,8 @@ def ablate(params_file: str, data_dir: str | None = None, progress: bool = True,
             if n:
                 print(f"marked {n} MLflow run(s) of the killed sweep KILLED")
         threads = threads or executors.default_threads(executor, p)
-        ex = executors.make(executor, p)
-        try:
+        with executors.running(executor, p) as ex:  # Ctrl-C included: the cluster this command started stops with it
             return _ablate(p, params_path, overrides, only, ex, threads)
-        finally:  # Ctrl-C included: the cluster this command started stops with it
-            ex.close()
 
 
 def notebook_task(label: str, nb: str, name: str, parameters: dict, out_name: str, threads: int | None,

@@ -1,5 +1,6 @@
 """No process outlives the command that started it: a `simulate` killed with SIGKILL (itself only, not its
-process group) leaves none of its pool workers behind, a sweep none of its notebook kernels."""
+process group) leaves none of its pool workers behind, a sweep none of its notebook kernels; and a Ctrl-C is never
+lost, not even to a garbage-collector callback or while a cluster starts."""
 import os
 import signal
 import subprocess
@@ -7,6 +8,7 @@ import sys
 import time
 
 import psutil
+import pytest
 
 
 def _cmd(p) -> str:
@@ -85,3 +87,56 @@ def test_ctrl_c_stops_the_local_cluster_a_study_started_and_leaves_no_process(sm
                                      "--data", str(smoke), "--executor", "local:2", "--threads", "1", "--quiet"],
                                     workers, tmp_path, env=env, wait_s=120, reap_s=5, sig=signal.SIGINT)
     assert not alive, f"{len(alive)} process(es) outlived the interrupted study: {[_cmd(p)[:80] for p in alive]}"
+
+
+def _default_sigint():
+    """Python's own Ctrl-C handler for the test's length (a test worker may run with another)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    return lambda: signal.signal(signal.SIGINT, previous)
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # the drop this test provokes
+def test_a_ctrl_c_that_a_gc_callback_swallowed_is_raised_again():
+    """Python drops what a garbage-collector callback raises (Dask's scheduler runs one in the command's process):
+    a Ctrl-C landing there is lost, but inside `CtrlC` it is sent again until it reaches the code."""
+    import gc
+    from madri_core.lifetime import CtrlC
+    landed = []
+
+    def callback(phase, info):
+        if phase == "start" and not landed:
+            landed.append(True)
+            os.kill(os.getpid(), signal.SIGINT)  # handled here, inside the callback: the exception is dropped
+
+    restore = _default_sigint()
+    gc.callbacks.append(callback)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with CtrlC(period_s=0.1):
+                gc.collect()
+                assert landed
+                deadline = time.time() + 5
+                while time.time() < deadline:  # without the repeat, nothing interrupts this
+                    time.sleep(0.01)
+    finally:
+        gc.callbacks.remove(callback)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # CtrlC put the handler back
+        restore()
+
+
+def test_a_ctrl_c_while_workers_start_waits_for_them_and_is_not_lost():
+    """Inside `deferred()` (a cluster starting) Ctrl-C is noted, the block finishes, then KeyboardInterrupt."""
+    from madri_core.lifetime import CtrlC
+    restore = _default_sigint()
+    steps = []
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with CtrlC(period_s=0.1) as ctrl_c:
+                with ctrl_c.deferred():
+                    os.kill(os.getpid(), signal.SIGINT)
+                    time.sleep(0.3)
+                    steps.append("started")
+                steps.append("never")
+    finally:
+        restore()
+    assert steps == ["started"]

@@ -38,11 +38,8 @@ def run(params_file: str, data_dir: str | None = None, progress: bool = True, ex
     with paths.run_lock(p["name"], "study") as killed:
         if killed:
             tracking.mark_killed(f"study {p['name']}")
-        ex = executors.make(executor, p)
-        try:
+        with executors.running(executor, p) as ex:  # Ctrl-C included: the cluster this command started stops with it
             return _run(p, folds, params_file, progress, ex, threads)
-        finally:  # Ctrl-C included: the cluster this command started stops with it
-            ex.close()
 
 
 def tasks_of(p: dict) -> pd.DataFrame:
