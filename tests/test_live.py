@@ -254,7 +254,9 @@ def _batch_fused_scores(b, run_params, episode) -> pd.DataFrame:
     t = tables.load(Path(q["data_dir"]), q, progress=False)
     rows = np.flatnonzero((t.clips.episode == episode).to_numpy())
     pre = b.meta["preprocess"]
-    feats, info = fx.extract(b.backbone, t, Preprocess(pre["resize"], pre["crop"], pre["frames_kept"]), 8, "fp32",
+    # one clip a batch, as the monitor runs the backbone: the same kernels give the same logits, so a phase that
+    # the online decoder finds nearly tied cannot fall one way here and the other way live
+    feats, info = fx.extract(b.backbone, t, Preprocess(pre["resize"], pre["crop"], pre["frames_kept"]), 1, "fp32",
                              rows, progress=False, logits=True)
     from madri_core.pipeline.detect import sensor_groups, split_groups
     clips = t.clips.iloc[rows].reset_index(drop=True)
