@@ -1087,6 +1087,25 @@ class FusedDetector(Detector):
             out[name] = p
         return out
 
+    def calibrate_blocks(self, X) -> dict[str, int]:
+        """Re-calibrates every scored block (the watchdog keeps its gaps) on the normal clips `X`, e.g. of people
+        the detector never saw: each block's p-values then say how unusual a clip is among those people, so a
+        block that runs high for every new person (how they take the cup moves the fingers' timing) stops
+        outvoting the others. The blocks' scorers stay as fitted. Returns the clips each block got; a block
+        with fewer than 2 complete ones raises, naming it."""
+        X = np.asarray(X, np.float32)
+        phase = self._phase(X)
+        new = {}
+        for name, B in self._inputs(X):
+            if name == "silence":
+                continue
+            ok = np.isfinite(B).all(1)
+            if ok.sum() < 2:
+                raise ValueError(f"{name}: {int(ok.sum())} calibration clips with complete values; it needs at least 2")
+            new[name] = self._score(name, self.parts_[name], B[ok], phase[ok])
+        self.calibration_.update(new)
+        return {name: len(v) for name, v in new.items()}
+
     def decision_function(self, X):
         return combine_pvalues(np.column_stack(list(self.block_pvalues(X).values())), self.combine)
 

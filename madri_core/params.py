@@ -5,6 +5,7 @@ base.yaml and keep its type (an int may stand for a float); anything else is an 
 file, raised before any work starts."""
 from __future__ import annotations
 
+import functools
 import re
 from pathlib import Path
 
@@ -60,15 +61,20 @@ def section_of(key: str) -> str:
     raise KeyError(f"{key!r} is in no section of params.SECTIONS")
 
 
+@functools.lru_cache(maxsize=None)
+def _section_classes(base_file: str, mtime_ns: int) -> dict:
+    """section name -> its frozen dataclass, typed as base.yaml's defaults (built once per version of the file)."""
+    import dataclasses
+    base = _read(Path(base_file))
+    return {name: dataclasses.make_dataclass(name.title().replace("_", ""), [(k, type(base[k])) for k in keys],
+                                             frozen=True) for name, keys in SECTIONS.items()}
+
+
 def sections(params: dict) -> dict:
     """section name -> a frozen dataclass of its values, typed as base.yaml's defaults (a read-only, typed view)."""
-    import dataclasses
-    base = _read((paths.PARAMS / BASE).resolve())
-    out = {}
-    for name, keys in SECTIONS.items():
-        cls = dataclasses.make_dataclass(name.title().replace("_", ""), [(k, type(base[k])) for k in keys], frozen=True)
-        out[name] = cls(**{k: params[k] for k in keys})
-    return out
+    base_file = (paths.PARAMS / BASE).resolve()
+    classes = _section_classes(str(base_file), base_file.stat().st_mtime_ns)
+    return {name: cls(**{k: params[k] for k in SECTIONS[name]}) for name, cls in classes.items()}
 
 
 def identity(params: dict, stage: str) -> dict:

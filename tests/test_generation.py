@@ -62,6 +62,23 @@ def test_the_long_confirmation_profile_has_twice_the_normal_recordings_and_no_ep
     assert len({s.seed for s in specs}) == 240 and not {s.seed for s in specs} & others
 
 
+def test_the_development_profile_holds_only_people_the_default_split_never_trains_nor_tests_on():
+    """`dev_people`: P7-P10 (never a training, validation or test participant of the default split), every
+    failure kind 4 times, no episode seed shared with the default or study sets of that seed."""
+    from madri_core import params as P
+    specs = plan_episodes("dev_people", 0)
+    people = {s.participant.pid for s in specs}
+    p = P.load("default.yaml")
+    assert people == {"P7", "P8", "P9", "P10"} and len(specs) == 120
+    assert not people & set(p["train_participants"] + p["val_participants"] + p["test_participants"])
+    kinds = Counter(s.anomaly for s in specs if s.anomaly)
+    assert set(kinds) == set(ANOMALY_KINDS) and set(kinds.values()) == {4}
+    assert set(Counter(s.participant.pid for s in specs if s.anomaly).values()) == {7}
+    assert all(s.trial > 1 for s in specs if s.anomaly)
+    others = {s.seed for q in ("default", "study") for s in plan_episodes(q, 0)}
+    assert len({s.seed for s in specs}) == 120 and not {s.seed for s in specs} & others
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_study_profile_has_enough_failures_of_every_kind_for_every_participant(seed):
     specs = plan_episodes("study", seed)

@@ -672,3 +672,41 @@ def test_calibration_data_of_its_own_joins_the_calibration_scored_by_the_detecto
     expected = np.concatenate([det.decision_function(X[ok & cal_part]), det.decision_function(X[ok & mine])])
     np.testing.assert_allclose(b.detectors["sensor"].calibration.pooled, np.sort(expected), rtol=1e-6)
     assert b.meta["calibration"]["minutes"] > extra["minutes"] > 0
+
+
+def test_block_calibration_recalibrates_a_fused_detectors_blocks_on_one_half_and_the_rule_on_the_other(
+        sweep, run_params, smoke, tmp_path):
+    """`export --calibration-data --block-calibration`: of each person's normal recordings in the calibration
+    dataset a seeded half re-calibrates every block of the fused detector (each block's calibration scores are
+    then its scores on exactly those clips), the other half joins the alarm rule's calibration; the halves share
+    no recording (asserted on the recording ids), every person lends to both where they have two recordings;
+    without a calibration dataset it is refused."""
+    from madri_core import paths
+    from madri_core.detectors import Detector
+    p = {**run_params, "test_participants": []}
+    with pytest.raises(B.BundleError, match="give --calibration-data"):
+        B.export(p, "phase_mass", tmp_path / "no", stride=STRIDE, progress=False, block_calibration=True)
+    out = B.export(p, "phase_mass", tmp_path / "blocks", stride=STRIDE, progress=False, calibration_data=smoke,
+                   block_calibration=True)
+    b = B.load(out)
+    ck, pre, backbone, grammar = B._run_front_end(p)
+    cs = B._calibration_set(p, STRIDE, False, smoke, backbone, pre, grammar, False, block_calibration=True)
+    eps = cs.clips.episode.astype(str)
+    blocks_eps, rule_eps = set(eps[cs.split == "blocks"]), set(eps[cs.split != "blocks"])
+    assert blocks_eps and rule_eps and not blocks_eps & rule_eps
+    who = cs.clips.participant.astype(str)
+    for person, g in cs.clips[cs.split != "val"].groupby(who[cs.split != "val"]):
+        n = g.episode.nunique()
+        assert (g.episode.isin(blocks_eps)).groupby(g.episode).first().sum() == n // 2, person
+    d = b.detectors["phase_mass"]
+    X = np.hstack([cs.blocks[k] for k in d.blocks])
+    run_det = Detector.load(paths.detector_file(p["name"], "phase_mass"))
+    before = {k: v.copy() for k, v in run_det.calibration_.items()}
+    got = run_det.calibrate_blocks(X[cs.split == "blocks"])
+    assert set(got) == set(before) and all(n > 0 for n in got.values())
+    for k in before:  # the bundle's blocks carry exactly the re-calibration, not the run's own calibration rows
+        np.testing.assert_allclose(d.detector.calibration_[k], run_det.calibration_[k], rtol=1e-6)
+        assert len(d.detector.calibration_[k]) != len(before[k]) or not np.allclose(d.detector.calibration_[k], before[k])
+    np.testing.assert_allclose(d.calibration.pooled, np.sort(run_det.decision_function(X[cs.split != "blocks"])),
+                               rtol=1e-6)
+    assert b.meta["calibration"]["extra"]["blocks"]["videos"] == len(blocks_eps)

@@ -71,7 +71,48 @@ def live_estimate(p: dict, clips, scores: np.ndarray, target_per_min: float = 0.
             rows.append({"fold": fold, "kind": g.anomaly_type.iloc[0] or "normal",
                          "normal_min": t_end.max() / 60.0 if ep in halves[1 - fold] else 0.0,
                          **events.recording(rule.alarms(calib.pvalues(g.score.to_numpy())), t_end, onset)})
-    per = pd.DataFrame(rows)
+    return summarise(pd.DataFrame(rows), rules)
+
+
+def people_folds(p: dict, df: pd.DataFrame, det, X: np.ndarray, groups: list[list[str]], target_per_min: float,
+                 block_calibration: bool = False, seed: int = 0) -> pd.DataFrame:
+    """The live monitor's outcome on people no calibration saw, a fold per group of `groups`: the group's normal
+    recordings calibrate the rule (with `block_calibration`, a seeded half of each person's re-calibrates the
+    fused detector's blocks first, `FusedDetector.calibrate_blocks`, and the other half the rule, as `export
+    --block-calibration` does), every recording of the other people is monitored with it; pooled over folds."""
+    import copy
+    from madri_core import events
+    from madri_core.live.bundle import block_halves
+    from madri_core.live.calibrate import Calibration, choose_rule
+    rows, rules = [], []
+    who = df.participant.astype(str).to_numpy()
+    normal = (df.anomaly_type == "").to_numpy()
+    for fold, group in enumerate(groups):
+        mine = np.isin(who, group) & normal
+        d, skip = det, np.zeros(len(df), bool)
+        if block_calibration:
+            d = copy.deepcopy(det)
+            skip = mine & block_halves(df.reset_index(drop=True), seed + fold)
+            d.calibrate_blocks(X[skip])
+        scores = d.decision_function(X)
+        g_all = df.assign(score=scores)
+        cal = [g.sort_values("clip").score.to_numpy() for _, g in g_all[mine & ~skip].groupby("episode")]
+        minutes = float(g_all[mine & ~skip].groupby("episode").end_s.max().sum() / 60.0)
+        rule, _ = choose_rule(cal, minutes, target_per_min)
+        rules.append(f"{'+'.join(group)}: alpha {rule.alpha:g}, {rule.k} of {rule.n}, {minutes:.1f} min")
+        calib = Calibration(np.concatenate(cal))
+        for ep, g in g_all[~np.isin(who, group)].groupby("episode"):
+            g = g.sort_values("clip")
+            t_end, kind = g.end_s.to_numpy(float), g.anomaly_type.iloc[0]
+            onset = float(g.onset_s.iloc[0]) if kind else np.nan
+            rows.append({"fold": fold, "kind": kind or "normal", "normal_min": 0.0 if kind else t_end.max() / 60.0,
+                         **events.recording(rule.alarms(calib.pvalues(g.score.to_numpy())), t_end, onset)})
+    return summarise(pd.DataFrame(rows), rules)
+
+
+def summarise(per: pd.DataFrame, rules: list[str]) -> pd.DataFrame:
+    """False alarms per minute of the monitored normal recordings, detection and median delay per kind."""
+    from madri_core import events
     counted = per[per.normal_min > 0]  # the normal recordings each fold monitored (not the failures before onset)
     fa, mins = int(counted.false_alarms.sum()), float(counted.normal_min.sum())
     out = [{"kind": "false alarms / min", "value": round(fa / mins, 3), "detail": f"{fa} in {mins:.1f} min "
@@ -111,7 +152,10 @@ def main() -> None:
     ap.add_argument("--live", action="store_true", help="with --eval-data: the live monitor's outcome estimated "
                     "on it (`live_estimate`; use the monitor's --stride)")
     ap.add_argument("--calibrate-on", nargs="+", metavar="PARTICIPANT", help="with --live: calibrate the rule on "
-                    "these participants' normal recordings and monitor the others (as a bundle is used)")
+                    "these participants' normal recordings and monitor the others (as a bundle is used); groups "
+                    "joined by commas (P7,P8 P9,P10) are folds: each calibrates for the other people, pooled")
+    ap.add_argument("--block-calibration", action="store_true", help="with --calibrate-on groups: half of each "
+                    "calibration person's recordings re-calibrates the fused detector's blocks (as export does)")
     ap.add_argument("--target", type=float, default=0.1, help="with --live: the rule's false alarms per minute")
     ap.add_argument("--blocks", action="store_true", help="fused models: also each block's evidence on its own")
     ap.add_argument("--trace", nargs="*", default=[], metavar="EPISODE", help="fused models: each clip's block "
@@ -150,7 +194,10 @@ def main() -> None:
                "fa_share": round(float((normal_rows.score > det.threshold_).mean()), 3)}
         rows.append(row)
         print(pd.DataFrame([row]).to_string(index=False), flush=True)
-        if a.live and dev is not None:
+        if a.live and dev is not None and a.calibrate_on and any("," in g for g in a.calibrate_on):
+            print(people_folds(p, df, det, Xs[keep], [g.split(",") for g in a.calibrate_on], a.target,
+                               a.block_calibration, int(p["seed"])).to_string(index=False), flush=True)
+        elif a.live and dev is not None:
             print(live_estimate(p, df, df.score.to_numpy(), a.target, calibrate_on=a.calibrate_on).to_string(index=False),
                   flush=True)
         if a.blocks and hasattr(det, "block_pvalues"):  # each block's evidence as a scorer of its own

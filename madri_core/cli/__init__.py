@@ -200,7 +200,8 @@ def _export(args) -> int:
     try:
         out = bundle.export(p, args.model, Path(args.out) if args.out else None, stride=args.stride,
                             target_per_min=args.target_fa_per_min, progress=not args.quiet, per_phase=args.per_phase,
-                            cross=args.cross_calibration, calibration_data=args.calibration_data)
+                            cross=args.cross_calibration, calibration_data=args.calibration_data,
+                            block_calibration=args.block_calibration)
     except (bundle.BundleError, FileNotFoundError, ValueError) as e:
         print(f"madri export: error: {e}", file=sys.stderr)
         return 2
@@ -394,6 +395,10 @@ def _add_export(sub) -> None:
                    help="a dataset of its own whose normal recordings (every participant but the test participants) "
                         "join the calibration, e.g. normal operation recorded at the cell for the purpose: a rate of "
                         "0.1 false alarms a minute needs 30 normal minutes or more")
+    e.add_argument("--block-calibration", action="store_true",
+                   help="with --calibration-data: half of each of its people's normal recordings re-calibrates each "
+                        "block of a fused detector (p-values against people it never saw), the other half the alarm "
+                        "rule")
     e.add_argument("--register", metavar="NAME", help="log to MLflow as a pyfunc model and register it under NAME")
     e.add_argument("--quiet", action="store_true", help="no progress bars")
     e.set_defaults(func=_export)

@@ -116,7 +116,7 @@ def _extra_calibration(p: dict, data: Path, stride: int, backbone, pre, grammar,
 
 def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target_per_min: float = 0.1,
            progress: bool = True, per_phase: bool = False, cross: bool = False,
-           calibration_data: Path | None = None) -> Path:
+           calibration_data: Path | None = None, block_calibration: bool = False) -> Path:
     """Write the bundle of `model` from the run `p` (fine-tuning, grammar and detectors must exist).
     Calibration: every bundled detector scores the normal videos of the validation participants (held out
     from the detectors' training) cut at the monitor's `stride`; the alarm rule is chosen on them for
@@ -128,7 +128,10 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
     recorded for calibration, e.g. at the cell where the bundle will run) whose normal recordings, of every
     participant but the test participants, join the calibration, scored by the detector as it is (with `cross`,
     a training participant's by the detector refitted without them: the detector as it is has learnt that
-    person, and their scores would run low)."""
+    person, and their scores would run low). `block_calibration` (with `calibration_data`): half of each of its
+    people's normal recordings (seeded) re-calibrates every block of a fused detector
+    (`FusedDetector.calibrate_blocks`), the other half joins the alarm rule's calibration; the two never share a
+    recording."""
     from ..detectors import Detector, FeatureAEDetector, FusedDetector
 
     sub_models(model, [])  # only the feature autoencoders: says so before anything is loaded
@@ -141,7 +144,9 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
     subs = sub_models(model, trained)
     if stride < 1 or stride > p["clip_frames"]:
         raise BundleError(f"stride must be 1..{p['clip_frames']} frames, got {stride}")
-    cs = _calibration_set(p, stride, cross, calibration_data, backbone, pre, grammar, progress)
+    if block_calibration and calibration_data is None:
+        raise BundleError("block calibration re-calibrates the blocks on a calibration dataset: give --calibration-data")
+    cs = _calibration_set(p, stride, cross, calibration_data, backbone, pre, grammar, progress, block_calibration)
     tmp_files: dict[str, dict] = {}
     dets = {}
     for blocks, name in subs.items():
@@ -150,7 +155,16 @@ def export(p: dict, model: str, out: Path | None = None, stride: int = 8, target
         det = Detector.load(paths.detector_file(p["name"], name))  # our own run's file
         if not isinstance(det, (FeatureAEDetector, FusedDetector)):
             raise BundleError(f"{name}: a {type(det).__name__} cannot be exported")
-        s_all = _calibration_scores(p, name, det, np.hstack([cs.blocks[b] for b in blocks]), cs, progress)
+        X = np.hstack([cs.blocks[b] for b in blocks])
+        if block_calibration and isinstance(det, FusedDetector):
+            try:
+                got = det.calibrate_blocks(X[cs.split == "blocks"])
+            except ValueError as e:
+                raise BundleError(f"{name}: block calibration on {calibration_data}: {e}") from e
+            if progress:
+                print(f"{name}: {len(got)} blocks re-calibrated on {int((cs.split == 'blocks').sum())} clips of "
+                      f"{cs.extra['blocks']['videos']} recordings of {calibration_data}", flush=True)
+        s_all = _calibration_scores(p, name, det, X, cs, progress)
         fname = f"detector-{name.replace('+', '-')}.safetensors"
         tmp_files[fname], entry = _bundled(det, s_all, cs, target_per_min, per_phase, ck["meta"]["classes"])
         dets[name] = {"blocks": {b: int(cs.blocks[b].shape[1]) for b in blocks}, "file": fname, **entry}
@@ -196,10 +210,12 @@ class _CalibrationSet:
     train_table: object = None  # the run's feature table, for the refits
 
 
-def _calibration_set(p, stride, cross, calibration_data, backbone, pre, grammar, progress) -> _CalibrationSet:
+def _calibration_set(p, stride, cross, calibration_data, backbone, pre, grammar, progress,
+                     block_calibration: bool = False) -> _CalibrationSet:
     """The calibration clips, cut at the monitor's `stride`: the calibration part of the validation participants'
     normal videos (never the part that picked the detectors' epochs), with `cross` every training participant's,
-    with `calibration_data` that dataset's normal recordings (`_extra_calibration`)."""
+    with `calibration_data` that dataset's normal recordings (`_extra_calibration`); with `block_calibration`,
+    half of each of its people's recordings split `blocks` (`block_halves`)."""
     from ..pipeline.data import clip_table, split_of, validation_parts
     t = clip_table({**p, "clip_stride": stride}, progress)
     split = split_of(t.clips, p)
@@ -221,16 +237,33 @@ def _calibration_set(p, stride, cross, calibration_data, backbone, pre, grammar,
                                     {b: v.shape[1] for b, v in blocks_all.items()})
         blocks_all = {b: np.vstack([v, b2[b]]) for b, v in blocks_all.items()}
         cal = pd.concat([cal, c2], ignore_index=True)
-        cal_split = np.r_[cal_split, np.full(len(c2), "extra", dtype=object)]
+        halves = block_halves(c2, int(p["seed"])) if block_calibration else np.zeros(len(c2), bool)
+        cal_split = np.r_[cal_split, np.where(halves, "blocks", "extra").astype(object)]
         extra = {"data": str(Path(calibration_data).resolve()), "videos": int(c2.episode.nunique()),
                  "minutes": float(c2.groupby("episode").end_s.max().sum() / 60.0),
-                 "participants": sorted(set(c2.participant.astype(str)))}
+                 "participants": sorted(set(c2.participant.astype(str))),
+                 "blocks": {"videos": int(c2.episode[halves].nunique()),
+                            "minutes": float(c2[halves].groupby("episode").end_s.max().sum() / 60.0),
+                            "rule": "each fused detector's blocks re-calibrated on these recordings "
+                                    "(FusedDetector.calibrate_blocks); the alarm rule on the others"}
+                 if block_calibration else None}
     train_table = None
     if cross:
         from ..pipeline.extract import feature_table
         train_table = feature_table(p)
     return _CalibrationSet(blocks_all, cal, cal_split, held_out, extra,
                            float(cal.groupby("episode").end_s.max().sum() / 60.0), train_table)
+
+
+def block_halves(clips: pd.DataFrame, seed: int) -> np.ndarray:
+    """True for the clips of the recordings that re-calibrate the blocks: of each participant's recordings, a
+    seeded half (rounded down; a participant with one recording gives it to the alarm rule)."""
+    rng = np.random.default_rng(seed)
+    chosen = set()
+    for _, g in clips.groupby(clips.participant.astype(str), sort=True):
+        eps = sorted(set(g.episode.astype(str)))
+        chosen.update(rng.permutation(eps)[:len(eps) // 2].tolist())
+    return clips.episode.astype(str).isin(chosen).to_numpy()
 
 
 def _calibration_scores(p, name, det, X, cs: _CalibrationSet, progress) -> np.ndarray:

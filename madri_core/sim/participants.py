@@ -49,6 +49,12 @@ PROFILES = {
     # failures: 6 of each kind), from a random stream of its own
     "confirm_long": {"first": 3, "participants": 3, "trials": 80, "failures": 42, "width": 192, "height": 144,
                      "stream": 4},
+    # a development set of people the default split never uses, neither to train nor to test: P7, P8, P9, P10
+    # (4 x 30 = 120 episodes, 28 failures: 4 of each kind; about 30 minutes of normal video), from a random stream
+    # of its own. Detectors are developed and compared on it, never on the test participants P4, P5, P6: two of
+    # its people calibrate, the other two are monitored (false alarms of people the calibration never saw)
+    "dev_people": {"first": 6, "participants": 4, "trials": 30, "failures": 28, "width": 192, "height": 144,
+                   "stream": 5},
     # normal recordings only, for a bundle's calibration (`export --calibration-data`): new recordings of the
     # default's training and validation participants P1, P2, P3 (3 x 40 = 120 episodes, about 38 minutes), from a
     # random stream of its own
