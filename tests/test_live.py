@@ -12,6 +12,7 @@ import shutil
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -269,7 +270,8 @@ def _batch_fused_scores(b, run_params, episode) -> pd.DataFrame:
                              run_params["sensor_bins"])}
     d = b.detectors[b.model]
     X = np.hstack([blocks[k] for k in d.blocks])
-    return pd.DataFrame({"start_s": clips.start_s, "score": d.score(X)})
+    evidence = pd.DataFrame(d.detector.block_errors(X)).add_prefix("ev:")
+    return pd.DataFrame({"start_s": clips.start_s, "score": d.score(X), "phase": blocks["phase"][:, 0]}).join(evidence)
 
 
 def test_a_fused_bundle_streams_the_batch_scores_and_a_stopped_arm_is_evidence_not_a_fallback(
@@ -296,6 +298,11 @@ def test_a_fused_bundle_streams_the_batch_scores_and_a_stopped_arm_is_evidence_n
     # clip for clip; on a loaded machine one clip of the recording has been seen to score apart (not yet
     # understood, the logits equal): at most one, named in the failure
     close = np.isclose(live.score, batch.score, rtol=1e-4, atol=1e-6)
+    if not close.all():  # what differs, block by block, in the warnings summary of a run that passes too
+        ev = pd.DataFrame([{"clip": i, "action": dec[i].action, **{f"ev:{k}": v for k, v in dec[i].errors.items()}}
+                           for i in np.flatnonzero(~close)]).set_index("clip")
+        warnings.warn(f"live != batch on clips {np.flatnonzero(~close).tolist()}\nlive:\n{ev.round(3).to_string()}\n"
+                      f"batch:\n{batch[~close].round(3).to_string()}")
     assert close.sum() >= len(close) - 1, (f"live and batch differ on clips {np.flatnonzero(~close).tolist()}: "
                                            f"{live.score[~close].tolist()} against {batch.score[~close].tolist()}")
     info = json.loads((Path(ep["video"]).with_name("info.json")).read_text())
