@@ -72,23 +72,25 @@ confirm: $(STAMP)
 	fi
 
 # The detectors' confirmation (docs/protocols.md), after `make ablation`: the fused model CONFIRM_MODEL exported with
-# a calibration dataset of its own (`--profile calibration`: 120 normal recordings of P1, P2, P3; generated when
-# absent, ~20 min) scored by the detector itself (CONFIRM_CALIBRATION=cross: by detectors refitted without each
-# person instead), its alarm rule aimed at CONFIRM_TARGET false alarms a minute, then 240 new recordings of P4, P5,
-# P6 with 42 failures, 6 of each kind, and about 80 normal minutes (`--profile confirm_long`, seed 8; generated
-# when absent, ~60 min), streamed through it (~20 min on 2 cores)
+# a calibration dataset of its own (CALIBRATION_PROFILE `calibration_unseen`: 120 normal recordings of P7, P8, P9,
+# P10, people the detectors never saw; `calibration`: of the training and validation participants P1, P2, P3;
+# generated when absent, ~20 min) scored by the detector itself (CONFIRM_CALIBRATION=cross: a training participant's
+# by the detector refitted without them instead), its alarm rule aimed at CONFIRM_TARGET false alarms a minute, then
+# 240 new recordings of P4, P5, P6 with 42 failures, 6 of each kind, and about 80 normal minutes (`--profile
+# confirm_long`, seed 9; generated when absent, ~60 min), streamed through it (~20 min on 2 cores)
 CONFIRM_PROFILE ?= confirm_long
-CONFIRM_SEED ?= 8
+CONFIRM_SEED ?= 9
 CONFIRM_DATA ?= data/sim_$(CONFIRM_PROFILE)_seed$(CONFIRM_SEED)
 CONFIRM_MODEL ?= phase_mass
 CONFIRM_TARGET ?= 0.02
 CONFIRM_CALIBRATION ?= direct
-CALIBRATION_DATA ?= data/sim_calibration_seed0
-CONFIRM_BUNDLE := results/default/bundles/$(CONFIRM_MODEL)_fa$(CONFIRM_TARGET)_$(CONFIRM_CALIBRATION)
+CALIBRATION_PROFILE ?= calibration_unseen
+CALIBRATION_DATA ?= data/sim_$(CALIBRATION_PROFILE)_seed0
+CONFIRM_BUNDLE := results/default/bundles/$(CONFIRM_MODEL)_fa$(CONFIRM_TARGET)_$(CONFIRM_CALIBRATION)_$(CALIBRATION_PROFILE)
 confirm-detectors: $(STAMP)
 	case "$(CONFIRM_CALIBRATION)" in direct|cross) ;; *) echo "make confirm-detectors: CONFIRM_CALIBRATION is direct or cross, not $(CONFIRM_CALIBRATION)"; exit 2;; esac
 	test -f results/default/models/$(CONFIRM_MODEL)/detector/detector.json || { echo "make confirm-detectors: run make ablation first (its $(CONFIRM_MODEL) detector)"; exit 2; }
-	test -f $(CALIBRATION_DATA)/manifest.csv || $(PY) -m madri_core simulate --profile calibration --seed 0 --out $(CALIBRATION_DATA)
+	test -f $(CALIBRATION_DATA)/manifest.csv || $(PY) -m madri_core simulate --profile $(CALIBRATION_PROFILE) --seed 0 --out $(CALIBRATION_DATA)
 	test $(CONFIRM_BUNDLE)/bundle.json -nt results/default/models/$(CONFIRM_MODEL)/detector/detector.json || $(PY) -m madri_core export --params params/default.yaml --data $(DATA) --model $(CONFIRM_MODEL) $(if $(filter cross,$(CONFIRM_CALIBRATION)),--cross-calibration) --calibration-data $(CALIBRATION_DATA) --target-fa-per-min $(CONFIRM_TARGET) --out $(CONFIRM_BUNDLE)
 	test -f $(CONFIRM_DATA)/manifest.csv || $(PY) -m madri_core simulate --profile $(CONFIRM_PROFILE) --seed $(CONFIRM_SEED) --out $(CONFIRM_DATA)
 	$(PY) -m madri_core monitor-eval --bundle $(CONFIRM_BUNDLE) --data $(CONFIRM_DATA) --out results/default/monitor/confirm_$(CONFIRM_MODEL)_seed$(CONFIRM_SEED)

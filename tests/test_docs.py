@@ -289,17 +289,20 @@ def test_the_readme_stamp_counts_the_re_runs_and_names_the_last_while_results_md
 
 
 def test_make_confirm_detectors_calibrates_as_asked_and_refuses_another_word():
-    """`make confirm-detectors`: the calibration dataset scored by the deployed detector by default, with
-    cross-calibration as well for CONFIRM_CALIBRATION=cross, and any other value refused before any work."""
+    """`make confirm-detectors`: the calibration dataset of people the detectors never saw (generated with its
+    profile when absent), scored by the deployed detector by default, with cross-calibration as well for
+    CONFIRM_CALIBRATION=cross, each bundle named by both; any other value refused before any work."""
     import subprocess
     import sys
     make = ["make", "-s", "-o", f"{sys.prefix}/.installed", f"VENV={sys.prefix}", "confirm-detectors"]
     plan = {c: subprocess.run(make + ["-n"] + ([f"CONFIRM_CALIBRATION={c}"] if c else []), cwd=ROOT,
                               capture_output=True, text=True) for c in ("", "cross")}
     export = {c: next(line for line in r.stdout.splitlines() if " export " in line) for c, r in plan.items()}
-    assert "--calibration-data data/sim_calibration_seed0" in export[""] and "--cross-calibration" not in export[""]
-    assert "--cross-calibration" in export["cross"] and export["cross"].endswith("phase_mass_fa0.02_cross")
-    assert "--profile confirm_long --seed 8" in plan[""].stdout and "confirm_phase_mass_seed8" in plan[""].stdout
+    assert "--calibration-data data/sim_calibration_unseen_seed0" in export[""] and "--cross-calibration" not in export[""]
+    assert export[""].endswith("phase_mass_fa0.02_direct_calibration_unseen")
+    assert "--profile calibration_unseen --seed 0 --out data/sim_calibration_unseen_seed0" in plan[""].stdout
+    assert "--cross-calibration" in export["cross"] and export["cross"].endswith("phase_mass_fa0.02_cross_calibration_unseen")
+    assert "--profile confirm_long --seed 9" in plan[""].stdout and "confirm_phase_mass_seed9" in plan[""].stdout
     bad = subprocess.run(make + ["CONFIRM_CALIBRATION=pooled"], cwd=ROOT, capture_output=True, text=True)
     assert bad.returncode != 0 and "CONFIRM_CALIBRATION is direct or cross, not pooled" in bad.stdout + bad.stderr
 

@@ -79,6 +79,16 @@ def test_the_development_profile_holds_only_people_the_default_split_never_train
     assert len({s.seed for s in specs}) == 120 and not {s.seed for s in specs} & others
 
 
+def test_the_unseen_calibration_profile_is_normal_recordings_of_people_outside_the_default_split():
+    """`calibration_unseen`: 120 normal recordings of P7-P10, none sharing an episode seed with the development
+    set of those people or the confirmation set of that seed."""
+    specs = plan_episodes("calibration_unseen", 0)
+    assert len(specs) == 120 and {s.participant.pid for s in specs} == {"P7", "P8", "P9", "P10"}
+    assert all(s.anomaly is None for s in specs)
+    others = {s.seed for q in ("dev_people", "confirm_long", "study") for s in plan_episodes(q, 0)}
+    assert len({s.seed for s in specs}) == 120 and not {s.seed for s in specs} & others
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_study_profile_has_enough_failures_of_every_kind_for_every_participant(seed):
     specs = plan_episodes("study", seed)

@@ -154,9 +154,11 @@ def main() -> None:
     ap.add_argument("--calibrate-on", nargs="+", metavar="PARTICIPANT", help="with --live: calibrate the rule on "
                     "these participants' normal recordings and monitor the others (as a bundle is used); groups "
                     "joined by commas (P7,P8 P9,P10) are folds: each calibrates for the other people, pooled")
-    ap.add_argument("--block-calibration", action="store_true", help="with --calibrate-on groups: half of each "
-                    "calibration person's recordings re-calibrates the fused detector's blocks (as export does)")
-    ap.add_argument("--target", type=float, default=0.1, help="with --live: the rule's false alarms per minute")
+    ap.add_argument("--block-calibration", action="store_true", help="with --calibrate-on groups: fused models "
+                    "also with half of each calibration person's recordings re-calibrating the blocks (as export "
+                    "does), the other half the rule")
+    ap.add_argument("--target", type=float, nargs="+", default=[0.1], help="with --live: the rule's false alarms "
+                    "per minute (several: one estimate each)")
     ap.add_argument("--blocks", action="store_true", help="fused models: also each block's evidence on its own")
     ap.add_argument("--trace", nargs="*", default=[], metavar="EPISODE", help="fused models: each clip's block "
                     "evidence (-log10 p) in these development recordings, beside the normal clips' 99th percentile")
@@ -195,11 +197,16 @@ def main() -> None:
         rows.append(row)
         print(pd.DataFrame([row]).to_string(index=False), flush=True)
         if a.live and dev is not None and a.calibrate_on and any("," in g for g in a.calibrate_on):
-            print(people_folds(p, df, det, Xs[keep], [g.split(",") for g in a.calibrate_on], a.target,
-                               a.block_calibration, int(p["seed"])).to_string(index=False), flush=True)
+            for target in a.target:
+                for blocks in [False, True] if a.block_calibration and hasattr(det, "calibrate_blocks") else [False]:
+                    print(f"{model}: {'blocks and rule' if blocks else 'rule'} calibrated on each group, target "
+                          f"{target:g}/min", flush=True)
+                    print(people_folds(p, df, det, Xs[keep], [g.split(",") for g in a.calibrate_on], target,
+                                       blocks, int(p["seed"])).to_string(index=False), flush=True)
         elif a.live and dev is not None:
-            print(live_estimate(p, df, df.score.to_numpy(), a.target, calibrate_on=a.calibrate_on).to_string(index=False),
-                  flush=True)
+            for target in a.target:
+                print(live_estimate(p, df, df.score.to_numpy(), target, calibrate_on=a.calibrate_on)
+                      .to_string(index=False), flush=True)
         if a.blocks and hasattr(det, "block_pvalues"):  # each block's evidence as a scorer of its own
             for b, ev in det.block_errors(Xs[keep]).items():
                 dfb = df.assign(score=np.nan_to_num(ev, nan=0.0))

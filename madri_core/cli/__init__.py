@@ -287,7 +287,7 @@ def _add_simulate(sub) -> None:
                         "(6 per kind); smoke: 3 x 4, 12 small episodes (7 failures) for tests; holdout: new "
                         "recordings of the default's test participants P4-P6, 3 x 40, 14 failures (live monitoring's "
                         "confirmation set); confirm: P4-P6 anew, 3 x 48, 42 failures (6 per kind: the detectors' "
-                        "confirmation set); confirm_long: the same with 3 x 80 (about 80 normal minutes); dev_people: P7-P10, 4 x 30, 28 failures (people the default split never uses: developing detectors); calibration: P1-P3 anew, 3 x 40, normal only (export --calibration-data)")
+                        "confirmation set); confirm_long: the same with 3 x 80 (about 80 normal minutes); dev_people: P7-P10, 4 x 30, 28 failures (people the default split never uses: developing detectors); calibration: P1-P3 anew, 3 x 40, normal only (export --calibration-data); calibration_unseen: P7-P10 anew, 4 x 30, normal only")
     s.add_argument("--out", help="dataset folder (default: data/sim_<profile>_seed<seed>)")
     s.add_argument("--seed", type=int, default=0, help="the same seed gives the same dataset")
     s.add_argument("--bag-format", default="ros2", choices=["ros2", "ros1"], help="ROS 2 (sqlite3) or ROS 1 .bag")

@@ -59,6 +59,10 @@ PROFILES = {
     # default's training and validation participants P1, P2, P3 (3 x 40 = 120 episodes, about 38 minutes), from a
     # random stream of its own
     "calibration": {"participants": 3, "trials": 40, "failures": 0, "width": 192, "height": 144, "stream": 3},
+    # normal recordings only, of people the detectors never saw: P7, P8, P9, P10 (4 x 30 = 120 episodes, about 36
+    # minutes), from a random stream of its own: a calibration whose p-values are those of a new person
+    "calibration_unseen": {"first": 6, "participants": 4, "trials": 30, "failures": 0, "width": 192, "height": 144,
+                           "stream": 6},
 }
 
 
