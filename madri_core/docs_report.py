@@ -46,7 +46,8 @@ class Section:
     key: str
     title: str
     stamp: dict          # provenance of the results shown ({} when there are none)
-    body: str            # markdown tables, or what command makes them
+    body: str            # markdown tables, or what command makes them (with `parts`: the text before them)
+    parts: dict | None = None  # name -> markdown of one measured set each (`**`name`** (...)`), newest first
 
     def stamp_line(self) -> str:
         return stamp_line(self.stamp)
@@ -279,16 +280,16 @@ def detectors_confirmation(root: Path) -> Section:
     if not folders:
         return Section("confirm-detectors", title, {}, _missing("the detectors' confirmation set",
                                                                "make confirm-detectors"))
-    parts = []
+    parts = {}
     for folder in folders:
         s, v = _eval_summary(folder)
-        stamp = stamp_line(provenance.read(folder)) if len(folders) > 1 else ""  # each its own when several
-        parts.append(f"**`{folder.name.removeprefix('confirm_')}`** ({confirmation_set(folder, s)}; {_rule(v)}; "
-                     f"`{folder.relative_to(root.parent)}`)"
-                     + (f"\n\n{stamp}" if stamp else "") + f"\n\n{_md(targets_table(s, v))}\n\n{_md(monitor_table(s, v))}")
+        name = folder.name.removeprefix("confirm_")
+        parts[name] = (f"**`{name}`** ({confirmation_set(folder, s)}; {_rule(v)}; `{folder.relative_to(root.parent)}`)"
+                       f"\n\n{stamp_line(provenance.read(folder))}\n\n{_md(targets_table(s, v))}\n\n"
+                       f"{_md(monitor_table(s, v))}")
     body = ("New recordings of the test participants P4, P5, P6, 6 failures of each kind, streamed through the "
-            "bundle under the protocol in docs/protocols.md:\n\n" + "\n\n".join(parts))
-    return Section("confirm-detectors", title, provenance.read(folders[0]), body)
+            "bundle under the protocol in docs/protocols.md:")
+    return Section("confirm-detectors", title, provenance.read(folders[0]), body, parts)
 
 
 # --- the study -----------------------------------------------------------------------------------------------
@@ -364,25 +365,86 @@ def _note_block(key: str, body: str | None, stamp: dict) -> str:
     return f"<!-- note:{key} -->\n{body}<!-- /note -->"
 
 
-def render_page(title: str, intro: str, sections: list[Section], old: str = "") -> str:
-    notes = _notes(old)
+KEPT = ("*Kept from an earlier `make docs`: the results under its stamp are not under `results/` where this page "
+        "was last generated.*")
+PART = re.compile(r"(?ms)^\*\*`(?P<name>[^`]+)`\*\* \(.*?(?=^\*\*`[^`]+`\*\* \(|^<!-- note:|\Z)")
+STAMPED = re.compile(r"(?m)^`simulator [^`\n]+? · commit ")
+
+
+def _old_sections(text: str) -> dict[str, str]:
+    """title -> what follows its heading, of a page as `render_page` wrote it."""
+    chunks = re.split(r"(?m)^## ", text)[1:]
+    return {c.split("\n", 1)[0].strip(): c.split("\n", 1)[1] if "\n" in c else "" for c in chunks}
+
+
+def _unkept(text: str) -> str:
+    return "\n".join(line for line in text.strip().splitlines() if line != KEPT).replace("\n\n\n", "\n\n").strip()
+
+
+def _kept_part(part: str) -> str:
+    """An earlier set's part, marked as kept (once) under its first line."""
+    head, _, rest = _unkept(part).partition("\n\n")
+    return f"{head}\n\n{KEPT}\n\n{rest}".rstrip()
+
+
+def render_page(title: str, intro: str, sections: list[Section], old: str = "", fallback: Section | None = None) -> str:
+    """The page of `sections` under `title`. Results are made on several machines: a section whose results are
+    not here (no stamp) keeps the stamped text the page had for it, and so does a stamped section of the page
+    that `sections` lack, and each earlier measured set (`Section.parts`) that the section no longer lists;
+    each such text is marked `KEPT`. `fallback` is shown when nothing else would be."""
+    notes, before = _notes(old), _old_sections(old)
     out = [f"# {title}", "", GENERATED, "", intro, ""]
-    for s in sections:
+    titles = {s.title for s in sections}
+    kept_away = [Section("", t, {}, b) for t, b in before.items() if t not in titles and STAMPED.search(b)]
+    shown = [s for s in sections if s.stamp or before.get(s.title) and STAMPED.search(before[s.title])]
+    if fallback is not None and not shown and not kept_away:
+        sections = [*sections, fallback]
+    for s in [*sections, *kept_away]:
         out += [f"## {s.title}", ""]
+        prior = before.get(s.title, "")
+        if not s.stamp and STAMPED.search(prior):  # made elsewhere: kept as it was, its note with it
+            out += [KEPT, "", _unkept(prior), ""]
+            continue
         if s.stamp:
             out += [s.stamp_line(), ""]
-        out += [s.body, ""]
+        body = s.body
+        if s.parts is not None:
+            earlier = [_kept_part(m.group(0)) for m in PART.finditer(prior.split("<!-- note:", 1)[0])
+                       if m["name"] not in s.parts]
+            body = "\n\n".join([s.body, *s.parts.values(), *earlier])
+        out += [body, ""]
         note = _note_block(s.key, notes.get(s.key), s.stamp)
         if note:
             out += [note, ""]
     return "\n".join(out).rstrip() + "\n"
 
 
-def readme_block(root: Path) -> str:
-    """The README's results at a glance: the confirmation, the single split's leading models, the study's claims."""
+README_PARTS = ("The detectors' targets", "Live monitoring", "The single split", "The study's claims")
+
+
+def readme_block(root: Path, old: str = "") -> str:
+    """The README's results at a glance (`readme_parts`); a part whose results are not here keeps the stamped text
+    of the `old` block, marked `KEPT`."""
+    starts = re.compile(r"(?m)^(?=\*\*(?:" + "|".join(map(re.escape, README_PARTS)) + "))")
+    before = {k: c for c in starts.split(old) for k in README_PARTS if c.startswith(f"**{k}")}
+    out = []
+    for key, text in zip(README_PARTS, readme_parts(root)):
+        prior = before.get(key, "")
+        if not STAMPED.search(text) and STAMPED.search(prior):
+            head, _, rest = _unkept(prior).partition("\n\n")
+            text = f"{head}\n\n{KEPT}\n\n{rest}".rstrip()
+        out.append(text)
+    return "\n\n".join(out)
+
+
+def readme_parts(root: Path) -> list[str]:
+    """The README's results at a glance, one text per `README_PARTS`: the detectors' latest confirmation, live
+    monitoring's, the single split's leading models, the study's claims."""
     parts = []
     det = detectors_confirmation(root)
-    if det.stamp:
+    if not det.stamp:
+        parts.append("**The detectors' targets, the confirmation set:** " + det.body)
+    else:
         for folder in confirmation_folders(root)[:1]:  # the latest; all: docs/results.md
             parts.append(f"**The detectors' targets, the confirmation set** (`{folder.name.removeprefix('confirm_')}`, "
                          f"{confirmation_set(folder, _eval_summary(folder)[0])}; `make confirm-detectors`)\n\n"
@@ -412,7 +474,7 @@ def readme_block(root: Path) -> str:
         parts.append(f"**The study's claims** (the paper's four and one more; `make study`)\n\n{st.stamp_line()}\n\n{_md(c)}")
     else:
         parts.append("**The study's claims:** " + st.body)
-    return "\n\n".join(parts)
+    return parts
 
 
 def write(root: Path | None = None, docs: Path | None = None, readme: Path | None = None) -> list[Path]:
@@ -428,11 +490,12 @@ def write(root: Path | None = None, docs: Path | None = None, readme: Path | Non
              ("benchmarks.md", "Benchmark results", "Every table is a `results/bench/*.csv` as `make bench` (or the "
               "script named in its stamp) wrote it. What the benchmarks measure, and how long they take: "
               "[testing.md](testing.md#benchmarks); each table's reading is in the note below it.",
-              benchmarks(root) or [Section("bench", "No benchmark results", {}, _missing("the benchmarks", "make bench"))])]
+              benchmarks(root))]
+    fallback = {"benchmarks.md": Section("bench", "No benchmark results", {}, _missing("the benchmarks", "make bench"))}
     for name, title, intro, sections in pages:
         out = docs / name
         old = out.read_text() if out.exists() else ""
-        new = render_page(title, intro, sections, old)
+        new = render_page(title, intro, sections, old, fallback.get(name))
         if new != old:
             with paths.atomic_write(out) as tmp:
                 tmp.write_text(new)
@@ -443,7 +506,8 @@ def write(root: Path | None = None, docs: Path | None = None, readme: Path | Non
             raise ValueError(f"{readme}: no {RESULTS_BEGIN} ... {RESULTS_END} block to fill")
         head, rest = text.split(RESULTS_BEGIN, 1)
         _, tail = rest.split(RESULTS_END, 1)
-        new = f"{head}{RESULTS_BEGIN}\n{readme_block(root)}\n{RESULTS_END}{tail}"
+        old_block, _ = rest.split(RESULTS_END, 1)
+        new = f"{head}{RESULTS_BEGIN}\n{readme_block(root, old_block.strip())}\n{RESULTS_END}{tail}"
         if new != text:
             with paths.atomic_write(readme) as tmp:
                 tmp.write_text(new)

@@ -240,6 +240,40 @@ def test_the_detectors_confirmation_leads_the_readme_with_each_target_met_or_not
     assert "**`phase_gauss`** (13 new recordings, 10 failures;" in sec  # a set that names no profile
 
 
+def test_results_made_on_another_machine_are_kept_marked_and_a_new_set_joins_the_earlier_ones(tmp_path):
+    """Results are made on several machines: regenerated where only a later confirmation exists, docs/results.md
+    lists it first, keeps each earlier set's stamped table below it and every other section's stamped text,
+    each marked as kept; the README leads with the new set and keeps the stamped parts it cannot regenerate;
+    a section never measured anywhere still says which command makes it."""
+    root = tmp_path / "results"
+    base = root / "default" / "monitor"
+    _eval_folder(base / "confirm_phase_gauss", 1, 40.0, 9, failures=10)
+    _eval_folder(base / "holdout_all", 0, 40.0, 2)
+    _eval_folder(base / "holdout_all_pooled", 48, 40.0, 1)
+    docs_report.write(root, tmp_path / "docs", _readme(tmp_path))
+    first = (tmp_path / "docs" / "results.md").read_text()
+    assert docs_report.KEPT not in first
+    elsewhere = tmp_path / "elsewhere"  # another machine: only the new confirmation
+    _eval_folder(elsewhere / "default" / "monitor" / "confirm_phase_mass_seed9", 0, 80.0, 38, failures=42)
+    docs_report.write(elsewhere, tmp_path / "docs", tmp_path / "README.md")
+    page = (tmp_path / "docs" / "results.md").read_text()
+    sec = page.split("## The detectors' confirmation set", 1)[1].split("\n## ", 1)[0]
+    new, old = sec.index("**`phase_mass_seed9`**"), sec.index("**`phase_gauss`**")
+    assert new < old and sec.count(docs_report.KEPT) == 1 and sec.index(docs_report.KEPT) > old
+    assert "detected 9/10" in sec[old:] and "detected 38/42" in sec[new:old]
+    conf = page.split("## The confirmation set (`make confirm`)", 1)[1].split("\n## ", 1)[0]
+    assert docs_report.KEPT in conf and "0.00 (0 events in 40.0 min; 95 % bound 0.07)" in conf
+    assert "`make ablation` makes them" in page  # measured nowhere: still missing
+    block = (tmp_path / "README.md").read_text().split("<!-- results:begin -->", 1)[1]
+    assert block.lstrip().startswith("**The detectors' targets, the confirmation set** (`phase_mass_seed9`")
+    live = block.split("**Live monitoring", 1)[1]
+    assert docs_report.KEPT in live and "0.00 (0 events in 40.0 min" in live
+    # regenerated again there: the same page, each kept text marked once
+    docs_report.write(elsewhere, tmp_path / "docs", tmp_path / "README.md")
+    assert (tmp_path / "docs" / "results.md").read_text() == page
+    assert (tmp_path / "README.md").read_text().split("<!-- results:begin -->", 1)[1] == block
+
+
 def test_a_readme_without_the_results_markers_is_refused(tmp_path):
     (tmp_path / "README.md").write_text("# no markers\n")
     with pytest.raises(ValueError, match="results:begin"):
