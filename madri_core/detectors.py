@@ -1069,20 +1069,27 @@ class FusedDetector(Detector):
             return part.decision_function(B)
         return part.score(B.astype(np.float64), phase)
 
-    def block_pvalues(self, X) -> dict[str, np.ndarray]:
-        """Each scored block's p-value per row (NaN where the block has no data in that row)."""
+    def _block_scores(self, X):
+        """(name, rows with complete values, their scores) of each scored block, the watchdog's as ("silence",
+        None, its gap columns)."""
         X = np.asarray(X, np.float32)
         phase = self._phase(X)
-        out = {}
         for name, B in self._inputs(X):
-            part = self.parts_[name]
             if name == "silence":
-                out[name] = part.pvalues(B)
+                yield name, None, B
                 continue
             ok = np.isfinite(B).all(1)
-            p = np.full(len(X), np.nan)
+            yield name, ok, self._score(name, self.parts_[name], B[ok], phase[ok]) if ok.any() else np.zeros(0)
+
+    def block_pvalues(self, X) -> dict[str, np.ndarray]:
+        """Each scored block's p-value per row (NaN where the block has no data in that row)."""
+        out = {}
+        for name, ok, s in self._block_scores(X):
+            if ok is None:
+                out[name] = self.parts_[name].pvalues(s)
+                continue
+            p = np.full(len(ok), np.nan)
             if ok.any():
-                s = self._score(name, part, B[ok], phase[ok])
                 p[ok] = tail_pvalues(self.calibration_[name], s, log=True)
             out[name] = p
         return out
@@ -1093,16 +1100,13 @@ class FusedDetector(Detector):
         block that runs high for every new person (how they take the cup moves the fingers' timing) stops
         outvoting the others. The blocks' scorers stay as fitted. Returns the clips each block got; a block
         with fewer than 2 complete ones raises, naming it."""
-        X = np.asarray(X, np.float32)
-        phase = self._phase(X)
         new = {}
-        for name, B in self._inputs(X):
-            if name == "silence":
+        for name, ok, s in self._block_scores(X):
+            if ok is None:
                 continue
-            ok = np.isfinite(B).all(1)
             if ok.sum() < 2:
                 raise ValueError(f"{name}: {int(ok.sum())} calibration clips with complete values; it needs at least 2")
-            new[name] = self._score(name, self.parts_[name], B[ok], phase[ok])
+            new[name] = s
         self.calibration_.update(new)
         return {name: len(v) for name, v in new.items()}
 

@@ -382,7 +382,7 @@ def _unkept(text: str) -> str:
 
 
 def _kept_part(part: str) -> str:
-    """An earlier set's part, marked as kept (once) under its first line."""
+    """An earlier set's part (or README part), marked as kept (once) under its first paragraph."""
     head, _, rest = _unkept(part).partition("\n\n")
     return f"{head}\n\n{KEPT}\n\n{rest}".rstrip()
 
@@ -396,7 +396,7 @@ def render_page(title: str, intro: str, sections: list[Section], old: str = "", 
     out = [f"# {title}", "", GENERATED, "", intro, ""]
     titles = {s.title for s in sections}
     kept_away = [Section("", t, {}, b) for t, b in before.items() if t not in titles and STAMPED.search(b)]
-    shown = [s for s in sections if s.stamp or before.get(s.title) and STAMPED.search(before[s.title])]
+    shown = [s for s in sections if s.stamp or STAMPED.search(before.get(s.title, ""))]
     if fallback is not None and not shown and not kept_away:
         sections = [*sections, fallback]
     for s in [*sections, *kept_away]:
@@ -430,10 +430,7 @@ def readme_block(root: Path, old: str = "") -> str:
     out = []
     for key, text in zip(README_PARTS, readme_parts(root)):
         prior = before.get(key, "")
-        if not STAMPED.search(text) and STAMPED.search(prior):
-            head, _, rest = _unkept(prior).partition("\n\n")
-            text = f"{head}\n\n{KEPT}\n\n{rest}".rstrip()
-        out.append(text)
+        out.append(_kept_part(prior) if not STAMPED.search(text) and STAMPED.search(prior) else text)
     return "\n\n".join(out)
 
 
@@ -505,8 +502,7 @@ def write(root: Path | None = None, docs: Path | None = None, readme: Path | Non
         if RESULTS_BEGIN not in text or RESULTS_END not in text:
             raise ValueError(f"{readme}: no {RESULTS_BEGIN} ... {RESULTS_END} block to fill")
         head, rest = text.split(RESULTS_BEGIN, 1)
-        _, tail = rest.split(RESULTS_END, 1)
-        old_block, _ = rest.split(RESULTS_END, 1)
+        old_block, tail = rest.split(RESULTS_END, 1)
         new = f"{head}{RESULTS_BEGIN}\n{readme_block(root, old_block.strip())}\n{RESULTS_END}{tail}"
         if new != text:
             with paths.atomic_write(readme) as tmp:

@@ -36,41 +36,38 @@ def table_of(q: dict, stride: int | None = None):
         return extract.feature_table(q, stride=stride)
 
 
-def live_estimate(p: dict, clips, scores: np.ndarray, target_per_min: float = 0.1, seed: int = 0,
-                  calibrate_on: list[str] | None = None) -> pd.DataFrame:
+def monitored(fold: int, g: pd.DataFrame, rule, calib, normal: bool) -> dict:
+    """One recording's clips (in time order) monitored with `rule` against `calib`, as `monitor-eval` counts it:
+    its false alarms, whether and when a failure is detected; `normal`: its minutes count as normal video."""
+    from madri_core import events
+    t_end, kind = g.end_s.to_numpy(float), g.anomaly_type.iloc[0]
+    onset = float(g.onset_s.iloc[0]) if kind else np.nan
+    return {"fold": fold, "kind": kind or "normal", "normal_min": t_end.max() / 60.0 if normal else 0.0,
+            **events.recording(rule.alarms(calib.pvalues(g.score.to_numpy())), t_end, onset)}
+
+
+def live_estimate(p: dict, clips, scores: np.ndarray, target_per_min: float = 0.1, seed: int = 0) -> pd.DataFrame:
     """The live monitor's outcome estimated from clip scores (use --stride 8), in two folds: the development
     set's normal recordings are split in halves (seeded); each half calibrates the alarm rule as `export` does
     (`choose_rule`, conformal p-values against its clip scores) for the other half and every failure recording,
     monitored with it (`AlarmRule.alarms`). False-alarm events per minute of normal video before any onset (both
     halves), and per failure kind whether an alarmed clip ends past the onset and how long after it (as
-    `monitor-eval` counts; each failure once per fold). `calibrate_on` (participants): one fold instead, as a
-    bundle is used — the rule calibrated on those people's normal recordings, every recording of the others
-    monitored with it (people the calibration never saw)."""
-    from madri_core import events
+    `monitor-eval` counts; each failure once per fold). Calibrated on some people, monitoring the others (as a
+    bundle is used): `people_folds`."""
     from madri_core.live.calibrate import Calibration, choose_rule
     df = clips.assign(score=scores)
     streams = {ep: g.sort_values("clip") for ep, g in df.groupby("episode")}
     normal = sorted(ep for ep, g in streams.items() if g.anomaly_type.iloc[0] == "")
     order = list(np.random.default_rng(seed).permutation(normal))
     halves = [set(order[:len(order) // 2]), set(order[len(order) // 2:])]
-    if calibrate_on:
-        person = {ep: str(g.participant.iloc[0]) for ep, g in streams.items()}
-        cal_set = {ep for ep in normal if person[ep] in calibrate_on}
-        halves = [cal_set, {ep for ep in normal if ep not in cal_set}]
     rows, rules = [], []
-    for fold, cal_eps in enumerate(halves[:1] if calibrate_on else halves):
+    for fold, cal_eps in enumerate(halves):
         cal = [streams[ep].score.to_numpy() for ep in sorted(cal_eps)]
         minutes = float(sum(streams[ep].end_s.max() for ep in cal_eps) / 60.0)
         rule, _ = choose_rule(cal, minutes, target_per_min)
         rules.append(f"alpha {rule.alpha:g}, {rule.k} of {rule.n}")
         calib = Calibration(np.concatenate(cal))
-        for ep, g in streams.items():
-            if ep in cal_eps or (calibrate_on and person[ep] in calibrate_on):
-                continue
-            t_end, onset = g.end_s.to_numpy(float), float(g.onset_s.iloc[0]) if g.anomaly_type.iloc[0] else np.nan
-            rows.append({"fold": fold, "kind": g.anomaly_type.iloc[0] or "normal",
-                         "normal_min": t_end.max() / 60.0 if ep in halves[1 - fold] else 0.0,
-                         **events.recording(rule.alarms(calib.pvalues(g.score.to_numpy())), t_end, onset)})
+        rows += [monitored(fold, g, rule, calib, ep in halves[1 - fold]) for ep, g in streams.items() if ep not in cal_eps]
     return summarise(pd.DataFrame(rows), rules)
 
 
@@ -81,7 +78,6 @@ def people_folds(p: dict, df: pd.DataFrame, det, X: np.ndarray, groups: list[lis
     fused detector's blocks first, `FusedDetector.calibrate_blocks`, and the other half the rule, as `export
     --block-calibration` does), every recording of the other people is monitored with it; pooled over folds."""
     import copy
-    from madri_core import events
     from madri_core.live.bundle import block_halves
     from madri_core.live.calibrate import Calibration, choose_rule
     rows, rules = [], []
@@ -94,19 +90,14 @@ def people_folds(p: dict, df: pd.DataFrame, det, X: np.ndarray, groups: list[lis
             d = copy.deepcopy(det)
             skip = mine & block_halves(df.reset_index(drop=True), seed + fold)
             d.calibrate_blocks(X[skip])
-        scores = d.decision_function(X)
-        g_all = df.assign(score=scores)
+        g_all = df.assign(score=d.decision_function(X))
         cal = [g.sort_values("clip").score.to_numpy() for _, g in g_all[mine & ~skip].groupby("episode")]
         minutes = float(g_all[mine & ~skip].groupby("episode").end_s.max().sum() / 60.0)
         rule, _ = choose_rule(cal, minutes, target_per_min)
         rules.append(f"{'+'.join(group)}: alpha {rule.alpha:g}, {rule.k} of {rule.n}, {minutes:.1f} min")
         calib = Calibration(np.concatenate(cal))
-        for ep, g in g_all[~np.isin(who, group)].groupby("episode"):
-            g = g.sort_values("clip")
-            t_end, kind = g.end_s.to_numpy(float), g.anomaly_type.iloc[0]
-            onset = float(g.onset_s.iloc[0]) if kind else np.nan
-            rows.append({"fold": fold, "kind": kind or "normal", "normal_min": 0.0 if kind else t_end.max() / 60.0,
-                         **events.recording(rule.alarms(calib.pvalues(g.score.to_numpy())), t_end, onset)})
+        rows += [monitored(fold, g.sort_values("clip"), rule, calib, g.anomaly_type.iloc[0] == "")
+                 for _, g in g_all[~np.isin(who, group)].groupby("episode")]
     return summarise(pd.DataFrame(rows), rules)
 
 
@@ -196,17 +187,17 @@ def main() -> None:
                "fa_share": round(float((normal_rows.score > det.threshold_).mean()), 3)}
         rows.append(row)
         print(pd.DataFrame([row]).to_string(index=False), flush=True)
-        if a.live and dev is not None and a.calibrate_on and any("," in g for g in a.calibrate_on):
+        if a.live and dev is not None and a.calibrate_on:  # P1 P2 P3: one group; P7,P8 P9,P10: two folds
+            groups = [g.split(",") for g in a.calibrate_on] if any("," in g for g in a.calibrate_on) else [a.calibrate_on]
             for target in a.target:
                 for blocks in [False, True] if a.block_calibration and hasattr(det, "calibrate_blocks") else [False]:
                     print(f"{model}: {'blocks and rule' if blocks else 'rule'} calibrated on each group, target "
                           f"{target:g}/min", flush=True)
-                    print(people_folds(p, df, det, Xs[keep], [g.split(",") for g in a.calibrate_on], target,
-                                       blocks, int(p["seed"])).to_string(index=False), flush=True)
+                    print(people_folds(p, df, det, Xs[keep], groups, target, blocks, int(p["seed"]))
+                          .to_string(index=False), flush=True)
         elif a.live and dev is not None:
             for target in a.target:
-                print(live_estimate(p, df, df.score.to_numpy(), target, calibrate_on=a.calibrate_on)
-                      .to_string(index=False), flush=True)
+                print(live_estimate(p, df, df.score.to_numpy(), target).to_string(index=False), flush=True)
         if a.blocks and hasattr(det, "block_pvalues"):  # each block's evidence as a scorer of its own
             for b, ev in det.block_errors(Xs[keep]).items():
                 dfb = df.assign(score=np.nan_to_num(ev, nan=0.0))
