@@ -5,11 +5,13 @@ kind, the share of normal clips over the calibrated threshold, and the fit time.
 
 The development set is either the validation participants' videos (whose normal clips also serve early stopping
 and calibration: biased in the autoencoders' favour, and the default's validation participant has 2 failure
-kinds), or, with --eval-data, every recording of a dataset of its own (e.g. `simulate --profile default --seed 7
---out data/sim_dev_seed7`), scored by the detectors fitted on the run's training participants; with --stride,
-cut at the monitor's stride (the share of normal clips over the threshold is then the one the monitor sees).
+kinds), or, with --eval-data, every recording of a dataset of its own (`simulate --profile dev_people --seed 0
+--out data/sim_dev_people_seed0`: people the default split never uses), scored by the detectors fitted on the
+run's training participants; with --stride, cut at the monitor's stride (the share of normal clips over the
+threshold is then the one the monitor sees).
 
-    python tools/dev_validation.py --params default.yaml --eval-data data/sim_dev_seed7 --models all fused phase_knn
+    python tools/dev_validation.py --params default.yaml --eval-data data/sim_dev_people_seed0 --stride 8 \
+        --models phase_mass all --live --calibrate-on P7,P8 P9,P10 --target 0.02
 """
 from __future__ import annotations
 
@@ -127,6 +129,19 @@ def trace(df: pd.DataFrame, evidence: dict, episodes: list[str]) -> pd.DataFrame
     return pd.concat([q99, rows.round({"end_s": 2})])
 
 
+def last_clip_tails(df: pd.DataFrame, evidence: dict) -> pd.DataFrame:
+    """Per block, over the normal recordings: the share of clips above the normal clips' 99th percentile, each
+    recording's last clip (padded when short) against all the others, and the medians of both."""
+    ev = pd.DataFrame({b: np.nan_to_num(v, nan=0.0) for b, v in evidence.items()}, index=df.index)
+    ev["score"] = df.score
+    normal = (df.anomaly_type == "").to_numpy()
+    last = (df.groupby("episode").cumcount(ascending=False) == 0).to_numpy()
+    q99 = ev[normal].quantile(0.99)
+    return pd.DataFrame({"normal q99": q99, f"last clip above ({int((normal & last).sum())})": (ev[normal & last] > q99).mean(),
+                         f"others above ({int((normal & ~last).sum())})": (ev[normal & ~last] > q99).mean(),
+                         "last median": ev[normal & last].median(), "others median": ev[normal & ~last].median()}).round(3)
+
+
 def eval_table(p: dict, data: str | None, stride: int | None = None):
     if not data:
         return None
@@ -153,6 +168,8 @@ def main() -> None:
     ap.add_argument("--blocks", action="store_true", help="fused models: also each block's evidence on its own")
     ap.add_argument("--trace", nargs="*", default=[], metavar="EPISODE", help="fused models: each clip's block "
                     "evidence (-log10 p) in these development recordings, beside the normal clips' 99th percentile")
+    ap.add_argument("--last-clip", action="store_true", help="fused models: each block's share of normal clips "
+                    "above its normal 99th percentile, each recording's last clip against the others")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=YAML", help="parameter overrides")
     a = ap.parse_args()
     p = P.load(a.params)
@@ -206,6 +223,8 @@ def main() -> None:
                 rows.append({"model": f"  {model}:{b}", **fb.auroc_matched.round(2).to_dict()})
         if a.trace and hasattr(det, "block_errors"):
             print(trace(df, det.block_errors(Xs[keep]), a.trace).to_string(), flush=True)
+        if a.last_clip and hasattr(det, "block_errors"):
+            print(last_clip_tails(df, det.block_errors(Xs[keep])).to_string(), flush=True)
     print(pd.DataFrame(rows).to_string(index=False))
 
 
