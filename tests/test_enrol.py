@@ -90,3 +90,24 @@ def test_too_few_clips_for_the_main_detector_stops_with_what_to_do(tmp_path):
         E.fit(b, {"all": np.ones(12)}, "P9")
     with pytest.raises(E.EnrolmentError, match="no spread in its enrolment scores"):
         E.fit(b, {"all": np.ones(40)}, "P9")
+
+
+def test_an_operator_narrower_than_the_calibration_is_never_scored_higher_for_being_enrolled(tmp_path):
+    """Enrolment takes back false alarms; it never raises a score. An operator whose enrolment clips sit lower
+    and narrower than the calibration's (log-normal -0.5, 0.15 against 0, 0.5; a fused model's evidence, mostly
+    near zero, looks like this on a few recordings) would otherwise have every score above their median
+    stretched 3x further out: a normal clip of theirs in their own tail would alarm."""
+    b = _bundle(tmp_path)
+    cal = b.detectors["all"].calibration
+    rng = np.random.default_rng(7)
+    e = E.fit(b, {"all": rng.lognormal(-0.5, 0.15, 80), "vision": rng.lognormal(-1.0, 0.3, 80)}, "P9")
+    assert e.maps["all"]["iqr"] < e.maps["all"]["cal_iqr"] / 2  # the narrow operator, as planted
+    normal = rng.lognormal(-0.5, 0.3, 20_000)  # their normal work is a little wider than the few enrolment clips
+    mapped = e.map("all", normal)
+    assert (mapped <= normal).all()
+    for a in (0.01, 0.05):
+        assert (cal.pvalues(mapped) <= a).mean() <= (cal.pvalues(normal) <= a).mean() + 1e-12
+    # and a person above the calibration still comes down to it (the first test), failures still flagged
+    high = rng.lognormal(0.6, 0.8, 20_000)
+    e_high = E.fit(b, {"all": rng.lognormal(0.6, 0.8, 80), "vision": rng.lognormal(-1.0, 0.3, 80)}, "P10")
+    assert (cal.pvalues(e_high.map("all", high)) <= 0.05).mean() < (cal.pvalues(high) <= 0.05).mean() / 3

@@ -13,7 +13,12 @@ cell commissioned for a new operator records a few of their handovers, confirmed
 - the monitor then takes each clip's p-value for  log s' = m_c + (log s - m_e) * q_c / q_e: the operator's
   typical score becomes the calibration's typical score, their spread its spread. The alarm rule stays the
   bundle's. Reconstruction errors are positive and right-skewed, hence the log; median and IQR, so that one
-  odd enrolment clip moves little.
+  odd enrolment clip moves little;
+- a mapped score is never above the clip's own score: enrolment takes back the false alarms of a person whose
+  scores sit higher or wider than the calibration's, and never makes the monitor quicker to alarm. Without that
+  bound an operator whose few enrolment clips look lower or narrower (a fused model's scores, most of them in a
+  low mode with a second one far above, give an IQR that jumps with the share of clips in either mode) would
+  have every tail score stretched up and alarm in normal work.
 
 What it costs: p-values are no longer exactly conformal (the map is fitted on a few dozen overlapping clips),
 and an enrolment that holds a failure teaches the monitor that failure is this person's normal - `enrol`
@@ -61,12 +66,13 @@ class Enrolment:
     scores: list = field(default_factory=list)    # the main detector's enrolment scores (for the figure, an audit)
 
     def map(self, detector: str, scores) -> np.ndarray:
-        """The scores on the calibration's scale (unchanged for a detector without a map)."""
+        """The scores on the calibration's scale, never above the scores themselves (unchanged for a detector
+        without a map)."""
         s = np.asarray(scores, np.float64)
         m = self.maps.get(detector)
         if m is None:
             return s
-        return np.exp(m["cal_median"] + (_log(s) - m["median"]) * (m["cal_iqr"] / m["iqr"]))
+        return np.minimum(s, np.exp(m["cal_median"] + (_log(s) - m["median"]) * (m["cal_iqr"] / m["iqr"])))
 
     def describe(self, detector: str) -> str:
         """How the operator's scores compare with the calibration's, in words."""
