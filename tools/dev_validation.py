@@ -117,11 +117,18 @@ def summarise(per: pd.DataFrame, rules: list[str]) -> pd.DataFrame:
     return pd.DataFrame(out)
 
 
+def _evidence(df: pd.DataFrame, evidence: dict) -> tuple[pd.DataFrame, np.ndarray]:
+    """(each block's evidence per clip of `df`, a block without data in a clip 0; which clips are of normal
+    recordings)."""
+    ev = pd.DataFrame({b: np.nan_to_num(v, nan=0.0) for b, v in evidence.items()}, index=df.index)
+    return ev, (df.anomaly_type == "").to_numpy()
+
+
 def trace(df: pd.DataFrame, evidence: dict, episodes: list[str]) -> pd.DataFrame:
     """Per clip of `episodes`: its end, the true and decoded action, whether it ends past the onset, the combined
     score and each block's evidence; first row: the normal clips' 99th percentile of each."""
-    ev = pd.DataFrame({b: np.nan_to_num(v, nan=0.0) for b, v in evidence.items()}, index=df.index).round(1)
-    normal = (df.anomaly_type == "").to_numpy()
+    ev, normal = _evidence(df, evidence)
+    ev = ev.round(1)
     q99 = ev[normal].quantile(0.99).round(1).to_frame("normal q99").T.assign(score=round(float(np.quantile(
         df.score[normal], 0.99)), 1))
     cols = [c for c in ("episode", "end_s", "action", "anomaly") if c in df.columns]
@@ -132,9 +139,8 @@ def trace(df: pd.DataFrame, evidence: dict, episodes: list[str]) -> pd.DataFrame
 def last_clip_tails(df: pd.DataFrame, evidence: dict) -> pd.DataFrame:
     """Per block, over the normal recordings: the share of clips above the normal clips' 99th percentile, each
     recording's last clip (padded when short) against all the others, and the medians of both."""
-    ev = pd.DataFrame({b: np.nan_to_num(v, nan=0.0) for b, v in evidence.items()}, index=df.index)
+    ev, normal = _evidence(df, evidence)
     ev["score"] = df.score
-    normal = (df.anomaly_type == "").to_numpy()
     last = (df.groupby("episode").cumcount(ascending=False) == 0).to_numpy()
     q99 = ev[normal].quantile(0.99)
     return pd.DataFrame({"normal q99": q99, f"last clip above ({int((normal & last).sum())})": (ev[normal & last] > q99).mean(),
@@ -215,16 +221,18 @@ def main() -> None:
         elif a.live and dev is not None:
             for target in a.target:
                 print(live_estimate(p, df, df.score.to_numpy(), target).to_string(index=False), flush=True)
+        evidence = det.block_errors(Xs[keep]) if hasattr(det, "block_errors") and (
+            a.blocks or a.trace or a.last_clip) else None  # once, for every view of it asked for
         if a.blocks and hasattr(det, "block_pvalues"):  # each block's evidence as a scorer of its own
-            for b, ev in det.block_errors(Xs[keep]).items():
+            for b, ev in evidence.items():
                 dfb = df.assign(score=np.nan_to_num(ev, nan=0.0))
                 mb = report.model_metrics({**p, "bootstrap": 50}, f"{model}:{b}", dfb, 1.0, 1.0)
                 fb = mb[mb.eval_set == "full"].set_index("kind")
                 rows.append({"model": f"  {model}:{b}", **fb.auroc_matched.round(2).to_dict()})
-        if a.trace and hasattr(det, "block_errors"):
-            print(trace(df, det.block_errors(Xs[keep]), a.trace).to_string(), flush=True)
-        if a.last_clip and hasattr(det, "block_errors"):
-            print(last_clip_tails(df, det.block_errors(Xs[keep])).to_string(), flush=True)
+        if a.trace and evidence is not None:
+            print(trace(df, evidence, a.trace).to_string(), flush=True)
+        if a.last_clip and evidence is not None:
+            print(last_clip_tails(df, evidence).to_string(), flush=True)
     print(pd.DataFrame(rows).to_string(index=False))
 
 
