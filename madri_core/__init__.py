@@ -1,2 +1,2 @@
 """MADRI: multimodal anomaly detection in human-robot interaction by feature reconstruction."""
-__version__ = "0.4.0"
+__version__ = "0.5.0"

@@ -67,10 +67,26 @@ def stamp_line(s: dict, last_update_only: bool = False) -> str:
         updates = updates[-1:]
     for u in updates:
         line += f"\n`then: {u.get('command', '')} · commit {u.get('commit', 'unknown')} · {u.get('date', '')}`"
-    if sim and sim != __version__:
-        line += (f"\n\n> **From simulator {sim}, not this checkout's {__version__}:** these numbers are of the older "
-                 f"simulator. Regenerate the data (`madri simulate --force`) and re-run the command above.")
-    return line
+    return mark_older(line)
+
+
+OLDER = re.compile(r"(?m)^\n?> \*\*From simulator [^\n]*\n?")
+STAMP_BLOCK = re.compile(r"(?m)^`simulator (?P<sim>[^ `\n]+) · commit [^\n]*(?:\n`then[^\n]*)*")
+
+
+def mark_older(text: str) -> str:
+    """`text` with every stamp of a simulator other than this checkout's followed by a line saying so (and no
+    such line under a stamp of this one): a fresh table, a table kept from another machine and an earlier
+    measured set alike. Idempotent."""
+    text = OLDER.sub("", text)
+
+    def mark(m: re.Match) -> str:
+        sim = m["sim"]
+        if sim == __version__ or sim.startswith("("):  # this simulator's, or recordings of a real cell
+            return m.group(0)
+        return (f"{m.group(0)}\n\n> **From simulator {sim}, not this checkout's {__version__}:** these numbers are "
+                f"of the older simulator. Regenerate the data (`madri simulate --force`) and re-run the command above.")
+    return STAMP_BLOCK.sub(mark, text)
 
 
 def _md(df: pd.DataFrame) -> str:
@@ -416,7 +432,7 @@ def render_page(title: str, intro: str, sections: list[Section], old: str = "", 
         note = _note_block(s.key, notes.get(s.key), s.stamp)
         if note:
             out += [note, ""]
-    return "\n".join(out).rstrip() + "\n"
+    return mark_older("\n".join(out).rstrip() + "\n")
 
 
 README_PARTS = ("The detectors' targets", "Live monitoring", "The single split", "The study's claims")
@@ -431,7 +447,7 @@ def readme_block(root: Path, old: str = "") -> str:
     for key, text in zip(README_PARTS, readme_parts(root)):
         prior = before.get(key, "")
         out.append(_kept_part(prior) if not STAMPED.search(text) and STAMPED.search(prior) else text)
-    return "\n\n".join(out)
+    return mark_older("\n\n".join(out))
 
 
 def readme_parts(root: Path) -> list[str]:

@@ -181,6 +181,27 @@ def test_results_of_another_simulator_version_are_marked_as_such(sweep, tmp_path
         assert f"From simulator 0.3.1, not this checkout's {__version__}" in text
 
 
+def test_tables_kept_from_another_machine_are_marked_with_their_older_simulator_too():
+    """A section whose results are not here keeps its earlier text: when that was made by another simulator
+    version, it says so like a fresh one; a mark under a stamp of this version goes; regenerating adds nothing."""
+    old_stamp = "`simulator 0.3.1 · commit aaa · d0 · m · madri monitor-eval --bundle all`\n`then: x · commit b · d1`"
+    here = f"`simulator {__version__} · commit ccc · d2 · m · madri ablate`"
+    stale = f"> **From simulator 0.3.1, not this checkout's {__version__}:** old words"
+    old = docs_report.render_page("R", "intro", [docs_report.Section("a", "Kept", {}, ""),
+                                                 docs_report.Section("b", "Here", {}, "")])
+    old = old.replace("## Kept\n", f"## Kept\n\n{old_stamp}\n\n| t |\n|---|\n| 1 |\n", 1)
+    old = old.replace("## Here\n", f"## Here\n\n{here}\n\n{stale}\n\n| u |\n|---|\n| 2 |\n", 1)
+    page = docs_report.render_page("R", "intro", [docs_report.Section("a", "Kept", {}, ""),
+                                                  docs_report.Section("b", "Here", {}, "")], old)
+    kept, fresh = page.split("## Here", 1)
+    assert f"`then: x · commit b · d1`\n\n> **From simulator 0.3.1, not this checkout's {__version__}:**" in kept
+    assert "From simulator" not in fresh and "| 2 |" in fresh
+    assert docs_report.render_page("R", "intro", [docs_report.Section("a", "Kept", {}, ""),
+                                                  docs_report.Section("b", "Here", {}, "")], page) == page
+    real = "`simulator (recordings, not simulated) · commit d · d3 · m · bench`"
+    assert docs_report.mark_older(real) == real
+
+
 def test_the_confirmation_and_benchmark_tables_come_from_their_files(tmp_path):
     from madri_core import paths
     root = tmp_path / "results"

@@ -49,6 +49,33 @@ def test_collision_shows_as_a_torque_spike(smoke, manifest):
     assert diff[(t[:n] >= onset - 0.05)].max() > 10.0  # Nm
 
 
+def _external_torque(smoke, row) -> tuple[np.ndarray, np.ndarray]:
+    t, v = read_joint_states(smoke / row["bag"], FRANKA_STATE_TOPIC, "tau_ext_hat_filtered")
+    return t - float(row["video_start_s"]), v
+
+
+def test_the_external_torque_estimate_is_the_sensors_error_until_the_collision_then_jumps(smoke, manifest):
+    """`tau_ext_hat_filtered` holds the cup's weight and the torque sensor's error (about 1 Nm each) before the
+    arm touches the lamp, and the contact's torque (tens of Nm) after."""
+    row = row_of(manifest, "collision")
+    t, ext = _external_torque(smoke, row)
+    onset = float(row["anomaly_onset_s"])
+    assert np.abs(ext[t < onset - 0.1]).max() < 3.0
+    assert np.abs(ext[t >= onset - 0.05]).max() > 10.0  # Nm
+
+
+def test_the_external_torque_estimate_loses_the_cups_weight_when_it_drops(smoke, manifest):
+    """The held cup's weight (0.3 kg, about 1 Nm at the shoulder and the elbow) is in the estimate while the robot
+    carries it and gone once it fell."""
+    row = row_of(manifest, "drop_cup")
+    t, ext = _external_torque(smoke, row)
+    onset = float(row["anomaly_onset_s"])
+    held = ext[(t > onset - 0.5) & (t < onset - 0.05)].mean(0)
+    gone = ext[(t > onset + 0.6) & (t < onset + 1.5)].mean(0)
+    assert np.hypot(*(held - gone)[[1, 3]]) > 1.0  # joints 2 and 4
+    assert np.abs(held - gone)[4:].max() < 0.5  # the wrist joints barely carry it
+
+
 def test_joint_fault_stops_the_arm_and_its_data_while_the_video_goes_on(smoke, manifest):
     """As in the paper's recordings: after the safety stop the robot's topics report the reflex for a moment
     and stop; the video goes on for the scene's fault_video_tail_s (the person reacting)."""

@@ -168,10 +168,12 @@ def franka_fields(rec: Recording, tau_j: np.ndarray) -> dict:
     t = np.asarray(rec.sensor_t)
     dtau = np.vstack([np.zeros((1, 7)), np.diff(tau_j, axis=0) / np.diff(t)[:, None]]) if len(t) > 1 else np.zeros_like(tau_j)
     wrench = np.asarray(rec.wrench)
+    tau_ext = franka.estimate_external_torques(np.asarray(rec.tau_ext).reshape(-1, 7), t,
+                                               tau_j - np.asarray(rec.tau).reshape(-1, 7))
     m = np.full(len(t), franka.HAND_MASS)
     return {"q": q, "q_d": np.asarray(rec.q_d), "dq": dq, "dq_d": np.asarray(rec.dq_d), "theta": q, "dtheta": dq,
             "tau_J": tau_j, "dtau_J": dtau, "tau_J_d": np.asarray(rec.tau), "O_F_ext_hat_K": wrench,
-            "K_F_ext_hat_K": wrench, "O_T_EE": np.asarray(rec.ee_pose), "O_T_EE_d": np.asarray(rec.ee_pose),
+            "K_F_ext_hat_K": wrench, "tau_ext_hat_filtered": tau_ext, "O_T_EE": np.asarray(rec.ee_pose), "O_T_EE_d": np.asarray(rec.ee_pose),
             "m_ee": m, "m_total": m, "time": t - t[0] if len(t) else t, "control_command_success_rate": np.ones(len(t)),
             "robot_mode": np.asarray(rec.robot_mode)}
 

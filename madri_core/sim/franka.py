@@ -4,7 +4,11 @@ into a rosbags typestore so the bag carries the definition like a real recording
 
 Measured torque = the motor torque PyBullet applied + a bias drifting as an Ornstein-Uhlenbeck process
 + white noise, rounded to the sensor's resolution (magnitudes: `config.SceneConfig`, defaults from a
-real Panda's log)."""
+real Panda's log). The external torque estimate (`tau_ext_hat_filtered`) = the torques the contacts and a held
+body's weight exert at the joints (world.external_joint_torques) + the measured torque's error (a Panda
+estimates it as the measured torque less its dynamics model's, so the sensor's bias and noise stay in it),
+through a first-order low-pass filter of `EXT_TORQUE_FILTER_S` (franka_ros does not document its filter; this
+time constant is the simulator's assumption)."""
 from __future__ import annotations
 
 import numpy as np
@@ -78,6 +82,7 @@ franka_msgs/Errors current_errors
 franka_msgs/Errors last_motion_errors
 """
 ROBOT_MODE_MOVE, ROBOT_MODE_REFLEX = 2, 4
+EXT_TORQUE_FILTER_S = 0.02  # s, the external torque estimate's low-pass time constant
 HAND_MASS = 0.73  # kg, the Franka Hand (m_ee)
 
 
@@ -109,3 +114,19 @@ def measure_torques(tau: np.ndarray, t: np.ndarray, noise, bias, bias_tau_s: flo
     if quantum > 0:
         y = np.round(y / quantum) * quantum
     return y, b
+
+
+def estimate_external_torques(tau_ext: np.ndarray, t: np.ndarray, error: np.ndarray,
+                              filter_s: float = EXT_TORQUE_FILTER_S) -> np.ndarray:
+    """`tau_ext_hat_filtered` per sample (samples, joints): the true external joint torques plus the torque
+    sensor's error (measured - applied), low-passed with time constant `filter_s` (first order, started at the
+    first sample)."""
+    x = np.asarray(tau_ext, np.float64) + np.asarray(error, np.float64)
+    t = np.asarray(t, np.float64)
+    y = np.empty_like(x)
+    if len(x):
+        y[0] = x[0]
+        a = 1.0 - np.exp(-np.diff(t) / filter_s)
+        for k in range(1, len(x)):
+            y[k] = y[k - 1] + a[k - 1] * (x[k] - y[k - 1])
+    return y

@@ -20,6 +20,7 @@ class Recording:
     q_d: list = field(default_factory=list)  # the controller's targets
     dq_d: list = field(default_factory=list)
     wrench: list = field(default_factory=list)  # external force and moment on the hand (base frame)
+    tau_ext: list = field(default_factory=list)  # the external forces' torques at the 7 arm joints
     ee_pose: list = field(default_factory=list)  # 4x4 end-effector pose, column-major (franka's O_T_EE)
     robot_mode: list = field(default_factory=list)
     finger_q: list = field(default_factory=list)
@@ -46,6 +47,7 @@ class Recording:
         self.q_d.append(np.array(q_d, float))
         self.dq_d.append(np.asarray(dq_d, float))
         self.wrench.append(world.external_wrench(held))
+        self.tau_ext.append(world.external_joint_torques(held))
         self.ee_pose.append(world.ee_matrix())
         self.robot_mode.append(robot_mode)
         self.finger_q.append(fq)

@@ -263,6 +263,39 @@ class World:
             m += np.cross(self.pose(held)[0] - ee, weight)
         return np.r_[f, m]
 
+    def external_joint_torques(self, held=None) -> np.ndarray:
+        """The torques (Nm, 7 arm joints) that the same external forces exert at the joints: each contact's normal
+        force through the Jacobian of the link and point it acts on, and the held body's weight through the
+        grasp link's at the body's centre of mass, J^T f (what a Panda's `tau_ext_hat_filtered` estimates, before
+        the estimate's own error and filter: sim/franka.py). A force on a link moves only the joints before it."""
+        q = [s[0] for s in pb.getJointStates(self.robot, self._movable, physicsClientId=self.c)]
+        zero = [0.0] * len(q)
+        tau = np.zeros(len(ARM_JOINTS))
+
+        def add(link, world_point, force):
+            com, orn = pb.getLinkState(self.robot, link, computeForwardKinematics=True, physicsClientId=self.c)[:2]
+            R = np.asarray(pb.getMatrixFromQuaternion(orn)).reshape(3, 3)
+            local = R.T @ (np.asarray(world_point) - np.asarray(com))
+            jv, _ = pb.calculateJacobian(self.robot, link, local.tolist(), q, zero, zero, physicsClientId=self.c)
+            tau[:] += (np.asarray(jv)[:, :len(ARM_JOINTS)].T @ np.asarray(force))
+
+        for cp in pb.getContactPoints(bodyA=self.robot, physicsClientId=self.c):
+            if cp[2] == self.robot or cp[2] == held or cp[3] < 0:
+                continue
+            add(cp[3], cp[5], cp[9] * np.asarray(cp[7]))
+        if held is not None:
+            mass = pb.getDynamicsInfo(held, -1, physicsClientId=self.c)[0]
+            add(GRASP_LINK, self.pose(held)[0], [0.0, 0.0, -9.81 * mass])
+        return tau
+
+    @property
+    def _movable(self) -> list:
+        """The robot's joints PyBullet's Jacobian takes positions for (the arm's and the fingers')."""
+        if getattr(self, "_movable_joints", None) is None:
+            self._movable_joints = [j for j in range(pb.getNumJoints(self.robot, physicsClientId=self.c))
+                                    if pb.getJointInfo(self.robot, j, physicsClientId=self.c)[2] != pb.JOINT_FIXED]
+        return self._movable_joints
+
     def close(self):
         pb.disconnect(self.c)
 
