@@ -101,7 +101,7 @@ def test_study_profile_has_enough_failures_of_every_kind_for_every_participant(s
     assert len({s.seed for s in specs}) == 120
 
 
-def test_same_seed_gives_identical_labels_bags_and_manifest_row(smoke_generation, manifest, tmp_path):
+def test_same_seed_gives_identical_videos_labels_bags_and_manifest_row(smoke_generation, manifest, tmp_path):
     """One episode generated on its own equals the session's dataset's: the one its generation's kill caught
     half-written (conftest.py), else the first made after the resume."""
     smoke, state = smoke_generation
@@ -111,7 +111,7 @@ def test_same_seed_gives_identical_labels_bags_and_manifest_row(smoke_generation
     row = generate_episode(spec, tmp_path / spec.episode, Options(profile="smoke"), CLOCK_ORIGIN_S + 3600 * i)
     assert {k: str(v) for k, v in row.items()} == {k: str(v) for k, v in manifest.iloc[i].to_dict().items()}
     here, there = tmp_path / spec.episode, smoke / "episodes" / spec.episode
-    for name in ("labels.csv", "scene_graph.json", "scene_graph_clean.json", "sim_state.csv"):
+    for name in ("video.mp4", "labels.csv", "scene_graph.json", "scene_graph_clean.json", "sim_state.csv"):
         assert filecmp.cmp(here / name, there / name, shallow=False), name
     channels = [(t, f) for t in (ARM_TOPIC, GRIPPER_TOPIC) for f in ("position", "velocity", "effort")]
     for topic, field in channels + [(FRANKA_STATE_TOPIC, f) for f in ("tau_J", "q", "O_F_ext_hat_K")]:
@@ -121,6 +121,21 @@ def test_same_seed_gives_identical_labels_bags_and_manifest_row(smoke_generation
     ia, ib = (json.loads((d / "info.json").read_text()) for d in (here, there))
     ia.pop("generation_s"), ib.pop("generation_s")
     assert ia == ib
+
+
+def test_the_video_writer_gives_the_same_bytes_for_the_same_frames(tmp_path):
+    """x264 on one thread still varies run to run with macroblock-tree rate control; the writer turns it off."""
+    from madri_core.sim.writers import VideoWriter
+    rng = np.random.default_rng(0)
+    base = rng.integers(0, 255, (72, 96, 3), dtype=np.uint8)
+    frames = [np.roll(base, (k, 2 * k), axis=(0, 1)) for k in range(40)]  # a texture in motion
+    for i in range(4):
+        w = VideoWriter(tmp_path / f"{i}.mp4", 15, 96, 72)
+        for f in frames:
+            w.write(f)
+        w.close()
+    first = (tmp_path / "0.mp4").read_bytes()
+    assert all((tmp_path / f"{i}.mp4").read_bytes() == first for i in range(1, 4))
 
 
 def test_help_lists_the_subcommands():

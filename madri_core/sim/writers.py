@@ -27,9 +27,10 @@ class VideoWriter:
         self.stream.width, self.stream.height = width, height
         self.stream.pix_fmt = "yuv420p"
         self.stream.time_base = Fraction(1, fps)
-        # one thread: the same frames give the same bytes
+        # the same frames give the same bytes: one thread, and no macroblock-tree rate control (x264's mbtree
+        # gives a different stream run to run even on one thread)
         self.stream.codec_context.thread_count = 1
-        self.stream.options = {"crf": str(crf), "preset": "veryfast", "threads": "1"}
+        self.stream.options = {"crf": str(crf), "preset": "veryfast", "threads": "1", "x264-params": "mbtree=0"}
         self.n = 0
 
     def write(self, rgb: np.ndarray) -> None:
