@@ -84,8 +84,8 @@ def mark_older(text: str) -> str:
         sim = m["sim"]
         if sim == __version__ or sim.startswith("("):  # this simulator's, or recordings of a real cell
             return m.group(0)
-        return (f"{m.group(0)}\n\n> **From simulator {sim}, not this checkout's {__version__}:** these numbers are "
-                f"of the older simulator. Regenerate the data (`madri simulate --force`) and re-run the command above.")
+        return (f"{m.group(0)}\n\n> **From simulator {sim}, not this checkout's {__version__}:** older numbers; "
+                f"`madri simulate --force` and the command above remake them.")
     return STAMP_BLOCK.sub(mark, text)
 
 
