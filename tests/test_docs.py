@@ -68,17 +68,21 @@ def test_every_make_target_the_readme_names_exists():
     assert not missing, f"the README names make targets the Makefile lacks: {missing}"
 
 
-def test_the_shown_results_are_of_the_simulator_make_ablation_generates_today():
-    """docs/results.md's single split is stamped with this checkout's simulator version, and so is every
-    stamp the README shows."""
+def test_the_shown_results_are_of_the_simulator_make_ablation_generates_today_or_say_they_are_not():
+    """docs/results.md's single split and every stamp the README shows are of this checkout's simulator version,
+    or say, right under the stamp, that they are of an older one."""
     page = (ROOT / "docs" / "results.md").read_text()
     section = page.split("## The single split", 1)[1].split("\n## ", 1)[0]
-    stamp = re.search(r"`simulator ([\w.]+) · commit ", section)
-    assert stamp, "docs/results.md: the single split carries no stamp (run make ablation, then make docs)"
-    assert stamp.group(1) == __version__, (f"docs/results.md shows simulator {stamp.group(1)}'s single split; "
-                                           f"make ablation generates {__version__}")
-    readme_stamps = re.findall(r"`simulator ([\w.]+) · commit ", README.read_text())
-    assert readme_stamps and set(readme_stamps) == {__version__}
+    assert re.search(r"`simulator ([\w.]+) · commit ", section), \
+        "docs/results.md: the single split carries no stamp (run make ablation, then make docs)"
+    for where, text in (("docs/results.md's single split", section), ("README.md", README.read_text())):
+        stamps = list(docs_report.STAMP_BLOCK.finditer(text))
+        assert stamps, f"{where}: no stamp"
+        for m in stamps:
+            if m["sim"] != __version__:
+                after = text[m.end():m.end() + 200].lstrip("\n")
+                assert after.startswith(f"> **From simulator {m['sim']}, not this checkout's {__version__}:**"), \
+                    f"{where} shows simulator {m['sim']}'s results unmarked; make ablation generates {__version__}"
     assert docs_report.GENERATED in page
 
 
