@@ -67,7 +67,7 @@ def stamp_line(s: dict, last_update_only: bool = False) -> str:
         updates = updates[-1:]
     for u in updates:
         line += f"\n`then: {u.get('command', '')} · commit {u.get('commit', 'unknown')} · {u.get('date', '')}`"
-    return mark_older(line)
+    return line  # an older simulator's mark is added once per page (`mark_older` in render_page, readme_block)
 
 
 OLDER = re.compile(r"(?m)^\n?> \*\*From simulator [^\n]*\n?")

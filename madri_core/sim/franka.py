@@ -5,7 +5,7 @@ into a rosbags typestore so the bag carries the definition like a real recording
 Measured torque = the motor torque PyBullet applied + a bias drifting as an Ornstein-Uhlenbeck process
 + white noise, rounded to the sensor's resolution (magnitudes: `config.SceneConfig`, defaults from a
 real Panda's log). The external torque estimate (`tau_ext_hat_filtered`) = the torques the contacts and a held
-body's weight exert at the joints (world.external_joint_torques) + the measured torque's error (a Panda
+body's weight exert at the joints (world.external_load) + the measured torque's error (a Panda
 estimates it as the measured torque less its dynamics model's, so the sensor's bias and noise stay in it),
 through a first-order low-pass filter of `EXT_TORQUE_FILTER_S` (franka_ros does not document its filter; this
 time constant is the simulator's assumption)."""

@@ -243,58 +243,34 @@ class World:
         T[:3, 3] = pos
         return T.reshape(-1, order="F")
 
-    def external_wrench(self, held=None) -> np.ndarray:
-        """Force (N) and moment (Nm, about the grasp point) that the world exerts on the arm, base frame:
-        contact normal forces on its links, and the weight of a body it holds (contacts with that body
-        left out: the grip's squeeze cancels). What franka's O_F_ext_hat_K estimates."""
-        ee = self.pose(self.robot, GRASP_LINK)[0]
-        f, m = np.zeros(3), np.zeros(3)
-        for cp in pb.getContactPoints(bodyA=self.robot, physicsClientId=self.c):
-            other = cp[2]
-            if other == self.robot or other == held:
-                continue
-            force = cp[9] * np.asarray(cp[7])  # normal force along the normal on B, pointing towards A
-            f += force
-            m += np.cross(np.asarray(cp[5]) - ee, force)
+    def external_load(self, held, q) -> tuple[np.ndarray, np.ndarray]:
+        """What the world exerts on the arm, from one look at its contacts: each contact's normal force on a link,
+        and the weight of a body it holds at that body's centre of mass (contacts with it left out: the grip's
+        squeeze cancels). (wrench, joint torques): force (N) and moment (Nm, about the grasp point) in the base
+        frame, what franka's O_F_ext_hat_K estimates; and the torques (Nm) those forces put on the 7 arm joints,
+        J^T f through the Jacobian of the link and point each acts on (a force on a link moves only the joints
+        before it), what `tau_ext_hat_filtered` estimates before the estimate's own error and filter
+        (sim/franka.py). `q`: the positions of the movable joints, arm then fingers (the Jacobian's input)."""
+        forces = [(cp[3], np.asarray(cp[5]), cp[9] * np.asarray(cp[7]))  # normal force on the arm's link cp[3]
+                  for cp in pb.getContactPoints(bodyA=self.robot, physicsClientId=self.c)
+                  if cp[2] != self.robot and cp[2] != held]
         if held is not None:
             mass = pb.getDynamicsInfo(held, -1, physicsClientId=self.c)[0]
-            weight = np.array([0.0, 0.0, -9.81 * mass])
-            f += weight
-            m += np.cross(self.pose(held)[0] - ee, weight)
-        return np.r_[f, m]
-
-    def external_joint_torques(self, held=None) -> np.ndarray:
-        """The torques (Nm, 7 arm joints) that the same external forces exert at the joints: each contact's normal
-        force through the Jacobian of the link and point it acts on, and the held body's weight through the
-        grasp link's at the body's centre of mass, J^T f (what a Panda's `tau_ext_hat_filtered` estimates, before
-        the estimate's own error and filter: sim/franka.py). A force on a link moves only the joints before it."""
-        q = [s[0] for s in pb.getJointStates(self.robot, self._movable, physicsClientId=self.c)]
-        zero = [0.0] * len(q)
-        tau = np.zeros(len(ARM_JOINTS))
-
-        def add(link, world_point, force):
+            forces.append((GRASP_LINK, self.pose(held)[0], np.array([0.0, 0.0, -9.81 * mass])))
+        ee = self.pose(self.robot, GRASP_LINK)[0]
+        f, m, tau = np.zeros(3), np.zeros(3), np.zeros(len(ARM_JOINTS))
+        q, zero = [float(v) for v in q], [0.0] * len(q)
+        for link, point, force in forces:
+            f += force
+            m += np.cross(point - ee, force)
+            if link < 0:  # the base: no joint before it
+                continue
             com, orn = pb.getLinkState(self.robot, link, computeForwardKinematics=True, physicsClientId=self.c)[:2]
             R = np.asarray(pb.getMatrixFromQuaternion(orn)).reshape(3, 3)
-            local = R.T @ (np.asarray(world_point) - np.asarray(com))
-            jv, _ = pb.calculateJacobian(self.robot, link, local.tolist(), q, zero, zero, physicsClientId=self.c)
-            tau[:] += (np.asarray(jv)[:, :len(ARM_JOINTS)].T @ np.asarray(force))
-
-        for cp in pb.getContactPoints(bodyA=self.robot, physicsClientId=self.c):
-            if cp[2] == self.robot or cp[2] == held or cp[3] < 0:
-                continue
-            add(cp[3], cp[5], cp[9] * np.asarray(cp[7]))
-        if held is not None:
-            mass = pb.getDynamicsInfo(held, -1, physicsClientId=self.c)[0]
-            add(GRASP_LINK, self.pose(held)[0], [0.0, 0.0, -9.81 * mass])
-        return tau
-
-    @property
-    def _movable(self) -> list:
-        """The robot's joints PyBullet's Jacobian takes positions for (the arm's and the fingers')."""
-        if getattr(self, "_movable_joints", None) is None:
-            self._movable_joints = [j for j in range(pb.getNumJoints(self.robot, physicsClientId=self.c))
-                                    if pb.getJointInfo(self.robot, j, physicsClientId=self.c)[2] != pb.JOINT_FIXED]
-        return self._movable_joints
+            jv, _ = pb.calculateJacobian(self.robot, link, (R.T @ (point - np.asarray(com))).tolist(), q, zero, zero,
+                                         physicsClientId=self.c)
+            tau += np.asarray(jv)[:, :len(ARM_JOINTS)].T @ force
+        return np.r_[f, m], tau
 
     def close(self):
         pb.disconnect(self.c)
