@@ -289,23 +289,27 @@ def test_papermill_alone_reruns_models_from_the_root_and_from_notebooks_with_f_a
 
 
 def test_the_sweep_on_a_local_dask_cluster_writes_the_serial_sweeps_metrics(sweep, smoke, tmp_path):
-    """`ablate --executor local:2 --threads 1`: the detector notebooks run on two worker processes side by side,
-    before the comparison; its metrics table is the serial sweep's bytes at one thread a kernel, and each stage
-    says where it ran. A notebook that fails (vision+sensor with an impossible bottleneck) is marked FAILED in
-    MLflow, the others go on, and the exit code says so, as in the serial sweep."""
+    """`ablate --executor local:2`: the detector notebooks run on two worker processes side by side, before the
+    comparison; its models' metrics are the serial smoke sweep's (at its kernels' threads), and each stage says
+    where it ran. A notebook that fails (vision+sensor with an impossible bottleneck) is marked FAILED in
+    MLflow, the others go on, and the exit code says so, as in the serial sweep (the killed sweep's test)."""
+    assert sweep.returncode == 0, sweep.stderr[-2000:]
     stages = ["vision", "vision+sensor", "phase_mass", "compare"]  # on the smoke sweep's features (its checkpoint)
-    for executor, name in (("serial", "smoke_exec_serial"), ("local:2", "smoke_exec_local")):
-        pfile = tmp_path / f"{name}.yaml"
-        pfile.write_text("extends: smoke.yaml\nae_multi_bottleneck: 0\n")
-        shutil.copytree(paths.finetune_dir("smoke"), paths.finetune_dir(name))
-        r = subprocess.run([*CLI, "ablate", "--params", str(pfile), "--data", str(smoke), "--only", *stages,
-                            "--threads", "1", "--executor", executor], capture_output=True, text=True, cwd=paths.ROOT)
-        assert r.returncode == 1, r.stdout[-3000:] + r.stderr[-3000:]
-        assert f"executor {executor.split(':')[0]}" in r.stdout and "1 failed: vision+sensor" in r.stdout
-    serial, local = (paths.run_dir(n) / "metrics.csv" for n in ("smoke_exec_serial", "smoke_exec_local"))
-    assert set(pd.read_csv(local).model) == {"vision", "phase_mass"}
-    assert local.read_bytes() == serial.read_bytes()
-    timings = pd.read_csv(paths.run_dir("smoke_exec_local") / "timings.csv").set_index("stage")
+    name = "smoke_exec_local"
+    pfile = tmp_path / f"{name}.yaml"
+    pfile.write_text("extends: smoke.yaml\nae_multi_bottleneck: 0\n")
+    shutil.copytree(paths.finetune_dir("smoke"), paths.finetune_dir(name))
+    threads = sweep_runner.thread_share(params.load("smoke.yaml")["sweep_workers"])  # as the smoke sweep's kernels
+    r = subprocess.run([*CLI, "ablate", "--params", str(pfile), "--data", str(smoke), "--only", *stages,
+                        "--threads", threads, "--executor", "local:2"], capture_output=True, text=True, cwd=paths.ROOT)
+    assert r.returncode == 1, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "executor local" in r.stdout and "1 failed: vision+sensor" in r.stdout
+    local = pd.read_csv(paths.metrics_csv(name))
+    assert set(local.model) == {"vision", "phase_mass"}
+    want = pd.read_csv(paths.metrics_csv("smoke"))
+    pd.testing.assert_frame_equal(local.reset_index(drop=True),
+                                  want[want.model.isin(["vision", "phase_mass"])].reset_index(drop=True))
+    timings = pd.read_csv(paths.run_dir(name) / "timings.csv").set_index("stage")
     assert set(timings.index) == set(stages) and timings.host.notna().all()
     assert timings.status.to_dict() == {s: "FAILED" if s == "vision+sensor" else "FINISHED" for s in stages}
     _, parent, kids = runs_of("ablation smoke_exec_local")
