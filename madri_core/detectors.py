@@ -690,7 +690,9 @@ class PhaseGauss:
         self.center_, self.axes_ = _principal_axes(Z, self.components)
         Y, R = self._project(Z)
         self.spe_ = float(R.mean()) or 1.0
-        self.floor_var_ = self.spread_floor ** 2 * Y.var(0)
+        # a direction normal clips never vary along (a relation they never show) keeps a variance > 0: any
+        # departure from it is then strong evidence, not a singular covariance
+        self.floor_var_ = np.maximum(self.spread_floor ** 2 * Y.var(0), 1e-12)
         self.global_ = self._gauss(Y)
         self.phase_ = {ph: self._gauss(Y[rows]) for ph, rows in _phase_groups(phase.astype(np.int64))
                        if len(rows) >= self.MIN_CLIPS}

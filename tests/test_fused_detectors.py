@@ -437,6 +437,22 @@ def test_the_relation_mass_view_sees_a_person_leave_that_the_scene_graph_block_b
         FusedDetector(blocks, scorer="ae", views=("scene_mass",))
 
 
+def test_a_block_that_never_varies_in_normal_clips_fits_and_scores_any_departure_as_strong_evidence():
+    """A block constant in every normal clip (a scene-graph relation the generator never reports, a channel that
+    never moves) gives the phase Gaussian a direction without variance: it still fits, a normal clip scores
+    as normal, and a clip that departs from the constant is far past every normal clip."""
+    rng = np.random.default_rng(3)
+    phase = np.repeat([0.0, 1.0, 2.0], 40)
+    X = np.column_stack([phase, rng.normal(size=(120, 4)), np.zeros((120, 3))]).astype(np.float32)
+    det = FusedDetector({"phase": 1, "vision": 4, "scene_graph": 3}, scorer="gauss", components=4,
+                        progress=False).fit(X, groups=np.repeat(np.arange(24), 5))
+    T = np.vstack([X[:20], X[:20]])
+    T[20:, 5:] = 0.5  # relations normal clips never show
+    ev = det.block_errors(T)
+    assert np.isfinite(ev["scene_graph"]).all() and np.isfinite(det.decision_function(T)).all()
+    assert ev["scene_graph"][:20].max() < 1 and ev["scene_graph"][20:].min() > 10
+
+
 def test_the_grid_samples_each_channel_inside_its_window_with_its_rate():
     """`sensors.grid_block`: a 30 Hz stream of a ramp sampled at the centres of equal stretches of the window
     (values and slopes exact for a line), samples outside the window unused, a gap longer than the limit NaN."""
