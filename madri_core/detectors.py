@@ -928,6 +928,11 @@ class FusedDetector(Detector):
       one-modality models), `knn` (`PhaseKNN`) or `gauss` (`PhaseGauss`) — trained on the normal training rows
       of all but a held-out `calibration_share` of the recordings (`groups`; without groups, of the rows;
       seeded), whose scores are its calibration: every score becomes a p-value against them (`tail_pvalues`).
+      `calibration_folds` K >= 2 (phase scorers only): cross-fitted instead — the recordings in K seeded
+      folds, each fold's rows scored by the block's scorer fitted on the other folds, every normal training
+      row's out-of-fold score the calibration, and the scorer kept fitted on all of them (Vovk's
+      cross-conformal prediction): K + 1 fits a block for ~1 / share times the calibration scores and all of
+      the training rows in the scorer.
 
     `views` (`modalities.VIEWS`, e.g. `scene_mass`) are blocks computed from another block's columns
     (`VIEW_FUNCTIONS`), scored like any block by the phase scorer (`knn` / `gauss`), without columns of their
@@ -945,7 +950,8 @@ class FusedDetector(Detector):
     def __init__(self, blocks: dict, combine: str = "cauchy", calibration_share: float = 0.3, scorer: str = "ae",
                  neighbours: int = 3, components: int = 16, spread_floor: float = 0.0, bottleneck=32, layers=1, dropout=0.1, lr=1e-3,
                  weight_decay=0.1, epochs=30, batch_size=32, patience=10, seed=0, progress=True,
-                 threshold="percentile", percentile=95.0, k=3.0, motion_points: int = 64, views: tuple = ()):
+                 threshold="percentile", percentile=95.0, k=3.0, motion_points: int = 64, views: tuple = (),
+                 calibration_folds: int = 0):
         super().__init__(threshold, percentile, k)
         if combine not in COMBINERS:
             raise ValueError(f"unknown combination {combine!r} (known: {', '.join(COMBINERS)})")
@@ -968,12 +974,19 @@ class FusedDetector(Detector):
                 raise ValueError(f"the {v} view is computed from the {VIEWS[v]} block, which the model lacks")
         if self.views and scorer == "ae":
             raise ValueError("views are scored by a phase scorer (knn or gauss), not by an autoencoder")
+        if calibration_folds == 1 or calibration_folds < 0:
+            raise ValueError(f"calibration_folds is 0 (a held-out share) or at least 2, got {calibration_folds}")
+        if calibration_folds and scorer == "ae":
+            raise ValueError("cross-fitted calibration (calibration_folds) is for the phase scorers (knn, gauss): "
+                             "an autoencoder a fold and block would multiply the training time")
+        self.calibration_folds = int(calibration_folds)
         self.ae = dict(bottleneck=bottleneck, enc_layers=layers, dec_layers=layers, dropout=dropout, lr=lr,
                        weight_decay=weight_decay, epochs=epochs, batch_size=batch_size, patience=patience, seed=seed)
         self.progress = progress
 
     def describe(self) -> dict:
-        return {"combine": self.combine, "calibration_share": self.calibration_share, "scorer": self.scorer,
+        return {"combine": self.combine, "calibration_share": self.calibration_share,
+                "calibration_folds": self.calibration_folds, "scorer": self.scorer,
                 "neighbours": self.neighbours, "components": self.components, "spread_floor": self.spread_floor,
                 "motion_points": self.motion_points, "views": "+".join(self.views),
                 **{f"block_{k}": v for k, v in self.ae.items()}, **super().describe()}
@@ -1029,42 +1042,72 @@ class FusedDetector(Detector):
         cal_units = rng.permutation(len(units))[:n_cal]
         return np.isin(of_row, cal_units)
 
+    def _folds(self, n: int, groups) -> np.ndarray:
+        """Each row's cross-fitting fold (0 .. calibration_folds - 1): the recordings (or rows, without groups)
+        dealt into the folds in a seeded order."""
+        rng = np.random.default_rng(self.ae["seed"])
+        if groups is None:
+            units, of_row = np.arange(n), np.arange(n)
+        else:
+            units, of_row = np.unique(np.asarray(groups).astype(str), return_inverse=True)
+        if len(units) < self.calibration_folds:
+            raise ValueError(f"{len(units)} normal training {'recordings' if groups is not None else 'rows'} cannot "
+                             f"fill {self.calibration_folds} cross-fitting folds (calibration_folds)")
+        fold_of_unit = np.empty(len(units), np.int64)
+        fold_of_unit[rng.permutation(len(units))] = np.arange(len(units)) % self.calibration_folds
+        return fold_of_unit[of_row]
+
     def _fit(self, X, X_val, groups=None):
         X = np.asarray(X, np.float32)
         if X.ndim != 2 or sum(self.blocks.values()) != X.shape[1]:
             raise ValueError(f"blocks {self.blocks} add up to {sum(self.blocks.values())}, X has shape {X.shape}")
         phase = self._phase(X)
-        cal = self._holdout(len(X), groups)
+        folds = self._folds(len(X), groups) if self.calibration_folds else None
+        cal = None if self.calibration_folds else self._holdout(len(X), groups)
         V = None if X_val is None else np.asarray(X_val, np.float32)
         self.parts_, self.calibration_ = {}, {}
-        slices = dict(self._slices())
         for name, B in self._inputs(X):
             if name == "silence":
                 self.parts_[name] = Watchdog().fit(B)
                 continue
             ok = np.isfinite(B).all(1)
+            if folds is not None:  # cross-fitted: every row's score by the scorer fitted without its fold
+                self.parts_[name] = self._fit_part(name, B[ok], phase[ok], V)
+                scores = np.full(len(B), np.nan)
+                for k in range(self.calibration_folds):
+                    out, rest = ok & (folds == k), ok & (folds != k)
+                    if out.sum() < 1 or rest.sum() < 2:
+                        raise ValueError(f"{name}: cross-fitting fold {k} has {int(out.sum())} rows with complete "
+                                         f"values and the others {int(rest.sum())}; it needs 1 and 2")
+                    scores[out] = self._score(name, self._fit_part(name, B[rest], phase[rest], V), B[out], phase[out])
+                self.calibration_[name] = scores[ok]
+                continue
             fit, hold = ok & ~cal, ok & cal
             if fit.sum() < 2 or hold.sum() < 2:
                 raise ValueError(f"{name}: {int(fit.sum())} training and {int(hold.sum())} calibration rows with "
                                  "complete values; each needs at least 2")
-            if self.scorer == "ae" and name not in (SEQUENCE, EFFORT):
-                part = FeatureAEDetector(**self.ae, blocks={name: B.shape[1]}, progress=self.progress)
-                cols = slices[name]
-                Vb = None if V is None else V[:, cols][np.isfinite(V[:, cols]).all(1)]
-                part._fit(B[fit], Vb)
-            else:
-                part = (PhaseKNN(self.neighbours, self.spread_floor) if self.scorer == "knn"
-                        else PhaseGauss(self.components, self.spread_floor))
-                if name == SEQUENCE:
-                    part = NextClip(part, self.components)
-                elif name == EFFORT:
-                    width = slices[name].stop - slices[name].start
-                    part = ExternalTorque(part, self.motion_points, width, seed=self.ae["seed"])
-                part.fit(B[fit].astype(np.float64), phase[fit], standardise=name not in SHARED_UNIT)
-            self.parts_[name] = part
+            self.parts_[name] = part = self._fit_part(name, B[fit], phase[fit], V)
             self.calibration_[name] = self._score(name, part, B[hold], phase[hold])
         self.history_ = {"train_loss": [], "val_loss": [],
                          "blocks": {k: d.history_ for k, d in self.parts_.items() if isinstance(d, Detector)}}
+
+    def _fit_part(self, name, B, phase, V):
+        """One block's scorer fitted on its normal rows B (their phases; V: the validation rows, for an
+        autoencoder's early stopping)."""
+        slices = dict(self._slices())
+        if self.scorer == "ae" and name not in (SEQUENCE, EFFORT):
+            part = FeatureAEDetector(**self.ae, blocks={name: B.shape[1]}, progress=self.progress)
+            cols = slices[name]
+            part._fit(B, None if V is None else V[:, cols][np.isfinite(V[:, cols]).all(1)])
+            return part
+        part = (PhaseKNN(self.neighbours, self.spread_floor) if self.scorer == "knn"
+                else PhaseGauss(self.components, self.spread_floor))
+        if name == SEQUENCE:
+            part = NextClip(part, self.components)
+        elif name == EFFORT:
+            width = slices[name].stop - slices[name].start
+            part = ExternalTorque(part, self.motion_points, width, seed=self.ae["seed"])
+        return part.fit(B.astype(np.float64), phase, standardise=name not in SHARED_UNIT)
 
     def _score(self, name, part, B, phase):
         if isinstance(part, FeatureAEDetector):
@@ -1130,7 +1173,7 @@ class FusedDetector(Detector):
             if name in self.calibration_:
                 arrays[f"{name}/calibration"] = np.asarray(self.calibration_[name], np.float64)
         return ({"blocks": self.blocks, "combine": self.combine, "calibration_share": self.calibration_share,
-                 "scorer": self.scorer, "neighbours": self.neighbours, "components": self.components,
+                 "calibration_folds": self.calibration_folds, "scorer": self.scorer, "neighbours": self.neighbours, "components": self.components,
                  "spread_floor": self.spread_floor, "motion_points": self.motion_points, "ae": self.ae, "parts": parts,
                  "views": list(self.views)},
                 arrays, None)
@@ -1140,7 +1183,8 @@ class FusedDetector(Detector):
         det = cls(st["blocks"], st["combine"], st["calibration_share"], st.get("scorer", "ae"),
                   st.get("neighbours", 3), st.get("components", 16), st.get("spread_floor", 0.0),
                   **{("layers" if k == "enc_layers" else k): v for k, v in st["ae"].items() if k != "dec_layers"},
-                  progress=False, motion_points=st.get("motion_points", 64), views=tuple(st.get("views", ())))
+                  progress=False, motion_points=st.get("motion_points", 64), views=tuple(st.get("views", ())),
+                  calibration_folds=st.get("calibration_folds", 0))
         det.parts_, det.calibration_ = {}, {}
         for name, part in st["parts"].items():
             mine = {k[len(name) + 1:]: v for k, v in arrays.items() if k.startswith(f"{name}/")}

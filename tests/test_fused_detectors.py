@@ -3,7 +3,7 @@ Gaussian), missing blocks, the fusion's false-alarm rate under the null, and cal
 import numpy as np
 import pandas as pd
 import pytest
-from scipy.stats import binomtest
+from scipy.stats import beta, binomtest
 from sklearn.metrics import roc_auc_score
 
 from madri_core.detectors import Detector, FusedDetector, combine_pvalues
@@ -112,6 +112,45 @@ def test_the_fusions_false_alarm_rate_under_the_null_matches_its_nominal_level(h
     else:
         assert lo <= k / n <= hi, (how, k / n)
     assert np.isnan(combine_pvalues(np.full((2, 3), np.nan), how)).all()  # no block: no score, never a zero
+
+
+@pytest.mark.parametrize("scorer", ["gauss", "knn"])
+def test_cross_fitted_calibration_scores_every_training_recording_out_of_fold_and_stays_calibrated(scorer, tmp_path):
+    """`calibration_folds` 5: every normal training row is a block's calibration score, each by the block's
+    scorer fitted without its recording's fold (a fold holds whole recordings); the kept scorer is fitted on
+    all of them; new normal rows get block p-values at most alpha in a share within the 99.9 % interval of a
+    conformal p-value's coverage given n calibration scores; the setting survives save and load; an autoencoder scorer and 1 fold are refused."""
+    from madri_core.detectors import PhaseGauss, PhaseKNN
+    rng = np.random.default_rng(11)
+    X, groups = rows(rng, 400), np.repeat(np.arange(40), 10)
+    det = FusedDetector(BLOCKS, scorer=scorer, progress=False, calibration_folds=5, spread_floor=0.3).fit(X, groups=groups)
+    folds = det._folds(len(X), groups)
+    assert all(len(set(folds[groups == g])) == 1 for g in range(40)) and np.bincount(folds).tolist() == [80] * 5
+    ph, sens = X[:, 0].astype(np.int64), X[:, 13:19].astype(np.float64)
+    assert len(det.calibration_["sensor"]) == len(X)  # the held-out share would give about 0.3 of them
+    make = (lambda: PhaseGauss(16, 0.3)) if scorer == "gauss" else (lambda: PhaseKNN(3, 0.3))
+    for k in (0, 3):  # a fold's calibration scores: the scorer fitted on the other folds
+        out = folds == k
+        oof = make().fit(sens[~out], ph[~out]).score(sens[out], ph[out])
+        np.testing.assert_allclose(det.calibration_["sensor"][out], oof, rtol=1e-9)
+    np.testing.assert_allclose(det.parts_["sensor"].score(sens[:20], ph[:20]), make().fit(sens, ph).score(sens[:20], ph[:20]),
+                               rtol=1e-9)
+    P = det.block_pvalues(rows(rng, 4000))["sensor"]
+    # given its n calibration scores, a conformal p-value's coverage of alpha is Beta(a, n + 1 - a), a = alpha (n + 1)
+    alpha, n = 0.05, len(X)
+    a = int(alpha * (n + 1))
+    lo, hi = beta.ppf([0.0005, 0.9995], a, n + 1 - a)
+    assert lo - 0.01 <= float(np.mean(P <= alpha)) <= hi + 0.01, float(np.mean(P <= alpha))  # 0.01: 4000 rows
+    back = Detector.load(det.save(tmp_path / "crossfit"))
+    assert back.calibration_folds == 5 and det.describe()["calibration_folds"] == 5
+    T = rows(rng, 50)
+    np.testing.assert_allclose(back.decision_function(T), det.decision_function(T), rtol=1e-6)
+    with pytest.raises(ValueError, match="phase scorers"):
+        FusedDetector(BLOCKS, scorer="ae", calibration_folds=5)
+    with pytest.raises(ValueError, match="at least 2"):
+        FusedDetector(BLOCKS, scorer=scorer, calibration_folds=1)
+    with pytest.raises(ValueError, match="cannot fill 5 cross-fitting folds"):
+        FusedDetector(BLOCKS, scorer=scorer, calibration_folds=5, progress=False).fit(X[:40], groups=groups[:40] % 4)
 
 
 def test_longest_gap_counts_the_silence_a_clips_end_can_see():

@@ -67,7 +67,8 @@ def fused(p: dict, model: str, blocks: dict, progress: bool = True):
                          layers=p["ae_single_layers"], dropout=p["ae_dropout"], lr=p["ae_single_lr"],
                          weight_decay=p["ae_weight_decay"], epochs=p["ae_epochs"], batch_size=p["ae_batch_size"],
                          patience=p["ae_patience"], seed=p["seed"], progress=progress, **_threshold(p),
-                         motion_points=p["motion_points"], views=modalities.MODELS[model].views)
+                         motion_points=p["motion_points"], views=modalities.MODELS[model].views,
+                         calibration_folds=p["fused_calibration_folds"] if modalities.SCORERS[model] != "ae" else 0)
 
 
 def reference(p: dict, model: str, blocks: dict, progress: bool = True):
