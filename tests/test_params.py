@@ -59,3 +59,29 @@ def test_every_parameter_has_one_home_among_the_sections_and_each_section_is_typ
     assert {f.name: f.type for f in dataclasses.fields(S["detect"])}["ae_epochs"] is int
     with pytest.raises(dataclasses.FrozenInstanceError):
         S["detect"].ae_epochs = 1
+
+
+def test_a_dataset_regenerated_in_place_by_another_simulator_is_another_identity(tmp_path):
+    """The stages' identities name the dataset by its folder and by what is in it: the fine-tuning's resume
+    identity (`finetune.config_id`) and a detector run's change when the dataset in the same folder was made by
+    another simulator version (a simulated dataset's dataset.json) or lists other recordings (a real cell's
+    manifest.csv), and not when only the commit that generated it differs."""
+    import json
+
+    from madri_core import finetune
+    data = tmp_path / "sim"
+    data.mkdir()
+    (data / "manifest.csv").write_text("episode,participant\np1_t01,P1\n")
+    q = {**P.load("default.yaml"), "data_dir": str(data)}
+    no_json = finetune.config_id(q), P.identity(q, "detect")
+    assert no_json[1]["dataset"].startswith("manifest:")
+    (data / "manifest.csv").write_text("episode,participant\np1_t01,P1\np1_t02,P1\n")
+    assert finetune.config_id(q) != no_json[0] and P.identity(q, "detect") != no_json[1]
+    ident = {"generator": "0.4.0", "profile": "default", "seed": 0, "commit": "aaaa"}
+    (data / "dataset.json").write_text(json.dumps(ident))
+    old = finetune.config_id(q), P.identity(q, "detect")
+    (data / "dataset.json").write_text(json.dumps({**ident, "commit": "bbbb"}))
+    assert (finetune.config_id(q), P.identity(q, "detect")) == old  # the same version makes the same data
+    (data / "dataset.json").write_text(json.dumps({**ident, "generator": "0.5.0"}))
+    assert finetune.config_id(q) != old[0] and P.identity(q, "detect")["dataset"] != old[1]["dataset"]
+    assert P.identity({**q, "data_dir": str(tmp_path / "absent")}, "finetune")["dataset"] == ""
