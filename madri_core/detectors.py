@@ -1173,9 +1173,9 @@ class FusedDetector(Detector):
             if name in self.calibration_:
                 arrays[f"{name}/calibration"] = np.asarray(self.calibration_[name], np.float64)
         return ({"blocks": self.blocks, "combine": self.combine, "calibration_share": self.calibration_share,
-                 "calibration_folds": self.calibration_folds, "scorer": self.scorer, "neighbours": self.neighbours, "components": self.components,
-                 "spread_floor": self.spread_floor, "motion_points": self.motion_points, "ae": self.ae, "parts": parts,
-                 "views": list(self.views)},
+                 "calibration_folds": self.calibration_folds, "scorer": self.scorer, "neighbours": self.neighbours,
+                 "components": self.components, "spread_floor": self.spread_floor, "motion_points": self.motion_points,
+                 "ae": self.ae, "parts": parts, "views": list(self.views)},
                 arrays, None)
 
     @classmethod
