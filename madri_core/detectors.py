@@ -1031,10 +1031,7 @@ class FusedDetector(Detector):
         rng = np.random.default_rng(self.ae["seed"])
         if groups is not None and len(set(np.asarray(groups).astype(str))) < 2:
             groups = None
-        if groups is None:
-            units, of_row = np.arange(n), np.arange(n)
-        else:
-            units, of_row = np.unique(np.asarray(groups).astype(str), return_inverse=True)
+        units, of_row = _units(n, groups)
         n_cal = int(round(self.calibration_share * len(units)))
         if n_cal < 1 or len(units) - n_cal < 1:
             raise ValueError(f"{len(units)} normal training {'recordings' if groups is not None else 'rows'} cannot "
@@ -1046,10 +1043,7 @@ class FusedDetector(Detector):
         """Each row's cross-fitting fold (0 .. calibration_folds - 1): the recordings (or rows, without groups)
         dealt into the folds in a seeded order."""
         rng = np.random.default_rng(self.ae["seed"])
-        if groups is None:
-            units, of_row = np.arange(n), np.arange(n)
-        else:
-            units, of_row = np.unique(np.asarray(groups).astype(str), return_inverse=True)
+        units, of_row = _units(n, groups)
         if len(units) < self.calibration_folds:
             raise ValueError(f"{len(units)} normal training {'recordings' if groups is not None else 'rows'} cannot "
                              f"fill {self.calibration_folds} cross-fitting folds (calibration_folds)")
@@ -1201,6 +1195,13 @@ class FusedDetector(Detector):
             if "calibration" in mine:
                 det.calibration_[name] = mine["calibration"]
         return det
+
+
+def _units(n: int, groups) -> tuple[np.ndarray, np.ndarray]:
+    """(the units rows are held out by, each row's unit): the recordings `groups` names, or every row its own."""
+    if groups is None:
+        return np.arange(n), np.arange(n)
+    return np.unique(np.asarray(groups).astype(str), return_inverse=True)
 
 
 VIEW_FUNCTIONS = {SCENE_MASS: relation_mass}  # modalities.VIEWS -> how the view is computed from its block

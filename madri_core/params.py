@@ -79,7 +79,7 @@ def sections(params: dict) -> dict:
 
 def identity(params: dict, stage: str) -> dict:
     """The values of the sections `stage` consumes (`STAGES`), the dataset by its resolved folder (a relative path,
-    an absolute one and a link to it are the same dataset) and by what is in it (`dataset_identity`): a dataset
+    an absolute one and a link to it are the same dataset) and by what is in it (`provenance.dataset_identity`): a dataset
     regenerated in place by another simulator is another dataset."""
     import dataclasses
     typed = sections(params)
@@ -87,29 +87,9 @@ def identity(params: dict, stage: str) -> dict:
     if "data_dir" in q:
         d = Path(q["data_dir"])
         q["data_dir"] = str((d if d.is_absolute() else paths.ROOT / d).resolve())
+        from .provenance import dataset_identity
         q["dataset"] = dataset_identity(Path(q["data_dir"]))
     return q
-
-
-def dataset_identity(root: Path) -> str:
-    """What a dataset's outputs depend on, as a hash: a simulated dataset's `dataset.json` (the simulator version,
-    profile, seed and options; not the commit that ran it: the same version makes the same data), else its
-    `manifest.csv` (recordings of a real cell: another recording list is another dataset); "" when neither is
-    there yet."""
-    import hashlib
-    import json
-    root = Path(root)
-    try:
-        doc = json.loads((root / "dataset.json").read_text())
-        if isinstance(doc, dict) and "generator" in doc:
-            doc.pop("commit", None)
-            return "sim:" + hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
-    except (OSError, ValueError):
-        pass
-    try:
-        return "manifest:" + hashlib.sha256((root / "manifest.csv").read_bytes()).hexdigest()[:16]
-    except OSError:
-        return ""
 
 
 def read_mapping(path: Path, what: str = "parameter file", error=ValueError) -> dict:

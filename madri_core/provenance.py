@@ -79,6 +79,26 @@ def dataset_stamp(root: Path) -> dict:
             "dataset_profile": str(ident.get("profile", "")), "dataset_seed": str(ident.get("seed", ""))}
 
 
+def dataset_identity(root: Path) -> str:
+    """What a dataset's outputs depend on, as a hash: a simulated dataset's `dataset.json` (the simulator version,
+    profile, seed and options; not the commit that ran it: the same version makes the same data), else its
+    `manifest.csv` (recordings of a real cell: another recording list is another dataset); "" when neither is
+    there yet."""
+    import hashlib
+    root = Path(root)
+    try:
+        doc = json.loads((root / "dataset.json").read_text())
+        if isinstance(doc, dict) and "generator" in doc:
+            doc.pop("commit", None)
+            return "sim:" + hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()[:16]
+    except (OSError, ValueError):
+        pass
+    try:
+        return "manifest:" + hashlib.sha256((root / "manifest.csv").read_bytes()).hexdigest()[:16]
+    except OSError:
+        return ""
+
+
 def write(folder: Path, command: str, data_root: Path | None = None, **extra) -> Path:
     """Write `folder/provenance.json` (atomically) for a result made by `command` on the data at `data_root`."""
     from . import paths
