@@ -6,6 +6,9 @@
                                                for early stopping; the alarm threshold (`threshold_`) is learnt
                                                from the normal calibration rows X_cal (X_val where none is given)
     det.decision_function(X) -> (n,) scores    higher = more anomalous
+    det.stream_scores(X, streams, end_s)       the scores of clips of whole recordings (each row's recording and
+                                               clip end): a detector with evidence over time (FusedDetector's
+                                               `window_s`) uses the stream; every other, decision_function
     det.predict(X) -> (n,) 0/1                 1 where the score exceeds `threshold_`
     det.save(folder); Detector.load(folder)   detector.json + weights.safetensors (+ pipeline.skops for the
                                                scikit-learn references): no pickle, loading runs no code
@@ -63,17 +66,19 @@ class Detector:
         self.threshold, self.percentile, self.k = threshold, percentile, k
         self.history_: dict = {"train_loss": [], "val_loss": []}
 
-    def fit(self, X, y=None, *, X_val=None, X_cal=None, groups=None) -> "Detector":
+    def fit(self, X, y=None, *, X_val=None, X_cal=None, groups=None, cal_streams=None) -> "Detector":
         """Train on the normal rows X (y is ignored: the detectors are unsupervised; `groups`: the recording of
         each row, for detectors that hold rows of their own out); X_val: normal validation rows for early
         stopping; learn `threshold_` from the scores of the normal calibration rows X_cal (without X_cal: of
-        X_val, at least 2 rows)."""
+        X_val, at least 2 rows; `cal_streams`: their recordings and clip ends, to score them as
+        `stream_scores` scores recordings)."""
         self._fit(X, X_val, groups)
         self.threshold_ = None
         self.val_scores_ = None
         cal = X_cal if X_cal is not None else X_val
         if cal is not None and len(cal):
-            self.val_scores_ = self.decision_function(cal)
+            self.val_scores_ = (self.decision_function(cal) if cal_streams is None
+                                else self.stream_scores(cal, *cal_streams))
             self.threshold_ = fit_threshold(self.val_scores_, self.threshold, self.percentile, self.k)
         return self
 
@@ -82,6 +87,11 @@ class Detector:
 
     def decision_function(self, X) -> np.ndarray:
         raise NotImplementedError
+
+    def stream_scores(self, X, streams, end_s) -> np.ndarray:
+        """The scores of clips of whole recordings (`streams`: each row's recording, `end_s`: its clip's end, in
+        any order); a detector that scores each clip on its own returns `decision_function(X)`."""
+        return self.decision_function(X)
 
     def predict(self, X) -> np.ndarray:
         """0 (normal) / 1 (anomaly): the score against the threshold learnt at fit time."""
@@ -568,6 +578,36 @@ def combine_pvalues(P: np.ndarray, how: str = "cauchy") -> np.ndarray:
     return np.where(have.any(1), -log_p / np.log(10.0), np.nan)
 
 
+def windowed_pvalues(P: np.ndarray, end_s: np.ndarray, window_s: float) -> np.ndarray:
+    """Each block's evidence accumulated over time, for the clips of one stream in time order (rows x blocks of
+    p-values, each clip's end in seconds): row i's p-value of a block is Fisher's combination of that block's
+    p-values of the clips ending within the last `window_s` seconds, clip i included (a block without data in a
+    clip, NaN, is left out; a block with none in the window stays NaN). A block's persistent moderate evidence
+    adds up (p 0.01 in 4 successive clips: 1e-4), one clip's is discounted (p 0.01 among three unremarkable clips:
+    0.1). `window_s` 0, or shorter than the stride: every row as it is. Overlapping clips are not independent,
+    so the result is a statistic, not a p-value: the alarm rule is calibrated on it as on any score."""
+    from scipy.stats import chi2
+    P = np.asarray(P, np.float64)
+    t = np.asarray(end_s, np.float64)
+    if P.ndim != 2 or len(t) != len(P):
+        raise ValueError(f"p-values of shape {P.shape} for {len(t)} clip ends")
+    if len(t) > 1 and (np.diff(t) < 0).any():
+        raise ValueError("windowed p-values need the stream's clips in time order (end_s non-decreasing)")
+    have = np.isfinite(P)
+    logs = np.where(have, np.log(np.clip(np.where(have, P, 1.0), 1e-300, 1.0)), 0.0)
+    i = np.arange(len(t))
+    start = np.searchsorted(t, t - window_s, side="right") if window_s > 0 else i
+    s, m = np.zeros(P.shape), np.zeros(P.shape)
+    for d in range(int((i - start).max(initial=0)) + 1):  # the window's clips, this one first (a few at most)
+        inside = (i - d >= start)[:, None]
+        s += np.where(inside, logs[np.maximum(i - d, 0)], 0.0)
+        m += np.where(inside, have[np.maximum(i - d, 0)], 0)
+    out = np.exp(chi2.logsf(-2.0 * s, 2.0 * np.maximum(m, 1)))
+    alone = (m == 1) & have  # the clip alone (or its block alone in the window): its own p-value, exactly
+    out = np.where(alone & (i == start)[:, None], P, out)
+    return np.where(m > 0, np.clip(out, 1e-300, 1.0), np.nan)
+
+
 def _phase_groups(phase: np.ndarray):
     for ph in np.unique(phase):
         yield int(ph), np.flatnonzero(phase == ph)
@@ -951,7 +991,7 @@ class FusedDetector(Detector):
                  neighbours: int = 3, components: int = 16, spread_floor: float = 0.0, bottleneck=32, layers=1, dropout=0.1, lr=1e-3,
                  weight_decay=0.1, epochs=30, batch_size=32, patience=10, seed=0, progress=True,
                  threshold="percentile", percentile=95.0, k=3.0, motion_points: int = 64, views: tuple = (),
-                 calibration_folds: int = 0):
+                 calibration_folds: int = 0, window_s: float = 0.0):
         super().__init__(threshold, percentile, k)
         if combine not in COMBINERS:
             raise ValueError(f"unknown combination {combine!r} (known: {', '.join(COMBINERS)})")
@@ -980,13 +1020,16 @@ class FusedDetector(Detector):
             raise ValueError("cross-fitted calibration (calibration_folds) is for the phase scorers (knn, gauss): "
                              "an autoencoder a fold and block would multiply the training time")
         self.calibration_folds = int(calibration_folds)
+        if not np.isfinite(window_s) or window_s < 0:
+            raise ValueError(f"window_s must be a number of seconds >= 0, got {window_s}")
+        self.window_s = float(window_s)
         self.ae = dict(bottleneck=bottleneck, enc_layers=layers, dec_layers=layers, dropout=dropout, lr=lr,
                        weight_decay=weight_decay, epochs=epochs, batch_size=batch_size, patience=patience, seed=seed)
         self.progress = progress
 
     def describe(self) -> dict:
         return {"combine": self.combine, "calibration_share": self.calibration_share,
-                "calibration_folds": self.calibration_folds, "scorer": self.scorer,
+                "calibration_folds": self.calibration_folds, "window_s": self.window_s, "scorer": self.scorer,
                 "neighbours": self.neighbours, "components": self.components, "spread_floor": self.spread_floor,
                 "motion_points": self.motion_points, "views": "+".join(self.views),
                 **{f"block_{k}": v for k, v in self.ae.items()}, **super().describe()}
@@ -1152,6 +1195,28 @@ class FusedDetector(Detector):
     def decision_function(self, X):
         return combine_pvalues(np.column_stack(list(self.block_pvalues(X).values())), self.combine)
 
+    def stream_block_pvalues(self, X, streams, end_s) -> dict[str, np.ndarray]:
+        """`block_pvalues` with each block's evidence accumulated over the last `window_s` seconds of its stream
+        (`windowed_pvalues`): `streams` names each row's recording, `end_s` its clip's end; rows in any order."""
+        P = self.block_pvalues(X)
+        if not self.window_s:
+            return P
+        names, M = list(P), np.column_stack(list(P.values()))
+        out = np.full_like(M, np.nan)
+        t = np.asarray(end_s, np.float64)
+        _, of_row = np.unique(np.asarray(streams).astype(str), return_inverse=True)
+        for g in range(of_row.max() + 1 if len(of_row) else 0):
+            idx = np.flatnonzero(of_row == g)
+            idx = idx[np.argsort(t[idx], kind="stable")]
+            out[idx] = windowed_pvalues(M[idx], t[idx], self.window_s)
+        return {b: out[:, j] for j, b in enumerate(names)}
+
+    def stream_scores(self, X, streams, end_s) -> np.ndarray:
+        """The scores of clips of whole recordings, each block's evidence accumulated over its stream's last
+        `window_s` seconds before the blocks combine; with `window_s` 0, `decision_function`."""
+        return combine_pvalues(np.column_stack(list(self.stream_block_pvalues(X, streams, end_s).values())),
+                               self.combine)
+
     def block_errors(self, X) -> dict[str, np.ndarray]:
         return {name: -np.log10(p) for name, p in self.block_pvalues(X).items()}
 
@@ -1167,7 +1232,8 @@ class FusedDetector(Detector):
             if name in self.calibration_:
                 arrays[f"{name}/calibration"] = np.asarray(self.calibration_[name], np.float64)
         return ({"blocks": self.blocks, "combine": self.combine, "calibration_share": self.calibration_share,
-                 "calibration_folds": self.calibration_folds, "scorer": self.scorer, "neighbours": self.neighbours,
+                 "calibration_folds": self.calibration_folds, "window_s": self.window_s, "scorer": self.scorer,
+                 "neighbours": self.neighbours,
                  "components": self.components, "spread_floor": self.spread_floor, "motion_points": self.motion_points,
                  "ae": self.ae, "parts": parts, "views": list(self.views)},
                 arrays, None)
@@ -1178,7 +1244,7 @@ class FusedDetector(Detector):
                   st.get("neighbours", 3), st.get("components", 16), st.get("spread_floor", 0.0),
                   **{("layers" if k == "enc_layers" else k): v for k, v in st["ae"].items() if k != "dec_layers"},
                   progress=False, motion_points=st.get("motion_points", 64), views=tuple(st.get("views", ())),
-                  calibration_folds=st.get("calibration_folds", 0))
+                  calibration_folds=st.get("calibration_folds", 0), window_s=st.get("window_s", 0.0))
         det.parts_, det.calibration_ = {}, {}
         for name, part in st["parts"].items():
             mine = {k[len(name) + 1:]: v for k, v in arrays.items() if k.startswith(f"{name}/")}

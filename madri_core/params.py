@@ -42,8 +42,9 @@ SECTIONS = {
     "grammar": ("grammar_smoothing",),
     "detect": ("ae_single_layers", "ae_single_bottleneck", "ae_single_lr", "ae_multi_enc_layers", "ae_multi_dec_layers",
                "ae_multi_bottleneck", "ae_multi_lr", "ae_dropout", "ae_weight_decay", "ae_epochs", "ae_batch_size",
-               "ae_patience", "fused_combine", "fused_calibration_share", "fused_calibration_folds", "fused_neighbours",
-               "fused_spread_floor", "fused_components", "n_thresholds", "threshold_percentile", "threshold_k", "bootstrap"),
+               "ae_patience", "fused_combine", "fused_calibration_share", "fused_calibration_folds", "fused_window_s",
+               "fused_neighbours", "fused_spread_floor", "fused_components", "n_thresholds", "threshold_percentile",
+               "threshold_k", "bootstrap"),
     "pixel": ("pixel_frames", "pixel_size", "pixel_channels", "pixel_epochs", "pixel_batch_size", "pixel_lr"),
     "study": ("study_folds", "study_backbone_seeds", "study_backbone_folds", "study_detector_seeds", "study_pixel_seeds",
               "study_bootstrap", "study_share"),
@@ -244,6 +245,9 @@ def _check_detectors(params: dict, need) -> None:
     folds = params["fused_calibration_folds"]
     need(isinstance(folds, int) and not isinstance(folds, bool) and (folds == 0 or folds >= 2),
          f"fused_calibration_folds must be 0 (the held-out share) or an integer >= 2, got {folds!r}")
+    need(isinstance(params["fused_window_s"], (int, float)) and not isinstance(params["fused_window_s"], bool)
+         and 0 <= params["fused_window_s"] < float("inf"), "fused_window_s must be a number of seconds >= 0, got "
+         f"{params['fused_window_s']!r}")
     need(isinstance(params["fused_neighbours"], int) and params["fused_neighbours"] >= 1, "fused_neighbours must be "
          f"an integer >= 1, got {params['fused_neighbours']!r}")
     need(isinstance(params["fused_spread_floor"], (int, float)) and 0 <= params["fused_spread_floor"] <= 1,

@@ -6,7 +6,7 @@ import pytest
 from scipy.stats import beta, binomtest
 from sklearn.metrics import roc_auc_score
 
-from madri_core.detectors import Detector, FusedDetector, combine_pvalues
+from madri_core.detectors import Detector, FusedDetector, combine_pvalues, windowed_pvalues
 from madri_core.ingest.gaps import longest_gap, silence_columns
 
 # rows: [phase | vision 12 | sensor 6 | silence 3 (video, arm, gripper)]
@@ -509,3 +509,60 @@ def test_the_grid_samples_each_channel_inside_its_window_with_its_rate():
     block, ok = grid_block([s], 1.0, 2.0, points=4, max_gap_s=0.2)
     G = block.reshape(4, 2)
     assert not ok and np.isnan(G[1:3, 0]).all() and np.isfinite(G[[0, 3], 0]).all() and np.isfinite(G[:, 1]).all()
+
+
+def test_windowed_evidence_adds_up_what_persists_and_discounts_a_single_clip():
+    """Fisher's combination over the clips ending within the window: p 0.01 four times in a row gives ~1e-5, once
+    among three of 0.5 ~0.1; window 0 (or one clip in it) leaves every p-value as it is; a block without
+    data in a clip is left out of its window, a window with none stays NaN; clips out of time order refused."""
+    t = np.arange(6) * 0.5
+    P = np.column_stack([[0.5, 0.01, 0.01, 0.01, 0.01, 0.5], [0.5, 0.5, 0.01, 0.5, 0.5, 0.5],
+                         [np.nan, np.nan, 0.3, np.nan, np.nan, np.nan]])
+    np.testing.assert_array_equal(windowed_pvalues(P, t, 0.0), P)
+    np.testing.assert_array_equal(windowed_pvalues(P, t, 0.4), P)  # shorter than the stride: one clip each
+    W = windowed_pvalues(P, t, 1.9)  # four clips
+    assert W[4, 0] < 2e-4 and W[4, 1] > 0.05 and W[2, 1] > 0.01  # persistent: stronger; single: weaker than 0.01
+    assert W[0, 0] == 0.5 and W[5, 2] == pytest.approx(0.3) and np.isnan(W[0, 2]) and np.isnan(W[:2, 2]).all()
+    with pytest.raises(ValueError, match="time order"):
+        windowed_pvalues(P, t[::-1], 1.0)
+
+
+def test_windowed_evidence_under_the_null_keeps_its_nominal_level_for_independent_clips():
+    """Independent uniform p-values (clips that do not overlap): each windowed p-value is Fisher's, uniform, so
+    it is below alpha in a share within the binomial 99.9 % interval of alpha."""
+    rng = np.random.default_rng(11)
+    n, alpha = 20000, 0.05
+    W = windowed_pvalues(rng.random((n, 2)), np.arange(n, dtype=float), 3.5)  # four clips a window
+    lo, hi = binomtest(int(alpha * n), n, alpha).proportion_ci(0.999)
+    assert all(lo <= (W[3:, j] <= alpha).mean() <= hi for j in range(2))
+
+
+def test_a_moderate_departure_that_persists_is_caught_better_with_the_window(tmp_path):
+    """Sensor values a little off in every clip of a stretch of recording: each clip alone is moderate evidence
+    in one block of three; accumulated over 2 s the stretch separates from normal recordings better. Rows in any
+    order give the same scores; window 0 is `decision_function`; the window is saved and loaded with the rest."""
+    rng = np.random.default_rng(12)
+    det = fit("gauss", rng, window_s=2.0)
+    clips, X, y = [], [], []
+    for r in range(40):
+        Xr = rows(rng, 12)
+        bad = r % 2 == 1
+        if bad:
+            Xr[4:, 13:19] += 0.45  # every sensor channel a little off from clip 4 on
+        X.append(Xr)
+        y += [0] * 4 + [int(bad)] * 8
+        clips.append(pd.DataFrame({"episode": f"r{r}", "end_s": 2.133 + 0.533 * np.arange(12)}))
+    X, y, clips = np.vstack(X), np.asarray(y), pd.concat(clips, ignore_index=True)
+    windowed = det.stream_scores(X, clips.episode, clips.end_s)
+    per_clip = det.decision_function(X)
+    assert roc_auc_score(y, windowed) > roc_auc_score(y, per_clip) + 0.1 and roc_auc_score(y, windowed) > 0.85
+    shuffle = rng.permutation(len(X))
+    np.testing.assert_allclose(det.stream_scores(X[shuffle], clips.episode[shuffle], clips.end_s[shuffle]),
+                               windowed[shuffle])
+    back = Detector.load(det.save(tmp_path / "windowed"))
+    assert back.window_s == 2.0
+    np.testing.assert_allclose(back.stream_scores(X, clips.episode, clips.end_s), windowed, rtol=1e-6)
+    det.window_s = 0.0
+    np.testing.assert_array_equal(det.stream_scores(X, clips.episode, clips.end_s), per_clip)
+    with pytest.raises(ValueError, match="window_s"):
+        FusedDetector(BLOCKS, window_s=-1.0)

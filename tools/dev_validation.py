@@ -38,6 +38,14 @@ def table_of(q: dict, stride: int | None = None):
         return extract.feature_table(q, stride=stride)
 
 
+def scores_of(det, X: np.ndarray, clips: pd.DataFrame) -> np.ndarray:
+    """The clips' scores, a fused detector's with each block's evidence accumulated over its stream
+    (`FusedDetector.stream_scores`, as the pipeline scores whole recordings)."""
+    if hasattr(det, "stream_scores"):
+        return det.stream_scores(X, clips.episode.to_numpy(), clips.end_s.to_numpy(float))
+    return det.decision_function(X)
+
+
 def monitored(fold: int, g: pd.DataFrame, rule, calib, normal: bool) -> dict:
     """One recording's clips (in time order) monitored with `rule` against `calib`, as `monitor-eval` counts it:
     its false alarms, whether and when a failure is detected; `normal`: its minutes count as normal video."""
@@ -92,7 +100,7 @@ def people_folds(p: dict, df: pd.DataFrame, det, X: np.ndarray, groups: list[lis
             d = copy.deepcopy(det)
             skip = mine & block_halves(df.reset_index(drop=True), seed + fold)
             d.calibrate_blocks(X[skip])
-        g_all = df.assign(score=d.decision_function(X))
+        g_all = df.assign(score=scores_of(d, X, df))
         cal = [g.sort_values("clip").score.to_numpy() for _, g in g_all[mine & ~skip].groupby("episode")]
         minutes = float(g_all[mine & ~skip].groupby("episode").end_s.max().sum() / 60.0)
         rule, _ = choose_rule(cal, minutes, target_per_min)
@@ -191,7 +199,9 @@ def main() -> None:
         stop, cal = validation_parts(t.clips, p)
         det = make_detector(p, model, {b: v.shape[1] for b, v in model_blocks(p, model, t).items()}, progress=False)
         t0 = time.perf_counter()
-        det.fit(X[tr], X_val=X[ok & stop], X_cal=X[ok & cal], groups=t.clips.episode.to_numpy()[tr])
+        c = t.clips[ok & cal]
+        det.fit(X[tr], X_val=X[ok & stop], X_cal=X[ok & cal], groups=t.clips.episode.to_numpy()[tr],
+                cal_streams=(c.episode.to_numpy(), c.end_s.to_numpy(float)))
         fit_s = time.perf_counter() - t0
         if dev is None:
             keep, clips, Xs = ok & (split == "val"), t.clips, X
@@ -200,7 +210,7 @@ def main() -> None:
             keep, clips = okd & dev.clips.labelled.to_numpy(bool), dev.clips
         df = clips[keep].copy()
         t1 = time.perf_counter()
-        df["split"], df["score"] = "test", det.decision_function(Xs[keep])
+        df["split"], df["score"] = "test", scores_of(det, Xs[keep], df)
         score_ms = 1000 * (time.perf_counter() - t1) / max(int(keep.sum()), 1)
         m = report.model_metrics({**p, "bootstrap": 50}, model, df, det.threshold_, det.threshold_)
         full = m[m.eval_set == "full"].set_index("kind")

@@ -275,7 +275,8 @@ def _calibration_scores(p, name, det, X, cs: _CalibrationSet, progress) -> np.nd
     ok = np.ones(len(X), bool) if isinstance(det, FusedDetector) else np.isfinite(X).all(1)
     s_all = np.full(len(X), np.nan)
     val = ok & np.isin(cs.split, ["val", "extra"]) & ~np.isin(by, cs.held_out)
-    s_all[val] = det.decision_function(X[val])
+    ep, end = cs.clips.episode.to_numpy(), cs.clips.end_s.to_numpy(float)
+    s_all[val] = det.stream_scores(X[val], ep[val], end[val])
     if progress and cs.held_out:
         print(f"{name}: calibration on the validation recordings scored; refitting without each of "
               f"{', '.join(cs.held_out)} (cross-calibration)", flush=True)
@@ -285,7 +286,7 @@ def _calibration_scores(p, name, det, X, cs: _CalibrationSet, progress) -> np.nd
         m = ok & (by == q)
         if m.any():
             t_fit = time.perf_counter()
-            s_all[m] = fit_without(p, name, cs.train_table, q).decision_function(X[m])
+            s_all[m] = fit_without(p, name, cs.train_table, q).stream_scores(X[m], ep[m], end[m])
             if progress:
                 print(f"  {name} without {q}: refitted and scored {int(m.sum())} clips in "
                       f"{time.perf_counter() - t_fit:.0f} s", flush=True)
@@ -381,10 +382,17 @@ class BundledDetector:
     def score(self, X: np.ndarray) -> np.ndarray:
         return self.detector.decision_function(X)
 
-    def evidence(self, X: np.ndarray) -> tuple[dict, dict]:
+    @property
+    def window_s(self) -> float:
+        """The seconds over which the detector accumulates each block's evidence (a fused detector's
+        `window_s`; 0: each clip on its own)."""
+        return float(getattr(self.detector, "window_s", 0.0) or 0.0)
+
+    def evidence(self, X: np.ndarray, errors: dict | None = None) -> tuple[dict, dict]:
         """(each block's share, each block's value): of the reconstruction error, weighted by the block's width
-        (an autoencoder), or of the evidence -log10 p (a fused model; blocks the clip lacks left out)."""
-        errs = {b: float(v[0]) for b, v in self.detector.block_errors(X).items()}
+        (an autoencoder), or of the evidence -log10 p (a fused model; blocks the clip lacks left out);
+        `errors`: each block's value already computed (`StreamEvidence`)."""
+        errs = errors if errors is not None else {b: float(v[0]) for b, v in self.detector.block_errors(X).items()}
         if self.fused:
             have = {b: v for b, v in errs.items() if np.isfinite(v)}
             tot = sum(have.values()) or 1.0
@@ -396,6 +404,33 @@ class BundledDetector:
         """Conformal p-values (against the clips of the same phase, the online action's index, when the
         bundle was calibrated per phase)."""
         return self.calibration.pvalues(scores, phases)
+
+
+class StreamEvidence:
+    """A stream's clips scored one at a time as `Detector.stream_scores` scores the whole recording: for a
+    detector whose evidence accumulates over time (`window_s`), each block's p-values of its recent clips
+    within the window are kept and combined with the new clip's (`detectors.windowed_pvalues`); a detector that
+    did not score the previous decision (another took over) starts afresh. Others: the clip on its own."""
+
+    def __init__(self):
+        self.recent: dict = {}  # detector name -> (its last decision, its clips' ends, their block p-values)
+
+    def score(self, det: BundledDetector, X: np.ndarray, end_s: float, decision: int) -> tuple[float, dict]:
+        """(the score, each block's evidence) of one clip (X: one row) ending at `end_s`, the stream's
+        `decision`-th."""
+        from ..detectors import combine_pvalues, windowed_pvalues
+        if not det.window_s:
+            return float(det.score(X)[0]), {b: float(v[0]) for b, v in det.detector.block_errors(X).items()}
+        P = det.detector.block_pvalues(X)
+        last, ends, rows = self.recent.get(det.name, (None, [], []))
+        if last != decision - 1:
+            ends, rows = [], []
+        keep = [i for i, t in enumerate(ends) if t > end_s - det.window_s]
+        ends, rows = [ends[i] for i in keep] + [float(end_s)], [rows[i] for i in keep] + [[P[b][0] for b in P]]
+        self.recent[det.name] = (decision, ends, rows)
+        W = windowed_pvalues(np.asarray(rows, np.float64), np.asarray(ends), det.window_s)[-1]
+        score = float(combine_pvalues(W[None], det.detector.combine)[0])
+        return score, {b: float(-np.log10(W[j])) for j, b in enumerate(P)}
 
 
 @dataclass

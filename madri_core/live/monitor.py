@@ -33,6 +33,7 @@ from ..ingest.clips import ClipCutter, ClipSpec
 from ..ingest.gaps import longest_gap
 from ..ingest.sensors import GRID_BLOCKS, Stream, _clean, dynamics_block, grid_blocks, parse_channels, sensor_block
 from ..modalities import SEQUENCE, dynamics_group, sensor_group
+from .bundle import StreamEvidence
 from .calibrate import DetectorWindows
 
 SILENT_S = 0.5  # a stream with no message for this long (recording clock) is reported silent
@@ -139,6 +140,7 @@ class Monitor:
         self.cutter = ClipCutter(self.spec)
         self.n_clips = 0
         self.windows = DetectorWindows()  # the k-of-n window, restarted when another detector takes over
+        self.evidence = StreamEvidence()  # each detector's recent block p-values, for evidence over time
         # online action: one forward filter per clip phase (start mod the trained stride), so each filter
         # sees the non-overlapping clip sequence the grammar was fitted on
         self.phases = max(1, pre["trained_clip_stride"] // self.stride)
@@ -327,16 +329,17 @@ class Monitor:
                     "message": f"clip {start_s:.2f}-{end_s:.2f} s unscored: no bundled detector for "
                                f"{'+'.join(sorted(have))}"}
         X = det.row(have)
-        score = float(det.score(X)[0])
+        score, errors = self.evidence.score(det, X, end_s, self.n_clips)
         if self.score_all:
             for name, d in self.bundle.detectors.items():
                 if d.can_score(have):
-                    self.all_scores[name].append(score if d is det else float(d.score(d.row(have))[0]))
+                    self.all_scores[name].append(
+                        score if d is det else self.evidence.score(d, d.row(have), end_s, self.n_clips)[0])
         enrolled = self.enrolment is not None and det.name in self.enrolment.maps
         s_cal = float(self.enrolment.map(det.name, [score])[0]) if enrolled else score
         p = float(det.pvalue([s_cal], [a])[0])
         alarm = bool(self.windows.step(det.name, det.rule, p))
-        shares, errors = det.evidence(X)
+        shares, errors = det.evidence(X, errors)
         fired = max(shares, key=shares.get)
         missing = sorted(self.main_blocks - set(have))
         d = Decision(self.n_clips, start_s, end_s, score, p, alarm, det.name, missing, fired, shares, errors, action,

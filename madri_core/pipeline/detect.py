@@ -68,7 +68,8 @@ def fused(p: dict, model: str, blocks: dict, progress: bool = True):
                          weight_decay=p["ae_weight_decay"], epochs=p["ae_epochs"], batch_size=p["ae_batch_size"],
                          patience=p["ae_patience"], seed=p["seed"], progress=progress, **_threshold(p),
                          motion_points=p["motion_points"], views=modalities.MODELS[model].views,
-                         calibration_folds=p["fused_calibration_folds"] if modalities.SCORERS[model] != "ae" else 0)
+                         calibration_folds=p["fused_calibration_folds"] if modalities.SCORERS[model] != "ae" else 0,
+                         window_s=float(p["fused_window_s"]))
 
 
 def reference(p: dict, model: str, blocks: dict, progress: bool = True):
@@ -192,12 +193,15 @@ def run(p: dict, model: str, progress: bool = True, table=None) -> DetectorResul
                          "unlabelled_clips": unlabelled, **{f"excluded_{s}": v for s, v in excluded.items()},
                          **det.describe()})
     t0 = time.perf_counter()
-    det.fit(X[tr], X_val=X[stop], X_cal=X[cal], groups=t.clips.episode.to_numpy()[tr])
+    det.fit(X[tr], X_val=X[stop], X_cal=X[cal], groups=t.clips.episode.to_numpy()[tr],
+            cal_streams=(t.clips.episode.to_numpy()[cal], t.clips.end_s.to_numpy(float)[cal]))
     fit_s = time.perf_counter() - t0
     keep = ok & np.isin(split, SCORED)
     log_history(det.history_)
     extra = {f"err_{k}": v for k, v in det.block_errors(X[keep]).items()}
-    return finish(p, model, det, t.clips[keep], det.decision_function(X[keep]), split[keep], fit_s, extra)
+    clips = t.clips[keep]
+    scores = det.stream_scores(X[keep], clips.episode.to_numpy(), clips.end_s.to_numpy(float))
+    return finish(p, model, det, clips, scores, split[keep], fit_s, extra)
 
 
 def log_history(history: dict) -> None:
