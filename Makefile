@@ -1,4 +1,5 @@
-# Two commands on a fresh machine: `make ablation` and `make test`. Both create .venv when missing.
+# Two commands on a fresh machine: `make ablation` and `make test`. Both create .venv when missing (its packages
+# not byte-compiled at install: Python compiles the modules a run imports, once, instead of all 19,000 files).
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -9,7 +10,7 @@ DATA ?= data/sim_default_seed0
 
 $(STAMP): environment.txt pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --disable-pip-version-check -r environment.txt
+	$(PY) -m pip install --quiet --disable-pip-version-check --no-compile -r environment.txt
 	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
 	$(PY) -m ipykernel install --sys-prefix --name madri --display-name "MADRI (.venv)" >/dev/null
 	touch $(STAMP)
