@@ -729,7 +729,10 @@ class PhaseGauss:
         Z = self.scaler_.transform(V)
         self.center_, self.axes_ = _principal_axes(Z, self.components)
         Y, R = self._project(Z)
-        self.spe_ = float(R.mean()) or 1.0
+        # the residual's normal scale, at least a billionth of the block's spread: where the axes span every
+        # direction normal clips vary in (a block of no more columns than components), the residual is rounding
+        # noise, and rounding must not become evidence (it would differ between one clip and a batch)
+        self.spe_ = max(float(R.mean()), 1e-9 * float(((Z - self.center_) ** 2).sum(1).mean())) or 1.0
         # a direction normal clips never vary along (a relation they never show) keeps a variance > 0: any
         # departure from it is then strong evidence, not a singular covariance
         self.floor_var_ = np.maximum(self.spread_floor ** 2 * Y.var(0), 1e-12)

@@ -492,6 +492,25 @@ def test_a_block_that_never_varies_in_normal_clips_fits_and_scores_any_departure
     assert ev["scene_graph"][:20].max() < 1 and ev["scene_graph"][20:].min() > 10
 
 
+def test_a_block_the_axes_span_scores_one_clip_as_it_scores_a_batch():
+    """A block of no more columns than components (the seconds in phase and the surprise: 2): the axes span it,
+    so the residual off them is rounding noise. Scaled by its own normal mean (noise too) it turned rounding
+    into evidence of order 1, and a clip scored alone (the monitor) scored apart from the same clip in a batch
+    (the pipeline). The score is the phase's Mahalanobis distance alone, the same one row at a time."""
+    from madri_core.detectors import PhaseGauss
+    rng = np.random.default_rng(7)
+    ph = np.repeat([0, 1, 2], 60)
+    V = rng.normal(size=(180, 2)) * [0.5, 2.0] + ph[:, None]
+    g = PhaseGauss(16).fit(V, ph)
+    T, tph = rng.normal(size=(40, 2)) + 1.0, np.tile([0, 1], 20)
+    batch = g.score(T, tph)
+    one = np.array([g.score(T[i:i + 1], tph[i:i + 1])[0] for i in range(len(T))])
+    np.testing.assert_allclose(one, batch, rtol=1e-9)
+    Y, _ = g._project(g.scaler_.transform(T))
+    maha = np.array([(y - g.phase_[p][0]) @ g.phase_[p][1] @ (y - g.phase_[p][0]) / 2 for y, p in zip(Y, tph)])
+    np.testing.assert_allclose(batch, maha, rtol=1e-6, atol=1e-9)
+
+
 def test_the_grid_samples_each_channel_inside_its_window_with_its_rate():
     """`sensors.grid_block`: a 30 Hz stream of a ramp sampled at the centres of equal stretches of the window
     (values and slopes exact for a line), samples outside the window unused, a gap longer than the limit NaN."""

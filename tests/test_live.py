@@ -12,7 +12,6 @@ import shutil
 import subprocess
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -296,16 +295,13 @@ def test_a_fused_bundle_streams_the_batch_scores_and_a_stopped_arm_is_evidence_n
     batch = _batch_fused_scores(b, run_params, ep["episode"])
     assert len(live) == len(batch) > 5 and set(live.detector) == {"phase_mass"}
     np.testing.assert_allclose(live.start_s, batch.start_s, atol=1e-9)
-    # clip for clip; on a loaded machine one clip of the recording has been seen to score apart (not yet
-    # understood, the logits equal): at most one, named in the failure
+    # clip for clip, every clip: what differs, block by block, goes into the failure
     close = np.isclose(live.score, batch.score, rtol=1e-4, atol=1e-6)
-    if not close.all():  # what differs, block by block, in the warnings summary of a run that passes too
+    if not close.all():
         ev = pd.DataFrame([{"clip": i, "action": dec[i].action, **{f"ev:{k}": v for k, v in dec[i].errors.items()}}
                            for i in np.flatnonzero(~close)]).set_index("clip")
-        warnings.warn(f"live != batch on clips {np.flatnonzero(~close).tolist()}\nlive:\n{ev.round(3).to_string()}\n"
-                      f"batch:\n{batch[~close].round(3).to_string()}")
-    assert close.sum() >= len(close) - 1, (f"live and batch differ on clips {np.flatnonzero(~close).tolist()}: "
-                                           f"{live.score[~close].tolist()} against {batch.score[~close].tolist()}")
+        pytest.fail(f"live != batch on clips {np.flatnonzero(~close).tolist()}\nlive:\n{ev.round(3).to_string()}\n"
+                    f"batch:\n{batch[~close].round(3).to_string()}")
     info = json.loads((Path(ep["video"]).with_name("info.json")).read_text())
     stopped = live.start_s > info["sensor_end_s"] + 0.5
     assert stopped.sum() >= 2 and all({"sensor.0", "sensor.1", "dynamics.0", "dynamics.1", "effort", "motion"} <= set(m)
@@ -337,8 +333,7 @@ def test_a_fused_bundle_accumulating_evidence_over_time_streams_the_batch_scores
     batch = _batch_fused_scores(b, run_params, ep["episode"])
     assert len(live) == len(batch) > 5
     close = np.isclose(live, batch.score, rtol=1e-4, atol=1e-6)
-    # the per-clip test allows one clip apart (see above); a window carries it into the next 3 clips' scores
-    assert close.sum() >= len(close) - 4, f"live and batch differ on clips {np.flatnonzero(~close).tolist()}"
+    assert close.all(), f"live and batch differ on clips {np.flatnonzero(~close).tolist()}"
     assert not np.allclose(batch.score, per_clip.score, rtol=1e-3)
 
 
