@@ -269,9 +269,11 @@ def _batch_fused_scores(b, run_params, episode) -> pd.DataFrame:
                              run_params["sensor_bins"])}
     d = b.detectors[b.model]
     X = np.hstack([blocks[k] for k in d.blocks])
-    evidence = pd.DataFrame(d.detector.block_errors(X)).add_prefix("ev:")
-    score = d.detector.stream_scores(X, clips.episode.to_numpy(), clips.end_s.to_numpy(float))  # the recording
-    return pd.DataFrame({"start_s": clips.start_s, "score": score, "phase": blocks["phase"][:, 0]}).join(evidence)
+    stream = clips.episode.to_numpy(), clips.end_s.to_numpy(float)  # the recording, as the monitor streams it
+    evidence = pd.DataFrame({k: -np.log10(v) for k, v in d.detector.stream_block_pvalues(X, *stream).items()})
+    score = d.detector.stream_scores(X, *stream)
+    return pd.DataFrame({"start_s": clips.start_s, "score": score, "phase": blocks["phase"][:, 0]}).join(
+        evidence.add_prefix("ev:"))
 
 
 def test_a_fused_bundle_streams_the_batch_scores_and_a_stopped_arm_is_evidence_not_a_fallback(
@@ -317,24 +319,27 @@ def test_a_fused_bundle_streams_the_batch_scores_and_a_stopped_arm_is_evidence_n
     assert np.isfinite(live.scene_mass).all()  # the relation mass, computed from the scene graph live as in batch
 
 
-def test_a_fused_bundle_accumulating_evidence_over_time_streams_the_batch_scores_of_the_whole_recording(
+def test_a_fused_bundle_with_or_without_evidence_over_time_streams_the_batch_scores_of_the_whole_recording(
         fused_bundle_dir, run_params, smoke):
-    """The fused detector with each block's evidence accumulated over the last 2 s of its stream (`window_s`):
-    the monitor, one clip at a time, gives the batch pipeline's `stream_scores` of the whole recording (the arm
-    falling silent mid-recording included), and those differ from the per-clip scores."""
+    """The bundle accumulates each block's evidence over the last `fused_window_s` seconds of its stream (the
+    test above: live = batch with it); set to score each clip on its own (`window_s` 0), the monitor gives the
+    batch pipeline's per-clip scores of the whole recording (the arm falling silent mid-recording included),
+    and those differ from the accumulated ones."""
     from madri_core.live.monitor import Decision, Monitor
     from madri_core.live.replay import replay
     ep = _episode(smoke, "joint_fault")
     b = B.load(fused_bundle_dir)
-    per_clip = _batch_fused_scores(b, run_params, ep["episode"])
-    b.detectors[b.model].detector.window_s = 2.0
+    det = b.detectors[b.model].detector
+    assert det.window_s == run_params["fused_window_s"] > 0
+    accumulated = _batch_fused_scores(b, run_params, ep["episode"])
+    det.window_s = 0.0
     res = replay(Monitor(b, video_start_s=ep["video_start_s"]), ep["video"], ep["bag"], ep["scene_graph"])
     live = np.array([d.score for d in res["outputs"] if isinstance(d, Decision)])
     batch = _batch_fused_scores(b, run_params, ep["episode"])
     assert len(live) == len(batch) > 5
     close = np.isclose(live, batch.score, rtol=1e-4, atol=1e-6)
     assert close.all(), f"live and batch differ on clips {np.flatnonzero(~close).tolist()}"
-    assert not np.allclose(batch.score, per_clip.score, rtol=1e-3)
+    assert not np.allclose(batch.score, accumulated.score, rtol=1e-3)
 
 
 def _cut_video(src_path: Path, dst: Path, keep: float) -> Path:
