@@ -736,6 +736,7 @@ def test_block_calibration_recalibrates_a_fused_detectors_blocks_on_one_half_and
     for k in before:  # the bundle's blocks carry exactly the re-calibration, not the run's own calibration rows
         np.testing.assert_allclose(d.detector.calibration_[k], run_det.calibration_[k], rtol=1e-6)
         assert len(d.detector.calibration_[k]) != len(before[k]) or not np.allclose(d.detector.calibration_[k], before[k])
-    np.testing.assert_allclose(d.calibration.pooled, np.sort(run_det.decision_function(X[cs.split != "blocks"])),
-                               rtol=1e-6)
+    rule = cs.split != "blocks"
+    stream = cs.clips.episode.to_numpy()[rule], cs.clips.end_s.to_numpy(float)[rule]  # scored as recordings
+    np.testing.assert_allclose(d.calibration.pooled, np.sort(run_det.stream_scores(X[rule], *stream)), rtol=1e-6)
     assert b.meta["calibration"]["extra"]["blocks"]["videos"] == len(blocks_eps)
