@@ -39,11 +39,9 @@ def table_of(q: dict, stride: int | None = None):
 
 
 def scores_of(det, X: np.ndarray, clips: pd.DataFrame) -> np.ndarray:
-    """The clips' scores, a fused detector's with each block's evidence accumulated over its stream
-    (`FusedDetector.stream_scores`, as the pipeline scores whole recordings)."""
-    if hasattr(det, "stream_scores"):
-        return det.stream_scores(X, clips.episode.to_numpy(), clips.end_s.to_numpy(float))
-    return det.decision_function(X)
+    """The clips' scores as the pipeline scores whole recordings (`Detector.stream_scores`: a fused detector's
+    block evidence accumulated over its stream)."""
+    return det.stream_scores(X, clips.episode.to_numpy(), clips.end_s.to_numpy(float))
 
 
 def monitored(fold: int, g: pd.DataFrame, rule, calib, normal: bool) -> dict:
