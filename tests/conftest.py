@@ -54,9 +54,14 @@ def pytest_unconfigure(config):
 
 @pytest.hookimpl(tryfirst=True)  # before xdist reads the groups
 def pytest_collection_modifyitems(config, items):
-    """One xdist group per test file (`--dist loadgroup`)."""
+    """One xdist group per test file (`--dist loadgroup`), handed out in this order (`--no-loadscope-reorder`):
+    the sweep's runner first (its sweep takes minutes), then the files that do not read the sweep, then those
+    that do, so no worker sits waiting for the sweep while files that need nothing from it are left."""
     global SWEEP_SCHEDULED
     SWEEP_SCHEDULED = any(item.path.stem == SWEEP_RUNNER for item in items)
+    reads = {item.path.stem for item in items if "sweep" in getattr(item, "fixturenames", ())}
+    rank = {stem: (0 if stem == SWEEP_RUNNER else 2 if stem in reads else 1) for stem in {i.path.stem for i in items}}
+    items.sort(key=lambda item: rank[item.path.stem])  # stable: each file's tests keep their order
     for item in items:
         item.add_marker(pytest.mark.xdist_group(item.path.stem))
 

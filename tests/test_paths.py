@@ -59,3 +59,28 @@ def test_a_test_session_removes_the_results_folder_it_made(tmp_path):
     r = subprocess.run(cmd, env={**env, "MADRI_RESULTS": str(given)}, cwd=paths.ROOT, capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 0 and (given / "x").exists()
+
+
+def test_the_test_files_are_handed_out_the_sweeps_runner_first_and_its_readers_last(monkeypatch):
+    """Under xdist a file that reads the smoke sweep waits for it: those files go last, after every file that
+    needs nothing from it, each file's tests in their order, and every file its own xdist group."""
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from tests import conftest
+
+    class Item(SimpleNamespace):
+        def add_marker(self, mark):
+            self.group = mark.kwargs.get("name", mark.args[0] if mark.args else None)
+
+    def item(stem, name, *fixtures):
+        return Item(path=Path(f"tests/{stem}.py"), name=name, fixturenames=list(fixtures))
+
+    monkeypatch.setattr(conftest, "SWEEP_SCHEDULED", conftest.SWEEP_SCHEDULED)  # this session's, restored after
+    items = [item("test_a", "1", "sweep"), item("test_ablation", "1", "sweep"), item("test_b", "1", "smoke"),
+             item("test_a", "2"), item("test_c", "1"), item("test_ablation", "2")]
+    conftest.pytest_collection_modifyitems(None, items)
+    assert [(i.path.stem, i.name) for i in items] == [("test_ablation", "1"), ("test_ablation", "2"), ("test_b", "1"),
+                                                      ("test_c", "1"), ("test_a", "1"), ("test_a", "2")]
+    assert [i.group for i in items] == [i.path.stem for i in items]
+    assert conftest.SWEEP_SCHEDULED
