@@ -42,7 +42,8 @@ SECTIONS = {
     "grammar": ("grammar_smoothing",),
     "detect": ("ae_single_layers", "ae_single_bottleneck", "ae_single_lr", "ae_multi_enc_layers", "ae_multi_dec_layers",
                "ae_multi_bottleneck", "ae_multi_lr", "ae_dropout", "ae_weight_decay", "ae_epochs", "ae_batch_size",
-               "ae_patience", "fused_combine", "fused_calibration_share", "fused_calibration_folds", "fused_window_s",
+               "ae_patience", "fused_combine", "fused_calibration_share", "fused_calibration_folds",
+               "fused_calibration_unit", "fused_window_s",
                "fused_neighbours", "fused_spread_floor", "fused_components", "n_thresholds", "threshold_percentile",
                "threshold_k", "bootstrap"),
     "pixel": ("pixel_frames", "pixel_size", "pixel_channels", "pixel_epochs", "pixel_batch_size", "pixel_lr"),
@@ -245,6 +246,8 @@ def _check_detectors(params: dict, need) -> None:
     folds = params["fused_calibration_folds"]
     need(isinstance(folds, int) and not isinstance(folds, bool) and (folds == 0 or folds >= 2),
          f"fused_calibration_folds must be 0 (the held-out share) or an integer >= 2, got {folds!r}")
+    need(params["fused_calibration_unit"] in ("recording", "participant"), "fused_calibration_unit must be recording "
+         f"or participant, got {params['fused_calibration_unit']!r}")
     need(isinstance(params["fused_window_s"], (int, float)) and not isinstance(params["fused_window_s"], bool)
          and 0 <= params["fused_window_s"] < float("inf"), "fused_window_s must be a number of seconds >= 0, got "
          f"{params['fused_window_s']!r}")

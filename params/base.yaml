@@ -82,7 +82,8 @@ ae_patience: 10               # early stopping on the normal validation loss
 # --- the fused model (`fused`: one autoencoder per block, as the one-modality models, fused by p-values) ---
 fused_combine: cauchy         # cauchy (any dependence between blocks) | fisher (independent blocks) | bonferroni (min p)
 fused_calibration_share: 0.3  # share of the normal training recordings held out of each block's training: its p-values' calibration
-fused_calibration_folds: 5    # phase scorers (phase_*): the block calibration cross-fitted (recordings in this many folds, each scored by the block's scorer fitted on the others; the scorer kept fitted on all); 0: the held-out share, as `fused`'s autoencoders always
+fused_calibration_folds: 2    # phase scorers (phase_*): the block calibration cross-fitted (the units below in this many folds, each scored by the block's scorer fitted on the others; the scorer kept fitted on all); 0: the held-out share of recordings, as `fused`'s autoencoders always
+fused_calibration_unit: participant  # what the folds deal out: participant (each person's clips calibrated by blocks fitted without that person; recordings where the training clips hold fewer people than folds) | recording
 fused_window_s: 2.0           # seconds: each block's evidence over the clips of a stream ending this recently combined (Fisher) before the blocks combine (detectors.windowed_pvalues); 0: each clip on its own
 fused_neighbours: 3           # phase_knn: neighbours in the phase's memory bank of normal clips
 fused_spread_floor: 0.3       # phase_knn / phase_gauss: a phase's spread is at least this share of the pooled one

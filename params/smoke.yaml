@@ -21,7 +21,7 @@ pixel_frames: 8
 pixel_size: 32
 pixel_epochs: 2
 bootstrap: 50
-fused_calibration_folds: 0    # P1 has one normal recording, too few for 5 cross-fitting folds: the held-out share
+fused_calibration_folds: 0    # P1 has one normal recording, too few for cross-fitting folds: the held-out share
 sweep_workers: 2              # the tests' sweep runs two detector notebooks at a time (base: 1)
 # every feature model the live bundle of `all` holds, the fused models' two scorer kinds (autoencoder, k-NN;
 # phase_gauss shares their class and file format), one scikit-learn reference (ocsvm and pca share its class

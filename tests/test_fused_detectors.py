@@ -153,6 +153,40 @@ def test_cross_fitted_calibration_scores_every_training_recording_out_of_fold_an
         FusedDetector(BLOCKS, scorer=scorer, calibration_folds=5, progress=False).fit(X[:40], groups=groups[:40] % 4)
 
 
+def test_calibration_by_participant_scores_each_person_by_blocks_fitted_without_them():
+    """`fused_calibration_unit` participant: a phase scorer's folds are the training people (each person's
+    calibration scores from the block fitted on the others), so a block whose normal values shift with the
+    person gives a new person's normal clips the modest evidence the shift deserves, where folds of recordings
+    (each scored by a block that saw the same person) make it strong; recordings stay the unit for the
+    autoencoders, without folds, and with fewer people than folds."""
+    from madri_core.detectors import PhaseGauss
+    from madri_core.pipeline.data import calibration_groups
+    rng = np.random.default_rng(3)
+    shift = np.zeros(19 + 3)
+    shift[13:19] = 1.5  # the sensor block: where each person's normal values sit
+    people = {"A": -1.0, "B": 1.0}
+    X = np.vstack([rows(rng, 200) + people[who] * shift for who in people]).astype(np.float32)
+    clips = pd.DataFrame({"participant": np.repeat(list(people), 200), "episode": np.repeat([f"e{i}" for i in range(40)], 10)})
+    p = {"fused_calibration_unit": "participant", "fused_calibration_folds": 2}
+    everything = np.ones(len(clips), bool)
+    groups = calibration_groups(clips, p, "phase_gauss", everything)
+    assert (groups == clips.participant).all()
+    for q, model, mask in [({**p, "fused_calibration_unit": "recording"}, "phase_gauss", everything),
+                           (p, "fused", everything), ({**p, "fused_calibration_folds": 0}, "phase_gauss", everything),
+                           (p, "phase_gauss", (clips.participant == "A").to_numpy())]:
+        assert (calibration_groups(clips, q, model, mask) == clips.episode[mask]).all(), (q, model)
+    by_person = FusedDetector(BLOCKS, scorer="gauss", calibration_folds=2, spread_floor=0.3, progress=False).fit(X, groups=groups)
+    ph, sens = X[:, 0].astype(np.int64), X[:, 13:19].astype(np.float64)
+    a = (clips.participant == "A").to_numpy()
+    np.testing.assert_allclose(by_person.calibration_["sensor"][a], PhaseGauss(16, 0.3).fit(sens[~a], ph[~a]).score(sens[a], ph[a]),
+                               rtol=1e-9)
+    by_recording = FusedDetector(BLOCKS, scorer="gauss", calibration_folds=2, spread_floor=0.3, progress=False).fit(
+        X, groups=clips.episode.to_numpy())
+    new_person = (rows(rng, 300) + 3.0 * shift).astype(np.float32)  # as far from B as B is from A: normal, elsewhere
+    ev = {k: float(np.median(d.block_errors(new_person)["sensor"])) for k, d in [("person", by_person), ("recording", by_recording)]}
+    assert ev["person"] < 1.0 < ev["recording"], ev
+
+
 def test_longest_gap_counts_the_silence_a_clips_end_can_see():
     s = np.arange(0, 10.0, 0.01)  # 100 Hz for 10 s, then nothing
     assert longest_gap(s, 2.0, 4.0) == pytest.approx(0.01)

@@ -24,7 +24,7 @@ import pandas as pd
 
 from madri_core import params as P, report
 from madri_core.pipeline import extract
-from madri_core.pipeline.data import validation_parts
+from madri_core.pipeline.data import calibration_groups, validation_parts
 from madri_core.pipeline.detect import design, make_detector, model_blocks
 
 
@@ -198,7 +198,7 @@ def main() -> None:
         det = make_detector(p, model, {b: v.shape[1] for b, v in model_blocks(p, model, t).items()}, progress=False)
         t0 = time.perf_counter()
         c = t.clips[ok & cal]
-        det.fit(X[tr], X_val=X[ok & stop], X_cal=X[ok & cal], groups=t.clips.episode.to_numpy()[tr],
+        det.fit(X[tr], X_val=X[ok & stop], X_cal=X[ok & cal], groups=calibration_groups(t.clips, p, model, tr),
                 cal_streams=(c.episode.to_numpy(), c.end_s.to_numpy(float)))
         fit_s = time.perf_counter() - t0
         if dev is None:

@@ -41,6 +41,19 @@ def split_of(clips: pd.DataFrame, p: dict) -> np.ndarray:
     return s
 
 
+def calibration_groups(clips: pd.DataFrame, p: dict, model: str, rows: np.ndarray) -> np.ndarray:
+    """The unit each of the training clips `rows` is held out by in `model`'s fit (its `groups`): the clip's
+    recording; for a phase scorer's cross-fitted block calibration with `fused_calibration_unit` participant,
+    its participant (each person's clips calibrated by blocks fitted without that person), where the rows hold
+    at least `fused_calibration_folds` people (one person, as cross-calibration leaves: recordings)."""
+    from .. import modalities
+    c = clips[rows]
+    by_person = (p["fused_calibration_unit"] == "participant" and p["fused_calibration_folds"] >= 2
+                 and modalities.SCORERS.get(model) in ("knn", "gauss")
+                 and c.participant.nunique() >= p["fused_calibration_folds"])
+    return (c.participant if by_person else c.episode).astype(str).to_numpy()
+
+
 def validation_parts(clips: pd.DataFrame, p: dict) -> tuple[np.ndarray, np.ndarray]:
     """(early stopping, calibration): two disjoint masks over `clips` from the normal recordings of the
     validation participants: an autoencoder picks its epoch on the first, and thresholds, p-values and alarm

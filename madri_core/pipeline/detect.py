@@ -11,7 +11,7 @@ import pandas as pd
 
 from .. import modalities, paths, tracking
 from ..ingest.sensors import dynamics_groups, group_blocks
-from .data import SCORED, SPLITS, split_of, validation_parts
+from .data import SCORED, SPLITS, calibration_groups, split_of, validation_parts
 from .extract import feature_table
 
 SCORE_COLUMNS = ["clip_id", "episode", "participant", "anomaly_type", "clip", "start_s", "end_s", "onset_s", "anomaly",
@@ -171,7 +171,7 @@ def fit_without(p: dict, model: str, t, participant: str):
         raise ValueError(f"{model}: no normal training clip is left without participant {participant}")
     widths = {b: v.shape[1] for b, v in model_blocks(p, model, t).items()}
     return make_detector(p, model, widths, False).fit(
-        X[tr], X_val=X[ok & stop], X_cal=X[ok & cal], groups=t.clips.episode.to_numpy()[tr])
+        X[tr], X_val=X[ok & stop], X_cal=X[ok & cal], groups=calibration_groups(t.clips, p, model, tr))
 
 
 def run(p: dict, model: str, progress: bool = True, table=None) -> DetectorResult:
@@ -193,7 +193,7 @@ def run(p: dict, model: str, progress: bool = True, table=None) -> DetectorResul
                          "unlabelled_clips": unlabelled, **{f"excluded_{s}": v for s, v in excluded.items()},
                          **det.describe()})
     t0 = time.perf_counter()
-    det.fit(X[tr], X_val=X[stop], X_cal=X[cal], groups=t.clips.episode.to_numpy()[tr],
+    det.fit(X[tr], X_val=X[stop], X_cal=X[cal], groups=calibration_groups(t.clips, p, model, tr),
             cal_streams=(t.clips.episode.to_numpy()[cal], t.clips.end_s.to_numpy(float)[cal]))
     fit_s = time.perf_counter() - t0
     keep = ok & np.isin(split, SCORED)
