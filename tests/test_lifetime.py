@@ -101,10 +101,12 @@ def test_a_ctrl_c_that_a_gc_callback_swallowed_is_raised_again():
     a Ctrl-C landing there is lost, but inside `CtrlC` it is sent again until it reaches the code."""
     import gc
     from madri_core.lifetime import CtrlC
-    landed = []
+    armed, landed = [], []
 
     def callback(phase, info):
-        if phase == "start" and not landed:
+        # armed inside CtrlC only: an automatic collection between registering the callback and entering CtrlC
+        # (the test's own allocations can trigger one) would otherwise take the Ctrl-C to Python's plain handler
+        if phase == "start" and armed and not landed:
             landed.append(True)
             os.kill(os.getpid(), signal.SIGINT)  # handled here, inside the callback: the exception is dropped
 
@@ -113,6 +115,7 @@ def test_a_ctrl_c_that_a_gc_callback_swallowed_is_raised_again():
     try:
         with pytest.raises(KeyboardInterrupt):
             with CtrlC(period_s=0.1):
+                armed.append(True)
                 gc.collect()
                 assert landed
                 deadline = time.time() + 5
