@@ -972,10 +972,10 @@ class FusedDetector(Detector):
       of all but a held-out `calibration_share` of the recordings (`groups`; without groups, of the rows;
       seeded), whose scores are its calibration: every score becomes a p-value against them (`tail_pvalues`).
       `calibration_folds` K >= 2 (phase scorers only): cross-fitted instead — the units `groups` names
-      (recordings, or participants: `pipeline.data.calibration_groups`) in K seeded folds, each fold's rows scored by the block's scorer fitted on the other folds, every normal training
-      row's out-of-fold score the calibration, and the scorer kept fitted on all of them (Vovk's
-      cross-conformal prediction): K + 1 fits a block for ~1 / share times the calibration scores and all of
-      the training rows in the scorer.
+      (recordings, or participants: `pipeline.data.calibration_groups`) in K seeded folds, each fold's rows
+      scored by the block's scorer fitted on the other folds, every normal training row's out-of-fold score
+      the calibration, and the scorer kept fitted on all of them (Vovk's cross-conformal prediction): K + 1
+      fits a block for ~1 / share times the calibration scores and all of the training rows in the scorer.
 
     `views` (`modalities.VIEWS`, e.g. `scene_mass`) are blocks computed from another block's columns
     (`VIEW_FUNCTIONS`), scored like any block by the phase scorer (`knn` / `gauss`), without columns of their

@@ -124,6 +124,7 @@ RULES = family("rule")
 PIXEL, = family("pixel")
 SCORERS = {m: MODELS[m].scorer for m in FUSED}  # how each fused model scores a block
 COMBINERS = ("cauchy", "fisher", "bonferroni")  # how `fused` combines its blocks' p-values (detectors.combine_pvalues)
+CALIBRATION_UNITS = ("participant", "recording")  # what the phase scorers' calibration folds deal out
 MODEL_NAMES = tuple(MODELS)
 LEARNED = tuple(m for m, spec in MODELS.items() if spec.learned)
 EXPORTABLE = tuple(m for m, spec in MODELS.items() if spec.exportable)

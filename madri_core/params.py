@@ -239,15 +239,15 @@ def _check_cluster(params: dict, need) -> None:
 
 def _check_detectors(params: dict, need) -> None:
     """The fused detectors and the models of the sweep."""
-    from .modalities import COMBINERS
+    from .modalities import CALIBRATION_UNITS, COMBINERS
     need(params["fused_combine"] in COMBINERS, f"fused_combine must be one of {', '.join(COMBINERS)}, got "
          f"{params['fused_combine']!r}")
     need(0.0 < params["fused_calibration_share"] < 1.0, "fused_calibration_share must lie in (0, 1)")
     folds = params["fused_calibration_folds"]
     need(isinstance(folds, int) and not isinstance(folds, bool) and (folds == 0 or folds >= 2),
          f"fused_calibration_folds must be 0 (the held-out share) or an integer >= 2, got {folds!r}")
-    need(params["fused_calibration_unit"] in ("recording", "participant"), "fused_calibration_unit must be recording "
-         f"or participant, got {params['fused_calibration_unit']!r}")
+    need(params["fused_calibration_unit"] in CALIBRATION_UNITS, "fused_calibration_unit must be one of "
+         f"{', '.join(CALIBRATION_UNITS)}, got {params['fused_calibration_unit']!r}")
     need(isinstance(params["fused_window_s"], (int, float)) and not isinstance(params["fused_window_s"], bool)
          and 0 <= params["fused_window_s"] < float("inf"), "fused_window_s must be a number of seconds >= 0, got "
          f"{params['fused_window_s']!r}")
