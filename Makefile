@@ -1,5 +1,8 @@
-# Two commands on a fresh machine: `make ablation` and `make test`. Both create .venv when missing (its packages
-# not byte-compiled at install: Python compiles the modules a run imports, once, instead of all 19,000 files).
+# Two commands on a fresh machine: `make ablation` and `make test`. Both create .venv when missing, its packages
+# not byte-compiled at install (~2 min saved): each command make runs may write the bytecode of what it imports,
+# once, even where the environment sets PYTHONDONTWRITEBYTECODE (as many CI images do; otherwise every process,
+# each notebook kernel included, would compile torch and MLflow from source again: ~8 s each).
+export PYTHONDONTWRITEBYTECODE :=
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python

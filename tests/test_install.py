@@ -95,3 +95,17 @@ def test_pip_install_e_in_a_fresh_environment_gives_a_working_madri_command(tmp_
     nb = nbformat.read(executed, as_version=4)
     assert nb.metadata.kernelspec.name == "python3"
     assert not [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.output_type == "error"]
+
+
+def test_the_environments_heavy_packages_are_byte_compiled():
+    """Every notebook kernel and CLI process imports torch and MLflow: their modules need bytecode on disk. The
+    packages are installed with `pip --no-compile` and the Makefile lets its commands write the bytecode of what
+    they import; were PYTHONDONTWRITEBYTECODE (set here) left in force, no process would ever write it, and each
+    would compile ~2,500 files from source (~8 s of a 23 s detector notebook)."""
+    import importlib
+    import importlib.util
+    for name in ("torch", "mlflow", "pandas"):
+        source = importlib.import_module(name).__spec__.origin  # imported here, as any process imports it
+        assert Path(importlib.util.cache_from_source(source)).exists(), (
+            f"{name}: no bytecode beside {source} after importing it: run the suite through `make test`, which "
+            "lets Python write it (PYTHONDONTWRITEBYTECODE is set here), or byte-compile the environment")
