@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 from contextlib import contextmanager
 
 
@@ -120,10 +121,20 @@ class Dask:
         for f, value in as_completed(futures, with_results=True):
             yield f, value
 
+    CLOSE_S = 20  # each of the client and the cluster: a Ctrl-C ends the command promptly whatever Dask waits on
+
     def close(self):
-        self.client.close()
-        if self.cluster is not None:
-            self.cluster.close()
+        """The client, then the cluster this command started, each given CLOSE_S seconds; one that takes longer is
+        left (said so on stderr): a LocalCluster's workers die with this process (`_die_with_parent_plugin`), a
+        SLURM job with its walltime."""
+        for what, part in (("client", self.client), ("cluster", self.cluster)):
+            if part is None:
+                continue
+            try:
+                part.close(timeout=self.CLOSE_S)
+            except Exception as e:  # a TimeoutError, or a comm already gone
+                print(f"the Dask {what} did not close within {self.CLOSE_S} s ({type(e).__name__}: {e}); "
+                      "its workers end with this command", file=sys.stderr)
 
 
 def slurm_cluster(p: dict):

@@ -22,9 +22,17 @@ def _survivors_of_a_sigkill(argv, ready, tmp_path, env=None, wait_s: float = 120
                             sig=signal.SIGKILL):
     """Start `argv` in a session of its own, wait until `ready(its descendants)` holds (at most `wait_s`), SIGKILL
     it alone (not its process group; `sig`: another signal, after which it must exit by itself within a minute)
-    and return its descendants still alive `reap_s` later. Whatever fails, nothing this started (a command line or
-    results folder naming `tmp_path`) is left running."""
-    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True, env=env)
+    and return its descendants still alive `reap_s` later. A command that does not exit fails the test with what
+    it printed and where each of its threads stood (SIGABRT: PYTHONFAULTHANDLER's dump). Whatever fails, nothing
+    this started (a command line or results folder naming `tmp_path`) is left running."""
+    log = tmp_path / "command.log"
+    env = {**(os.environ if env is None else env), "PYTHONFAULTHANDLER": "1"}
+    # SIGINT as a terminal's Ctrl-C finds it, whatever this suite's launcher did (a background job of a shell
+    # without job control inherits it ignored, and Python then leaves it ignored: `CtrlC` respects that)
+    default_sigint = (lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)) if sig == signal.SIGINT else None
+    with open(log, "wb") as out:
+        proc = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT, start_new_session=True, env=env,
+                                preexec_fn=default_sigint)
     try:
         parent = psutil.Process(proc.pid)
         deadline = time.time() + wait_s
@@ -35,7 +43,13 @@ def _survivors_of_a_sigkill(argv, ready, tmp_path, env=None, wait_s: float = 120
         time.sleep(1.0)  # into their work
         children = parent.children(recursive=True)
         os.kill(proc.pid, sig)
-        proc.wait(timeout=30 if sig == signal.SIGKILL else 60)
+        try:
+            proc.wait(timeout=30 if sig == signal.SIGKILL else 60)
+        except subprocess.TimeoutExpired:
+            os.kill(proc.pid, signal.SIGABRT)
+            time.sleep(3)
+            pytest.fail(f"{argv[2:4]} did not exit within a minute of signal {sig}; its output and threads:\n"
+                        + log.read_text(errors="replace")[-12000:])
         return psutil.wait_procs(children, timeout=reap_s)[1]
     finally:
         if proc.poll() is None:
@@ -143,3 +157,24 @@ def test_a_ctrl_c_while_workers_start_waits_for_them_and_is_not_lost():
     finally:
         restore()
     assert steps == ["started"]
+
+
+def test_a_dask_executor_that_cannot_close_its_client_still_closes_its_cluster_within_its_time(capsys):
+    """The clean-up after a Ctrl-C: each part gets `Dask.CLOSE_S` seconds; a client whose close times out is said so
+    on stderr, and the cluster this command started is still closed."""
+    from madri_core.executor import Dask
+
+    class Part:
+        def __init__(self, fails):
+            self.fails, self.timeouts = fails, []
+
+        def close(self, timeout=None):
+            self.timeouts.append(timeout)
+            if self.fails:
+                raise TimeoutError("the scheduler did not answer")
+
+    ex = Dask.__new__(Dask)  # its parts only: no cluster started
+    ex.client, ex.cluster = Part(fails=True), Part(fails=False)
+    ex.close()
+    assert ex.client.timeouts == ex.cluster.timeouts == [Dask.CLOSE_S]
+    assert "Dask client did not close within 20 s (TimeoutError" in capsys.readouterr().err
