@@ -189,3 +189,14 @@ def test_bad_scene_files_name_the_file_and_the_field(tmp_path, text, message):
     with pytest.raises(ValueError, match="lab.yaml") as e:
         load_scene(f)
     assert message in str(e.value)
+
+
+def test_the_shipped_other_lab_is_a_valid_scene_that_differs_where_it_says():
+    """scenes/other_lab.yaml (the lab the detectors are tried in after the default one) loads, and changes the
+    camera, the light, the clutter and the robot's speed, nothing it does not name."""
+    from pathlib import Path
+    scene = load_scene(Path(__file__).parents[1] / "scenes" / "other_lab.yaml")
+    base = SceneConfig()
+    changed = {k for k, v in scene.as_dict().items() if v != base.as_dict()[k]}
+    assert scene.name == "other_lab"
+    assert changed == {"name", "camera_eye", "fov", "light_color", "ambient", "diffuse", "clutter", "robot_speed"}
