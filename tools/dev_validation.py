@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from madri_core import params as P, report
+from madri_core import params as P, paths, report
+from madri_core.grammar import Grammar
 from madri_core.pipeline import extract
 from madri_core.pipeline.data import calibration_groups, validation_parts
 from madri_core.pipeline.detect import design, make_detector, model_blocks
@@ -154,6 +155,28 @@ def last_clip_tails(df: pd.DataFrame, evidence: dict) -> pd.DataFrame:
                          "last median": ev[normal & last].median(), "others median": ev[normal & ~last].median()}).round(3)
 
 
+def normal_tail(df: pd.DataFrame, windowed: dict, share: float = 0.01, decoded: np.ndarray | None = None) -> pd.DataFrame:
+    """What leads the normal clips' highest scores (the ones a calibrated rule has to stay above): over the normal
+    recordings' clips whose score is in the top `share`, per block, how often it has the largest windowed evidence
+    (-log10 p, as the blocks combine) and its median there, beside each person's 99th percentile of it. With
+    `decoded` (each clip's decoded action, `df.action_idx`'s codes): per block, the share of its own top `share` of
+    normal clips whose decoded action is not the label's, and that share over all normal clips (`all clips` row)."""
+    ev, normal = _evidence(df, windowed)
+    s = df.score.to_numpy()
+    top = normal & (s >= np.quantile(s[normal], 1 - share))
+    lead = ev[top].idxmax(axis=1).value_counts().reindex(ev.columns, fill_value=0)
+    out = pd.DataFrame({f"leads top {share:g} ({int(top.sum())})": lead, "median there": ev[top].median()})
+    if decoded is not None:
+        wrong = np.asarray(decoded) != df.action_idx.to_numpy()
+        own_top = {b: normal & (ev[b].to_numpy() >= np.quantile(ev[b].to_numpy()[normal], 1 - share)) for b in ev}
+        out["decoded != label"] = pd.Series({b: float(wrong[m].mean()) for b, m in own_top.items()})
+        out.loc["all clips", "decoded != label"] = float(wrong[normal].mean())
+    who = df.participant.astype(str)
+    for person in sorted(who[normal].unique()):
+        out[f"{person} q99"] = ev[normal & (who == person).to_numpy()].quantile(0.99)
+    return out.round(2)
+
+
 def eval_table(p: dict, data: str | None, stride: int | None = None):
     if not data:
         return None
@@ -182,6 +205,8 @@ def main() -> None:
                     "evidence (-log10 p) in these development recordings, beside the normal clips' 99th percentile")
     ap.add_argument("--last-clip", action="store_true", help="fused models: each block's share of normal clips "
                     "above its normal 99th percentile, each recording's last clip against the others")
+    ap.add_argument("--tail", action="store_true", help="fused models: which blocks lead the normal clips' highest "
+                    "scores (their windowed evidence, as the blocks combine), and each person's 99th percentile of it")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=YAML", help="parameter overrides")
     a = ap.parse_args()
     p = P.load(a.params)
@@ -239,6 +264,11 @@ def main() -> None:
                 rows.append({"model": f"  {model}:{b}", **fb.auroc_matched.round(2).to_dict()})
         if a.trace and evidence is not None:
             print(trace(df, evidence, a.trace).to_string(), flush=True)
+        if a.tail and hasattr(det, "stream_block_pvalues"):
+            windowed = det.stream_block_pvalues(Xs[keep], df.episode.to_numpy(), df.end_s.to_numpy(float))
+            decoded = Grammar.load(paths.grammar_file(p["name"])).actions[dev.blocks["phase"][keep, 0].astype(int)] \
+                if dev is not None and "phase" in dev.blocks else None
+            print(normal_tail(df, {b: -np.log10(v) for b, v in windowed.items()}, decoded=decoded).to_string(), flush=True)
         if a.last_clip and evidence is not None:
             print(last_clip_tails(df, evidence).to_string(), flush=True)
     print(pd.DataFrame(rows).to_string(index=False))
