@@ -50,3 +50,54 @@ def test_normal_tail_names_the_block_that_leads_the_normal_clips_highest_scores_
     out = D.normal_tail(df, {"a": a, "b": b}, decoded=decoded)
     assert out.loc["a", "decoded != label"] == 1.0 and out.loc["b", "decoded != label"] <= 0.1
     assert out.loc["all clips", "decoded != label"] == 0.02  # 20 of the 1,000 normal clips
+
+
+class _Scores:
+    """A detector whose stream score is the clip's first column (what `people_folds` asks of a detector)."""
+
+    def stream_scores(self, X, episodes, end_s):
+        return np.asarray(X[:, 0], float)
+
+
+def _people(seed: int, lift: float):
+    """Four people, 5 normal recordings and 2 failures each (30 clips, 1 s apart; onset at 15 s); the failures'
+    clips past the onset score `lift` higher."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for who in ("P1", "P2", "P3", "P4"):
+        for r in range(7):
+            kind = "" if r < 5 else "collision"
+            for c in range(30):
+                rows.append({"episode": f"{who}_{r}", "participant": who, "anomaly_type": kind, "clip": c,
+                             "end_s": float(c + 1), "onset_s": 15.0 if kind else np.nan})
+    df = pd.DataFrame(rows)
+    score = rng.normal(size=len(df)) + lift * ((df.anomaly_type != "") & (df.end_s > 15.0)).to_numpy()
+    return df, score[:, None]
+
+
+def test_people_folds_outcomes_are_each_recordings_and_compare_pairwise_with_monitor_compare(tmp_path):
+    """--outcomes: each monitored recording once, the summary's counts recomputable from the file, and two arms on
+    the same recordings go through `monitor-compare`'s paired tests (the arm whose failures stand out detects them)."""
+    from madri_core.live.compare import compare
+    groups = [["P1", "P2"], ["P3", "P4"]]
+    df, X = _people(0, lift=8.0)
+    strong = D.people_folds({}, df, _Scores(), X, groups, 1.0, outcomes=tmp_path / "strong")
+    _, Xw = _people(0, lift=0.0)
+    D.people_folds({}, df, _Scores(), Xw, groups, 1.0, outcomes=tmp_path / "weak")
+    rec = pd.read_csv(tmp_path / "strong" / "recordings.csv")
+    assert sorted(rec.episode) == sorted(df.episode.unique())  # every recording, once: each person in one fold
+    failures = rec[rec.kind != "normal"]
+    assert strong.set_index("kind").loc["all failures", "detail"].startswith(f"{int(failures.detected.sum())}/8")
+    assert failures.detected.all() and failures.delay_s.between(0, 3).all()
+    table, tests = compare({"weak": tmp_path / "weak", "strong": tmp_path / "strong"})
+    t = tests.iloc[0]
+    assert (t.arm, t.against, t.detected, t.failures) == ("strong", "weak", 8, 8)
+    assert t.reference_detected < 8 and t.detection_p < 1.0
+
+
+def test_outcomes_refuse_folds_that_share_a_person(tmp_path):
+    import pytest
+    df, X = _people(1, lift=8.0)
+    with pytest.raises(ValueError, match="share a person"):
+        D.people_folds({}, df, _Scores(), X, [["P1", "P2"], ["P2", "P3"]], 1.0, outcomes=tmp_path / "x")
+    assert not (tmp_path / "x" / "recordings.csv").exists()

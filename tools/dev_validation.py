@@ -12,6 +12,10 @@ threshold is then the one the monitor sees).
 
     python tools/dev_validation.py --params default.yaml --eval-data data/sim_dev_people_seed0 --stride 8 \
         --models phase_mass all --live --calibrate-on P7,P8 P9,P10 --target 0.02
+
+With --outcomes FOLDER each model's monitored recordings are written as `monitor-eval` writes them, so two arms
+read on the same set compare pairwise: `python -m madri_core monitor-compare A/<model>_t<target> B/<model>_t<target>
+--names A B --out DIR` (exact McNemar of the detections, exact conditional test of the false alarms).
 """
 from __future__ import annotations
 
@@ -51,7 +55,8 @@ def monitored(fold: int, g: pd.DataFrame, rule, calib, normal: bool) -> dict:
     from madri_core import events
     t_end, kind = g.end_s.to_numpy(float), g.anomaly_type.iloc[0]
     onset = float(g.onset_s.iloc[0]) if kind else np.nan
-    return {"fold": fold, "kind": kind or "normal", "normal_min": t_end.max() / 60.0 if normal else 0.0,
+    return {"fold": fold, "episode": str(g.episode.iloc[0]), "participant": str(g.participant.iloc[0]),
+            "kind": kind or "normal", "normal_min": t_end.max() / 60.0 if normal else 0.0,
             **events.recording(rule.alarms(calib.pvalues(g.score.to_numpy())), t_end, onset)}
 
 
@@ -81,11 +86,14 @@ def live_estimate(p: dict, clips, scores: np.ndarray, target_per_min: float = 0.
 
 
 def people_folds(p: dict, df: pd.DataFrame, det, X: np.ndarray, groups: list[list[str]], target_per_min: float,
-                 block_calibration: bool = False, seed: int = 0) -> pd.DataFrame:
+                 block_calibration: bool = False, seed: int = 0, outcomes: Path | None = None) -> pd.DataFrame:
     """The live monitor's outcome on people no calibration saw, a fold per group of `groups`: the group's normal
     recordings calibrate the rule (with `block_calibration`, a seeded half of each person's re-calibrates the
     fused detector's blocks first, `FusedDetector.calibrate_blocks`, and the other half the rule, as `export
-    --block-calibration` does), every recording of the other people is monitored with it; pooled over folds."""
+    --block-calibration` does), every recording of the other people is monitored with it; pooled over folds.
+    `outcomes`: a folder that gets each monitored recording's outcome as `monitor-eval` writes it
+    (`recordings.csv`), so that two arms read on the same recordings compare with `monitor-compare`'s paired
+    exact tests."""
     import copy
     from madri_core.live.bundle import block_halves
     from madri_core.live.calibrate import Calibration, choose_rule
@@ -107,7 +115,24 @@ def people_folds(p: dict, df: pd.DataFrame, det, X: np.ndarray, groups: list[lis
         calib = Calibration(np.concatenate(cal))
         rows += [monitored(fold, g.sort_values("clip"), rule, calib, g.anomaly_type.iloc[0] == "")
                  for _, g in g_all[~np.isin(who, group)].groupby("episode")]
-    return summarise(pd.DataFrame(rows), rules)
+    per = pd.DataFrame(rows)
+    if outcomes is not None:
+        write_outcomes(per, Path(outcomes))
+    return summarise(per, rules)
+
+
+def write_outcomes(per: pd.DataFrame, folder: Path) -> Path:
+    """`people_folds`' per-recording outcomes as a `monitor-eval` folder's `recordings.csv` (each recording once:
+    the folds' groups must not share a person)."""
+    from madri_core.live.compare import COLUMNS
+    twice = per.episode[per.episode.duplicated()]
+    if len(twice):
+        raise ValueError(f"{folder}: recordings monitored by more than one fold ({', '.join(sorted(set(twice))[:5])}): "
+                         "the --calibrate-on groups share a person")
+    out = folder / "recordings.csv"
+    with paths.atomic_write(out) as tmp:
+        per[[*COLUMNS, "delay_s", "fold"]].to_csv(tmp, index=False)
+    return out
 
 
 def summarise(per: pd.DataFrame, rules: list[str]) -> pd.DataFrame:
@@ -207,6 +232,9 @@ def main() -> None:
                     "above its normal 99th percentile, each recording's last clip against the others")
     ap.add_argument("--tail", action="store_true", help="fused models: which blocks lead the normal clips' highest "
                     "scores (their windowed evidence, as the blocks combine), and each person's 99th percentile of it")
+    ap.add_argument("--outcomes", metavar="FOLDER", help="with --calibrate-on groups: each monitored recording's "
+                    "outcome into FOLDER/<model>_t<target>[_blocks]/recordings.csv, for `monitor-compare` (paired "
+                    "exact tests of two arms on the same recordings)")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=YAML", help="parameter overrides")
     a = ap.parse_args()
     p = P.load(a.params)
@@ -249,8 +277,11 @@ def main() -> None:
                 for blocks in [False, True] if a.block_calibration and hasattr(det, "calibrate_blocks") else [False]:
                     print(f"{model}: {'blocks and rule' if blocks else 'rule'} calibrated on each group, target "
                           f"{target:g}/min", flush=True)
-                    print(people_folds(p, df, det, Xs[keep], groups, target, blocks, int(p["seed"]))
+                    where = Path(a.outcomes) / f"{model}_t{target:g}{'_blocks' if blocks else ''}" if a.outcomes else None
+                    print(people_folds(p, df, det, Xs[keep], groups, target, blocks, int(p["seed"]), where)
                           .to_string(index=False), flush=True)
+                    if where is not None:
+                        print(f"outcomes: {where / 'recordings.csv'}", flush=True)
         elif a.live and dev is not None:
             for target in a.target:
                 print(live_estimate(p, df, df.score.to_numpy(), target).to_string(index=False), flush=True)
